@@ -1,0 +1,170 @@
+//! duet's compute engine: one op API over two backends — WGSL kernels on a wgpu device and a
+//! plain CPU reference — so one test body runs on both and the model never asks where it runs.
+//!
+//! Ops append work: on the GPU each op records a dispatch and nothing is submitted until a
+//! result is read or [`Device::flush`] is called; on the CPU each op runs at once.
+
+mod cpu;
+pub mod gpu;
+pub mod ops;
+mod tensor;
+
+pub use cpu::Cpu;
+pub use gpu::{Gpu, GpuStats, MatmulVariant, NO_ADAPTER_HINT};
+pub use tensor::{axis, Ids, Tensor};
+
+use std::sync::Arc;
+use tensor::{Data, IdData};
+
+#[derive(Debug)]
+pub enum Error {
+    /// No usable GPU adapter; the message says what to install.
+    NoAdapter(String),
+    /// A bad command-line or API argument.
+    Invalid(String),
+}
+
+impl std::fmt::Display for Error {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Error::NoAdapter(m) | Error::Invalid(m) => f.write_str(m),
+        }
+    }
+}
+
+impl std::error::Error for Error {}
+
+/// Which backend to run on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    Gpu,
+    Cpu,
+}
+
+impl std::str::FromStr for Backend {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Backend, Error> {
+        match s {
+            "gpu" => Ok(Backend::Gpu),
+            "cpu" => Ok(Backend::Cpu),
+            _ => Err(Error::Invalid(format!("unknown backend '{s}': use gpu or cpu"))),
+        }
+    }
+}
+
+/// A backend: the GPU through wgpu, or the CPU reference.
+#[derive(Clone)]
+pub enum Device {
+    Cpu(Arc<Cpu>),
+    Gpu(Arc<Gpu>),
+}
+
+impl Device {
+    pub fn open(backend: Backend) -> Result<Device, Error> {
+        match backend {
+            Backend::Cpu => Ok(Device::cpu()),
+            Backend::Gpu => Device::gpu(),
+        }
+    }
+
+    /// The CPU backend (matmuls on all cores through the gemm crate).
+    pub fn cpu() -> Device {
+        static CPU: std::sync::OnceLock<Arc<Cpu>> = std::sync::OnceLock::new();
+        Device::Cpu(CPU.get_or_init(|| Arc::new(Cpu::new())).clone())
+    }
+
+    /// Opens a GPU adapter; fails with installation advice when there is none.
+    pub fn gpu() -> Result<Device, Error> {
+        Ok(Device::Gpu(Arc::new(Gpu::open()?)))
+    }
+
+    pub fn is_gpu(&self) -> bool {
+        matches!(self, Device::Gpu(_))
+    }
+
+    /// Adapter name and driver, or the CPU model.
+    pub fn describe(&self) -> String {
+        match self {
+            Device::Gpu(g) => g.describe(),
+            Device::Cpu(c) => c.describe(),
+        }
+    }
+
+    pub fn tensor(&self, shape: &[usize], values: &[f32]) -> Tensor {
+        assert_eq!(shape.iter().product::<usize>(), values.len(), "tensor of shape {shape:?} from {} values", values.len());
+        match self {
+            Device::Cpu(_) => Tensor::from_data(shape, Data::Cpu(values.to_vec().into())),
+            Device::Gpu(g) => {
+                let buf = g.upload(bytemuck::cast_slice(values), &|| format!("tensor {shape:?}"));
+                Tensor::from_data(shape, Data::Gpu(buf, g.clone()))
+            }
+        }
+    }
+
+    pub fn zeros(&self, shape: &[usize]) -> Tensor {
+        self.full(shape, 0.0)
+    }
+
+    pub fn full(&self, shape: &[usize], value: f32) -> Tensor {
+        match self {
+            Device::Cpu(_) => Tensor::from_data(shape, Data::Cpu(vec![value; shape.iter().product()].into())),
+            Device::Gpu(_) => {
+                let t = self.empty(shape);
+                ops::elementwise::fill(self, &t, value);
+                t
+            }
+        }
+    }
+
+    /// A tensor whose contents are unspecified until an op writes them.
+    pub(crate) fn empty(&self, shape: &[usize]) -> Tensor {
+        let n: usize = shape.iter().product();
+        match self {
+            Device::Cpu(_) => Tensor::from_data(shape, Data::Cpu(vec![0.0; n].into())),
+            Device::Gpu(g) => {
+                let buf = g.alloc(4 * n as u64, &|| format!("tensor {shape:?}"));
+                Tensor::from_data(shape, Data::Gpu(buf, g.clone()))
+            }
+        }
+    }
+
+    pub fn ids(&self, values: &[u32]) -> Ids {
+        match self {
+            Device::Cpu(_) => Ids::from_data(values.len(), IdData::Cpu(values.to_vec())),
+            Device::Gpu(g) => {
+                let buf = g.upload(bytemuck::cast_slice(values), &|| format!("{} ids", values.len()));
+                Ids::from_data(values.len(), IdData::Gpu(buf, g.clone()))
+            }
+        }
+    }
+
+    /// Moves a tensor to this device (a copy through the host when the backends differ).
+    pub fn to_device(&self, t: &Tensor) -> Tensor {
+        match (self, &*t.data) {
+            (Device::Cpu(_), Data::Cpu(_)) => t.clone(),
+            (Device::Gpu(g), Data::Gpu(_, h)) if Arc::ptr_eq(g, h) => t.clone(),
+            _ => self.tensor(t.shape(), &t.to_vec()),
+        }
+    }
+
+    /// Submits the recorded GPU work without waiting (nothing to do on the CPU).
+    pub fn flush(&self) {
+        if let Device::Gpu(g) = self {
+            g.flush();
+        }
+    }
+
+    /// Waits until all work has finished (for timing).
+    pub fn sync(&self) {
+        if let Device::Gpu(g) = self {
+            g.sync();
+        }
+    }
+
+    pub fn as_gpu(&self) -> Option<&Arc<Gpu>> {
+        match self {
+            Device::Gpu(g) => Some(g),
+            Device::Cpu(_) => None,
+        }
+    }
+}

@@ -1,0 +1,214 @@
+//! Element-wise ops: fill, affine, GELU (exact erf), SiLU, and add/sub/mul with broadcasting.
+
+use super::{f, u};
+use crate::gpu::{groups_for, Access, KernelDef, WG};
+use crate::{Device, Tensor};
+
+const UNARY: KernelDef = KernelDef {
+    name: "unary",
+    files: &["elementwise.wgsl"],
+    entry: "unary",
+    buffers: &[Access::Read, Access::ReadWrite],
+};
+const BINARY: KernelDef = KernelDef {
+    name: "binary",
+    files: &["elementwise.wgsl"],
+    entry: "binary",
+    buffers: &[Access::Read, Access::Read, Access::ReadWrite],
+};
+pub(crate) const KERNELS: &[&KernelDef] = &[&UNARY, &BINARY];
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum UnaryOp {
+    Fill = 0,
+    Affine = 1,
+    Gelu = 2,
+    Silu = 3,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BinaryOp {
+    Add = 0,
+    Sub = 1,
+    Mul = 2,
+}
+
+/// Sets every element of `t` to `value` (on the GPU, ordered with the recorded work).
+pub(crate) fn fill(dev: &Device, t: &Tensor, value: f32) {
+    match dev {
+        Device::Cpu(_) => t.cpu_mut().iter_mut().for_each(|x| *x = value),
+        Device::Gpu(g) => {
+            let b = t.buf();
+            g.dispatch(&UNARY, &[UnaryOp::Fill as u32, u(t.numel()), f(value), 0], &[&g.dummy, b], groups_for(t.numel(), WG));
+        }
+    }
+}
+
+/// Exact-erf GELU on the CPU side (f64 erf from libm).
+pub fn gelu_ref(x: f32) -> f32 {
+    let x = x as f64;
+    (0.5 * x * (1.0 + libm::erf(x / std::f64::consts::SQRT_2))) as f32
+}
+
+pub fn silu_ref(x: f32) -> f32 {
+    let x = x as f64;
+    (x / (1.0 + (-x).exp())) as f32
+}
+
+impl Device {
+    fn unary(&self, x: &Tensor, op: UnaryOp, a: f32, b: f32) -> Tensor {
+        let y = self.empty(x.shape());
+        match self {
+            Device::Cpu(_) => {
+                let xs = x.cpu();
+                let mut ys = y.cpu_mut();
+                for (o, &v) in ys.iter_mut().zip(xs.iter()) {
+                    *o = match op {
+                        UnaryOp::Fill => a,
+                        UnaryOp::Affine => a * v + b,
+                        UnaryOp::Gelu => gelu_ref(v),
+                        UnaryOp::Silu => silu_ref(v),
+                    };
+                }
+            }
+            Device::Gpu(g) => g.dispatch(&UNARY, &[op as u32, u(x.numel()), f(a), f(b)], &[x.buf(), y.buf()], groups_for(x.numel(), WG)),
+        }
+        y
+    }
+
+    /// a * x + b element-wise.
+    pub fn affine(&self, x: &Tensor, a: f32, b: f32) -> Tensor {
+        self.unary(x, UnaryOp::Affine, a, b)
+    }
+
+    pub fn scale(&self, x: &Tensor, a: f32) -> Tensor {
+        self.unary(x, UnaryOp::Affine, a, 0.0)
+    }
+
+    /// GELU in the exact-erf form, 0.5 x (1 + erf(x / sqrt 2)).
+    pub fn gelu(&self, x: &Tensor) -> Tensor {
+        self.unary(x, UnaryOp::Gelu, 0.0, 0.0)
+    }
+
+    /// x * sigmoid(x).
+    pub fn silu(&self, x: &Tensor) -> Tensor {
+        self.unary(x, UnaryOp::Silu, 0.0, 0.0)
+    }
+
+    pub fn add(&self, a: &Tensor, b: &Tensor) -> Tensor {
+        self.binary(a, b, BinaryOp::Add)
+    }
+
+    pub fn sub(&self, a: &Tensor, b: &Tensor) -> Tensor {
+        self.binary(a, b, BinaryOp::Sub)
+    }
+
+    pub fn mul(&self, a: &Tensor, b: &Tensor) -> Tensor {
+        self.binary(a, b, BinaryOp::Mul)
+    }
+
+    /// `a op b` with numpy broadcasting: shapes align on the right and any size-1 axis
+    /// stretches (e.g. a per-sequence [2B, 1, D] scale over [2B, F+1, D]).
+    pub fn binary(&self, a: &Tensor, b: &Tensor, op: BinaryOp) -> Tensor {
+        let plan = Broadcast::new(a.shape(), b.shape());
+        let out = self.empty(&plan.out_shape);
+        match self {
+            Device::Cpu(_) => {
+                let (xa, xb) = (a.cpu(), b.cpu());
+                let mut o = out.cpu_mut();
+                for (i, v) in o.iter_mut().enumerate() {
+                    let (ia, ib) = plan.offsets(i);
+                    let (p, q) = (xa[ia], xb[ib]);
+                    *v = match op {
+                        BinaryOp::Add => p + q,
+                        BinaryOp::Sub => p - q,
+                        BinaryOp::Mul => p * q,
+                    };
+                }
+            }
+            Device::Gpu(g) => {
+                let n = out.numel();
+                let mut w = vec![op as u32, u(n), u(plan.dims.len()), 0];
+                for v in [&plan.dims, &plan.sa, &plan.sb] {
+                    let mut block = [0u32; 8];
+                    for (k, &x) in v.iter().enumerate() {
+                        block[k] = u(x);
+                    }
+                    w.extend_from_slice(&block);
+                }
+                g.dispatch(&BINARY, &w, &[a.buf(), b.buf(), out.buf()], groups_for(n, WG));
+            }
+        }
+        out
+    }
+}
+
+/// Broadcast of two shapes, collapsed to the fewest axes: neighbouring axes merge when both
+/// inputs are either contiguous or broadcast across them alike.
+struct Broadcast {
+    out_shape: Vec<usize>,
+    dims: Vec<usize>,
+    sa: Vec<usize>,
+    sb: Vec<usize>,
+}
+
+impl Broadcast {
+    fn new(a: &[usize], b: &[usize]) -> Broadcast {
+        let rank = a.len().max(b.len());
+        let pad = |s: &[usize]| -> Vec<usize> { std::iter::repeat_n(1, rank - s.len()).chain(s.iter().copied()).collect() };
+        let (pa, pb) = (pad(a), pad(b));
+        let mut out_shape = Vec::with_capacity(rank);
+        for k in 0..rank {
+            let (x, y) = (pa[k], pb[k]);
+            assert!(x == y || x == 1 || y == 1, "cannot broadcast shapes {a:?} and {b:?} (axis {k}: {x} vs {y})");
+            out_shape.push(x.max(y));
+        }
+        // Per axis: is each input present (true) or broadcast (false)? Merge runs with the same pattern.
+        let mut dims: Vec<usize> = Vec::new();
+        let mut pats: Vec<(bool, bool)> = Vec::new();
+        for k in 0..rank {
+            let n = out_shape[k];
+            if n == 1 {
+                continue;
+            }
+            let pat = (pa[k] != 1, pb[k] != 1);
+            match (pats.last(), dims.last_mut()) {
+                (Some(&p), Some(d)) if p == pat => *d *= n,
+                _ => {
+                    dims.push(n);
+                    pats.push(pat);
+                }
+            }
+        }
+        if dims.is_empty() {
+            dims.push(1);
+            pats.push((true, true));
+        }
+        assert!(dims.len() <= 8, "broadcast of {a:?} and {b:?} needs more than 8 axes");
+        let strides = |present: &dyn Fn(usize) -> bool| -> Vec<usize> {
+            let mut s = vec![0; dims.len()];
+            let mut acc = 1;
+            for k in (0..dims.len()).rev() {
+                if present(k) {
+                    s[k] = acc;
+                    acc *= dims[k];
+                }
+            }
+            s
+        };
+        let sa = strides(&|k| pats[k].0);
+        let sb = strides(&|k| pats[k].1);
+        Broadcast { out_shape, dims, sa, sb }
+    }
+
+    fn offsets(&self, i: usize) -> (usize, usize) {
+        let (mut rest, mut ia, mut ib) = (i, 0, 0);
+        for k in (0..self.dims.len()).rev() {
+            let c = rest % self.dims[k];
+            rest /= self.dims[k];
+            ia += c * self.sa[k];
+            ib += c * self.sb[k];
+        }
+        (ia, ib)
+    }
+}

@@ -1,0 +1,21 @@
+//! The ops, one file per family (matching shaders/). Each file holds the public op on
+//! [`crate::Device`], its GPU dispatch and its plain CPU reference side by side.
+
+pub mod attention;
+pub mod copy;
+pub mod ddpm;
+pub mod elementwise;
+pub mod layernorm;
+pub mod matmul;
+pub mod reduce;
+pub mod rng;
+
+/// f32 parameter as a uniform word.
+pub(crate) fn f(x: f32) -> u32 {
+    x.to_bits()
+}
+
+/// usize parameter as a uniform word (shapes are checked to fit when tensors are made).
+pub(crate) fn u(x: usize) -> u32 {
+    u32::try_from(x).expect("size above u32")
+}

@@ -1,0 +1,75 @@
+//! Counter-based random numbers (pcg4d + Box-Muller), identical on the GPU and the CPU.
+
+use super::u;
+use crate::gpu::{groups_for, Access, KernelDef, WG};
+use crate::tensor::IdData;
+use crate::{Device, Ids, Tensor};
+
+const RAND_U32: KernelDef = KernelDef { name: "rand_u32", files: &["rng.wgsl"], entry: "rand_u32", buffers: &[Access::ReadWrite] };
+const RANDN: KernelDef = KernelDef { name: "randn", files: &["rng.wgsl"], entry: "randn", buffers: &[Access::ReadWrite] };
+pub(crate) const KERNELS: &[&KernelDef] = &[&RAND_U32, &RANDN];
+
+/// pcg4d of Jarzynski & Olano (2020), the same arithmetic as rng.wgsl.
+pub fn pcg4d(v: [u32; 4]) -> [u32; 4] {
+    let mut v = v.map(|x| x.wrapping_mul(1664525).wrapping_add(1013904223));
+    let mix = |v: &mut [u32; 4]| {
+        v[0] = v[0].wrapping_add(v[1].wrapping_mul(v[3]));
+        v[1] = v[1].wrapping_add(v[2].wrapping_mul(v[0]));
+        v[2] = v[2].wrapping_add(v[0].wrapping_mul(v[1]));
+        v[3] = v[3].wrapping_add(v[1].wrapping_mul(v[2]));
+    };
+    mix(&mut v);
+    v = v.map(|x| x ^ (x >> 16));
+    mix(&mut v);
+    v
+}
+
+/// The standard normal for counter `i` of `stream` under `seed`.
+pub fn normal_at(i: u32, stream: u32, seed: u64) -> f32 {
+    let r = pcg4d([i, stream, seed as u32, (seed >> 32) as u32]);
+    let u1 = ((r[0] >> 8) as f32 + 1.0) * (1.0 / 16777216.0);
+    let u2 = (r[1] >> 8) as f32 * (1.0 / 16777216.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+}
+
+fn seed_words(seed: u64) -> (u32, u32) {
+    (seed as u32, (seed >> 32) as u32)
+}
+
+impl Device {
+    /// Standard normal noise of `shape`: element i is `normal_at(i, stream, seed)`.
+    pub fn randn(&self, shape: &[usize], seed: u64, stream: u32) -> Tensor {
+        let out = self.empty(shape);
+        let n = out.numel();
+        match self {
+            Device::Cpu(_) => {
+                let mut o = out.cpu_mut();
+                for (i, v) in o.iter_mut().enumerate() {
+                    *v = normal_at(i as u32, stream, seed);
+                }
+            }
+            Device::Gpu(g) => {
+                let (lo, hi) = seed_words(seed);
+                g.dispatch(&RANDN, &[u(n), stream, lo, hi], &[out.buf()], groups_for(n, WG));
+            }
+        }
+        out
+    }
+
+    /// The raw stream: 4 words per counter, counters 0..n.
+    pub fn rand_u32(&self, n: usize, seed: u64, stream: u32) -> Ids {
+        match self {
+            Device::Cpu(_) => {
+                let (lo, hi) = seed_words(seed);
+                let v = (0..n as u32).flat_map(|i| pcg4d([i, stream, lo, hi])).collect::<Vec<_>>();
+                Ids::from_data(4 * n, IdData::Cpu(v))
+            }
+            Device::Gpu(g) => {
+                let buf = g.alloc(16 * n as u64, &|| format!("{n} random words"));
+                let (lo, hi) = seed_words(seed);
+                g.dispatch(&RAND_U32, &[u(n), stream, lo, hi], &[&buf], groups_for(n, WG));
+                Ids::from_data(4 * n, IdData::Gpu(buf, g.clone()))
+            }
+        }
+    }
+}

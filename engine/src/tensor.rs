@@ -1,0 +1,161 @@
+//! f32 tensors (row-major, any rank) and u32 index vectors, living on one backend.
+
+use crate::gpu::{Gpu, GpuBuf};
+use crate::Device;
+use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
+
+/// A row-major f32 tensor. Cloning is cheap and shares the data.
+#[derive(Clone)]
+pub struct Tensor {
+    shape: Vec<usize>,
+    pub(crate) data: Arc<Data>,
+}
+
+pub(crate) enum Data {
+    Cpu(RwLock<Vec<f32>>),
+    Gpu(GpuBuf, Arc<Gpu>),
+}
+
+impl Tensor {
+    pub(crate) fn from_data(shape: &[usize], data: Data) -> Tensor {
+        Tensor { shape: shape.to_vec(), data: Arc::new(data) }
+    }
+
+    pub fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+
+    pub fn rank(&self) -> usize {
+        self.shape.len()
+    }
+
+    /// Size of axis `i`; negative counts from the end.
+    pub fn dim(&self, i: isize) -> usize {
+        self.shape[axis(i, self.rank())]
+    }
+
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    pub fn device(&self) -> Device {
+        match &*self.data {
+            Data::Cpu(_) => Device::cpu(),
+            Data::Gpu(_, g) => Device::Gpu(g.clone()),
+        }
+    }
+
+    /// The same data under another shape with as many elements.
+    pub fn reshape(&self, shape: &[usize]) -> Tensor {
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            self.numel(),
+            "reshape {:?} -> {shape:?}: element counts differ",
+            self.shape
+        );
+        Tensor { shape: shape.to_vec(), data: self.data.clone() }
+    }
+
+    /// Copies the values to the host (on the GPU this submits the recorded work and waits).
+    pub fn to_vec(&self) -> Vec<f32> {
+        match &*self.data {
+            Data::Cpu(v) => v.read().unwrap().clone(),
+            Data::Gpu(b, g) => bytemuck::cast_slice(&g.read(b, 4 * self.numel() as u64)).to_vec(),
+        }
+    }
+
+    pub fn to_scalar(&self) -> f32 {
+        assert_eq!(self.numel(), 1, "to_scalar on a tensor of shape {:?}", self.shape);
+        self.to_vec()[0]
+    }
+
+    pub(crate) fn cpu(&self) -> RwLockReadGuard<'_, Vec<f32>> {
+        match &*self.data {
+            Data::Cpu(v) => v.read().unwrap(),
+            Data::Gpu(..) => panic!("a GPU tensor {:?} was passed to a CPU op", self.shape),
+        }
+    }
+
+    pub(crate) fn cpu_mut(&self) -> RwLockWriteGuard<'_, Vec<f32>> {
+        match &*self.data {
+            Data::Cpu(v) => v.write().unwrap(),
+            Data::Gpu(..) => panic!("a GPU tensor {:?} was passed to a CPU op", self.shape),
+        }
+    }
+
+    pub(crate) fn buf(&self) -> &GpuBuf {
+        match &*self.data {
+            Data::Gpu(b, _) => b,
+            Data::Cpu(_) => panic!("a CPU tensor {:?} was passed to a GPU op", self.shape),
+        }
+    }
+
+    /// True when both handles share the same storage.
+    pub fn same_storage(&self, other: &Tensor) -> bool {
+        Arc::ptr_eq(&self.data, &other.data)
+    }
+}
+
+impl std::fmt::Debug for Tensor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let kind = match &*self.data {
+            Data::Cpu(_) => "cpu",
+            Data::Gpu(..) => "gpu",
+        };
+        write!(f, "Tensor({kind}, {:?})", self.shape)
+    }
+}
+
+/// A vector of u32 (token ids, valid lengths, timesteps) on one backend.
+#[derive(Clone)]
+pub struct Ids {
+    len: usize,
+    pub(crate) data: Arc<IdData>,
+}
+
+pub(crate) enum IdData {
+    Cpu(Vec<u32>),
+    Gpu(GpuBuf, Arc<Gpu>),
+}
+
+impl Ids {
+    pub(crate) fn from_data(len: usize, data: IdData) -> Ids {
+        Ids { len, data: Arc::new(data) }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn to_vec(&self) -> Vec<u32> {
+        match &*self.data {
+            IdData::Cpu(v) => v.clone(),
+            IdData::Gpu(b, g) => bytemuck::cast_slice(&g.read(b, 4 * self.len as u64)).to_vec(),
+        }
+    }
+
+    pub(crate) fn cpu(&self) -> &[u32] {
+        match &*self.data {
+            IdData::Cpu(v) => v,
+            IdData::Gpu(..) => panic!("GPU ids were passed to a CPU op"),
+        }
+    }
+
+    pub(crate) fn buf(&self) -> &GpuBuf {
+        match &*self.data {
+            IdData::Gpu(b, _) => b,
+            IdData::Cpu(_) => panic!("CPU ids were passed to a GPU op"),
+        }
+    }
+}
+
+/// Resolves a possibly negative axis.
+pub fn axis(i: isize, rank: usize) -> usize {
+    let a = if i < 0 { rank as isize + i } else { i };
+    assert!(a >= 0 && (a as usize) < rank, "axis {i} out of range for rank {rank}");
+    a as usize
+}

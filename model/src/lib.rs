@@ -1,0 +1,1 @@
+//! duet's models and motion data.
