@@ -1,1 +1,3 @@
 //! duet's models and motion data.
+
+pub mod text;
