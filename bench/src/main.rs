@@ -1,1 +1,31 @@
-fn main() {}
+//! duet's benchmarks. `bench kernels [--json]`: kernel throughput on the GPU adapter vs the CPU
+//! path, measured in the same run.
+
+mod kernels;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "bench", about = "duet benchmarks")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Matmul, attention and layer-norm throughput, GPU variants vs the CPU path, and the
+    /// per-dispatch overhead.
+    Kernels(kernels::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.cmd {
+        Cmd::Kernels(args) => kernels::run(&args),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e}");
+        std::process::exit(1);
+    }
+}

@@ -2,16 +2,35 @@
 //! The CPU side runs the gemm crate on all cores.
 
 use super::u;
-use crate::gpu::{groups_for, Access, KernelDef, MatmulVariant, WG};
-use crate::{Device, Tensor};
+use crate::gpu::{groups_for, Access, GpuBuf, KernelDef, MatmulVariant, WG};
+use crate::{Device, Gpu, Tensor};
 
-const MATMUL_SIMPLE: KernelDef = KernelDef {
-    name: "matmul_simple",
+const PACK: KernelDef = KernelDef {
+    name: "matmul_pack",
     files: &["matmul.wgsl"],
-    entry: "matmul_simple",
+    entry: "matmul_pack",
+    buffers: &[Access::Read, Access::ReadWrite],
+};
+const REGISTER: KernelDef = KernelDef {
+    name: "matmul_reg",
+    files: &["matmul.wgsl"],
+    entry: "matmul_reg",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
 };
-pub(crate) const KERNELS: &[&KernelDef] = &[&MATMUL_SIMPLE];
+const TILED: KernelDef = KernelDef {
+    name: "matmul_tiled",
+    files: &["matmul.wgsl"],
+    entry: "matmul_tiled",
+    buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+};
+pub(crate) const KERNELS: &[&KernelDef] = &[&PACK, &REGISTER, &TILED];
+
+/// Output tile of one `matmul_reg` invocation, and its workgroup width (along N).
+const REG_TM: usize = 16;
+const REG_TN: usize = 8;
+const REG_WG: usize = 16;
+/// Output tile of one `matmul_tiled` workgroup.
+const TILE: usize = 64;
 
 /// Options of [`Device::matmul`].
 #[derive(Clone, Copy, Default)]
@@ -75,24 +94,56 @@ impl Device {
         let c = self.empty(&shape);
         match self {
             Device::Cpu(cpu) => matmul_cpu(cpu, &g, &a.cpu(), &b.cpu(), opt.bias.map(|t| t.cpu()).as_deref().map(|v| &v[..]), &mut c.cpu_mut()),
-            Device::Gpu(gpu) => {
-                let bias = opt.bias.map(|t| t.buf()).unwrap_or(&gpu.dummy);
-                match gpu.matmul_variant() {
-                    MatmulVariant::Register | MatmulVariant::Tiled => {
-                        let tiles_n = g.n.div_ceil(4);
-                        let w = [
-                            u(g.m), u(g.n), u(g.k), u(g.batch),
-                            u(g.a_rs), u(g.a_cs), u(g.a_bs), opt.bias.is_some() as u32,
-                            u(g.b_rs), u(g.b_cs), u(g.b_bs), u(tiles_n),
-                        ];
-                        let tiles = g.batch * g.m.div_ceil(4) * tiles_n;
-                        gpu.dispatch(&MATMUL_SIMPLE, &w, &[a.buf(), b.buf(), bias, c.buf()], groups_for(tiles, WG));
-                    }
-                }
-            }
+            Device::Gpu(gpu) => matmul_gpu(gpu, &g, a.buf(), b.buf(), opt.bias.map(|t| t.buf()), c.buf()),
         }
         c
     }
+}
+
+fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&GpuBuf>, c: &GpuBuf) {
+    let has_bias = bias.is_some() as u32;
+    let bias = bias.unwrap_or(&gpu.dummy);
+    let (m, n, k) = (u(g.m), u(g.n), u(g.k));
+    match gpu.matmul_variant() {
+        MatmulVariant::Register => {
+            // A^T as k-major rows of vec4s: A stored transposed with M % 4 == 0 is that already.
+            let packed_a;
+            let (at, lda4, a_bs4) = if g.a_rs == 1 && g.a_cs == g.m && g.m % 4 == 0 {
+                (a, g.m / 4, g.a_bs / 4)
+            } else {
+                packed_a = pack(gpu, a, g.batch, g.k, g.m, g.a_cs, g.a_rs, g.a_bs);
+                (&packed_a, g.m.div_ceil(4), g.k * g.m.div_ceil(4))
+            };
+            // B as rows of vec4s along N: row-major B with N % 4 == 0 is that already.
+            let packed_b;
+            let (bq, ldb4, b_bs4) = if g.b_cs == 1 && g.b_rs == g.n && g.n % 4 == 0 {
+                (b, g.n / 4, g.b_bs / 4)
+            } else {
+                let shared = g.b_bs == 0;
+                packed_b = pack(gpu, b, if shared { 1 } else { g.batch }, g.k, g.n, g.b_rs, g.b_cs, g.b_bs);
+                (&packed_b, g.n.div_ceil(4), if shared { 0 } else { g.k * g.n.div_ceil(4) })
+            };
+            let w = [m, n, k, has_bias, 0, 0, 0, 0, 0, 0, 0, 0, u(lda4), u(a_bs4), u(ldb4), u(b_bs4)];
+            let groups = [u(g.n.div_ceil(REG_TN * REG_WG)), u(g.m.div_ceil(REG_TM)), u(g.batch)];
+            gpu.dispatch(&REGISTER, &w, &[at, bq, bias, c], groups);
+        }
+        MatmulVariant::Tiled => {
+            let w = [m, n, k, has_bias, u(g.a_rs), u(g.a_cs), u(g.a_bs), 0, u(g.b_rs), u(g.b_cs), u(g.b_bs), 0];
+            let groups = [u(g.n.div_ceil(TILE)), u(g.m.div_ceil(TILE)), u(g.batch)];
+            gpu.dispatch(&TILED, &w, &[a, b, bias, c], groups);
+        }
+    }
+}
+
+/// A dense copy [batch, rows, cols rounded up to 4] of the strided matrix whose element (r, c) of
+/// batch entry i is `src[i * bs + r * rs + c * cs]`; the padding columns are zero.
+#[allow(clippy::too_many_arguments)]
+fn pack(gpu: &Gpu, src: &GpuBuf, batch: usize, rows: usize, cols: usize, rs: usize, cs: usize, bs: usize) -> GpuBuf {
+    let cols4 = cols.div_ceil(4);
+    let out = gpu.alloc(16 * (batch * rows * cols4) as u64, &|| format!("matmul operand packed to [{batch}, {rows}, {}]", 4 * cols4));
+    let w = [u(rows), u(cols), u(batch), u(cols4), u(rs), u(cs), u(bs), 0];
+    gpu.dispatch(&PACK, &w, &[src, &out], groups_for(batch * rows * cols4, WG));
+    out
 }
 
 pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
