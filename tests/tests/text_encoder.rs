@@ -81,9 +81,9 @@ fn gpu_equals_cpu() {
     let g = encoder(true).encode(&sentences).unwrap();
     assert_eq!(g.lengths, c.lengths);
     assert_eq!(g.valid.to_vec(), c.valid.to_vec());
-    assert_close("token features", &g.tokens.to_vec(), &c.tokens.to_vec(), 1e-5, 1e-4);
+    assert_close("token features", &g.tokens.to_vec(), &c.tokens.to_vec(), 1e-6, 1e-4);
     for (i, (pg, pc)) in g.pooled.iter().zip(&c.pooled).enumerate() {
-        assert_close(&format!("pooled[{i}]"), pg, pc, 1e-5, 1e-4);
+        assert_close(&format!("pooled[{i}]"), pg, pc, 1e-6, 1e-4);
     }
 }
 
@@ -101,9 +101,26 @@ fn a_padded_batch_equals_one_sentence_at_a_time() {
         for (i, s) in sentences.iter().enumerate() {
             let one = enc.encode(&[s]).unwrap();
             let name = format!("{} sentence {i}", if gpu_backend { "gpu" } else { "cpu" });
-            assert_close(&format!("{name} tokens"), &rows[i], &one.token_rows()[0], 1e-5, 1e-4);
+            assert_close(&format!("{name} tokens"), &rows[i], &one.token_rows()[0], 1e-6, 1e-4);
             assert_close(&format!("{name} pooled"), &batch.pooled[i], &one.pooled[0], 1e-6, 1e-5);
         }
+    }
+}
+
+#[test]
+fn a_batch_of_several_chunks_equals_one_sentence_at_a_time() {
+    // Over 128 sentences run in chunks, all padded to the longest sentence (the last one).
+    let enc = encoder(false);
+    let mut sentences: Vec<String> = (0..128).map(|i| format!("person {i}")).collect();
+    sentences.push(BREAD.to_string());
+    let refs: Vec<&str> = sentences.iter().map(String::as_str).collect();
+    let batch = enc.encode(&refs).unwrap();
+    assert_eq!(batch.tokens.shape(), [129, batch.lengths[128], HIDDEN]);
+    let rows = batch.token_rows();
+    for i in [0, 127, 128] {
+        let one = enc.encode(&[refs[i]]).unwrap();
+        assert_close(&format!("sentence {i} tokens"), &rows[i], &one.token_rows()[0], 1e-6, 1e-4);
+        assert_close(&format!("sentence {i} pooled"), &batch.pooled[i], &one.pooled[0], 1e-6, 1e-5);
     }
 }
 

@@ -1,5 +1,6 @@
 //! WordPiece tokenisation through the `tokenizers` crate, with lengths handled here.
 
+use super::bert::VOCAB;
 use super::TextError;
 use std::path::Path;
 
@@ -18,6 +19,10 @@ impl Tokenizer {
         // The file bakes in padding to 128 and truncation at 128; lengths are handled here.
         inner.with_padding(None);
         inner.with_truncation(None).map_err(|e| TextError::corrupt(path, e))?;
+        // Ids past the embedding table would index out of it.
+        if inner.get_vocab_size(true) > VOCAB {
+            return Err(TextError::corrupt(path, format!("its vocabulary has {} tokens, the model {VOCAB}", inner.get_vocab_size(true))));
+        }
         let sep = inner
             .token_to_id("[SEP]")
             .ok_or_else(|| TextError::corrupt(path, "the vocabulary has no [SEP] token"))?;
