@@ -1,7 +1,8 @@
 //! duet's benchmarks. `bench kernels [--json]`: kernel throughput on the GPU adapter vs the CPU
-//! path, measured in the same run.
+//! path, measured in the same run. `bench text`: text-encoder sentences per second, GPU and CPU.
 
 mod kernels;
+mod text;
 
 use clap::{Parser, Subcommand};
 
@@ -17,12 +18,15 @@ enum Cmd {
     /// Matmul, attention and layer-norm throughput, GPU variants vs the CPU path, and the
     /// per-dispatch overhead.
     Kernels(kernels::Args),
+    /// Sentences per second of the MiniLM text encoder, GPU and CPU.
+    Text(text::Args),
 }
 
 fn main() {
     let cli = Cli::parse();
     let result = match cli.cmd {
         Cmd::Kernels(args) => kernels::run(&args),
+        Cmd::Text(args) => text::run(&args),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");
