@@ -1,3 +1,3 @@
 //! duet's models and motion data.
-
+pub mod motion;
 pub mod text;

@@ -1,10 +1,32 @@
+use std::process::ExitCode;
+
 use clap::Parser;
+use model::motion::cli as motion;
 
 /// duet: text-driven two-person interaction generation.
 #[derive(Parser)]
 #[command(name = "engine-cli", version)]
-enum Cli {}
+enum Cli {
+    /// Build and prepare motion data sets.
+    #[command(subcommand)]
+    Data(motion::DataCommand),
+    /// Preview a motion as an animated GIF and a 6-frame PNG filmstrip.
+    Render(motion::RenderArgs),
+    /// Export a motion as one BVH file per person (person1.bvh, person2.bvh).
+    Bvh(motion::BvhArgs),
+}
 
-fn main() {
-    let _ = Cli::parse();
+fn main() -> ExitCode {
+    let result = match Cli::parse() {
+        Cli::Data(cmd) => motion::run_data(cmd),
+        Cli::Render(args) => motion::run_render(args),
+        Cli::Bvh(args) => motion::run_bvh(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }

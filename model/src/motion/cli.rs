@@ -1,0 +1,236 @@
+//! The motion-data subcommands of `engine-cli`: `data synth|ntu|normalize`, `render`, `bvh`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+
+use super::dataset::{self, SampleArrays, SampleMeta};
+use super::features::{self, FeatureFrame, FEATURE_DIM, STATE_DIM};
+use super::skeleton::{Pose, NUM_JOINTS};
+use super::synth::SynthConfig;
+use super::{bvh, normalize, npy, ntu, render, synth};
+
+#[derive(Subcommand)]
+pub enum DataCommand {
+    /// Generate the synthetic 26-class two-person interaction set.
+    Synth {
+        /// Output folder (created; existing samples are overwritten).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 4000)]
+        train: usize,
+        #[arg(long, default_value_t = 600)]
+        val: usize,
+        #[arg(long, default_value_t = 600)]
+        test: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Convert a folder of NTU RGB+D .skeleton files (the 26 two-person classes).
+    Ntu {
+        /// Folder with S###C###P###R###A###.skeleton files.
+        #[arg(long)]
+        skeletons: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Recompute norm.json (mean/std of the train split) of a data set folder.
+    Normalize {
+        /// Data set folder (holding manifest.json).
+        #[arg(long)]
+        data: PathBuf,
+    },
+}
+
+#[derive(Args)]
+pub struct RenderArgs {
+    /// A sample folder (joints.npy, or features.npy + state.npy), a .npy file of joints
+    /// [P, T, 22, 3] / [T, 22, 3] or features [P, F, 263] (with state.npy beside it), or a BVH.
+    #[arg(long)]
+    pub motion: PathBuf,
+    /// Animated GIF to write.
+    #[arg(long, default_value = "preview.gif")]
+    pub out: PathBuf,
+    /// PNG filmstrip to write (default: the GIF's path with .png).
+    #[arg(long)]
+    pub strip: Option<PathBuf>,
+    /// Caption of each person, in order (default: from meta.json, else "person N").
+    #[arg(long)]
+    pub caption: Vec<String>,
+}
+
+#[derive(Args)]
+pub struct BvhArgs {
+    /// The same inputs as `render --motion`.
+    #[arg(long)]
+    pub motion: PathBuf,
+    /// Folder for person1.bvh, person2.bvh, ...
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn run_data(cmd: DataCommand) -> Result<()> {
+    match cmd {
+        DataCommand::Synth { out, train, val, test, seed } => {
+            std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+            let cfg = SynthConfig { counts: [train, val, test], seed };
+            let start = std::time::Instant::now();
+            let m = synth::write_dataset(&out, &cfg, true)?;
+            println!(
+                "wrote {} samples ({train} train / {val} val / {test} test) to {} in {:.1} s\nhash {}\nmean/std of the train split in {}",
+                m.samples.len(),
+                out.display(),
+                start.elapsed().as_secs_f64(),
+                m.hash,
+                out.join("norm.json").display()
+            );
+        }
+        DataCommand::Ntu { skeletons, out } => {
+            std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+            let (m, report) = ntu::convert_dir(&skeletons, &out, true)?;
+            for f in &report.failed {
+                eprintln!("skipped: {f}");
+            }
+            println!(
+                "converted {} files into {}; skipped {} of other classes, {} with names not like S001C001P001R001A050, {} unreadable\nhash {}",
+                report.converted,
+                out.display(),
+                report.other_class,
+                report.bad_name,
+                report.failed.len(),
+                m.hash
+            );
+        }
+        DataCommand::Normalize { data } => {
+            let m = dataset::read_manifest(&data)?;
+            let n = normalize::write(&data, &m)?;
+            println!("{}: mean/std over {} train samples ({} frames)", data.join("norm.json").display(), n.train_samples, n.train_frames);
+        }
+    }
+    Ok(())
+}
+
+/// A motion to preview or export, with one caption per person.
+pub struct Loaded {
+    pub persons: Vec<Vec<Pose>>,
+    pub captions: Vec<String>,
+    pub title: String,
+}
+
+fn joints_from_array(a: &npy::Array, name: &str) -> Result<Vec<Vec<Pose>>> {
+    let (p, t) = match a.shape.as_slice() {
+        [p, t, j, 3] if *j == NUM_JOINTS => (*p, *t),
+        [t, j, 3] if *j == NUM_JOINTS => (1, *t),
+        s => bail!("{name}: joints must have shape [P, T, 22, 3] or [T, 22, 3], found {s:?}"),
+    };
+    Ok((0..p)
+        .map(|k| {
+            (0..t)
+                .map(|f| {
+                    std::array::from_fn(|j| {
+                        let o = ((k * t + f) * NUM_JOINTS + j) * 3;
+                        glam::DVec3::new(a.data[o] as f64, a.data[o + 1] as f64, a.data[o + 2] as f64)
+                    })
+                })
+                .collect()
+        })
+        .collect())
+}
+
+fn decode_features(feats: &npy::Array, state: &npy::Array, name: &str) -> Result<Vec<Vec<Pose>>> {
+    let [p, f, d] = feats.shape.as_slice() else {
+        bail!("{name}: features must have shape [P, F, 263], found {:?}", feats.shape);
+    };
+    if *d != FEATURE_DIM || state.shape != [*p, STATE_DIM] {
+        bail!("{name}: features {:?} and state {:?} do not match [P, F, 263] and [P, 4]", feats.shape, state.shape);
+    }
+    Ok((0..*p)
+        .map(|k| {
+            let frames: Vec<FeatureFrame> = (0..*f)
+                .map(|t| {
+                    let o = (k * f + t) * FEATURE_DIM;
+                    std::array::from_fn(|i| feats.data[o + i])
+                })
+                .collect();
+            let s = &state.data[k * STATE_DIM..(k + 1) * STATE_DIM];
+            features::decode(&frames, &[s[0], s[1], s[2], s[3]])
+        })
+        .collect())
+}
+
+/// Loads any input `render --motion` accepts.
+pub fn load_motion(path: &Path) -> Result<Loaded> {
+    let name = path.display().to_string();
+    let mut title = path.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+    let mut captions = Vec::new();
+    let persons = if path.is_dir() {
+        let meta_path = path.join("meta.json");
+        if meta_path.exists() {
+            let text = std::fs::read_to_string(&meta_path).with_context(|| format!("cannot read {}", meta_path.display()))?;
+            let meta: SampleMeta = serde_json::from_str(&text).with_context(|| format!("{}: not a valid meta.json", meta_path.display()))?;
+            captions = meta.sentences.to_vec();
+            title = format!("{}  [{}]", meta.id, meta.class_name);
+        }
+        if path.join("joints.npy").exists() {
+            joints_from_array(&npy::read(&path.join("joints.npy"))?, &name)?
+        } else if path.join("features.npy").exists() {
+            let s = SampleArrays::read(path, None)?;
+            (0..2).map(|k| features::decode(&s.features[k], &s.state[k])).collect()
+        } else {
+            bail!("{name}: folder has neither joints.npy nor features.npy");
+        }
+    } else {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("npy") => {
+                let a = npy::read(path)?;
+                if a.shape.last() == Some(&FEATURE_DIM) {
+                    let state_path = path.with_file_name("state.npy");
+                    let state = npy::read(&state_path).with_context(|| format!("{name}: features need the initial state in {}", state_path.display()))?;
+                    decode_features(&a, &state, &name)?
+                } else {
+                    joints_from_array(&a, &name)?
+                }
+            }
+            Some("bvh") => match bvh::read_person(path) {
+                Ok((poses, fps)) => vec![super::skeleton::resample(&poses, fps, synth::FPS)],
+                Err(_) => vec![bvh::load_cmu(path, synth::FPS).with_context(|| format!("{name}: neither a duet BVH nor a CMU BVH"))?],
+            },
+            _ => bail!("{name}: expected a sample folder, a .npy or a .bvh file"),
+        }
+    };
+    if persons.is_empty() || persons.iter().any(|p| p.is_empty()) {
+        bail!("{name}: no frames to show");
+    }
+    while captions.len() < persons.len() {
+        captions.push(format!("person {}", captions.len() + 1));
+    }
+    captions.truncate(persons.len());
+    Ok(Loaded { persons, captions, title })
+}
+
+pub fn run_render(args: RenderArgs) -> Result<()> {
+    let mut m = load_motion(&args.motion)?;
+    for (k, c) in args.caption.into_iter().enumerate() {
+        if k >= m.captions.len() {
+            bail!("--caption given {} times but the motion has {} persons", k + 1, m.captions.len());
+        }
+        m.captions[k] = c;
+    }
+    let scene = render::Scene { persons: m.persons, captions: m.captions, title: m.title };
+    let strip = args.strip.unwrap_or_else(|| args.out.with_extension("png"));
+    render::write_gif(&scene, &args.out)?;
+    render::write_filmstrip(&scene, &strip)?;
+    println!("wrote {} and {}", args.out.display(), strip.display());
+    Ok(())
+}
+
+pub fn run_bvh(args: BvhArgs) -> Result<()> {
+    let m = load_motion(&args.motion)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let paths = bvh::write_interaction(&args.out, &m.persons, synth::FPS)?;
+    for p in paths {
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
