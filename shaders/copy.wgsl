@@ -33,3 +33,25 @@ fn gather_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     let id = g_ids[r];
     g_out[t] = select(0.0, g_table[id * gp.width + c], id < gp.rows);
 }
+
+// `scatter_rows_add`: the gradient of gather_rows, d_table[v, c] = sum over r with ids[r] == v of
+// d_out[r, c]; one table element per invocation, so no atomics and a fixed summation order.
+struct Scatter { total: u32, width: u32, n: u32 }
+
+@group(0) @binding(0) var<uniform> sc: Scatter;
+@group(0) @binding(1) var<storage, read> s_dout: array<f32>;
+@group(0) @binding(2) var<storage, read> s_ids: array<u32>;
+@group(0) @binding(3) var<storage, read_write> s_dtable: array<f32>;
+
+@compute @workgroup_size(64)
+fn scatter_rows_add(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = gid.x + gid.y * nwg.x * 64u;
+    if (t >= sc.total) { return; }
+    let v = t / sc.width;
+    let c = t % sc.width;
+    var acc = 0.0;
+    for (var r = 0u; r < sc.n; r++) {
+        if (s_ids[r] == v) { acc += s_dout[r * sc.width + c]; }
+    }
+    s_dtable[t] = acc;
+}

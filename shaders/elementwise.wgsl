@@ -1,6 +1,7 @@
 // Element-wise ops. `unary`: fill, affine (a*x+b), GELU (exact-erf form), SiLU.
+// `unary_backward`: dx = dy * f'(x) for GELU and SiLU.
 // `binary`: add / sub / mul of two tensors with broadcasting (strides 0 on broadcast axes),
-// shapes collapsed on the host to at most 8 axes.
+// shapes collapsed on the host to at most 8 axes; op 3 copies b broadcast to the output shape.
 
 struct Unary { op: u32, n: u32, a: f32, b: f32 }
 struct Binary { op: u32, n: u32, rank: u32, pad: u32,
@@ -65,6 +66,28 @@ fn binary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     switch bp.op {
         case 0u: { bout[i] = a + b; }
         case 1u: { bout[i] = a - b; }
-        default: { bout[i] = a * b; }
+        case 2u: { bout[i] = a * b; }
+        default: { bout[i] = b; }
     }
+}
+
+@group(0) @binding(0) var<uniform> dp: Unary;
+@group(0) @binding(1) var<storage, read> dx_x: array<f32>;
+@group(0) @binding(2) var<storage, read> dx_dy: array<f32>;
+@group(0) @binding(3) var<storage, read_write> dx_out: array<f32>;
+
+@compute @workgroup_size(64)
+fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * 64u;
+    if (i >= dp.n) { return; }
+    let x = dx_x[i];
+    var d: f32;
+    if (dp.op == 2u) {
+        // d/dx [x Phi(x)] = Phi(x) + x phi(x)
+        d = 0.5 * (1.0 + erf_as(x * 0.70710678118654752)) + x * 0.3989422804014327 * exp(-0.5 * x * x);
+    } else {
+        let s = 1.0 / (1.0 + exp(-x));
+        d = s * (1.0 + x * (1.0 - s));
+    }
+    dx_out[i] = dx_dy[i] * d;
 }

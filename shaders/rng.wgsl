@@ -15,12 +15,42 @@ fn pcg4d(v_in: vec4<u32>) -> vec4<u32> {
     return v;
 }
 
+// ln and cos by our own polynomials: the GPU's built-in log and cos may be far less accurate
+// than the CPU's (Vulkan allows 2^-11 absolute for cos), and the two sides must agree.
+// ln(x), x > 0 normal: x = m 2^e with m in [sqrt(1/2), sqrt(2)), ln m = 2 atanh((m-1)/(m+1)).
+fn ln_poly(x: f32) -> f32 {
+    let bits = bitcast<u32>(x);
+    var e = i32((bits >> 23u) & 255u) - 127;
+    var m = bitcast<f32>((bits & 0x7fffffu) | 0x3f800000u);
+    if (m > 1.4142135) { m = m * 0.5; e = e + 1; }
+    let s = (m - 1.0) / (m + 1.0);
+    let s2 = s * s;
+    let p = s * (2.0 + s2 * (0.6666667 + s2 * (0.4 + s2 * (0.2857143 + s2 * 0.2222222))));
+    return p + f32(e) * 0.6931472;
+}
+
+// cos(2 pi u) for u in [0, 1): the quadrant from u's bits, then Taylor polynomials on [0, pi/2).
+fn cos_turns(u: f32) -> f32 {
+    let q4 = u * 4.0;
+    let q = floor(q4);
+    let x = (q4 - q) * 1.5707964;
+    let x2 = x * x;
+    let c = 1.0 - x2 * 0.5 * (1.0 - x2 * 0.083333336 * (1.0 - x2 * 0.033333335 * (1.0 - x2 * 0.017857144 * (1.0 - x2 * 0.011111111 * (1.0 - x2 * 0.0075757574)))));
+    let s = x * (1.0 - x2 * 0.16666667 * (1.0 - x2 * 0.05 * (1.0 - x2 * 0.023809524 * (1.0 - x2 * 0.013888889 * (1.0 - x2 * 0.009090909)))));
+    switch u32(q) {
+        case 0u: { return c; }
+        case 1u: { return -s; }
+        case 2u: { return -c; }
+        default: { return s; }
+    }
+}
+
 // Standard normal for counter i: u1 in (0, 1] keeps the log finite.
 fn normal_at(i: u32, stream: u32, seed_lo: u32, seed_hi: u32) -> f32 {
     let r = pcg4d(vec4<u32>(i, stream, seed_lo, seed_hi));
     let u1 = (f32(r.x >> 8u) + 1.0) * (1.0 / 16777216.0);
     let u2 = f32(r.y >> 8u) * (1.0 / 16777216.0);
-    return sqrt(-2.0 * log(u1)) * cos(6.2831853071795865 * u2);
+    return sqrt(-2.0 * ln_poly(u1)) * cos_turns(u2);
 }
 
 @compute @workgroup_size(64)

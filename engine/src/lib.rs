@@ -4,13 +4,17 @@
 //! Ops append work: on the GPU each op records a dispatch and nothing is submitted until a
 //! result is read or [`Device::flush`] is called; on the CPU each op runs at once.
 
+pub mod checkpoint;
 mod cpu;
 pub mod gpu;
 pub mod ops;
+pub mod optim;
+pub mod tape;
 mod tensor;
 
 pub use cpu::Cpu;
 pub use gpu::{Gpu, GpuStats, MatmulVariant, NO_ADAPTER_HINT};
+pub use tape::{Grads, Tape, Var};
 pub use tensor::{axis, Ids, Tensor};
 
 use std::sync::Arc;
@@ -22,12 +26,15 @@ pub enum Error {
     NoAdapter(String),
     /// A bad command-line or API argument.
     Invalid(String),
+    /// A file that could not be read or written, or has the wrong contents.
+    File { path: std::path::PathBuf, msg: String },
 }
 
 impl std::fmt::Display for Error {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Error::NoAdapter(m) | Error::Invalid(m) => f.write_str(m),
+            Error::File { path, msg } => write!(f, "{}: {msg}", path.display()),
         }
     }
 }
@@ -98,6 +105,15 @@ impl Device {
                 let buf = g.upload(bytemuck::cast_slice(values), &|| format!("tensor {shape:?}"));
                 Tensor::from_data(shape, Data::Gpu(buf, g.clone()))
             }
+        }
+    }
+
+    /// Overwrites `t` with `values` (ordered after the work recorded so far).
+    pub fn write(&self, t: &Tensor, values: &[f32]) {
+        assert_eq!(t.numel(), values.len(), "write of {} values into {:?}", values.len(), t.shape());
+        match self {
+            Device::Cpu(_) => t.cpu_mut().copy_from_slice(values),
+            Device::Gpu(g) => g.write(t.buf(), 0, bytemuck::cast_slice(values)),
         }
     }
 

@@ -21,6 +21,11 @@ impl Tensor {
         Tensor { shape: shape.to_vec(), data: Arc::new(data) }
     }
 
+    /// A handle with `shape` over `like`'s data, used only for its shape (by `expand`).
+    pub(crate) fn shape_only(shape: &[usize], like: &Tensor) -> Tensor {
+        Tensor { shape: shape.to_vec(), data: like.data.clone() }
+    }
+
     pub fn shape(&self) -> &[usize] {
         &self.shape
     }

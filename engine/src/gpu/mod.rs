@@ -20,6 +20,8 @@ pub const PARAM_SLOT: usize = 256;
 const PARAM_SLOTS: usize = 4096;
 /// Invocations per workgroup for the simple one-element-per-invocation kernels.
 pub const WG: u32 = 64;
+/// WebGPU's default `maxStorageBuffersPerShaderStage`, the most any kernel may bind.
+pub const WEBGPU_STORAGE_BUFFERS_PER_STAGE: u32 = 8;
 
 /// What the matmul dispatcher picks: lavapipe wants register blocking, real GPUs shared memory.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -220,20 +222,6 @@ impl Gpu {
                 size: bytes.len() as u64,
             });
         }
-    }
-
-    /// Records a buffer-to-buffer copy in order with the dispatches.
-    pub(crate) fn copy(&self, src: &GpuBuf, src_offset: u64, dst: &GpuBuf, dst_offset: u64, size: u64) {
-        if size == 0 {
-            return;
-        }
-        self.rec.lock().unwrap().cmds.push(Cmd::Copy {
-            src: src.buffer.clone(),
-            src_offset,
-            dst: dst.buffer.clone(),
-            dst_offset,
-            size,
-        });
     }
 
     fn kernel(&self, def: &'static KernelDef) -> Arc<Kernel> {

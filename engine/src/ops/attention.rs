@@ -10,7 +10,55 @@ const ATTENTION: KernelDef = KernelDef {
     entry: "attention",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite, Access::ReadWrite],
 };
-pub(crate) const KERNELS: &[&KernelDef] = &[&ATTENTION];
+const ATTENTION_DELTA: KernelDef = KernelDef {
+    name: "attention_delta",
+    files: &["attention.wgsl"],
+    entry: "attention_delta",
+    buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+};
+const ATTENTION_BACKWARD_DQ: KernelDef = KernelDef {
+    name: "attention_backward_dq",
+    files: &["attention.wgsl"],
+    entry: "attention_backward_dq",
+    buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+};
+const ATTENTION_BACKWARD_DKV: KernelDef = KernelDef {
+    name: "attention_backward_dkv",
+    files: &["attention.wgsl"],
+    entry: "attention_backward_dkv",
+    buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite, Access::ReadWrite],
+};
+pub(crate) const KERNELS: &[&KernelDef] = &[&ATTENTION, &ATTENTION_DELTA, &ATTENTION_BACKWARD_DQ, &ATTENTION_BACKWARD_DKV];
+
+/// Shapes of one attention call, checked once for forward and backward.
+struct Dims {
+    b: usize,
+    lq: usize,
+    lk: usize,
+    width: usize,
+    heads: usize,
+    dh: usize,
+    scale: f32,
+}
+
+impl Dims {
+    fn new(q: &Tensor, k: &Tensor, v: &Tensor, valid: &Ids, heads: usize) -> Dims {
+        assert!(q.rank() == 3 && k.rank() == 3 && v.rank() == 3, "attention takes [B, L, H*dh] tensors, got {:?} {:?} {:?}", q.shape(), k.shape(), v.shape());
+        let (b, lq, width) = (q.shape()[0], q.shape()[1], q.shape()[2]);
+        let lk = k.shape()[1];
+        assert!(k.shape() == [b, lk, width] && v.shape() == [b, lk, width], "attention: q {:?}, k {:?}, v {:?} disagree", q.shape(), k.shape(), v.shape());
+        assert!(heads > 0 && width % heads == 0, "attention: width {width} is not a multiple of {heads} heads");
+        assert_eq!(valid.len(), b, "attention: {} valid counts for batch {b}", valid.len());
+        let dh = width / heads;
+        assert!(dh <= MAX_HEAD_DIM, "attention: head size {dh} above {MAX_HEAD_DIM}");
+        Dims { b, lq, lk, width, heads, dh, scale: 1.0 / (dh as f32).sqrt() }
+    }
+
+    fn params(&self) -> [u32; 13] {
+        let w = u(self.width);
+        [u(self.b), u(self.heads), u(self.lq), u(self.lk), u(self.dh), w, 0, w, 0, w, 0, w, f(self.scale)]
+    }
+}
 
 /// Largest head size the kernel keeps in registers.
 pub const MAX_HEAD_DIM: usize = 64;
@@ -25,30 +73,41 @@ impl Device {
 
     /// Attention plus each row's log-sum-exp of the scaled scores, [B, H, Lq].
     pub fn attention_with_lse(&self, q: &Tensor, k: &Tensor, v: &Tensor, valid: &Ids, heads: usize) -> (Tensor, Tensor) {
-        assert!(q.rank() == 3 && k.rank() == 3 && v.rank() == 3, "attention takes [B, L, H*dh] tensors, got {:?} {:?} {:?}", q.shape(), k.shape(), v.shape());
-        let (b, lq, width) = (q.shape()[0], q.shape()[1], q.shape()[2]);
-        let lk = k.shape()[1];
-        assert!(k.shape() == [b, lk, width] && v.shape() == [b, lk, width], "attention: q {:?}, k {:?}, v {:?} disagree", q.shape(), k.shape(), v.shape());
-        assert!(heads > 0 && width % heads == 0, "attention: width {width} is not a multiple of {heads} heads");
-        assert_eq!(valid.len(), b, "attention: {} valid counts for batch {b}", valid.len());
-        let dh = width / heads;
-        assert!(dh <= MAX_HEAD_DIM, "attention: head size {dh} above {MAX_HEAD_DIM}");
-        let scale = 1.0 / (dh as f32).sqrt();
-        let out = self.empty(&[b, lq, width]);
-        let lse = self.empty(&[b, heads, lq]);
+        let d = Dims::new(q, k, v, valid, heads);
+        let out = self.empty(&[d.b, d.lq, d.width]);
+        let lse = self.empty(&[d.b, heads, d.lq]);
         match self {
-            Device::Cpu(c) => attention_cpu(c, q, k, v, valid.cpu(), heads, scale, &out, &lse),
-            Device::Gpu(g) => {
-                let w = [
-                    u(b), u(heads), u(lq), u(lk),
-                    u(dh), u(width), 0, u(width),
-                    0, u(width), 0, u(width),
-                    f(scale),
-                ];
-                g.dispatch(&ATTENTION, &w, &[q.buf(), k.buf(), v.buf(), valid.buf(), out.buf(), lse.buf()], groups_for(b * heads * lq, WG));
-            }
+            Device::Cpu(c) => attention_cpu(c, q, k, v, valid.cpu(), heads, d.scale, &out, &lse),
+            Device::Gpu(g) => g.dispatch(
+                &ATTENTION,
+                &d.params(),
+                &[q.buf(), k.buf(), v.buf(), valid.buf(), out.buf(), lse.buf()],
+                groups_for(d.b * heads * d.lq, WG),
+            ),
         }
         (out, lse)
+    }
+
+    /// Gradients (dq, dk, dv) of attention from the forward's output `o`, its `lse` and the
+    /// output gradient `d_o`. Padded keys get zero gradient.
+    #[allow(clippy::too_many_arguments)]
+    pub fn attention_backward(&self, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor, lse: &Tensor, d_o: &Tensor, valid: &Ids, heads: usize) -> (Tensor, Tensor, Tensor) {
+        let d = Dims::new(q, k, v, valid, heads);
+        assert!(o.shape() == q.shape() && d_o.shape() == q.shape(), "attention_backward: o {:?} / d_o {:?} vs q {:?}", o.shape(), d_o.shape(), q.shape());
+        let (dq, dk, dv) = (self.empty(q.shape()), self.empty(k.shape()), self.empty(v.shape()));
+        match self {
+            Device::Cpu(_) => attention_backward_cpu(&d, q, k, v, o, lse, d_o, valid.cpu(), &dq, &dk, &dv),
+            Device::Gpu(g) => {
+                let p = d.params();
+                let stats = self.empty(&[d.b, heads, d.lq, 2]);
+                let rows = d.b * heads * d.lq;
+                g.dispatch(&ATTENTION_DELTA, &p, &[o.buf(), d_o.buf(), lse.buf(), stats.buf()], groups_for(rows, WG));
+                let ins = [q.buf(), k.buf(), v.buf(), d_o.buf(), stats.buf(), valid.buf()];
+                g.dispatch(&ATTENTION_BACKWARD_DQ, &p, &[&ins[..], &[dq.buf()]].concat(), groups_for(rows, WG));
+                g.dispatch(&ATTENTION_BACKWARD_DKV, &p, &[&ins[..], &[dk.buf(), dv.buf()]].concat(), groups_for(d.b * heads * d.lk, WG));
+            }
+        }
+        (dq, dk, dv)
     }
 }
 
@@ -103,6 +162,52 @@ fn attention_cpu(cpu: &crate::Cpu, q: &Tensor, k: &Tensor, v: &Tensor, valid: &[
                     vs.as_ptr().add(k_base), 1, width as isize,
                     0.0, 1.0, false, false, false, par,
                 );
+            }
+        }
+    }
+}
+
+/// Plain loops in f64 over each head: P from the scores, then the three gradients.
+#[allow(clippy::too_many_arguments)]
+fn attention_backward_cpu(d: &Dims, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor, lse: &Tensor, d_o: &Tensor, valid: &[u32], dq: &Tensor, dk: &Tensor, dv: &Tensor) {
+    let (qs, ks, vs, os, ls, dos) = (q.cpu(), k.cpu(), v.cpu(), o.cpu(), lse.cpu(), d_o.cpu());
+    let (mut dqs, mut dks, mut dvs) = (dq.cpu_mut(), dk.cpu_mut(), dv.cpu_mut());
+    let (w, dh, scale) = (d.width, d.dh, d.scale as f64);
+    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum::<f64>();
+    let mut gq = vec![0f64; dh];
+    let (mut gk, mut gv) = (vec![0f64; d.lk * dh], vec![0f64; d.lk * dh]);
+    for b in 0..d.b {
+        let nk = (valid[b] as usize).min(d.lk);
+        for h in 0..d.heads {
+            gk.fill(0.0);
+            gv.fill(0.0);
+            for i in 0..d.lq {
+                let qi = &qs[(b * d.lq + i) * w + h * dh..][..dh];
+                let oi = &os[(b * d.lq + i) * w + h * dh..][..dh];
+                let doi = &dos[(b * d.lq + i) * w + h * dh..][..dh];
+                let lse_i = ls[(b * d.heads + h) * d.lq + i] as f64;
+                let delta = dot(doi, oi);
+                gq.fill(0.0);
+                for j in 0..nk {
+                    let kj = &ks[(b * d.lk + j) * w + h * dh..][..dh];
+                    let vj = &vs[(b * d.lk + j) * w + h * dh..][..dh];
+                    let p = (dot(qi, kj) * scale - lse_i).exp();
+                    let ds = p * (dot(doi, vj) - delta) * scale;
+                    for c in 0..dh {
+                        gq[c] += ds * kj[c] as f64;
+                        gk[j * dh + c] += ds * qi[c] as f64;
+                        gv[j * dh + c] += p * doi[c] as f64;
+                    }
+                }
+                for c in 0..dh {
+                    dqs[(b * d.lq + i) * w + h * dh + c] = gq[c] as f32;
+                }
+            }
+            for j in 0..d.lk {
+                for c in 0..dh {
+                    dks[(b * d.lk + j) * w + h * dh + c] = gk[j * dh + c] as f32;
+                    dvs[(b * d.lk + j) * w + h * dh + c] = gv[j * dh + c] as f32;
+                }
             }
         }
     }

@@ -16,7 +16,13 @@ const GATHER_ROWS: KernelDef = KernelDef {
     entry: "gather_rows",
     buffers: &[Access::Read, Access::Read, Access::ReadWrite],
 };
-pub(crate) const KERNELS: &[&KernelDef] = &[&COPY_BLOCK, &GATHER_ROWS];
+const SCATTER_ROWS_ADD: KernelDef = KernelDef {
+    name: "scatter_rows_add",
+    files: &["copy.wgsl"],
+    entry: "scatter_rows_add",
+    buffers: &[Access::Read, Access::Read, Access::ReadWrite],
+};
+pub(crate) const KERNELS: &[&KernelDef] = &[&COPY_BLOCK, &GATHER_ROWS, &SCATTER_ROWS_ADD];
 
 /// Sizes of the axes before and after `ax`.
 fn outer_inner(shape: &[usize], ax: usize) -> (usize, usize) {
@@ -99,6 +105,40 @@ impl Device {
             Device::Gpu(g) => {
                 let total = ids.len() * width;
                 g.dispatch(&GATHER_ROWS, &[u(total), u(width), u(rows)], &[table.buf(), ids.buf(), out.buf()], groups_for(total, WG));
+            }
+        }
+        out
+    }
+
+    /// The gradient of [`Device::slice`]: `dy` placed at `start` along `ax` in zeros of `shape`.
+    pub fn unslice(&self, dy: &Tensor, shape: &[usize], ax: isize, start: usize) -> Tensor {
+        let ax = axis(ax, shape.len());
+        let out = self.zeros(shape);
+        self.copy_block(dy, 0, &out, start, ax, dy.shape()[ax]);
+        out
+    }
+
+    /// The gradient of [`Device::gather_rows`]: rows of `d_out` summed into a [rows, D] table.
+    pub fn scatter_rows_add(&self, d_out: &Tensor, ids: &Ids, rows: usize) -> Tensor {
+        let width = d_out.dim(-1);
+        assert_eq!(d_out.numel(), ids.len() * width, "scatter_rows_add: d_out {:?} for {} ids", d_out.shape(), ids.len());
+        let out = self.empty(&[rows, width]);
+        match self {
+            Device::Cpu(_) => {
+                let d = d_out.cpu();
+                let mut acc = vec![0f64; rows * width];
+                for (r, &id) in ids.cpu().iter().enumerate() {
+                    let id = id as usize;
+                    assert!(id < rows, "scatter_rows_add: id {id} past {rows} rows");
+                    for c in 0..width {
+                        acc[id * width + c] += d[r * width + c] as f64;
+                    }
+                }
+                out.cpu_mut().iter_mut().zip(&acc).for_each(|(o, v)| *o = *v as f32);
+            }
+            Device::Gpu(g) => {
+                let total = rows * width;
+                g.dispatch(&SCATTER_ROWS_ADD, &[u(total), u(width), u(ids.len())], &[d_out.buf(), ids.buf(), out.buf()], groups_for(total, WG));
             }
         }
         out

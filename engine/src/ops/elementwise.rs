@@ -16,7 +16,13 @@ const BINARY: KernelDef = KernelDef {
     entry: "binary",
     buffers: &[Access::Read, Access::Read, Access::ReadWrite],
 };
-pub(crate) const KERNELS: &[&KernelDef] = &[&UNARY, &BINARY];
+const UNARY_BACKWARD: KernelDef = KernelDef {
+    name: "unary_backward",
+    files: &["elementwise.wgsl"],
+    entry: "unary_backward",
+    buffers: &[Access::Read, Access::Read, Access::ReadWrite],
+};
+pub(crate) const KERNELS: &[&KernelDef] = &[&UNARY, &BINARY, &UNARY_BACKWARD];
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum UnaryOp {
@@ -31,6 +37,8 @@ pub enum BinaryOp {
     Add = 0,
     Sub = 1,
     Mul = 2,
+    /// b broadcast to the output shape (a only gives the shape).
+    Expand = 3,
 }
 
 /// Sets every element of `t` to `value` (on the GPU, ordered with the recorded work).
@@ -53,6 +61,16 @@ pub fn gelu_ref(x: f32) -> f32 {
 pub fn silu_ref(x: f32) -> f32 {
     let x = x as f64;
     (x / (1.0 + (-x).exp())) as f32
+}
+
+fn gelu_grad_ref(x: f32) -> f64 {
+    let x = x as f64;
+    0.5 * (1.0 + libm::erf(x / std::f64::consts::SQRT_2)) + x * (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt()
+}
+
+fn silu_grad_ref(x: f32) -> f64 {
+    let s = 1.0 / (1.0 + (-(x as f64)).exp());
+    s * (1.0 + x as f64 * (1.0 - s))
 }
 
 impl Device {
@@ -95,6 +113,63 @@ impl Device {
         self.unary(x, UnaryOp::Silu, 0.0, 0.0)
     }
 
+    /// dy * gelu'(x).
+    pub fn gelu_backward(&self, x: &Tensor, dy: &Tensor) -> Tensor {
+        self.unary_backward(x, dy, UnaryOp::Gelu)
+    }
+
+    /// dy * silu'(x).
+    pub fn silu_backward(&self, x: &Tensor, dy: &Tensor) -> Tensor {
+        self.unary_backward(x, dy, UnaryOp::Silu)
+    }
+
+    fn unary_backward(&self, x: &Tensor, dy: &Tensor, op: UnaryOp) -> Tensor {
+        assert_eq!(x.shape(), dy.shape(), "{op:?} backward: x {:?} vs dy {:?}", x.shape(), dy.shape());
+        let dx = self.empty(x.shape());
+        match self {
+            Device::Cpu(_) => {
+                let (xs, ds) = (x.cpu(), dy.cpu());
+                let mut o = dx.cpu_mut();
+                for i in 0..xs.len() {
+                    let d = if op == UnaryOp::Gelu { gelu_grad_ref(xs[i]) } else { silu_grad_ref(xs[i]) };
+                    o[i] = (ds[i] as f64 * d) as f32;
+                }
+            }
+            Device::Gpu(g) => g.dispatch(&UNARY_BACKWARD, &[op as u32, u(x.numel()), 0, 0], &[x.buf(), dy.buf(), dx.buf()], groups_for(x.numel(), WG)),
+        }
+        dx
+    }
+
+    /// `x` broadcast to `shape` (numpy rules).
+    pub fn expand(&self, x: &Tensor, shape: &[usize]) -> Tensor {
+        if x.shape() == shape {
+            return x.clone();
+        }
+        let target = Tensor::shape_only(shape, x);
+        let out = self.binary(&target, x, BinaryOp::Expand);
+        assert_eq!(out.shape(), shape, "cannot expand {:?} to {shape:?}", x.shape());
+        out
+    }
+
+    /// Sums `x` down to `shape`, the reverse of broadcasting `shape` up to `x`'s shape: the
+    /// gradient of a broadcast input.
+    pub fn sum_to(&self, x: &Tensor, shape: &[usize]) -> Tensor {
+        if x.shape() == shape {
+            return x.clone();
+        }
+        let lead = x.rank().checked_sub(shape.len()).unwrap_or_else(|| panic!("sum_to {:?} -> {shape:?}: target has higher rank", x.shape()));
+        let mut y = x.clone();
+        for ax in 0..x.rank() {
+            let want = if ax < lead { 1 } else { shape[ax - lead] };
+            if want == 1 && x.shape()[ax] != 1 {
+                y = self.sum(&y, ax as isize);
+            } else {
+                assert_eq!(want, x.shape()[ax], "sum_to {:?} -> {shape:?}: axis {ax} is not broadcast", x.shape());
+            }
+        }
+        y.reshape(shape)
+    }
+
     pub fn add(&self, a: &Tensor, b: &Tensor) -> Tensor {
         self.binary(a, b, BinaryOp::Add)
     }
@@ -110,7 +185,11 @@ impl Device {
     /// `a op b` with numpy broadcasting: shapes align on the right and any size-1 axis
     /// stretches (e.g. a per-sequence [2B, 1, D] scale over [2B, F+1, D]).
     pub fn binary(&self, a: &Tensor, b: &Tensor, op: BinaryOp) -> Tensor {
-        let plan = Broadcast::new(a.shape(), b.shape());
+        let mut plan = Broadcast::new(a.shape(), b.shape());
+        if op == BinaryOp::Expand {
+            // `a` only gives the shape (its data may be smaller): never index it.
+            plan.sa.fill(0);
+        }
         let out = self.empty(&plan.out_shape);
         match self {
             Device::Cpu(_) => {
@@ -123,6 +202,7 @@ impl Device {
                         BinaryOp::Add => p + q,
                         BinaryOp::Sub => p - q,
                         BinaryOp::Mul => p * q,
+                        BinaryOp::Expand => q,
                     };
                 }
             }

@@ -1,6 +1,7 @@
 //! The ops, one file per family (matching shaders/). Each file holds the public op on
 //! [`crate::Device`], its GPU dispatch and its plain CPU reference side by side.
 
+pub mod adam;
 pub mod attention;
 pub mod copy;
 pub mod ddpm;

@@ -24,12 +24,43 @@ pub fn pcg4d(v: [u32; 4]) -> [u32; 4] {
     v
 }
 
-/// The standard normal for counter `i` of `stream` under `seed`.
+/// ln(x) for normal x > 0, the same f32 polynomial as rng.wgsl's `ln_poly`.
+fn ln_poly(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let mut e = ((bits >> 23) & 255) as i32 - 127;
+    let mut m = f32::from_bits((bits & 0x7fffff) | 0x3f800000);
+    if m > 1.4142135 {
+        m *= 0.5;
+        e += 1;
+    }
+    let s = (m - 1.0) / (m + 1.0);
+    let s2 = s * s;
+    let p = s * (2.0 + s2 * (0.6666667 + s2 * (0.4 + s2 * (0.2857143 + s2 * 0.2222222))));
+    p + e as f32 * 0.6931472
+}
+
+/// cos(2 pi u) for u in [0, 1), the same f32 polynomial as rng.wgsl's `cos_turns`.
+fn cos_turns(u: f32) -> f32 {
+    let q4 = u * 4.0;
+    let q = q4.floor();
+    let x = (q4 - q) * 1.5707964;
+    let x2 = x * x;
+    let c = 1.0 - x2 * 0.5 * (1.0 - x2 * 0.083333336 * (1.0 - x2 * 0.033333335 * (1.0 - x2 * 0.017857144 * (1.0 - x2 * 0.011111111 * (1.0 - x2 * 0.0075757574)))));
+    let s = x * (1.0 - x2 * 0.16666667 * (1.0 - x2 * 0.05 * (1.0 - x2 * 0.023809524 * (1.0 - x2 * 0.013888889 * (1.0 - x2 * 0.009090909)))));
+    match q as u32 {
+        0 => c,
+        1 => -s,
+        2 => -c,
+        _ => s,
+    }
+}
+
+/// The standard normal for counter `i` of `stream` under `seed` (Box-Muller).
 pub fn normal_at(i: u32, stream: u32, seed: u64) -> f32 {
     let r = pcg4d([i, stream, seed as u32, (seed >> 32) as u32]);
     let u1 = ((r[0] >> 8) as f32 + 1.0) * (1.0 / 16777216.0);
     let u2 = (r[1] >> 8) as f32 * (1.0 / 16777216.0);
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+    (-2.0 * ln_poly(u1)).sqrt() * cos_turns(u2)
 }
 
 fn seed_words(seed: u64) -> (u32, u32) {

@@ -1,0 +1,78 @@
+//! The optimizer's kernels: per-gradient sums of squares, the global-norm clip factor and the
+//! in-place AdamW update, all on the device so a training step needs no read-back.
+
+use super::{f, u};
+use crate::gpu::{groups_for, Access, KernelDef, WG};
+use crate::{Device, Tensor};
+
+const SUMSQ_PARTIAL: KernelDef = KernelDef { name: "sumsq_partial", files: &["adam.wgsl"], entry: "sumsq_partial", buffers: &[Access::Read, Access::ReadWrite] };
+const CLIP_FACTOR: KernelDef = KernelDef { name: "clip_factor", files: &["adam.wgsl"], entry: "clip_factor", buffers: &[Access::ReadWrite] };
+const ADAMW: KernelDef = KernelDef {
+    name: "adamw",
+    files: &["adam.wgsl"],
+    entry: "adamw",
+    buffers: &[Access::ReadWrite, Access::ReadWrite, Access::ReadWrite, Access::Read, Access::Read],
+};
+pub(crate) const KERNELS: &[&KernelDef] = &[&SUMSQ_PARTIAL, &CLIP_FACTOR, &ADAMW];
+
+/// AdamW hyper-parameters of one step (bias corrections already for this step).
+#[derive(Clone, Copy, Debug)]
+pub struct AdamStep {
+    pub lr: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    pub weight_decay: f32,
+    /// 1 - beta1^t and 1 - beta2^t.
+    pub bc1: f32,
+    pub bc2: f32,
+}
+
+impl Device {
+    /// acc[slot] = sum of x².
+    pub fn sumsq_into(&self, x: &Tensor, acc: &Tensor, slot: usize) {
+        match self {
+            Device::Cpu(_) => {
+                let s: f64 = x.cpu().iter().map(|&v| v as f64 * v as f64).sum();
+                acc.cpu_mut()[slot] = s as f32;
+            }
+            Device::Gpu(g) => g.dispatch(&SUMSQ_PARTIAL, &[u(x.numel()), u(slot)], &[x.buf(), acc.buf()], [1, 1, 1]),
+        }
+    }
+
+    /// acc[count] = min(1, max_norm / (norm + 1e-6)) (1 when max_norm is 0) and
+    /// acc[count + 1] = norm, the global norm sqrt(sum of acc[0..count]).
+    pub fn clip_factor(&self, acc: &Tensor, count: usize, max_norm: f32) {
+        match self {
+            Device::Cpu(_) => {
+                let mut a = acc.cpu_mut();
+                let norm = a[..count].iter().map(|&v| v as f64).sum::<f64>().sqrt();
+                a[count] = if max_norm > 0.0 { (max_norm as f64 / (norm + 1e-6)).min(1.0) as f32 } else { 1.0 };
+                a[count + 1] = norm as f32;
+            }
+            Device::Gpu(g) => g.dispatch(&CLIP_FACTOR, &[u(count), f(max_norm)], &[acc.buf()], [1, 1, 1]),
+        }
+    }
+
+    /// In place: g' = grad * acc[factor_slot]; m, v moments; p -= lr (m̂ / (sqrt(v̂) + eps) + wd p).
+    pub fn adamw_update(&self, p: &Tensor, m: &Tensor, v: &Tensor, grad: &Tensor, acc: &Tensor, factor_slot: usize, s: &AdamStep) {
+        assert!(p.numel() == grad.numel() && m.numel() == p.numel() && v.numel() == p.numel(), "adamw: sizes differ for {:?}", p.shape());
+        match self {
+            Device::Cpu(_) => {
+                let factor = acc.cpu()[factor_slot];
+                let (mut ps, mut ms, mut vs, gs) = (p.cpu_mut(), m.cpu_mut(), v.cpu_mut(), grad.cpu());
+                for i in 0..ps.len() {
+                    let g = gs[i] * factor;
+                    ms[i] = s.beta1 * ms[i] + (1.0 - s.beta1) * g;
+                    vs[i] = s.beta2 * vs[i] + (1.0 - s.beta2) * g * g;
+                    let update = (ms[i] / s.bc1) / ((vs[i] / s.bc2).sqrt() + s.eps);
+                    ps[i] -= s.lr * (update + s.weight_decay * ps[i]);
+                }
+            }
+            Device::Gpu(g) => {
+                let w = [u(p.numel()), u(factor_slot), f(s.lr), f(s.beta1), f(s.beta2), f(s.eps), f(s.weight_decay), f(s.bc1), f(s.bc2)];
+                g.dispatch(&ADAMW, &w, &[p.buf(), m.buf(), v.buf(), grad.buf(), acc.buf()], groups_for(p.numel(), WG));
+            }
+        }
+    }
+}

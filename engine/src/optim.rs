@@ -1,0 +1,110 @@
+//! AdamW with global-norm gradient clipping, state on the device, and a learning-rate schedule.
+
+use crate::ops::adam::AdamStep;
+use crate::{Device, Tensor};
+
+#[derive(Clone, Copy, Debug)]
+pub struct AdamConfig {
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    pub weight_decay: f32,
+    /// Clip the global gradient norm to this (0 = no clipping); the method uses 0.5.
+    pub max_grad_norm: f32,
+}
+
+impl Default for AdamConfig {
+    fn default() -> AdamConfig {
+        AdamConfig { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, max_grad_norm: 0.5 }
+    }
+}
+
+/// The optimizer of a fixed list of parameters; updates them in place.
+pub struct AdamW {
+    pub cfg: AdamConfig,
+    params: Vec<Tensor>,
+    /// First and second moments, one pair per parameter.
+    pub m: Vec<Tensor>,
+    pub v: Vec<Tensor>,
+    /// Per-parameter sums of squares, then the clip factor and the global norm.
+    acc: Tensor,
+    /// Steps taken (the bias corrections use it).
+    pub step: u64,
+}
+
+impl AdamW {
+    pub fn new(dev: &Device, params: &[Tensor], cfg: AdamConfig) -> AdamW {
+        AdamW {
+            cfg,
+            params: params.to_vec(),
+            m: params.iter().map(|p| dev.zeros(p.shape())).collect(),
+            v: params.iter().map(|p| dev.zeros(p.shape())).collect(),
+            acc: dev.zeros(&[params.len() + 2]),
+            step: 0,
+        }
+    }
+
+    /// One update with `grads[i]` for parameter i (None: no gradient, left unchanged).
+    pub fn update(&mut self, dev: &Device, grads: &[Option<Tensor>], lr: f32) {
+        assert_eq!(grads.len(), self.params.len(), "AdamW: {} gradients for {} parameters", grads.len(), self.params.len());
+        let n = self.params.len();
+        for (i, g) in grads.iter().enumerate() {
+            match g {
+                Some(g) => dev.sumsq_into(g, &self.acc, i),
+                None => dev.sumsq_into(&dev.zeros(&[1]), &self.acc, i),
+            }
+        }
+        dev.clip_factor(&self.acc, n, self.cfg.max_grad_norm);
+        self.step += 1;
+        let t = self.step as i32;
+        let s = AdamStep {
+            lr,
+            beta1: self.cfg.beta1,
+            beta2: self.cfg.beta2,
+            eps: self.cfg.eps,
+            weight_decay: self.cfg.weight_decay,
+            bc1: 1.0 - self.cfg.beta1.powi(t),
+            bc2: 1.0 - self.cfg.beta2.powi(t),
+        };
+        for (i, g) in grads.iter().enumerate() {
+            if let Some(g) = g {
+                dev.adamw_update(&self.params[i], &self.m[i], &self.v[i], g, &self.acc, n, &s);
+            }
+        }
+    }
+
+    /// The global gradient norm of the last update, before clipping (reads back).
+    pub fn last_grad_norm(&self) -> f32 {
+        self.acc.to_vec()[self.params.len() + 1]
+    }
+}
+
+/// Learning rate by step: linear warm-up, then constant or cosine decay to `min_lr`.
+#[derive(Clone, Copy, Debug)]
+pub struct LrSchedule {
+    pub base: f32,
+    pub warmup: u64,
+    /// Some(total steps) for cosine decay after warm-up.
+    pub cosine_total: Option<u64>,
+    pub min_lr: f32,
+}
+
+impl LrSchedule {
+    pub fn constant(base: f32) -> LrSchedule {
+        LrSchedule { base, warmup: 0, cosine_total: None, min_lr: 0.0 }
+    }
+
+    /// The rate for 0-indexed `step`.
+    pub fn at(&self, step: u64) -> f32 {
+        if step < self.warmup {
+            return self.base * (step + 1) as f32 / self.warmup as f32;
+        }
+        match self.cosine_total {
+            Some(total) if total > self.warmup => {
+                let p = ((step - self.warmup) as f32 / (total - self.warmup) as f32).min(1.0);
+                self.min_lr + 0.5 * (self.base - self.min_lr) * (1.0 + (std::f32::consts::PI * p).cos())
+            }
+            _ => self.base,
+        }
+    }
+}

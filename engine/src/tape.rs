@@ -1,0 +1,331 @@
+//! A small reverse-mode autodiff. Ops on a [`Tape`] run forward at once (through the
+//! [`Device`] op API, so on either backend) and record a closure that maps the output's gradient
+//! to the inputs' gradients; [`Tape::backward`] walks the records in reverse, summing gradients.
+//! A no-grad tape records nothing (sampling).
+
+use crate::ops::matmul::Matmul;
+use crate::{Device, Ids, Tensor};
+use std::cell::RefCell;
+
+/// A value on the tape.
+#[derive(Clone)]
+pub struct Var {
+    id: usize,
+    value: Tensor,
+}
+
+impl Var {
+    pub fn value(&self) -> &Tensor {
+        &self.value
+    }
+
+    pub fn shape(&self) -> &[usize] {
+        self.value.shape()
+    }
+}
+
+/// Maps the output gradient to one optional gradient per input; `needs[i]` says whether input i
+/// wants one (a closure may skip the others).
+type Backward = Box<dyn Fn(&Device, &Tensor, &[bool]) -> Vec<Option<Tensor>>>;
+
+struct Node {
+    inputs: Vec<usize>,
+    needs_grad: bool,
+    backward: Option<Backward>,
+}
+
+pub struct Tape {
+    dev: Device,
+    nodes: RefCell<Vec<Node>>,
+    record: bool,
+}
+
+/// Gradients by variable, from [`Tape::backward`].
+pub struct Grads(Vec<Option<Tensor>>);
+
+impl Grads {
+    /// The gradient of the loss with respect to `v` (None if the loss does not depend on it).
+    pub fn get(&self, v: &Var) -> Option<&Tensor> {
+        self.0.get(v.id).and_then(|g| g.as_ref())
+    }
+}
+
+const NOT_RECORDED: usize = usize::MAX;
+
+impl Tape {
+    pub fn new(dev: &Device) -> Tape {
+        Tape { dev: dev.clone(), nodes: RefCell::new(Vec::new()), record: true }
+    }
+
+    /// A tape that records nothing: the forward pass only.
+    pub fn no_grad(dev: &Device) -> Tape {
+        Tape { record: false, ..Tape::new(dev) }
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.dev
+    }
+
+    /// Number of recorded ops (0 on a no-grad tape).
+    pub fn len(&self) -> usize {
+        self.nodes.borrow().len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn leaf(&self, value: Tensor, needs_grad: bool) -> Var {
+        if !self.record {
+            return Var { id: NOT_RECORDED, value };
+        }
+        let mut nodes = self.nodes.borrow_mut();
+        nodes.push(Node { inputs: Vec::new(), needs_grad, backward: None });
+        Var { id: nodes.len() - 1, value }
+    }
+
+    /// An input that needs no gradient (data, frozen features).
+    pub fn constant(&self, value: &Tensor) -> Var {
+        self.leaf(value.clone(), false)
+    }
+
+    /// A trainable tensor: its gradient is kept.
+    pub fn param(&self, value: &Tensor) -> Var {
+        self.leaf(value.clone(), true)
+    }
+
+    fn push(&self, value: Tensor, inputs: &[&Var], backward: impl Fn(&Device, &Tensor, &[bool]) -> Vec<Option<Tensor>> + 'static) -> Var {
+        if !self.record {
+            return Var { id: NOT_RECORDED, value };
+        }
+        let mut nodes = self.nodes.borrow_mut();
+        let ids: Vec<usize> = inputs.iter().map(|v| v.id).collect();
+        assert!(ids.iter().all(|&i| i < nodes.len()), "a variable from another tape was used");
+        let needs_grad = ids.iter().any(|&i| nodes[i].needs_grad);
+        let backward: Option<Backward> = if needs_grad { Some(Box::new(backward)) } else { None };
+        nodes.push(Node { inputs: ids, needs_grad, backward });
+        Var { id: nodes.len() - 1, value }
+    }
+
+    /// Gradients of the scalar `loss` with respect to every recorded variable that needs one.
+    pub fn backward(&self, loss: &Var) -> Grads {
+        assert!(self.record, "backward on a no-grad tape");
+        assert_eq!(loss.value.numel(), 1, "backward from a non-scalar {:?}", loss.shape());
+        let nodes = self.nodes.borrow();
+        let mut grads: Vec<Option<Tensor>> = vec![None; nodes.len()];
+        grads[loss.id] = Some(self.dev.full(loss.shape(), 1.0));
+        for id in (0..=loss.id).rev() {
+            let node = &nodes[id];
+            let (Some(backward), Some(g)) = (&node.backward, grads[id].clone()) else { continue };
+            let needs: Vec<bool> = node.inputs.iter().map(|&i| nodes[i].needs_grad).collect();
+            for (k, dg) in backward(&self.dev, &g, &needs).into_iter().enumerate() {
+                let (Some(dg), true) = (dg, needs[k]) else { continue };
+                let i = node.inputs[k];
+                grads[i] = Some(match grads[i].take() {
+                    Some(acc) => self.dev.add(&acc, &dg),
+                    None => dg,
+                });
+            }
+            // Interior gradients are no longer needed once passed on; parameters' stay.
+            if !node.inputs.is_empty() {
+                grads[id] = None;
+            }
+        }
+        Grads(grads)
+    }
+
+    // ---- ops ---------------------------------------------------------------------------------
+
+    /// op(a)·op(b) (+ bias), see [`Device::matmul`].
+    pub fn matmul(&self, a: &Var, b: &Var, ta: bool, tb: bool, bias: Option<&Var>) -> Var {
+        let out = self.dev.matmul(&a.value, &b.value, Matmul { ta, tb, bias: bias.map(|v| &v.value) });
+        let (av, bv) = (a.value.clone(), b.value.clone());
+        let mut inputs = vec![a, b];
+        inputs.extend(bias);
+        self.push(out, &inputs, move |d, dc, needs| {
+            let shared_b = av.rank() == 3 && bv.rank() == 2;
+            let da = needs[0].then(|| {
+                if ta {
+                    assert!(!shared_b, "matmul backward: transposed batched A with a shared B is not supported");
+                    // dA (stored [K, M]) = op(B) · dCᵀ
+                    d.matmul(&bv, dc, Matmul { ta: tb, tb: true, bias: None })
+                } else {
+                    d.matmul(dc, &bv, Matmul { ta: false, tb: !tb, bias: None })
+                }
+            });
+            let db = needs[1].then(|| {
+                if shared_b && !ta {
+                    // Sum over the batch by folding it into the rows.
+                    let (k, n) = (av.dim(-1), dc.dim(-1));
+                    let a2 = av.reshape(&[av.numel() / k, k]);
+                    let c2 = dc.reshape(&[dc.numel() / n, n]);
+                    if tb {
+                        d.matmul(&c2, &a2, Matmul { ta: true, tb: false, bias: None })
+                    } else {
+                        d.matmul(&a2, &c2, Matmul { ta: true, tb: false, bias: None })
+                    }
+                } else {
+                    let g = if tb {
+                        d.matmul(dc, &av, Matmul { ta: true, tb: ta, bias: None })
+                    } else {
+                        d.matmul(&av, dc, Matmul { ta: !ta, tb: false, bias: None })
+                    };
+                    if shared_b {
+                        let s = g.shape().to_vec();
+                        d.sum(&g, 0).reshape(&s[1..])
+                    } else {
+                        g
+                    }
+                }
+            });
+            let mut out = vec![da, db];
+            if needs.len() == 3 {
+                let n = dc.dim(-1);
+                out.push(needs[2].then(|| d.sum(&dc.reshape(&[dc.numel() / n, n]), 0).reshape(&[n])));
+            }
+            out
+        })
+    }
+
+    /// x·W + b for x [.., in] and W [in, out]: the leading axes fold into rows.
+    pub fn linear(&self, x: &Var, w: &Var, b: Option<&Var>) -> Var {
+        let inp = x.value.dim(-1);
+        let rows = x.value.numel() / inp;
+        let y = self.matmul(&self.reshape(x, &[rows, inp]), w, false, false, b);
+        let mut shape = x.shape().to_vec();
+        *shape.last_mut().unwrap() = w.value.dim(-1);
+        self.reshape(&y, &shape)
+    }
+
+    pub fn reshape(&self, x: &Var, shape: &[usize]) -> Var {
+        let from = x.shape().to_vec();
+        self.push(x.value.reshape(shape), &[x], move |_, g, _| vec![Some(g.reshape(&from))])
+    }
+
+    pub fn add(&self, a: &Var, b: &Var) -> Var {
+        let (sa, sb) = (a.shape().to_vec(), b.shape().to_vec());
+        self.push(self.dev.add(&a.value, &b.value), &[a, b], move |d, g, needs| {
+            vec![needs[0].then(|| d.sum_to(g, &sa)), needs[1].then(|| d.sum_to(g, &sb))]
+        })
+    }
+
+    pub fn sub(&self, a: &Var, b: &Var) -> Var {
+        let (sa, sb) = (a.shape().to_vec(), b.shape().to_vec());
+        self.push(self.dev.sub(&a.value, &b.value), &[a, b], move |d, g, needs| {
+            vec![needs[0].then(|| d.sum_to(g, &sa)), needs[1].then(|| d.scale(&d.sum_to(g, &sb), -1.0))]
+        })
+    }
+
+    pub fn mul(&self, a: &Var, b: &Var) -> Var {
+        let (av, bv) = (a.value.clone(), b.value.clone());
+        self.push(self.dev.mul(&a.value, &b.value), &[a, b], move |d, g, needs| {
+            vec![
+                needs[0].then(|| d.sum_to(&d.mul(g, &bv), av.shape())),
+                needs[1].then(|| d.sum_to(&d.mul(g, &av), bv.shape())),
+            ]
+        })
+    }
+
+    /// a * x + b.
+    pub fn affine(&self, x: &Var, a: f32, b: f32) -> Var {
+        self.push(self.dev.affine(&x.value, a, b), &[x], move |d, g, _| vec![Some(d.scale(g, a))])
+    }
+
+    pub fn gelu(&self, x: &Var) -> Var {
+        let xv = x.value.clone();
+        self.push(self.dev.gelu(&x.value), &[x], move |d, g, _| vec![Some(d.gelu_backward(&xv, g))])
+    }
+
+    pub fn silu(&self, x: &Var) -> Var {
+        let xv = x.value.clone();
+        self.push(self.dev.silu(&x.value), &[x], move |d, g, _| vec![Some(d.silu_backward(&xv, g))])
+    }
+
+    /// Layer norm over the last axis with optional (gain, bias).
+    pub fn layer_norm(&self, x: &Var, affine: Option<(&Var, &Var)>, eps: f32) -> Var {
+        let (y, stats) = self.dev.layer_norm_with_stats(&x.value, affine.map(|(g, b)| (&g.value, &b.value)), eps);
+        let xv = x.value.clone();
+        let gain = affine.map(|(g, _)| g.value.clone());
+        let mut inputs = vec![x];
+        if let Some((g, b)) = affine {
+            inputs.extend([g, b]);
+        }
+        self.push(y, &inputs, move |d, dy, _| {
+            let (dx, params) = d.layer_norm_backward(&xv, gain.as_ref(), &stats, dy);
+            match params {
+                Some((dg, db)) => vec![Some(dx), Some(dg), Some(db)],
+                None => vec![Some(dx)],
+            }
+        })
+    }
+
+    /// Multi-head attention over the first `valid[b]` keys, see [`Device::attention`].
+    pub fn attention(&self, q: &Var, k: &Var, v: &Var, valid: &Ids, heads: usize) -> Var {
+        let (o, lse) = self.dev.attention_with_lse(&q.value, &k.value, &v.value, valid, heads);
+        let (qv, kv, vv, ov, valid) = (q.value.clone(), k.value.clone(), v.value.clone(), o.clone(), valid.clone());
+        self.push(o, &[q, k, v], move |d, g, _| {
+            let (dq, dk, dv) = d.attention_backward(&qv, &kv, &vv, &ov, &lse, g, &valid, heads);
+            vec![Some(dq), Some(dk), Some(dv)]
+        })
+    }
+
+    /// Sum over `ax` (kept with size 1).
+    pub fn sum(&self, x: &Var, ax: isize) -> Var {
+        let shape = x.shape().to_vec();
+        self.push(self.dev.sum(&x.value, ax), &[x], move |d, g, _| vec![Some(d.expand(g, &shape))])
+    }
+
+    /// Mean over `ax` (kept with size 1).
+    pub fn mean(&self, x: &Var, ax: isize) -> Var {
+        let shape = x.shape().to_vec();
+        let n = shape[crate::axis(ax, shape.len())] as f32;
+        self.push(self.dev.mean(&x.value, ax), &[x], move |d, g, _| vec![Some(d.scale(&d.expand(g, &shape), 1.0 / n))])
+    }
+
+    /// Sum of every element, as a [1] tensor.
+    pub fn sum_all(&self, x: &Var) -> Var {
+        let flat = self.reshape(x, &[1, x.value.numel()]);
+        self.reshape(&self.sum(&flat, 1), &[1])
+    }
+
+    /// Rows of `table` by id.
+    pub fn gather_rows(&self, table: &Var, ids: &Ids) -> Var {
+        let rows = table.value.shape()[0];
+        let ids2 = ids.clone();
+        self.push(self.dev.gather_rows(&table.value, ids), &[table], move |d, g, _| vec![Some(d.scatter_rows_add(g, &ids2, rows))])
+    }
+
+    pub fn slice(&self, x: &Var, ax: isize, start: usize, len: usize) -> Var {
+        let shape = x.shape().to_vec();
+        self.push(self.dev.slice(&x.value, ax, start, len), &[x], move |d, g, _| vec![Some(d.unslice(g, &shape, ax, start))])
+    }
+
+    pub fn concat(&self, xs: &[&Var], ax: isize) -> Var {
+        let values: Vec<&Tensor> = xs.iter().map(|v| &v.value).collect();
+        let out = self.dev.concat(&values, ax);
+        let sizes: Vec<usize> = xs.iter().map(|v| v.value.shape()[crate::axis(ax, v.value.rank())]).collect();
+        self.push(out, xs, move |d, g, needs| {
+            let mut at = 0;
+            sizes
+                .iter()
+                .zip(needs)
+                .map(|(&n, &need)| {
+                    let s = need.then(|| d.slice(g, ax, at, n));
+                    at += n;
+                    s
+                })
+                .collect()
+        })
+    }
+
+    /// Σ weights · (pred - target)² over [S, L, D] with per-(sequence, position) weights [S, L]
+    /// (e.g. 1 / (valid frames · D) on valid frames and 0 on padding: a masked mean).
+    pub fn weighted_mse(&self, pred: &Var, target: &Var, weights: &Var) -> Var {
+        let s = pred.shape();
+        assert!(s.len() == 3 && weights.shape() == [s[0], s[1]], "weighted_mse: pred {s:?}, weights {:?}", weights.shape());
+        let diff = self.sub(pred, target);
+        let sq = self.mul(&diff, &diff);
+        let w = self.reshape(weights, &[s[0], s[1], 1]);
+        self.sum_all(&self.mul(&sq, &w))
+    }
+}
