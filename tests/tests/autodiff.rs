@@ -1,0 +1,157 @@
+//! Tape gradients of every op: against central finite differences on the CPU backend, and the
+//! GPU backward against the CPU backward.
+//!
+//! The loss is L = Σ y·R for the op's output y and a fixed random R. Finite differences use
+//! step 1e-2 on inputs of scale ~1 with f32 forward passes, so they carry ~1e-4 truncation and
+//! rounding error: they are checked to max|fd - tape| <= 2e-3 + 1e-2 · max|tape| over up to 24
+//! sampled entries per input. GPU vs CPU gradients use the per-tensor tolerance of DESIGN.md
+//! with rtol 1e-3 (gradients are long reductions).
+
+use duet_tests::*;
+use engine::{Device, Ids, Tape, Tensor, Var};
+
+type Op = dyn Fn(&Tape, &[Var]) -> Var;
+
+fn loss_of(dev: &Device, inputs: &[Tensor], r: &[f32], op: &Op) -> f64 {
+    let tape = Tape::no_grad(dev);
+    let vars: Vec<Var> = inputs.iter().map(|t| tape.constant(t)).collect();
+    let y = op(&tape, &vars).value().to_vec();
+    y.iter().zip(r).map(|(&a, &b)| a as f64 * b as f64).sum()
+}
+
+/// Tape gradients of L = Σ y·R for each input.
+fn tape_grads(dev: &Device, data: &[(Vec<usize>, Vec<f32>)], r_seed: u64, op: &Op) -> (Vec<Vec<f32>>, Vec<f32>) {
+    let tape = Tape::new(dev);
+    let vars: Vec<Var> = data.iter().map(|(s, v)| tape.param(&dev.tensor(s, v))).collect();
+    let y = op(&tape, &vars);
+    let r = random(y.value().numel(), r_seed, 1.0);
+    let rv = tape.constant(&dev.tensor(y.shape(), &r));
+    let loss = tape.sum_all(&tape.mul(&y, &rv));
+    let grads = tape.backward(&loss);
+    let g = vars
+        .iter()
+        .zip(data)
+        .map(|(v, (s, _))| grads.get(v).map(|g| g.to_vec()).unwrap_or_else(|| vec![0.0; s.iter().product()]))
+        .collect();
+    (g, r)
+}
+
+fn grad_check(name: &str, inputs: &[(&[usize], f32)], op: &Op) {
+    let data: Vec<(Vec<usize>, Vec<f32>)> = inputs
+        .iter()
+        .enumerate()
+        .map(|(i, (s, scale))| (s.to_vec(), random(s.iter().product(), 500 + i as u64, *scale)))
+        .collect();
+    let c = cpu();
+    let (cpu_grads, r) = tape_grads(&c, &data, 99, op);
+    // Finite differences on the CPU backend.
+    let eps = 1e-2f32;
+    for (k, (shape, values)) in data.iter().enumerate() {
+        let n = values.len();
+        let picks: Vec<usize> = if n <= 24 { (0..n).collect() } else { (0..24).map(|j| (j * 7919 + 13) % n).collect() };
+        let (mut fd, mut an) = (Vec::new(), Vec::new());
+        for &i in &picks {
+            let eval = |delta: f32| {
+                let ts: Vec<Tensor> = data
+                    .iter()
+                    .enumerate()
+                    .map(|(j, (s, v))| {
+                        let mut v = v.clone();
+                        if j == k {
+                            v[i] += delta;
+                        }
+                        c.tensor(s, &v)
+                    })
+                    .collect();
+                loss_of(&c, &ts, &r, op)
+            };
+            fd.push(((eval(eps) - eval(-eps)) / (2.0 * eps as f64)) as f32);
+            an.push(cpu_grads[k][i]);
+        }
+        assert_close(&format!("{name}: d/d input {k} {shape:?}, tape vs finite differences"), &an, &fd, 2e-3, 1e-2);
+    }
+    // The GPU backward against the CPU backward.
+    let (gpu_grads, _) = tape_grads(&gpu(), &data, 99, op);
+    for (k, (g, w)) in gpu_grads.iter().zip(&cpu_grads).enumerate() {
+        assert_close(&format!("{name}: d/d input {k}, GPU vs CPU"), g, w, 1e-6, 1e-3);
+    }
+}
+
+#[test]
+fn matmul_gradients() {
+    grad_check("linear+bias", &[(&[7, 5], 1.0), (&[5, 33], 1.0), (&[33], 1.0)], &|t, x| t.linear(&x[0], &x[1], Some(&x[2])));
+    grad_check("linear 3d", &[(&[2, 3, 5], 1.0), (&[5, 4], 1.0)], &|t, x| t.linear(&x[0], &x[1], None));
+    for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+        let a: &[usize] = if ta { &[5, 7] } else { &[7, 5] };
+        let b: &[usize] = if tb { &[6, 5] } else { &[5, 6] };
+        grad_check(&format!("matmul ta={ta} tb={tb}"), &[(a, 1.0), (b, 1.0)], &move |t, x| t.matmul(&x[0], &x[1], ta, tb, None));
+        let a3: &[usize] = if ta { &[3, 5, 7] } else { &[3, 7, 5] };
+        let b3: &[usize] = if tb { &[3, 6, 5] } else { &[3, 5, 6] };
+        grad_check(&format!("batched matmul ta={ta} tb={tb}"), &[(a3, 1.0), (b3, 1.0)], &move |t, x| t.matmul(&x[0], &x[1], ta, tb, None));
+        if !ta {
+            grad_check(&format!("matmul with shared B tb={tb}"), &[(a3, 1.0), (b, 1.0), (&[6], 1.0)], &move |t, x| t.matmul(&x[0], &x[1], false, tb, Some(&x[2])));
+        }
+    }
+}
+
+#[test]
+fn elementwise_gradients() {
+    grad_check("add broadcast", &[(&[4, 3, 5], 1.0), (&[4, 1, 5], 1.0)], &|t, x| t.add(&x[0], &x[1]));
+    grad_check("sub broadcast", &[(&[5], 1.0), (&[3, 5], 1.0)], &|t, x| t.sub(&x[0], &x[1]));
+    grad_check("mul broadcast", &[(&[4, 3, 5], 1.0), (&[4, 3, 1], 1.0)], &|t, x| t.mul(&x[0], &x[1]));
+    grad_check("mul same", &[(&[33], 1.0), (&[33], 1.0)], &|t, x| t.mul(&x[0], &x[1]));
+    grad_check("affine", &[(&[7, 3], 1.0)], &|t, x| t.affine(&x[0], -2.5, 1.0));
+    grad_check("gelu", &[(&[65], 3.0)], &|t, x| t.gelu(&x[0]));
+    grad_check("silu", &[(&[65], 4.0)], &|t, x| t.silu(&x[0]));
+}
+
+#[test]
+fn normalisation_and_reduction_gradients() {
+    grad_check("layer_norm affine", &[(&[6, 33], 2.0), (&[33], 1.0), (&[33], 1.0)], &|t, x| t.layer_norm(&x[0], Some((&x[1], &x[2])), 1e-5));
+    grad_check("layer_norm plain", &[(&[2, 3, 7], 2.0)], &|t, x| t.layer_norm(&x[0], None, 1e-5));
+    grad_check("sum axis 1", &[(&[3, 7, 2], 1.0)], &|t, x| t.sum(&x[0], 1));
+    grad_check("mean axis 0", &[(&[5, 4], 1.0)], &|t, x| t.mean(&x[0], 0));
+    grad_check("sum_all", &[(&[5, 4], 1.0)], &|t, x| t.sum_all(&x[0]));
+    grad_check("weighted_mse", &[(&[2, 5, 3], 1.0), (&[2, 5, 3], 1.0), (&[2, 5], 1.0)], &|t, x| t.weighted_mse(&x[0], &x[1], &x[2]));
+}
+
+#[test]
+fn attention_gradients() {
+    for (b, lq, lk, heads, dh, valid) in [(2usize, 5usize, 5usize, 2usize, 4usize, vec![5u32, 3]), (3, 4, 7, 1, 8, vec![7, 1, 0]), (1, 6, 3, 4, 2, vec![3])] {
+        let w = heads * dh;
+        let name = format!("attention b{b} lq{lq} lk{lk} h{heads} valid {valid:?}");
+        grad_check(&name, &[(&[b, lq, w], 1.0), (&[b, lk, w], 1.0), (&[b, lk, w], 1.0)], &move |t, x| {
+            let ids: Ids = t.device().ids(&valid);
+            t.attention(&x[0], &x[1], &x[2], &ids, heads)
+        });
+    }
+}
+
+#[test]
+fn data_movement_gradients() {
+    grad_check("slice", &[(&[3, 7, 2], 1.0)], &|t, x| t.slice(&x[0], 1, 2, 4));
+    grad_check("concat", &[(&[3, 2, 2], 1.0), (&[3, 5, 2], 1.0)], &|t, x| t.concat(&[&x[0], &x[1]], 1));
+    grad_check("reshape", &[(&[3, 4], 1.0)], &|t, x| t.reshape(&x[0], &[2, 6]));
+    grad_check("gather_rows", &[(&[6, 5], 1.0)], &|t, x| t.gather_rows(&x[0], &t.device().ids(&[0, 5, 2, 2, 4, 0, 0])));
+}
+
+#[test]
+fn a_variable_used_twice_accumulates_both_paths() {
+    // y = x * x + 3 x: dy/dx = 2x + 3.
+    let c = cpu();
+    let tape = Tape::new(&c);
+    let x = tape.param(&c.tensor(&[3], &[1.0, -2.0, 0.5]));
+    let y = tape.add(&tape.mul(&x, &x), &tape.affine(&x, 3.0, 0.0));
+    let g = tape.backward(&tape.sum_all(&y));
+    assert_eq!(g.get(&x).unwrap().to_vec(), vec![5.0, -1.0, 4.0]);
+}
+
+#[test]
+fn no_grad_tape_records_nothing() {
+    let c = cpu();
+    let tape = Tape::no_grad(&c);
+    let x = tape.param(&c.tensor(&[2], &[1.0, 2.0]));
+    let y = tape.gelu(&tape.affine(&x, 2.0, 0.0));
+    assert_eq!(tape.len(), 0);
+    assert_eq!(y.value().to_vec(), c.gelu(&c.tensor(&[2], &[2.0, 4.0])).to_vec());
+}
