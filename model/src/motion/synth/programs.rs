@@ -42,12 +42,20 @@ struct Scene {
     b: Person,
     /// Index of the last frame, as f64 for time fractions.
     last: f64,
+    /// Extra frames at the start for walking in from far away; the program's time fractions
+    /// cover the frames after them, so that the action keeps its tempo.
+    pre: f64,
 }
 
 impl Scene {
-    /// Frame at fraction `x` of the clip.
+    /// Frame at fraction `x` of the action.
     fn t(&self, x: f64) -> f64 {
-        x * self.last
+        self.pre + x * (self.last - self.pre)
+    }
+
+    /// Start frame of a walk that begins at fraction `x`: walks may use the extra frames.
+    fn t_walk(&self, x: f64) -> f64 {
+        x * (self.last - self.pre)
     }
 
     fn frame(&self, x: f64) -> usize {
@@ -61,18 +69,18 @@ impl Scene {
 
     /// The actor walks to `dist` from the receiver, facing them.
     fn approach(&mut self, x0: f64, x1: f64, dist: f64) {
-        let f = self.frame(x0);
+        let f = self.t_walk(x0).round() as usize;
         let axis = self.axis(f);
         let to = self.b.ground(f) - axis * dist;
-        self.a.go_to(self.t(x0), self.t(x1), to, heading_of(axis));
+        self.a.go_to(self.t_walk(x0), self.t(x1), to, heading_of(axis));
     }
 
     /// Both walk towards their midpoint until `dist` apart, facing each other.
     fn meet(&mut self, x0: f64, x1: f64, dist: f64) {
-        let f = self.frame(x0);
+        let f = self.t_walk(x0).round() as usize;
         let axis = self.axis(f);
         let mid = (self.a.ground(f) + self.b.ground(f)) * 0.5;
-        let (t0, t1) = (self.t(x0), self.t(x1));
+        let (t0, t1) = (self.t_walk(x0), self.t(x1));
         self.a.go_to(t0, t1, mid - axis * dist * 0.5, heading_of(axis));
         self.b.go_to(t0, t1, mid + axis * dist * 0.5, heading_of(-axis));
     }
@@ -125,15 +133,19 @@ pub fn generate(class: usize, styles: [&Style; 2], rng: &mut Rng) -> Interaction
     let info = &CLASSES[class];
     let (seconds, d_lo, d_hi) = layout(info.ntu_action);
     let tempo = 0.5 * (styles[0].speed + styles[1].speed) * rng.range(0.9, 1.1);
-    let frames = ((seconds * FPS / tempo).round() as usize).clamp(40, 100) + 1;
     let d = rng.range(d_lo, d_hi);
+    // Walking in from beyond a metre gets its own time (at about 1.2 m/s).
+    let walks_in = !matches!(info.ntu_action, 59 | 60 | 110 | 114 | 115 | 116);
+    let pre = if walks_in { ((d - 1.0).max(0.0) / 1.2 * FPS).round() as usize } else { 0 };
+    let action = ((seconds * FPS / tempo).round() as usize).clamp(40, 100 - pre);
+    let frames = (action + pre).max(40) + 1;
     let center = DVec3::new(rng.range(-1.0, 1.0), 0.0, rng.range(-1.0, 1.0));
     let yaw = rng.range(0.0, 2.0 * PI);
     let axis = DVec3::new(yaw.sin(), 0.0, yaw.cos());
     let (ha, hb) = (yaw + rng.range(-0.25, 0.25), yaw + PI + rng.range(-0.25, 0.25));
     let a = Person::new(styles[0], frames, center - axis * d * 0.5, ha, rng);
     let b = Person::new(styles[1], frames, center + axis * d * 0.5, hb, rng);
-    let mut sc = Scene { a, b, last: (frames - 1) as f64 };
+    let mut sc = Scene { a, b, last: (frames - 1) as f64, pre: pre as f64 };
     let contact = program(info.ntu_action, &mut sc, rng);
     sc.a.walk_cycle();
     sc.b.walk_cycle();
@@ -148,7 +160,7 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
     match action {
         // punch/slap: wind up, strike the head; the head and torso recoil, a step back.
         50 => {
-            sc.approach(0.05, 0.3 + j, rng.range(0.55, 0.65));
+            sc.approach(0.05, 0.3 + j, rng.range(0.45, 0.52));
             let bj = sc.b.snap();
             let aj = sc.a.snap();
             let c = sc.frame(0.48 + j);
@@ -156,7 +168,7 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
             sc.a.reach(ha, sc.env(0.3 + j, 0.38 + j, 0.4 + j, 0.46 + j), back);
             sc.a.reach(ha, sc.env(0.4 + j, 0.48 + j, 0.52 + j, 0.66 + j), |f| bj[f][HEAD]);
             sc.a.adjust(sc.env(0.38 + j, 0.48 + j, 0.52 + j, 0.7 + j), |s, w| {
-                s.lean += 0.2 * w;
+                s.lean += 0.25 * w;
                 s.twist += if ha == RIGHT { -0.3 } else { 0.3 } * w;
             });
             let turn = if rng.chance(0.5) { 0.5 } else { -0.5 };
@@ -170,14 +182,16 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
         }
         // kick: raise the knee, kick the receiver's hips; the receiver doubles over and steps back.
         51 => {
-            sc.approach(0.05, 0.3 + j, rng.range(0.8, 0.9));
+            sc.approach(0.05, 0.3 + j, rng.range(0.68, 0.76));
             let bj = sc.b.snap();
             let aj = sc.a.snap();
             let c = sc.frame(0.47 + j);
             let knee = |f: usize| aj[f][hip(ha)] + aj.fw[f] * 0.35 - UP * 0.45;
             sc.a.step_to(ha, sc.env(0.3 + j, 0.38 + j, 0.4 + j, 0.45 + j), knee);
             let toward = -sc.axis(sc.frame(0.4));
-            let aim = |f: usize| bj[f][0] - UP * 0.2 + toward * 0.1;
+            // The receiver's thigh on the kicking leg's side (facing each other, sides swap).
+            let thigh = hip(1 - ha);
+            let aim = |f: usize| bj[f][thigh].lerp(bj[f][4 + 1 - ha], 0.3) + toward * 0.06;
             sc.a.step_to(ha, sc.env(0.4 + j, 0.47 + j, 0.5 + j, 0.62 + j), aim);
             sc.a.adjust(sc.env(0.35 + j, 0.45 + j, 0.52 + j, 0.65 + j), |s, w| s.lean -= 0.2 * w);
             let cf = c as f64;
@@ -196,7 +210,7 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
             let c = sc.frame(0.42 + j);
             let (axis, follow) = (sc.axis(c), Env::step(c as f64, c as f64 + 6.0));
             for (arm, side) in [(LEFT, -1.0), (RIGHT, 1.0)] {
-                let chest = |f: usize| bj[f][SPINE3] + bj.fw[f] * 0.12 + bj.lf[f] * (0.12 * side);
+                let chest = |f: usize| bj[f][SPINE3] + bj.fw[f] * 0.08 + bj.lf[f] * (0.08 * side);
                 sc.a.reach(arm, sc.env(0.25 + j, 0.42 + j, 0.5 + j, 0.66 + j), |f| chest(f) + axis * 0.15 * follow.at(f));
             }
             sc.a.adjust(sc.env(0.3 + j, 0.42 + j, 0.5 + j, 0.66 + j), |s, w| s.lean += 0.25 * w);
@@ -207,7 +221,7 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
         53 => {
             let side = if ha == RIGHT { 1.0 } else { -1.0 };
             let to = sc.b.ground(0) + sc.b.left(0) * (0.45 * side * sc.b.style.scale) - sc.b.forward(0) * 0.05;
-            sc.a.go_to(sc.t(0.05), sc.t(0.35 + j), to, sc.b.specs[0].heading);
+            sc.a.go_to(sc.t_walk(0.05), sc.t(0.35 + j), to, sc.b.specs[0].heading);
             let bj = sc.b.snap();
             let c = sc.frame(0.45 + j);
             let pat = |f: usize| {
@@ -250,9 +264,9 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
                 let around_a = |f: usize| aj[f][SPINE3] - aj.fw[f] * 0.1 + aj.lf[f] * (0.1 * lat) + UP * (-0.15 - hgt);
                 sc.b.reach(arm, sc.env(0.3 + j, 0.45 + j, 0.8, 0.93), around_a);
             }
-            for p in [&mut sc.a, &mut sc.b] {
-                p.adjust(Env::bump(0.3 * sc.last, 0.45 * sc.last, 0.8 * sc.last, 0.93 * sc.last), |s, w| s.lean += 0.15 * w);
-            }
+            let e = sc.env(0.3 + j, 0.45 + j, 0.8, 0.93);
+            sc.a.adjust(e, |s, w| s.lean += 0.15 * w);
+            sc.b.adjust(e, |s, w| s.lean += 0.15 * w);
             None
         }
         // give something: the giver holds it out first, the taker reaches to the same point and
@@ -271,7 +285,7 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
         57 => {
             let side = if rng.chance(0.5) { 1.0 } else { -1.0 };
             let to = sc.b.ground(0) + sc.b.left(0) * (0.5 * side) - sc.b.forward(0) * 0.15;
-            sc.a.go_to(sc.t(0.05), sc.t(0.35 + j), to, heading_of(-sc.b.left(0) * side));
+            sc.a.go_to(sc.t_walk(0.05), sc.t(0.35 + j), to, heading_of(-sc.b.left(0) * side));
             let bj = sc.b.snap();
             let c = sc.frame(0.52 + j);
             let pocket_hip = if side > 0.0 { L_HIP } else { R_HIP };
@@ -362,7 +376,7 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
             let bj = sc.b.snap();
             let c = sc.frame(0.35 + j);
             for (arm, side) in [(LEFT, -1.0), (RIGHT, 1.0)] {
-                let chest = |f: usize| bj[f][SPINE3] + bj.fw[f] * 0.12 + bj.lf[f] * (0.12 * side);
+                let chest = |f: usize| bj[f][SPINE3] + bj.fw[f] * 0.08 + bj.lf[f] * (0.08 * side);
                 sc.a.reach(arm, sc.env(0.2 + j, 0.35 + j, 0.42 + j, 0.56 + j), chest);
             }
             sc.a.adjust(sc.env(0.25 + j, 0.35 + j, 0.45 + j, 0.6 + j), |s, w| s.lean += 0.3 * w);
@@ -456,12 +470,11 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
             let e = sc.env(0.2 + j, 0.36 + j, 0.4 + j, 0.52 + j);
             sc.a.reach(ha, e, |_| m);
             sc.b.reach(hb, e, |_| m);
+            let (drink, tilt) = (sc.env(0.45 + j, 0.6 + j, 0.8, 0.93), sc.env(0.55 + j, 0.65 + j, 0.8, 0.92));
             for (p, h) in [(&mut sc.a, ha), (&mut sc.b, hb)] {
                 let pj = p.snap();
-                let fw: Vec<DVec3> = (0..p.len()).map(|f| p.forward(f)).collect();
-                let last = (p.len() - 1) as f64;
-                p.reach(h, Env::bump(0.45 * last, 0.6 * last, 0.8 * last, 0.93 * last), |f| pj[f][HEAD] + fw[f] * 0.12 - UP * 0.05);
-                p.adjust(Env::bump(0.55 * last, 0.65 * last, 0.8 * last, 0.92 * last), |s, w| s.head_pitch -= 0.35 * w);
+                p.reach(h, drink, |f| pj[f][HEAD] + pj.fw[f] * 0.12 - UP * 0.05);
+                p.adjust(tilt, |s, w| s.head_pitch -= 0.35 * w);
             }
             Some(sc.frame(0.36 + j))
         }
@@ -525,7 +538,7 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
         117 => {
             let side = if rng.chance(0.5) { 1.0 } else { -1.0 };
             let to = sc.b.ground(0) + sc.b.left(0) * (0.42 * side);
-            sc.a.go_to(sc.t(0.05), sc.t(0.38), to, heading_of(-sc.b.left(0) * side));
+            sc.a.go_to(sc.t_walk(0.05), sc.t(0.38), to, heading_of(-sc.b.left(0) * side));
             let c = sc.frame(0.55 + j);
             sc.a.adjust(sc.env(0.4 + j, 0.52 + j, 0.8, 0.92), |s, w| {
                 s.lean += 0.3 * w;
@@ -549,11 +562,10 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
             let e = sc.env(0.25 + j, 0.4 + j, 0.55, 0.7);
             sc.a.reach(ha, e, |_| m + perp * 0.06);
             sc.b.reach(hb, e, |_| m - perp * 0.06);
+            let back = sc.env(0.55 + j, 0.7 + j, 0.86, 0.97);
             for (p, h) in [(&mut sc.a, ha), (&mut sc.b, hb)] {
                 let pj = p.snap();
-                let fw: Vec<DVec3> = (0..p.len()).map(|f| p.forward(f)).collect();
-                let last = (p.len() - 1) as f64;
-                p.reach(h, Env::bump(0.55 * last, 0.7 * last, 0.86 * last, 0.97 * last), |f| pj[f][SPINE3] + fw[f] * 0.25 - UP * 0.1);
+                p.reach(h, back, |f| pj[f][SPINE3] + pj.fw[f] * 0.25 - UP * 0.1);
             }
             Some(sc.frame(0.4 + j))
         }
@@ -567,7 +579,7 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
             });
             let side = if rng.chance(0.5) { 1.0 } else { -1.0 };
             let to = sc.b.ground(0) + sc.b.left(0) * (0.45 * side);
-            sc.a.go_to(sc.t(0.03), sc.t(0.3), to, sc.b.specs[0].heading);
+            sc.a.go_to(sc.t_walk(0.03), sc.t(0.3), to, sc.b.specs[0].heading);
             let walk = sc.b.forward(0) * rng.range(1.0, 1.6);
             let e = sc.step_env(0.38 + j, 0.97);
             sc.a.shift(e, walk);
@@ -587,17 +599,16 @@ fn program(action: u32, sc: &mut Scene, rng: &mut Rng) -> Option<usize> {
             let f = sc.frame(0.25);
             let m = sc.mid(f, 1.1 * 0.5 * (sc.a.style.scale + sc.b.style.scale));
             let t0 = sc.t(0.25 + j);
+            let (pumping, throwing) = (sc.env(0.15, 0.25 + j, 0.58, 0.66), sc.env(0.58, 0.66, 0.85, 0.96));
             for (p, h) in [(&mut sc.a, ha), (&mut sc.b, hb)] {
                 let pj = p.snap();
-                let fw: Vec<DVec3> = (0..p.len()).map(|f| p.forward(f)).collect();
-                let last = (p.len() - 1) as f64;
                 let pump = |f: usize| {
                     let beat = ((f as f64 - t0) / FPS * 2.2 * 2.0 * PI).sin();
-                    pj[f][SPINE3] + fw[f] * 0.3 - UP * (0.05 + 0.08 * beat)
+                    pj[f][SPINE3] + pj.fw[f] * 0.3 - UP * (0.05 + 0.08 * beat)
                 };
-                p.reach(h, Env::bump(0.15 * last, 0.25 * last, 0.58 * last, 0.66 * last), pump);
-                let throw = m - fw[f] * 0.1;
-                p.reach(h, Env::bump(0.58 * last, 0.66 * last, 0.85 * last, 0.96 * last), |_| throw);
+                p.reach(h, pumping, pump);
+                let throw = m - pj.fw[f] * 0.1;
+                p.reach(h, throwing, |_| throw);
             }
             Some(sc.frame(0.66))
         }

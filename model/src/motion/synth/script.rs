@@ -235,7 +235,7 @@ impl Person {
         let mut phase = 0.0;
         let mut last_dir = 0.0;
         for f in 0..n {
-            let (a, b) = if f + 1 < n { (f, f + 1) } else { (f.saturating_sub(1), f) };
+            let (a, b) = (f.saturating_sub(1), f);
             let d = self.specs[b].ground() - self.specs[a].ground();
             let h = self.specs[f].heading;
             let local = DVec3::new(d.x * h.cos() - d.z * h.sin(), 0.0, d.x * h.sin() + d.z * h.cos());
@@ -246,8 +246,9 @@ impl Person {
             dir[f] = last_dir;
         }
         for f in 0..n {
-            let lo = f.saturating_sub(3);
-            let hi = (f + 4).min(n);
+            // A trailing average: legs never start moving before the root does.
+            let lo = f.saturating_sub(4);
+            let hi = f + 1;
             let avg = speed[lo..hi].iter().sum::<f64>() / (hi - lo) as f64;
             let s = &mut self.specs[f];
             s.gait_amp = (avg / 1.0).min(1.0);
