@@ -1,0 +1,138 @@
+//! Training on the GPU with the tape and AdamW: a two-layer MLP and a one-block transformer on
+//! toy targets drive the loss down by at least 10x, and follow the CPU run step by step.
+
+use duet_tests::*;
+use engine::optim::{AdamConfig, AdamW};
+use engine::{Device, Ids, Tape, Tensor, Var};
+
+/// Parameters initialised from seeded uniform values scaled by 1/sqrt(fan_in).
+fn init(dev: &Device, shapes: &[&[usize]], seed: u64) -> Vec<Tensor> {
+    shapes
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let fan_in = if s.len() == 2 { s[0] } else { 1 };
+            let scale = if s.len() == 2 { 1.0 / (fan_in as f32).sqrt() } else { 0.0 };
+            dev.tensor(s, &random(s.iter().product(), seed + i as u64, scale))
+        })
+        .collect()
+}
+
+/// Trains for `steps` and returns the loss of every step.
+fn train(dev: &Device, params: &[Tensor], steps: usize, lr: f32, forward: &dyn Fn(&Tape, &[Var]) -> Var) -> Vec<f32> {
+    let mut opt = AdamW::new(dev, params, AdamConfig { max_grad_norm: 1.0, ..AdamConfig::default() });
+    let mut losses = Vec::new();
+    for _ in 0..steps {
+        let tape = Tape::new(dev);
+        let vars: Vec<Var> = params.iter().map(|p| tape.param(p)).collect();
+        let loss = forward(&tape, &vars);
+        let grads = tape.backward(&loss);
+        opt.update(dev, &vars.iter().map(|v| grads.get(v).cloned()).collect::<Vec<_>>(), lr);
+        losses.push(loss.value().to_scalar());
+    }
+    losses
+}
+
+fn check_training(name: &str, gpu_losses: &[f32], cpu_losses: &[f32]) {
+    let (first, last) = (gpu_losses[0], *gpu_losses.last().unwrap());
+    eprintln!("{name}: loss {first:.5} -> {last:.6} on the GPU");
+    assert!(last * 10.0 <= first, "{name}: loss went from {first} to {last}, less than 10x down");
+    for (s, (g, c)) in gpu_losses.iter().zip(cpu_losses).take(5).enumerate() {
+        assert!((g - c).abs() <= 1e-4 * c.abs().max(1e-3), "{name} step {s}: GPU loss {g} vs CPU {c}");
+    }
+}
+
+#[test]
+fn mlp_learns_a_toy_function() {
+    let (n, din, hidden, dout) = (64, 8, 32, 4);
+    let x = random(n * din, 1, 1.0);
+    // Target: a fixed smooth nonlinear map of x.
+    let y: Vec<f32> = (0..n * dout)
+        .map(|idx| {
+            let (i, j) = (idx / dout, idx % dout);
+            (0..din).map(|k| x[i * din + k] * (((j + 1) * (k + 2)) as f32 * 0.37).sin()).sum::<f32>().tanh()
+        })
+        .collect();
+    let run = |dev: &Device| {
+        let params = init(dev, &[&[din, hidden], &[hidden], &[hidden, dout], &[dout]], 10);
+        let (xt, yt) = (dev.tensor(&[n, din], &x), dev.tensor(&[n, dout], &y));
+        train(dev, &params, 300, 1e-2, &|t, p| {
+            let h = t.gelu(&t.linear(&t.constant(&xt), &p[0], Some(&p[1])));
+            let out = t.linear(&h, &p[2], Some(&p[3]));
+            let d = t.sub(&out, &t.constant(&yt));
+            t.affine(&t.sum_all(&t.mul(&d, &d)), 1.0 / (n * dout) as f32, 0.0)
+        })
+    };
+    check_training("mlp", &run(&gpu()), &run(&cpu()));
+}
+
+#[test]
+fn one_block_transformer_learns_a_sequence_task() {
+    // Each output position must give the mean over the sequence's valid positions of a linear
+    // map of the input, plus its own input: attention has to do the mixing.
+    let (b, l, d, heads, ff) = (4, 12, 16, 2, 32);
+    let valid = [12u32, 9, 5, 12];
+    let x = random(b * l * d, 3, 1.0);
+    let mut y = vec![0f32; b * l * d];
+    for bi in 0..b {
+        let n = valid[bi] as usize;
+        for c in 0..d {
+            let m: f32 = (0..n).map(|j| x[(bi * l + j) * d + (c * 5 + 3) % d]).sum::<f32>() / n as f32;
+            for i in 0..l {
+                y[(bi * l + i) * d + c] = m + 0.5 * x[(bi * l + i) * d + c];
+            }
+        }
+    }
+    // Loss only on valid positions.
+    let w: Vec<f32> = (0..b * l).map(|r| if (r % l) < valid[r / l] as usize { 1.0 / (valid.iter().sum::<u32>() as f32 * d as f32) } else { 0.0 }).collect();
+    let run = |dev: &Device| {
+        let shapes: &[&[usize]] = &[&[d], &[d], &[d, 3 * d], &[3 * d], &[d, d], &[d], &[d], &[d], &[d, ff], &[ff], &[ff, d], &[d]];
+        let params = init(dev, shapes, 20);
+        // Layer-norm gains start at 1.
+        for i in [0, 6] {
+            dev.write(&params[i], &vec![1.0; d]);
+        }
+        let (xt, yt, wt) = (dev.tensor(&[b, l, d], &x), dev.tensor(&[b, l, d], &y), dev.tensor(&[b, l], &w));
+        let ids: Ids = dev.ids(&valid);
+        train(dev, &params, 300, 3e-3, &move |t, p| {
+            let h0 = t.constant(&xt);
+            let n1 = t.layer_norm(&h0, Some((&p[0], &p[1])), 1e-5);
+            let qkv = t.linear(&n1, &p[2], Some(&p[3]));
+            let (q, k, v) = (t.slice(&qkv, -1, 0, d), t.slice(&qkv, -1, d, d), t.slice(&qkv, -1, 2 * d, d));
+            let a = t.attention(&q, &k, &v, &ids, heads);
+            let h1 = t.add(&h0, &t.linear(&a, &p[4], Some(&p[5])));
+            let n2 = t.layer_norm(&h1, Some((&p[6], &p[7])), 1e-5);
+            let f = t.linear(&t.gelu(&t.linear(&n2, &p[8], Some(&p[9]))), &p[10], Some(&p[11]));
+            let out = t.add(&h1, &f);
+            t.weighted_mse(&out, &t.constant(&yt), &t.constant(&wt))
+        })
+    };
+    check_training("transformer block", &run(&gpu()), &run(&cpu()));
+}
+
+#[test]
+fn gradient_clipping_bounds_the_update_norm() {
+    // With max_grad_norm 0.5 and a huge gradient, Adam's first step still moves each weight by lr
+    // (Adam normalises), but the reported pre-clip norm is the true one.
+    for dev in [cpu(), gpu()] {
+        let p = dev.tensor(&[4], &[0.0; 4]);
+        let mut opt = AdamW::new(&dev, std::slice::from_ref(&p), AdamConfig::default());
+        let g = dev.tensor(&[4], &[300.0, -400.0, 0.0, 0.0]);
+        opt.update(&dev, &[Some(g)], 0.1);
+        assert!((opt.last_grad_norm() - 500.0).abs() < 1e-2, "{}: norm {}", dev.describe(), opt.last_grad_norm());
+        let v = p.to_vec();
+        assert!((v[0] + 0.1).abs() < 1e-5 && (v[1] - 0.1).abs() < 1e-5 && v[2] == 0.0, "{}: {v:?}", dev.describe());
+        // Second moment holds the clipped gradient: (300 * 0.5/500)^2 * (1 - beta2).
+        let m2 = opt.v[0].to_vec()[0];
+        assert!((m2 - 0.09 * 0.001).abs() < 1e-7, "{}: v = {m2}", dev.describe());
+    }
+}
+
+#[test]
+fn lr_schedule_warms_up_and_decays() {
+    use engine::optim::LrSchedule;
+    let s = LrSchedule { base: 1.0, warmup: 10, cosine_total: Some(110), min_lr: 0.0 };
+    assert!((s.at(0) - 0.1).abs() < 1e-6 && (s.at(9) - 1.0).abs() < 1e-6);
+    assert!((s.at(60) - 0.5).abs() < 1e-5 && s.at(110) < 1e-6);
+    assert_eq!(LrSchedule::constant(2e-4).at(12345), 2e-4);
+}
