@@ -1,3 +1,7 @@
 //! duet's models and motion data.
+pub mod denoiser;
+pub mod diffusion;
 pub mod motion;
+pub mod sample;
 pub mod text;
+pub mod train;

@@ -14,6 +14,10 @@ enum Cli {
     Render(motion::RenderArgs),
     /// Export a motion as one BVH file per person (person1.bvh, person2.bvh).
     Bvh(motion::BvhArgs),
+    /// Train the denoiser (DDPM) on a data set.
+    Train(model::train::TrainArgs),
+    /// Generate interactions from a trained checkpoint.
+    Sample(model::sample::SampleArgs),
 }
 
 fn main() -> ExitCode {
@@ -21,6 +25,8 @@ fn main() -> ExitCode {
         Cli::Data(cmd) => motion::run_data(cmd),
         Cli::Render(args) => motion::run_render(args),
         Cli::Bvh(args) => motion::run_bvh(args),
+        Cli::Train(args) => model::train::run(args),
+        Cli::Sample(args) => model::sample::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,99 @@
+//! Sizes of the denoiser (`tiny` for tests, `small` to train here, `paper` as the reference
+//! code) and the three architectures compared by the method.
+
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
+
+/// Per-frame motion features and the initial-state token's size (DESIGN.md).
+pub const MOTION_DIM: usize = 263;
+pub const STATE_DIM: usize = 4;
+/// The frozen MiniLM token features the text transformer reads.
+pub const TEXT_IN: usize = 384;
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Config {
+    pub name: String,
+    /// Latent width D; the timestep embedding is 4D wide.
+    pub d: usize,
+    pub blocks: usize,
+    pub heads: usize,
+    pub ff: usize,
+    pub text_d: usize,
+    pub text_layers: usize,
+    pub text_heads: usize,
+    pub text_ff: usize,
+    /// Longest motion (feature frames) the positional table covers.
+    pub max_frames: usize,
+}
+
+impl Config {
+    pub fn named(name: &str) -> Result<Config> {
+        // (D, blocks, heads, FF, text D, text layers, text heads, text FF)
+        let (d, blocks, heads, ff, text_d, text_layers, text_heads, text_ff) = match name {
+            "paper" => (512, 8, 8, 1024, 256, 4, 4, 2048),
+            "small" => (128, 4, 4, 256, 128, 2, 4, 512),
+            "tiny" => (16, 2, 2, 32, 16, 1, 2, 32),
+            _ => bail!("unknown --config '{name}': use tiny, small or paper"),
+        };
+        Ok(Config { name: name.to_string(), d, blocks, heads, ff, text_d, text_layers, text_heads, text_ff, max_frames: 196 })
+    }
+
+    /// Width of the timestep embedding (MotionDiffuse: 4 D).
+    pub fn emb(&self) -> usize {
+        4 * self.d
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Arch {
+    /// Two weight-sharing transformers with motion-to-motion cross-attention (the method).
+    Twin,
+    /// The same without the motion cross-attention (persons independent).
+    TwinNoCross,
+    /// Both persons as one sequence with one shared text (no role control).
+    Single,
+}
+
+impl Arch {
+    pub fn name(self) -> &'static str {
+        match self {
+            Arch::Twin => "twin",
+            Arch::TwinNoCross => "twin-no-cross",
+            Arch::Single => "single",
+        }
+    }
+
+    /// Stylised sub-layers per block.
+    pub fn sublayers(self) -> usize {
+        match self {
+            Arch::Twin => 4,
+            Arch::TwinNoCross | Arch::Single => 3,
+        }
+    }
+
+    /// Texts per interaction: one per person, or one shared.
+    pub fn texts_per_pair(self) -> usize {
+        match self {
+            Arch::Single => 1,
+            _ => 2,
+        }
+    }
+}
+
+impl std::str::FromStr for Arch {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Arch> {
+        match s {
+            "twin" => Ok(Arch::Twin),
+            "twin-no-cross" => Ok(Arch::TwinNoCross),
+            "single" => Ok(Arch::Single),
+            _ => bail!("unknown --arch '{s}': use twin, twin-no-cross or single"),
+        }
+    }
+}
+
+impl std::fmt::Display for Arch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}

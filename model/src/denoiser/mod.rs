@@ -1,0 +1,423 @@
+//! The noise-prediction network of DESIGN.md ("The method"): per person a 4-d initial-state
+//! token followed by F frames of 263 features; N blocks of self-attention, text
+//! cross-attention, motion-to-motion cross-attention and a feed-forward net, each a residual
+//! with timestep stylization; a small text transformer over frozen MiniLM token features.
+//!
+//! Both persons of B interactions run as one batch of 2B sequences — person 1 of every
+//! interaction, then person 2 — through shared weights. Everything is built from tape ops, so
+//! one forward serves training (recording tape) and sampling (no-grad tape), on either backend.
+//!
+//! Parameter names follow the module tree, e.g. `blocks.3.motion_cross_attn.q.weight`;
+//! Linear weights are stored [in, out].
+
+mod config;
+mod params;
+
+pub use config::{Arch, Config, MOTION_DIM, STATE_DIM, TEXT_IN};
+pub use params::{Init, Params, SplitMix};
+
+use anyhow::{bail, Result};
+use engine::{Device, Ids, Tape, Tensor, Var};
+use params::{Linear, Norm, P};
+
+const LN_EPS: f32 = 1e-5;
+
+/// Attention projections (no output projection: the stylization's out layer plays that part).
+struct Attn {
+    norm: Norm,
+    /// Norm of the key/value source when it differs from the queries' (text, other person).
+    kv_norm: Option<Norm>,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    style: Style,
+}
+
+/// emb -> SiLU -> Linear -> (scale, shift); h' = LN(y)(1 + scale) + shift -> SiLU -> zero Linear.
+/// The emb Linears of all sub-layers are applied as one fused matmul ([`Denoiser::prepare`]).
+struct Style {
+    emb: Linear,
+    norm: Norm,
+    out: Linear,
+}
+
+struct Block {
+    self_attn: Attn,
+    text_attn: Attn,
+    motion_attn: Option<Attn>,
+    ff1: Linear,
+    ff2: Linear,
+    ff_style: Style,
+}
+
+struct TextLayer {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    norm1: Norm,
+    ff1: Linear,
+    ff2: Linear,
+    norm2: Norm,
+}
+
+pub struct Denoiser {
+    pub cfg: Config,
+    pub arch: Arch,
+    pub params: Params,
+    dev: Device,
+    motion_in: Linear,
+    state_in: Linear,
+    pos: P,
+    person: Option<P>,
+    time1: Linear,
+    time2: Linear,
+    text_in: Linear,
+    text_layers: Vec<TextLayer>,
+    text_norm: Norm,
+    text_proj: Linear,
+    blocks: Vec<Block>,
+    motion_out: Linear,
+    state_out: Linear,
+}
+
+/// Text encoded for a batch: what every denoising step of one sample reuses.
+pub struct TextContext {
+    /// Pooled text projected to the embedding width, [S, E].
+    pub emb: Var,
+    /// Per block, the text cross-attention keys and values [S, L, D].
+    pub kv: Vec<(Var, Var)>,
+    pub valid: Ids,
+}
+
+/// Weights combined once per step (training) or once per sample (sampling).
+pub struct Prepared {
+    /// Every sub-layer's stylization emb Linear side by side: [E, blocks·sublayers·2D] and its bias.
+    style_w: Var,
+    style_b: Var,
+}
+
+/// Key-padding counts and, for `single`, the packing of both persons into one sequence.
+pub struct Masks {
+    frames: usize,
+    valid: Ids,
+    other_valid: Option<Ids>,
+    /// (pack, unpack, person id per sequence).
+    single: Option<(Ids, Ids, Ids)>,
+}
+
+/// Token features for S texts: [S, L, 384] with S lengths (0 = the all-masked, unconditional text).
+pub struct TextBatch {
+    pub tokens: Tensor,
+    pub lengths: Vec<usize>,
+}
+
+impl Denoiser {
+    /// A model with its initial weights drawn from `seed`.
+    pub fn new(dev: &Device, cfg: &Config, arch: Arch, seed: u64) -> Denoiser {
+        let m = Denoiser::build(dev, cfg, arch);
+        m.params.init(dev, seed, false);
+        m
+    }
+
+    /// The structure with all parameters allocated (zeros); call `params.init` or load weights.
+    pub fn build(dev: &Device, cfg: &Config, arch: Arch) -> Denoiser {
+        let mut p = Params::new();
+        let (d, e, dt) = (cfg.d, cfg.emb(), cfg.text_d);
+        let motion_in = p.linear(dev, "motion_in", MOTION_DIM, d);
+        let state_in = p.linear(dev, "state_in", STATE_DIM, d);
+        let pos = p.add(dev, "pos".into(), &[cfg.max_frames, d], Init::Normal);
+        let person = (arch == Arch::Single).then(|| p.add(dev, "person".into(), &[2, d], Init::Normal));
+        let time1 = p.linear(dev, "time_embed.0", d, e);
+        let time2 = p.linear(dev, "time_embed.2", e, e);
+        let text_in = p.linear(dev, "text_in", TEXT_IN, dt);
+        let text_layers = (0..cfg.text_layers)
+            .map(|i| {
+                let n = format!("text_layers.{i}");
+                TextLayer {
+                    q: p.linear(dev, &format!("{n}.attn.q"), dt, dt),
+                    k: p.linear(dev, &format!("{n}.attn.k"), dt, dt),
+                    v: p.linear(dev, &format!("{n}.attn.v"), dt, dt),
+                    out: p.linear(dev, &format!("{n}.attn.out"), dt, dt),
+                    norm1: p.norm(dev, &format!("{n}.norm1"), dt),
+                    ff1: p.linear(dev, &format!("{n}.ff1"), dt, cfg.text_ff),
+                    ff2: p.linear(dev, &format!("{n}.ff2"), cfg.text_ff, dt),
+                    norm2: p.norm(dev, &format!("{n}.norm2"), dt),
+                }
+            })
+            .collect();
+        let text_norm = p.norm(dev, "text_norm", dt);
+        let text_proj = p.linear(dev, "text_proj", dt, e);
+        let style = |p: &mut Params, n: &str| Style {
+            emb: p.linear(dev, &format!("{n}.style.emb"), e, 2 * d),
+            norm: p.norm(dev, &format!("{n}.style.norm"), d),
+            out: p.zero_linear(dev, &format!("{n}.style.out"), d, d),
+        };
+        let attn = |p: &mut Params, n: &str, kv_norm: bool, kv_in: usize| Attn {
+            norm: p.norm(dev, &format!("{n}.norm"), d),
+            kv_norm: kv_norm.then(|| p.norm(dev, &format!("{n}.kv_norm"), kv_in)),
+            q: p.linear(dev, &format!("{n}.q"), d, d),
+            k: p.linear(dev, &format!("{n}.k"), kv_in, d),
+            v: p.linear(dev, &format!("{n}.v"), kv_in, d),
+            style: style(p, n),
+        };
+        let blocks = (0..cfg.blocks)
+            .map(|i| {
+                let n = format!("blocks.{i}");
+                Block {
+                    self_attn: attn(&mut p, &format!("{n}.self_attn"), false, d),
+                    text_attn: attn(&mut p, &format!("{n}.text_cross_attn"), true, dt),
+                    motion_attn: (arch == Arch::Twin).then(|| attn(&mut p, &format!("{n}.motion_cross_attn"), true, d)),
+                    ff1: p.linear(dev, &format!("{n}.ff.1"), d, cfg.ff),
+                    ff2: p.linear(dev, &format!("{n}.ff.2"), cfg.ff, d),
+                    ff_style: style(&mut p, &format!("{n}.ff")),
+                }
+            })
+            .collect();
+        let motion_out = p.linear(dev, "motion_out", d, MOTION_DIM);
+        let state_out = p.linear(dev, "state_out", d, STATE_DIM);
+        Denoiser {
+            cfg: cfg.clone(),
+            arch,
+            params: p,
+            dev: dev.clone(),
+            motion_in,
+            state_in,
+            pos,
+            person,
+            time1,
+            time2,
+            text_in,
+            text_layers,
+            text_norm,
+            text_proj,
+            blocks,
+            motion_out,
+            state_out,
+        }
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.dev
+    }
+
+    fn styles(&self) -> Vec<&Style> {
+        let mut s = Vec::new();
+        for b in &self.blocks {
+            s.push(&b.self_attn.style);
+            s.push(&b.text_attn.style);
+            if let Some(m) = &b.motion_attn {
+                s.push(&m.style);
+            }
+            s.push(&b.ff_style);
+        }
+        s
+    }
+
+    /// Concatenates the stylization emb Linears so a step projects them all in one matmul.
+    pub fn prepare(&self, tape: &Tape, v: &[Var]) -> Prepared {
+        let styles = self.styles();
+        let ws: Vec<&Var> = styles.iter().map(|s| &v[s.emb.w]).collect();
+        let bs: Vec<&Var> = styles.iter().map(|s| &v[s.emb.b]).collect();
+        Prepared { style_w: tape.concat(&ws, 1), style_b: tape.concat(&bs, 0) }
+    }
+
+    fn lin(&self, tape: &Tape, v: &[Var], l: &Linear, x: &Var) -> Var {
+        tape.linear(x, &v[l.w], Some(&v[l.b]))
+    }
+
+    fn norm(&self, tape: &Tape, v: &[Var], n: &Norm, x: &Var) -> Var {
+        tape.layer_norm(x, Some((&v[n.g], &v[n.b])), LN_EPS)
+    }
+
+    /// The text transformer (post-norm layers, padding masked) over S texts; its masked mean,
+    /// projected, joins the timestep embedding; each block's text keys/values are computed here
+    /// once.
+    pub fn encode_text(&self, tape: &Tape, v: &[Var], text: &TextBatch) -> TextContext {
+        let dev = tape.device();
+        let s = text.lengths.len();
+        assert_eq!(text.tokens.shape()[0], s, "text tokens {:?} for {s} lengths", text.tokens.shape());
+        let l = text.tokens.shape()[1];
+        let valid = dev.ids(&text.lengths.iter().map(|&n| n as u32).collect::<Vec<_>>());
+        let mut x = self.lin(tape, v, &self.text_in, &tape.constant(&text.tokens));
+        for tl in &self.text_layers {
+            let (q, k, val) = (self.lin(tape, v, &tl.q, &x), self.lin(tape, v, &tl.k, &x), self.lin(tape, v, &tl.v, &x));
+            let a = tape.attention(&q, &k, &val, &valid, self.cfg.text_heads);
+            x = self.norm(tape, v, &tl.norm1, &tape.add(&x, &self.lin(tape, v, &tl.out, &a)));
+            let f = self.lin(tape, v, &tl.ff2, &tape.gelu(&self.lin(tape, v, &tl.ff1, &x)));
+            x = self.norm(tape, v, &tl.norm2, &tape.add(&x, &f));
+        }
+        let xf = self.norm(tape, v, &self.text_norm, &x);
+        // Masked mean over the valid tokens (an empty text pools to zero).
+        let mut w = vec![0f32; s * l];
+        for (i, &n) in text.lengths.iter().enumerate() {
+            w[i * l..i * l + n.min(l)].fill(1.0 / n.max(1) as f32);
+        }
+        let w = tape.constant(&dev.tensor(&[s, l, 1], &w));
+        let pooled = tape.reshape(&tape.sum(&tape.mul(&xf, &w), 1), &[s, self.cfg.text_d]);
+        let emb = self.lin(tape, v, &self.text_proj, &pooled);
+        let kv = self
+            .blocks
+            .iter()
+            .map(|b| {
+                let a = &b.text_attn;
+                let t = self.norm(tape, v, a.kv_norm.as_ref().unwrap(), &xf);
+                (self.lin(tape, v, &a.k, &t), self.lin(tape, v, &a.v, &t))
+            })
+            .collect();
+        TextContext { emb, kv, valid }
+    }
+
+    /// Masks and row maps of a batch with `lengths` valid frames per person-sequence (2B) of
+    /// `frames` frames: built once per training step, or once per sample.
+    pub fn masks(&self, dev: &Device, lengths: &[usize], frames: usize) -> Masks {
+        let b2 = lengths.len();
+        let b = b2 / 2;
+        let n = frames + 1;
+        let valid_of = |l: &[usize]| -> Ids { dev.ids(&l.iter().map(|&l| (l.min(frames) + 1) as u32).collect::<Vec<_>>()) };
+        match self.arch {
+            Arch::Single => {
+                let (pack, unpack, valid) = single_layout(b, n, lengths);
+                let person = dev.ids(&(0..b2).map(|i| (i >= b) as u32).collect::<Vec<_>>());
+                Masks { frames, valid: dev.ids(&valid), other_valid: None, single: Some((dev.ids(&pack), dev.ids(&unpack), person)) }
+            }
+            Arch::Twin => {
+                let swapped: Vec<usize> = (0..b2).map(|i| lengths[(i + b) % b2]).collect();
+                Masks { frames, valid: valid_of(lengths), other_valid: Some(valid_of(&swapped)), single: None }
+            }
+            Arch::TwinNoCross => Masks { frames, valid: valid_of(lengths), other_valid: None, single: None },
+        }
+    }
+
+    /// Sinusoidal features of timestep `t[b]` per text row (person 1 rows, then person 2 rows;
+    /// one row per pair for `single`): [rows, D].
+    pub fn time_features(&self, dev: &Device, t: &[u32]) -> Tensor {
+        let ts: Vec<u32> = if self.arch == Arch::Single { t.to_vec() } else { t.iter().chain(t).copied().collect() };
+        dev.tensor(&[ts.len(), self.cfg.d], &timestep_embedding(&ts, self.cfg.d))
+    }
+
+    /// Predicted noise for motion [2B, F, 263] and state [2B, 4] with the timestep features
+    /// `time` ([rows, D] from [`Denoiser::time_features`], or [1, D] shared by all), the `masks`
+    /// of the batch and the text of [`Denoiser::encode_text`] (2B texts, or B for `single`).
+    /// Returns (motion eps, state eps).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(&self, tape: &Tape, v: &[Var], prep: &Prepared, motion: &Var, state: &Var, time: &Var, masks: &Masks, text: &TextContext) -> (Var, Var) {
+        let (b2, f) = (motion.shape()[0], motion.shape()[1]);
+        let b = b2 / 2;
+        let d = self.cfg.d;
+        assert!(b2 % 2 == 0 && state.shape() == [b2, STATE_DIM] && masks.frames == f, "forward: motion {:?}, state {:?}, masks for {} frames", motion.shape(), state.shape(), masks.frames);
+        assert!(f <= self.cfg.max_frames, "forward: {f} frames above the model's {}", self.cfg.max_frames);
+        let rows = if self.arch == Arch::Single { b } else { b2 };
+        assert_eq!(text.emb.shape()[0], rows, "forward: {} texts for {rows} sequences", text.emb.shape()[0]);
+
+        let temb = self.lin(tape, v, &self.time2, &tape.silu(&self.lin(tape, v, &self.time1, time)));
+        let emb = tape.add(&text.emb, &temb);
+        // Every sub-layer's (scale, shift) for this step in one product.
+        let style = tape.matmul(&tape.silu(&emb), &prep.style_w, false, false, Some(&prep.style_b));
+
+        // Tokens: the state token, then the frames with learned positions.
+        let hs = tape.reshape(&self.lin(tape, v, &self.state_in, state), &[b2, 1, d]);
+        let hm = tape.add(&self.lin(tape, v, &self.motion_in, motion), &tape.slice(&v[self.pos], 0, 0, f));
+        let mut h = tape.concat(&[&hs, &hm], 1);
+        let n = f + 1;
+        if let Some((pack, _, person)) = &masks.single {
+            let pe = tape.gather_rows(&v[self.person.unwrap()], person);
+            h = tape.add(&h, &tape.reshape(&pe, &[b2, 1, d]));
+            h = tape.reshape(&tape.gather_rows(&tape.reshape(&h, &[b2 * n, d]), pack), &[b, 2 * n, d]);
+        }
+        let valid = &masks.valid;
+
+        let mut slot = 0;
+        let mut styled = |tape: &Tape, s: &Style, y: &Var| -> Var {
+            let scale = tape.reshape(&tape.slice(&style, 1, slot * 2 * d, d), &[rows, 1, d]);
+            let shift = tape.reshape(&tape.slice(&style, 1, slot * 2 * d + d, d), &[rows, 1, d]);
+            slot += 1;
+            let y = tape.mul(&self.norm(tape, v, &s.norm, y), &tape.affine(&scale, 1.0, 1.0));
+            self.lin(tape, v, &s.out, &tape.silu(&tape.add(&y, &shift)))
+        };
+        for (i, blk) in self.blocks.iter().enumerate() {
+            let heads = self.cfg.heads;
+            let a = &blk.self_attn;
+            let x = self.norm(tape, v, &a.norm, &h);
+            let y = tape.attention(&self.lin(tape, v, &a.q, &x), &self.lin(tape, v, &a.k, &x), &self.lin(tape, v, &a.v, &x), valid, heads);
+            h = tape.add(&h, &styled(tape, &a.style, &y));
+
+            let a = &blk.text_attn;
+            let x = self.norm(tape, v, &a.norm, &h);
+            let (k, val) = &text.kv[i];
+            let y = tape.attention(&self.lin(tape, v, &a.q, &x), k, val, &text.valid, heads);
+            h = tape.add(&h, &styled(tape, &a.style, &y));
+
+            if let Some(a) = &blk.motion_attn {
+                // The other person's rows: swap the two halves of the batch.
+                let other = tape.concat(&[&tape.slice(&h, 0, b, b), &tape.slice(&h, 0, 0, b)], 0);
+                let x = self.norm(tape, v, &a.norm, &h);
+                let o = self.norm(tape, v, a.kv_norm.as_ref().unwrap(), &other);
+                let y = tape.attention(&self.lin(tape, v, &a.q, &x), &self.lin(tape, v, &a.k, &o), &self.lin(tape, v, &a.v, &o), masks.other_valid.as_ref().unwrap(), heads);
+                h = tape.add(&h, &styled(tape, &a.style, &y));
+            }
+
+            let y = self.lin(tape, v, &blk.ff2, &tape.gelu(&self.lin(tape, v, &blk.ff1, &h)));
+            h = tape.add(&h, &styled(tape, &blk.ff_style, &y));
+        }
+
+        if let Some((_, unpack, _)) = &masks.single {
+            h = tape.reshape(&tape.gather_rows(&tape.reshape(&h, &[b * 2 * n, d]), unpack), &[b2, n, d]);
+        }
+        let eps_state = tape.reshape(&self.lin(tape, v, &self.state_out, &tape.slice(&h, 1, 0, 1)), &[b2, STATE_DIM]);
+        let eps_motion = self.lin(tape, v, &self.motion_out, &tape.slice(&h, 1, 1, f));
+        (eps_motion, eps_state)
+    }
+
+    /// Checks that a checkpoint's metadata describes this architecture and size.
+    pub fn check_meta(meta: &engine::checkpoint::Metadata) -> Result<(Config, Arch)> {
+        let arch: Arch = meta.get("arch").map(String::as_str).unwrap_or("").parse()?;
+        let Some(cfg) = meta.get("config") else { bail!("checkpoint metadata has no 'config'") };
+        let cfg: Config = serde_json::from_str(cfg).map_err(|e| anyhow::anyhow!("checkpoint metadata 'config' is not valid: {e}"))?;
+        Ok((cfg, arch))
+    }
+}
+
+/// Sinusoidal embedding of each timestep (cos half, then sin half), [len, dim] row-major.
+pub fn timestep_embedding(t: &[u32], dim: usize) -> Vec<f32> {
+    let half = dim / 2;
+    let mut out = vec![0f32; t.len() * dim];
+    for (r, &tv) in t.iter().enumerate() {
+        for i in 0..half {
+            let freq = (-(10000f64.ln()) * i as f64 / half as f64).exp();
+            let a = tv as f64 * freq;
+            out[r * dim + i] = a.cos() as f32;
+            out[r * dim + half + i] = a.sin() as f32;
+        }
+    }
+    out
+}
+
+/// Row maps for `single`: both persons of interaction b share one sequence of 2n slots,
+/// person 1's valid tokens, then person 2's, then padding, so that key padding stays a valid
+/// prefix. The map is a permutation. Returns (pack: slot -> person row, unpack: its inverse,
+/// valid counts).
+fn single_layout(b: usize, n: usize, lengths: &[usize]) -> (Vec<u32>, Vec<u32>, Vec<u32>) {
+    let mut pack = vec![0u32; b * 2 * n];
+    let mut unpack = vec![0u32; 2 * b * n];
+    let mut valid = vec![0u32; b];
+    for i in 0..b {
+        let (l1, l2) = (lengths[i].min(n - 1) + 1, lengths[b + i].min(n - 1) + 1);
+        let base = i * 2 * n;
+        // Padding slots take the padding rows of either person, in order (masked anyway).
+        let mut pad_rows = (l1..n).map(|j| i * n + j).chain((l2..n).map(|j| (b + i) * n + j));
+        for j in 0..2 * n {
+            let row = if j < l1 {
+                i * n + j
+            } else if j < l1 + l2 {
+                (b + i) * n + (j - l1)
+            } else {
+                pad_rows.next().unwrap()
+            };
+            pack[base + j] = row as u32;
+            unpack[row] = (base + j) as u32;
+        }
+        valid[i] = (l1 + l2) as u32;
+    }
+    (pack, unpack, valid)
+}

@@ -1,0 +1,168 @@
+//! DDPM as DESIGN.md writes it ("Diffusion, precisely"): T = 1000, betas linear 1e-4..0.02,
+//! epsilon prediction, fixed small posterior variance, one t per interaction shared by both
+//! persons, no clipping of x_0. The training loss (eq. 4) and the DDPM / DDIM samplers with
+//! optional classifier-free guidance. The sampler's state stays on the device: noise comes from
+//! the device RNG inside `ddpm_step`, nothing is read back until the end.
+
+use crate::denoiser::{Denoiser, Masks, Prepared, TextBatch, TextContext, MOTION_DIM, STATE_DIM};
+use engine::ops::ddpm::Schedule;
+use engine::{Device, Tape, Tensor, Var};
+
+pub const STEPS: usize = 1000;
+
+pub struct Diffusion {
+    pub schedule: Schedule,
+    /// The schedule's [T, 8] table on the device.
+    pub table: Tensor,
+}
+
+impl Diffusion {
+    pub fn new(dev: &Device) -> Diffusion {
+        let schedule = Schedule::linear(STEPS, 1e-4, 0.02);
+        let table = dev.schedule_table(&schedule);
+        Diffusion { schedule, table }
+    }
+}
+
+/// Clean data of a batch: normalised motion [2B, F, 263] and state [2B, 4], person 1 of every
+/// interaction first, and the valid frames of each of the 2B sequences.
+pub struct Clean {
+    pub motion: Tensor,
+    pub state: Tensor,
+    pub lengths: Vec<usize>,
+}
+
+/// Per-element loss weights: each person's masked MSE is a mean over its valid frames' 263
+/// values plus its 4 state values; summed over the two persons, averaged over interactions.
+fn loss_weights(dev: &Device, lengths: &[usize], frames: usize) -> (Tensor, Tensor) {
+    let b = lengths.len() / 2;
+    let mut wm = vec![0f32; lengths.len() * frames];
+    let mut ws = vec![0f32; lengths.len()];
+    for (s, &l) in lengths.iter().enumerate() {
+        let l = l.min(frames);
+        let w = 1.0 / (b as f64 * (l * MOTION_DIM + STATE_DIM) as f64);
+        wm[s * frames..s * frames + l].fill(w as f32);
+        ws[s] = w as f32;
+    }
+    (dev.tensor(&[lengths.len(), frames], &wm), dev.tensor(&[lengths.len(), 1], &ws))
+}
+
+/// The noise of one training step, from the device RNG (streams 2·stream and 2·stream + 1).
+pub fn training_noise(dev: &Device, shape_motion: &[usize], seed: u64, stream: u32) -> (Tensor, Tensor) {
+    (dev.randn(shape_motion, seed, stream.wrapping_mul(2)), dev.randn(&[shape_motion[0], STATE_DIM], seed, stream.wrapping_mul(2).wrapping_add(1)))
+}
+
+/// Eq. 4: noise the clean batch at `t[b]` (shared by both persons of interaction b) with
+/// `noise` and return the masked MSE of the predicted noise, as a [1] variable.
+#[allow(clippy::too_many_arguments)]
+pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &Prepared, x0: &Clean, t: &[u32], noise: &(Tensor, Tensor), masks: &Masks, text: &TextContext) -> Var {
+    let dev = tape.device();
+    let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
+    let ts = dev.ids(&t.iter().chain(t).copied().collect::<Vec<_>>());
+    let xt_m = dev.q_sample(&x0.motion, &noise.0, &ts, &diff.table);
+    let xt_s = dev.q_sample(&x0.state, &noise.1, &ts, &diff.table);
+    let time = tape.constant(&model.time_features(dev, t));
+    let (pm, ps) = model.forward(tape, v, prep, &tape.constant(&xt_m), &tape.constant(&xt_s), &time, masks, text);
+    let (wm, ws) = loss_weights(dev, &x0.lengths, f);
+    let lm = tape.weighted_mse(&pm, &tape.constant(&noise.0), &tape.constant(&wm));
+    let ps = tape.reshape(&ps, &[b2, 1, STATE_DIM]);
+    let ls = tape.weighted_mse(&ps, &tape.constant(&noise.1.reshape(&[b2, 1, STATE_DIM])), &tape.constant(&ws));
+    tape.add(&lm, &ls)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Sampler {
+    /// All T ancestral steps.
+    Ddpm,
+    /// Deterministic DDIM (eta = 0) on `steps` evenly spaced timesteps.
+    Ddim { steps: usize },
+}
+
+/// What to sample: `count` interactions of `frames` frames.
+pub struct Request<'a> {
+    pub frames: usize,
+    pub seed: u64,
+    pub sampler: Sampler,
+    /// Texts as the architecture wants them (2·count, or count for `single`).
+    pub text: &'a TextBatch,
+    /// Classifier-free guidance: (scale, the all-masked texts).
+    pub guidance: Option<(f32, &'a TextBatch)>,
+    /// Stop after this many steps (tests and benchmarks time or compare a prefix).
+    pub stop_after: Option<usize>,
+}
+
+/// The timesteps a sampler visits, from high to low.
+pub fn timesteps(sampler: Sampler) -> Vec<usize> {
+    match sampler {
+        Sampler::Ddpm => (0..STEPS).rev().collect(),
+        Sampler::Ddim { steps } => {
+            let k = steps.clamp(1, STEPS);
+            let mut ts: Vec<usize> = (0..k).map(|i| (i * STEPS) / k).collect();
+            ts.dedup();
+            ts.reverse();
+            ts
+        }
+    }
+}
+
+/// Runs the sampler; `progress(done, total)` is called after each step is recorded (on the GPU
+/// the work is submitted but not awaited). Returns normalised motion [2B, F, 263] and state [2B, 4].
+pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
+    let dev = model.device();
+    let tape = Tape::no_grad(dev);
+    let v = model.params.bind(&tape);
+    let prep = model.prepare(&tape, &v);
+    let count = req.text.lengths.len() / model.arch.texts_per_pair();
+    let b2 = 2 * count;
+    let cond = model.encode_text(&tape, &v, req.text);
+    let uncond = req.guidance.map(|(s, t)| (s, model.encode_text(&tape, &v, t)));
+    let masks = model.masks(dev, &vec![req.frames; b2], req.frames);
+    // Sinusoidal features of every timestep, sliced per step (no upload inside the loop).
+    let all_t: Vec<u32> = (0..STEPS as u32).collect();
+    let sin = tape.constant(&dev.tensor(&[STEPS, model.cfg.d], &crate::denoiser::timestep_embedding(&all_t, model.cfg.d)));
+
+    let mut xm = dev.randn(&[b2, req.frames, MOTION_DIM], req.seed, 0);
+    let mut xs = dev.randn(&[b2, STATE_DIM], req.seed, 1);
+    let ts = timesteps(req.sampler);
+    let run = req.stop_after.unwrap_or(ts.len()).min(ts.len());
+    for (i, &t) in ts.iter().take(run).enumerate() {
+        let time = tape.slice(&sin, 0, t, 1);
+        let eps = |text: &TextContext| -> (Tensor, Tensor) {
+            let (m, s) = model.forward(&tape, &v, &prep, &tape.constant(&xm), &tape.constant(&xs), &time, &masks, text);
+            (m.value().clone(), s.value().clone())
+        };
+        let (mut em, mut es) = eps(&cond);
+        if let Some((scale, un)) = &uncond {
+            // eps_u + s (eps_c - eps_u)
+            let (um, us) = eps(un);
+            em = dev.add(&dev.scale(&em, *scale), &dev.scale(&um, 1.0 - scale));
+            es = dev.add(&dev.scale(&es, *scale), &dev.scale(&us, 1.0 - scale));
+        }
+        match req.sampler {
+            Sampler::Ddpm => {
+                let stream = 2 + 2 * t as u32;
+                xm = dev.ddpm_step(&xm, &em, &diff.table, t, req.seed, stream);
+                xs = dev.ddpm_step(&xs, &es, &diff.table, t, req.seed, stream + 1);
+            }
+            Sampler::Ddim { .. } => {
+                let prev = ts.get(i + 1).copied();
+                let (a, b) = ddim_coefficients(&diff.schedule, t, prev);
+                xm = dev.add(&dev.scale(&xm, a), &dev.scale(&em, b));
+                xs = dev.add(&dev.scale(&xs, a), &dev.scale(&es, b));
+            }
+        }
+        dev.flush();
+        progress(i + 1, run);
+    }
+    (xm, xs)
+}
+
+/// DDIM (eta = 0) from t to `prev` (None: to x_0) as x_prev = a x_t + b eps:
+/// x0 = (x_t - sqrt(1 - abar_t) eps) / sqrt(abar_t), x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps.
+pub fn ddim_coefficients(s: &Schedule, t: usize, prev: Option<usize>) -> (f32, f32) {
+    let ab = s.alphas_cumprod[t];
+    let ab_prev = prev.map_or(1.0, |p| s.alphas_cumprod[p]);
+    let a = (ab_prev / ab).sqrt();
+    let b = (1.0 - ab_prev).sqrt() - a * (1.0 - ab).sqrt();
+    (a as f32, b as f32)
+}

@@ -1,0 +1,183 @@
+//! `engine-cli sample`: generate interactions from a trained checkpoint and write them as the
+//! data set layout (`features.npy`, `state.npy`, `joints.npy`), one BVH per person and a GIF
+//! preview captioned with the texts.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::Args;
+use engine::checkpoint;
+use engine::{Backend, Device};
+
+use crate::denoiser::{Arch, Denoiser, MOTION_DIM, STATE_DIM};
+use crate::diffusion::{self, Diffusion, Request, Sampler, STEPS};
+use crate::motion::dataset::{self, SampleMeta};
+use crate::motion::features::{self, FeatureFrame};
+use crate::motion::normalize::Norm;
+use crate::motion::npy::{self, Array};
+use crate::motion::skeleton::NUM_JOINTS;
+use crate::motion::{bvh, render, synth};
+use crate::text::{SentenceFeatures, TextEncoder};
+use crate::train::{self, text_batch};
+
+#[derive(Args, Clone, Debug)]
+pub struct SampleArgs {
+    /// A run folder (its latest checkpoint), a ckpt-STEP folder or a model.safetensors file.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// One text for both persons (symmetric actions, and the `single` architecture).
+    #[arg(long)]
+    pub text: Option<String>,
+    /// The actor's text (person 1); needs --receiver.
+    #[arg(long)]
+    pub actor: Option<String>,
+    /// The receiver's text (person 2); needs --actor.
+    #[arg(long)]
+    pub receiver: Option<String>,
+    /// Feature frames per person (at 20 fps).
+    #[arg(long, default_value_t = 60)]
+    pub frames: usize,
+    /// Interactions to sample as one batch.
+    #[arg(long, default_value_t = 1)]
+    pub count: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// ddpm (all 1000 steps) or ddim.
+    #[arg(long, default_value = "ddpm")]
+    pub sampler: String,
+    /// Denoising steps: 1000 for ddpm; any count up to 1000 for ddim (default 50).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Classifier-free guidance scale (needs a checkpoint trained with --cond-drop > 0).
+    #[arg(long)]
+    pub guidance: Option<f32>,
+    /// Output folder (one sample-NNN folder per interaction when --count > 1).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// gpu or cpu.
+    #[arg(long, default_value = "cpu")]
+    pub backend: String,
+    /// Folder of the MiniLM text encoder.
+    #[arg(long)]
+    pub text_model: Option<PathBuf>,
+}
+
+/// A checkpoint's model on `dev`, with the normalisation and condition-drop rate it was trained with.
+pub fn load_model(dev: &Device, path: &Path) -> Result<(Denoiser, Norm, f32)> {
+    let paths = checkpoint::resolve_checkpoint(path)?;
+    let file = checkpoint::read_safetensors(&paths.model)?;
+    let name = paths.model.display().to_string();
+    if file.metadata.get("format").map(String::as_str) != Some(train::FORMAT) {
+        bail!("{name}: not a duet denoiser checkpoint (metadata format is not {})", train::FORMAT);
+    }
+    let (cfg, arch) = Denoiser::check_meta(&file.metadata).with_context(|| name.clone())?;
+    let model = Denoiser::build(dev, &cfg, arch);
+    file.load_into(dev, &model.params.named(), false)?;
+    let norm: Norm = serde_json::from_str(file.metadata.get("norm").map_or("", |s| s.as_str())).with_context(|| format!("{name}: metadata 'norm' is missing or invalid"))?;
+    let cond_drop: f32 = file.metadata.get("cond_drop").and_then(|s| s.parse().ok()).ok_or_else(|| anyhow!("{name}: metadata 'cond_drop' is missing"))?;
+    Ok((model, norm, cond_drop))
+}
+
+/// The texts of each person from the flags.
+fn texts(args: &SampleArgs, arch: Arch) -> Result<[String; 2]> {
+    let pair = match (&args.text, &args.actor, &args.receiver) {
+        (Some(t), None, None) => [t.clone(), t.clone()],
+        (None, Some(a), Some(r)) if arch == Arch::Single => bail!("the checkpoint is a `single` model, which has no role control: give one --text instead of --actor '{a}' --receiver '{r}'"),
+        (None, Some(a), Some(r)) => [a.clone(), r.clone()],
+        (None, Some(_), None) | (None, None, Some(_)) => bail!("--actor and --receiver go together"),
+        (None, None, None) => bail!("give --text, or --actor and --receiver"),
+        _ => bail!("give either --text or --actor/--receiver, not both"),
+    };
+    if pair.iter().any(|t| t.trim().is_empty()) {
+        bail!("the text must not be empty");
+    }
+    Ok(pair)
+}
+
+pub fn run(args: SampleArgs) -> Result<()> {
+    let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
+    let sampler = match (args.sampler.as_str(), args.steps) {
+        ("ddpm", None | Some(STEPS)) => Sampler::Ddpm,
+        ("ddpm", Some(s)) => bail!("--sampler ddpm runs all {STEPS} steps (got --steps {s}); use --sampler ddim for fewer"),
+        ("ddim", s) => match s.unwrap_or(50) {
+            s @ 1..=STEPS => Sampler::Ddim { steps: s },
+            s => bail!("--steps {s} must be between 1 and {STEPS}"),
+        },
+        (s, _) => bail!("unknown --sampler '{s}': use ddpm or ddim"),
+    };
+    if args.count == 0 {
+        bail!("--count must be at least 1");
+    }
+    let dev = Device::open(backend)?;
+    let (model, norm, cond_drop) = load_model(&dev, &args.checkpoint)?;
+    if args.frames == 0 || args.frames > model.cfg.max_frames {
+        bail!("--frames {} must be between 1 and the model's maximum of {}", args.frames, model.cfg.max_frames);
+    }
+    if let Some(g) = args.guidance {
+        if cond_drop <= 0.0 {
+            bail!("--guidance needs a checkpoint trained with --cond-drop > 0; {} was trained with --cond-drop 0", args.checkpoint.display());
+        }
+        if !g.is_finite() {
+            bail!("--guidance {g} is not a number");
+        }
+    }
+    let pair = texts(&args, model.arch)?;
+
+    let encoder = TextEncoder::load(&args.text_model.clone().unwrap_or_else(train::default_text_model), &Device::cpu())?;
+    let wanted: Vec<&str> = if model.arch == Arch::Single { vec![&pair[0]] } else { vec![&pair[0], &pair[1]] };
+    let enc = encoder.encode(&wanted)?;
+    let feats: Vec<SentenceFeatures> = enc.token_rows().into_iter().zip(enc.lengths.iter()).zip(enc.pooled).map(|((tokens, &len), pooled)| SentenceFeatures { tokens, len, pooled }).collect();
+    // Text k of every interaction, person 1 first.
+    let per_seq: Vec<Option<&SentenceFeatures>> = feats.iter().flat_map(|f| std::iter::repeat_n(Some(f), args.count)).collect();
+    let text = text_batch(&dev, &per_seq);
+    let empty = text_batch(&dev, &vec![None; per_seq.len()]);
+    let diff = Diffusion::new(&dev);
+    let req = Request { frames: args.frames, seed: args.seed, sampler, text: &text, guidance: args.guidance.map(|g| (g, &empty)), stop_after: None };
+
+    let total = diffusion::timesteps(sampler).len() as u64;
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(indicatif::ProgressStyle::with_template("sample {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let start = Instant::now();
+    let (xm, xs) = diffusion::sample(&model, &diff, &req, |done, _| bar.set_position(done as u64));
+    let (motion, state) = (xm.to_vec(), xs.to_vec());
+    bar.finish_and_clear();
+    println!("sampled {} interaction(s) of {} frames with {} steps in {:.1} s on {}", args.count, args.frames, total, start.elapsed().as_secs_f64(), dev.describe());
+    if motion.iter().chain(&state).any(|v| !v.is_finite()) {
+        bail!("the sample contains NaN or infinite values: the checkpoint is probably broken");
+    }
+    for k in 0..args.count {
+        let dir = if args.count == 1 { args.out.clone() } else { args.out.join(format!("sample-{k:03}")) };
+        write_sample(&dir, &motion, &state, &norm, k, args.count, args.frames, &pair)?;
+        println!("wrote {}", dir.display());
+    }
+    Ok(())
+}
+
+/// Denormalises interaction k of the batch and writes its files.
+#[allow(clippy::too_many_arguments)]
+fn write_sample(dir: &Path, motion: &[f32], state: &[f32], norm: &Norm, k: usize, count: usize, f: usize, captions: &[String; 2]) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut feats = Vec::with_capacity(2 * f * MOTION_DIM);
+    let mut states = Vec::with_capacity(2 * STATE_DIM);
+    let mut persons = Vec::new();
+    for p in 0..2 {
+        let s = p * count + k;
+        let frames: Vec<FeatureFrame> = (0..f)
+            .map(|t| std::array::from_fn(|i| motion[(s * f + t) * MOTION_DIM + i] * norm.feature_std[i] + norm.feature_mean[i]))
+            .collect();
+        let st: [f32; STATE_DIM] = std::array::from_fn(|i| state[s * STATE_DIM + i] * norm.state_std[i] + norm.state_mean[i]);
+        feats.extend(frames.iter().flatten());
+        states.extend(st);
+        persons.push(features::decode(&frames, &st));
+    }
+    let joints: Vec<f32> = persons.iter().flat_map(|p| p.iter().flat_map(|pose| pose.iter().flat_map(|v| [v.x as f32, v.y as f32, v.z as f32]))).collect();
+    npy::write(&dir.join("features.npy"), &Array::new(vec![2, f, MOTION_DIM], feats)?)?;
+    npy::write(&dir.join("state.npy"), &Array::new(vec![2, STATE_DIM], states)?)?;
+    npy::write(&dir.join("joints.npy"), &Array::new(vec![2, f + 1, NUM_JOINTS, 3], joints)?)?;
+    bvh::write_interaction(dir, &persons, synth::FPS)?;
+    let meta = SampleMeta { id: format!("sample-{k:03}"), class_name: "generated".into(), sentences: captions.clone(), actor_slot: None };
+    dataset::write_json(&dir.join("meta.json"), &meta)?;
+    let scene = render::Scene { persons, captions: captions.to_vec(), title: format!("generated {k}") };
+    render::write_gif(&scene, &dir.join("preview.gif"))
+}

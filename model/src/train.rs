@@ -1,0 +1,500 @@
+//! `engine-cli train`: DDPM training of the denoiser on an interaction data set.
+//!
+//! Everything random in a step (which samples, t, the noise, the condition drop) is a function
+//! of (seed, step), so `--resume` continues exactly: the checkpoint holds the parameters, the
+//! AdamW moments and the step.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::Args;
+use engine::checkpoint::{self, Metadata};
+use engine::optim::{AdamConfig, AdamW};
+use engine::{Backend, Device, Tape, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
+use crate::diffusion::{self, Clean, Diffusion, STEPS};
+use crate::motion::dataset::{self, Manifest, SampleArrays, SampleEntry};
+use crate::motion::normalize::{self, Norm};
+use crate::text::{self, SentenceFeatures, TextEncoder};
+
+pub const FORMAT: &str = "duet-denoiser/1";
+
+#[derive(Args, Clone, Debug)]
+pub struct TrainArgs {
+    /// Data set folder (manifest.json, norm.json, samples).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// twin, twin-no-cross or single.
+    #[arg(long, default_value = "twin")]
+    pub arch: String,
+    /// tiny, small or paper.
+    #[arg(long, default_value = "small")]
+    pub config: String,
+    /// Run folder for checkpoints (runs/NAME).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 10000)]
+    pub steps: u64,
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 2e-4)]
+    pub lr: f32,
+    /// Which sentence each person gets: `oracle` (the data set's true actor slots) or a
+    /// roles.json file of role pseudo-labels.
+    #[arg(long, default_value = "oracle")]
+    pub labels: String,
+    /// Probability of replacing a text by the all-masked text (classifier-free guidance).
+    #[arg(long, default_value_t = 0.0)]
+    pub cond_drop: f32,
+    /// Continue the run in --out from its latest checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// gpu or cpu (on machines without a GPU the cpu backend is the faster one).
+    #[arg(long, default_value = "cpu")]
+    pub backend: String,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Validation loss every K steps (0: never).
+    #[arg(long, default_value_t = 500)]
+    pub val_every: u64,
+    /// Checkpoint every K steps (and always at the end).
+    #[arg(long, default_value_t = 1000)]
+    pub ckpt_every: u64,
+    /// Folder of the MiniLM text encoder.
+    #[arg(long)]
+    pub text_model: Option<PathBuf>,
+}
+
+/// `roles.json`: which slot is the actor, per sample, for the data set with this hash.
+#[derive(Serialize, Deserialize, Debug)]
+pub struct RoleFile {
+    pub dataset: String,
+    pub samples: HashMap<String, RoleLabel>,
+}
+
+#[derive(Serialize, Deserialize, Debug, Clone, Copy)]
+pub struct RoleLabel {
+    pub actor_slot: u8,
+    pub confidence: f32,
+}
+
+/// One training interaction in memory: normalised arrays and the texts it is conditioned on.
+pub struct Item {
+    pub frames: usize,
+    /// [2, F, 263] normalised, slot order.
+    pub motion: Vec<f32>,
+    /// [2, 4] normalised.
+    pub state: Vec<f32>,
+    /// Index into the sentence table per text (two for the twins, one for `single`).
+    pub texts: Vec<usize>,
+}
+
+/// Samples and the token features of every sentence they use.
+pub struct TrainSet {
+    pub items: Vec<Item>,
+    pub sentences: Vec<SentenceFeatures>,
+}
+
+/// The default location of the text encoder: models/ at the workspace root.
+pub fn default_text_model() -> PathBuf {
+    let here = PathBuf::from(text::MODEL_DIR);
+    if here.is_dir() {
+        return here;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(text::MODEL_DIR)
+}
+
+/// The sentence of each slot: from the true actor slots, or a role file checked against the data.
+fn slot_sentences(manifest: &Manifest, labels: &str) -> Result<HashMap<String, [String; 2]>> {
+    let entries = manifest.samples.iter();
+    if labels == "oracle" {
+        return Ok(entries.map(|e| (e.id.clone(), e.slot_sentences().map(str::to_string))).collect());
+    }
+    let path = Path::new(labels);
+    let text = std::fs::read_to_string(path).with_context(|| format!("--labels: cannot read {} (give `oracle` or a roles.json file)", path.display()))?;
+    let roles: RoleFile = serde_json::from_str(&text).with_context(|| format!("--labels {}: not a roles.json file", path.display()))?;
+    if roles.dataset != manifest.hash {
+        bail!("--labels {}: labels are for data set {}, but the data has hash {}", path.display(), roles.dataset, manifest.hash);
+    }
+    let known: HashMap<&str, &SampleEntry> = manifest.samples.iter().map(|e| (e.id.as_str(), e)).collect();
+    if let Some(id) = roles.samples.keys().find(|id| !known.contains_key(id.as_str())) {
+        bail!("--labels {}: sample {id} is not in the data set", path.display());
+    }
+    let mut out = HashMap::new();
+    for e in manifest.samples.iter() {
+        let s = if e.symmetric {
+            [e.sentence_actor.clone(), e.sentence_actor.clone()]
+        } else {
+            match roles.samples.get(&e.id) {
+                Some(r) if r.actor_slot <= 1 => {
+                    let (a, p) = (e.sentence_actor.clone(), e.sentence_receiver.clone());
+                    if r.actor_slot == 0 {
+                        [a, p]
+                    } else {
+                        [p, a]
+                    }
+                }
+                Some(r) => bail!("--labels {}: sample {}: actor_slot {} is not 0 or 1", path.display(), e.id, r.actor_slot),
+                None if e.split == "train" => bail!("--labels {}: no label for train sample {} (class {})", path.display(), e.id, e.class_name),
+                None => e.slot_sentences().map(str::to_string),
+            }
+        };
+        out.insert(e.id.clone(), s);
+    }
+    Ok(out)
+}
+
+/// Reads one split, normalised, with each item's sentences resolved through `sentence_ids`.
+fn load_split(dir: &Path, manifest: &Manifest, norm: &Norm, split: &str, arch: Arch, max_frames: usize, texts: &HashMap<String, [String; 2]>, sentence_ids: &mut HashMap<String, usize>, limit: usize) -> Result<Vec<Item>> {
+    let mut items = Vec::new();
+    for e in manifest.samples.iter().filter(|e| e.split == split).take(limit) {
+        let a = SampleArrays::read(&dir.join(&e.path), Some(e.frames)).with_context(|| format!("sample {}", e.id))?;
+        let f = a.frames().min(max_frames);
+        if f == 0 {
+            bail!("sample {} has no frames", e.id);
+        }
+        let mut motion = Vec::with_capacity(2 * f * MOTION_DIM);
+        let mut state = Vec::with_capacity(2 * STATE_DIM);
+        for p in 0..2 {
+            for fr in &a.features[p][..f] {
+                motion.extend(fr.iter().enumerate().map(|(k, &x)| (x - norm.feature_mean[k]) / norm.feature_std[k]));
+            }
+            state.extend(a.state[p].iter().enumerate().map(|(k, &x)| (x - norm.state_mean[k]) / norm.state_std[k]));
+        }
+        let pair = &texts[&e.id];
+        let wanted: Vec<&str> = if arch == Arch::Single { vec![e.sentence_actor.as_str()] } else { vec![&pair[0], &pair[1]] };
+        let ids = wanted
+            .into_iter()
+            .map(|s| {
+                let n = sentence_ids.len();
+                *sentence_ids.entry(s.to_string()).or_insert(n)
+            })
+            .collect();
+        items.push(Item { frames: f, motion, state, texts: ids });
+    }
+    Ok(items)
+}
+
+/// A batch of items on the device, the texts of the dropped conditions replaced by empty ones.
+pub fn make_batch(dev: &Device, set: &TrainSet, idx: &[usize], drop: &[bool]) -> (Clean, TextBatch) {
+    let b = idx.len();
+    let f = idx.iter().map(|&i| set.items[i].frames).max().unwrap_or(1);
+    let mut motion = vec![0f32; 2 * b * f * MOTION_DIM];
+    let mut state = vec![0f32; 2 * b * STATE_DIM];
+    let mut lengths = vec![0usize; 2 * b];
+    for (j, &i) in idx.iter().enumerate() {
+        let it = &set.items[i];
+        for p in 0..2 {
+            let s = p * b + j;
+            let src = &it.motion[p * it.frames * MOTION_DIM..(p + 1) * it.frames * MOTION_DIM];
+            motion[s * f * MOTION_DIM..s * f * MOTION_DIM + src.len()].copy_from_slice(src);
+            state[s * STATE_DIM..(s + 1) * STATE_DIM].copy_from_slice(&it.state[p * STATE_DIM..(p + 1) * STATE_DIM]);
+            lengths[s] = it.frames;
+        }
+    }
+    // Texts in sequence order: text k of every interaction, k = 0 (person 1) then 1.
+    let per = set.items[idx[0]].texts.len();
+    let texts: Vec<Option<&SentenceFeatures>> = (0..per)
+        .flat_map(|k| idx.iter().enumerate().map(move |(j, &i)| (k, j, i)))
+        .map(|(k, j, i)| (!drop[k * b + j]).then(|| &set.sentences[set.items[i].texts[k]]))
+        .collect();
+    let text = text_batch(dev, &texts);
+    let clean = Clean { motion: dev.tensor(&[2 * b, f, MOTION_DIM], &motion), state: dev.tensor(&[2 * b, STATE_DIM], &state), lengths };
+    (clean, text)
+}
+
+/// Pads token features into [S, L, 384]; None is the all-masked text (length 0).
+pub fn text_batch(dev: &Device, texts: &[Option<&SentenceFeatures>]) -> TextBatch {
+    let l = texts.iter().map(|t| t.map_or(0, |t| t.len)).max().unwrap_or(0).max(1);
+    let mut tokens = vec![0f32; texts.len() * l * TEXT_IN];
+    let lengths = texts
+        .iter()
+        .enumerate()
+        .map(|(i, t)| match t {
+            Some(t) => {
+                tokens[i * l * TEXT_IN..i * l * TEXT_IN + t.tokens.len()].copy_from_slice(&t.tokens);
+                t.len
+            }
+            None => 0,
+        })
+        .collect();
+    TextBatch { tokens: dev.tensor(&[texts.len(), l, TEXT_IN], &tokens), lengths }
+}
+
+/// What one step draws from (seed, step): the samples (shuffled epochs), t per interaction and
+/// which texts are dropped.
+pub struct StepDraw {
+    pub idx: Vec<usize>,
+    pub t: Vec<u32>,
+    pub drop: Vec<bool>,
+}
+
+pub fn draw(seed: u64, step: u64, n: usize, batch: usize, texts: usize, cond_drop: f32) -> StepDraw {
+    let mut idx = Vec::with_capacity(batch);
+    let mut perm_epoch = u64::MAX;
+    let mut perm: Vec<usize> = Vec::new();
+    for j in 0..batch as u64 {
+        let p = step * batch as u64 + j;
+        let epoch = p / n as u64;
+        if epoch != perm_epoch {
+            perm = (0..n).collect();
+            SplitMix::derive(seed, 1, epoch).shuffle(&mut perm);
+            perm_epoch = epoch;
+        }
+        idx.push(perm[(p % n as u64) as usize]);
+    }
+    let mut r = SplitMix::derive(seed, 2, step);
+    let t = (0..batch).map(|_| r.below(STEPS) as u32).collect();
+    let mut r = SplitMix::derive(seed, 3, step);
+    let drop = (0..batch * texts).map(|_| (r.unit() as f32) < cond_drop).collect();
+    StepDraw { idx, t, drop }
+}
+
+/// The model, its optimizer and the diffusion table, ready to step.
+pub struct Trainer {
+    pub model: Denoiser,
+    pub adam: AdamW,
+    pub diff: Diffusion,
+    pub seed: u64,
+    pub step: u64,
+}
+
+impl Trainer {
+    pub fn new(model: Denoiser, seed: u64) -> Trainer {
+        let dev = model.device().clone();
+        let adam = AdamW::new(&dev, &model.params.tensors, AdamConfig { max_grad_norm: 0.5, ..Default::default() });
+        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0 }
+    }
+
+    /// One step on `set`; returns the loss before the update, or an error (and no update) when
+    /// it is not finite.
+    pub fn step(&mut self, set: &TrainSet, batch: usize, lr: f32, cond_drop: f32) -> Result<f32> {
+        let dev = self.model.device().clone();
+        let texts = self.model.arch.texts_per_pair();
+        let d = draw(self.seed, self.step, set.items.len(), batch, texts, cond_drop);
+        let (clean, text) = make_batch(&dev, set, &d.idx, &d.drop);
+        let tape = Tape::new(&dev);
+        let (loss, v) = self.loss(&tape, &clean, &text, &d.t, self.step as u32);
+        let value = loss.value().to_scalar();
+        if !value.is_finite() {
+            bail!("the loss became {value} at step {}; stopping (the parameters were not updated)", self.step + 1);
+        }
+        let grads = tape.backward(&loss);
+        let g: Vec<Option<Tensor>> = v.iter().map(|x| grads.get(x).cloned()).collect();
+        self.adam.update(&dev, &g, lr);
+        self.step += 1;
+        Ok(value)
+    }
+
+    /// The loss of one batch and the parameter variables it was computed from.
+    pub fn loss(&self, tape: &Tape, clean: &Clean, text: &TextBatch, t: &[u32], stream: u32) -> (engine::Var, Vec<engine::Var>) {
+        let dev = tape.device();
+        let v = self.model.params.bind(tape);
+        let prep = self.model.prepare(tape, &v);
+        let ctx = self.model.encode_text(tape, &v, text);
+        let masks = self.model.masks(dev, &clean.lengths, clean.motion.shape()[1]);
+        let noise = diffusion::training_noise(dev, clean.motion.shape(), self.seed, stream);
+        (diffusion::loss(&self.model, &self.diff, tape, &v, &prep, clean, t, &noise, &masks, &ctx), v)
+    }
+
+    /// Mean loss over `set` in batches, with t and noise fixed by the item index (comparable
+    /// from one evaluation to the next).
+    pub fn validation_loss(&self, set: &TrainSet, batch: usize) -> f32 {
+        let dev = self.model.device().clone();
+        let mut total = 0.0;
+        let n = set.items.len();
+        for start in (0..n).step_by(batch.max(1)) {
+            let idx: Vec<usize> = (start..(start + batch).min(n)).collect();
+            let t: Vec<u32> = idx.iter().map(|&i| SplitMix::derive(self.seed ^ 0x5A5A, 4, i as u64).below(STEPS) as u32).collect();
+            let drop = vec![false; idx.len() * self.model.arch.texts_per_pair()];
+            let (clean, text) = make_batch(&dev, set, &idx, &drop);
+            let tape = Tape::no_grad(&dev);
+            let l = self.loss(&tape, &clean, &text, &t, u32::MAX - start as u32).0.value().to_scalar();
+            total += l as f64 * idx.len() as f64;
+        }
+        (total / n.max(1) as f64) as f32
+    }
+}
+
+/// The checkpoint metadata that `sample` needs besides the weights.
+pub fn model_metadata(model: &Denoiser, norm: &Norm, cond_drop: f32, step: u64) -> Result<Metadata> {
+    Ok(Metadata::from([
+        ("format".to_string(), FORMAT.to_string()),
+        ("arch".to_string(), model.arch.name().to_string()),
+        ("config".to_string(), serde_json::to_string(&model.cfg)?),
+        ("cond_drop".to_string(), cond_drop.to_string()),
+        ("norm".to_string(), serde_json::to_string(norm)?),
+        ("step".to_string(), step.to_string()),
+    ]))
+}
+
+fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathBuf> {
+    let named = tr.model.params.named();
+    let model: Vec<(String, &Tensor)> = named.iter().map(|(n, t)| (n.clone(), t)).collect();
+    let mut train: Vec<(String, &Tensor)> = Vec::new();
+    for (i, (n, _)) in named.iter().enumerate() {
+        train.push((format!("adam.m.{n}"), &tr.adam.m[i]));
+        train.push((format!("adam.v.{n}"), &tr.adam.v[i]));
+    }
+    let train_meta = Metadata::from([
+        ("step".to_string(), tr.step.to_string()),
+        ("seed".to_string(), tr.seed.to_string()),
+        ("batch".to_string(), args.batch.to_string()),
+        ("lr".to_string(), args.lr.to_string()),
+        ("labels".to_string(), args.labels.clone()),
+        ("data".to_string(), args.data.display().to_string()),
+    ]);
+    let paths = checkpoint::save_checkpoint(run, tr.step, &model, &model_metadata(&tr.model, norm, args.cond_drop, tr.step)?, &train, &train_meta)?;
+    Ok(paths.dir)
+}
+
+/// Restores parameters, moments and step from the run's latest checkpoint.
+fn restore(tr: &mut Trainer, run: &Path) -> Result<PathBuf> {
+    let paths = checkpoint::resolve_checkpoint(run)?;
+    let dev = tr.model.device().clone();
+    let mf = checkpoint::read_safetensors(&paths.model)?;
+    let (cfg, arch) = Denoiser::check_meta(&mf.metadata).with_context(|| paths.model.display().to_string())?;
+    if cfg != tr.model.cfg || arch != tr.model.arch {
+        bail!("--resume: {} is a {} {} model, but --arch {} --config {} was given", paths.model.display(), arch, cfg.name, tr.model.arch, tr.model.cfg.name);
+    }
+    mf.load_into(&dev, &tr.model.params.named(), false)?;
+    let tf = checkpoint::read_safetensors(&paths.train)?;
+    let mut moments = Vec::new();
+    for (i, n) in tr.model.params.names.iter().enumerate() {
+        moments.push((format!("adam.m.{n}"), tr.adam.m[i].clone()));
+        moments.push((format!("adam.v.{n}"), tr.adam.v[i].clone()));
+    }
+    tf.load_into(&dev, &moments, false)?;
+    let meta = |k: &str| tf.metadata.get(k).ok_or_else(|| anyhow!("{}: metadata has no '{k}'", paths.train.display()));
+    tr.step = meta("step")?.parse().with_context(|| format!("{}: bad step", paths.train.display()))?;
+    tr.seed = meta("seed")?.parse().with_context(|| format!("{}: bad seed", paths.train.display()))?;
+    tr.adam.step = tr.step;
+    Ok(paths.dir)
+}
+
+/// Loads the data set as the run wants it: train and (up to 64) validation items with texts.
+pub fn load_data(data: &Path, arch: Arch, cfg: &Config, labels: &str, text_model: &Path) -> Result<(TrainSet, TrainSet, Norm)> {
+    let manifest = dataset::read_manifest(data)?;
+    let norm = normalize::read(data)?;
+    if norm.dataset_hash != manifest.hash {
+        bail!("{}: norm.json belongs to another data set (hash {}, manifest {}); run `engine-cli data normalize --data {}`", data.display(), norm.dataset_hash, manifest.hash, data.display());
+    }
+    let texts = slot_sentences(&manifest, labels)?;
+    let mut ids = HashMap::new();
+    let train = load_split(data, &manifest, &norm, "train", arch, cfg.max_frames, &texts, &mut ids, usize::MAX)?;
+    if train.is_empty() {
+        bail!("{}: the data set has no train samples", data.display());
+    }
+    let val = load_split(data, &manifest, &norm, "val", arch, cfg.max_frames, &texts, &mut ids, 64)?;
+    let mut sentences: Vec<(&String, &usize)> = ids.iter().collect();
+    sentences.sort_by_key(|(_, &i)| i);
+    let list: Vec<&str> = sentences.iter().map(|(s, _)| s.as_str()).collect();
+    let encoder = TextEncoder::load(text_model, &Device::cpu())?;
+    let feats = encoder.cached_features(&text::cache_file(data), &list)?.features;
+    Ok((TrainSet { items: train, sentences: feats.clone() }, TrainSet { items: val, sentences: feats }, norm))
+}
+
+pub fn run(args: TrainArgs) -> Result<()> {
+    let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
+    let cfg = Config::named(&args.config)?;
+    let arch: Arch = args.arch.parse()?;
+    if args.batch == 0 || args.steps == 0 || args.ckpt_every == 0 {
+        bail!("--batch, --steps and --ckpt-every must be at least 1");
+    }
+    if !(0.0..1.0).contains(&args.cond_drop) {
+        bail!("--cond-drop {} must be in [0, 1)", args.cond_drop);
+    }
+    if !(args.lr > 0.0 && args.lr.is_finite()) {
+        bail!("--lr {} must be a positive number", args.lr);
+    }
+    let has_ckpt = args.out.join(checkpoint::LATEST).is_file();
+    if has_ckpt && !args.resume {
+        bail!("{} already holds a run; pass --resume to continue it or choose another --out", args.out.display());
+    }
+    if args.resume && !has_ckpt {
+        bail!("--resume: {} has no checkpoint (no 'latest' file)", args.out.display());
+    }
+    let dev = Device::open(backend)?;
+    let text_model = args.text_model.clone().unwrap_or_else(default_text_model);
+    let (set, val, norm) = load_data(&args.data, arch, &cfg, &args.labels, &text_model)?;
+    let model = Denoiser::new(&dev, &cfg, arch, args.seed);
+    let mut tr = Trainer::new(model, args.seed);
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mut last = None;
+    if args.resume {
+        let dir = restore(&mut tr, &args.out)?;
+        println!("resumed from {} at step {}", dir.display(), tr.step);
+        last = Some(dir);
+    }
+    println!(
+        "training {} {} ({:.2} M parameters) on {} train / {} val interactions, batch {}, on {}",
+        arch,
+        cfg.name,
+        tr.model.params.count() as f64 / 1e6,
+        set.items.len(),
+        val.items.len(),
+        args.batch,
+        dev.describe()
+    );
+
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // A second Ctrl-C (or a handler that cannot be installed) falls back to the default.
+        if let Err(e) = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst)) {
+            eprintln!("warning: Ctrl-C will not save a checkpoint ({e})");
+        }
+    }
+    let log_path = args.out.join("train-log.jsonl");
+    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
+    let bar = indicatif::ProgressBar::new(args.steps);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} {msg}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_position(tr.step);
+    let (start, start_step) = (Instant::now(), tr.step);
+    let mut avg: Option<f32> = None;
+    use std::io::Write;
+    while tr.step < args.steps {
+        let loss = match tr.step(&set, args.batch, args.lr, args.cond_drop) {
+            Ok(l) => l,
+            Err(e) => {
+                bar.abandon();
+                let keep = last.as_ref().map_or("no checkpoint was written yet".to_string(), |d: &PathBuf| format!("the last good checkpoint is {}", d.display()));
+                bail!("{e}; {keep}");
+            }
+        };
+        avg = Some(avg.map_or(loss, |a| 0.98 * a + 0.02 * loss));
+        let rate = (tr.step - start_step) as f64 / start.elapsed().as_secs_f64();
+        bar.set_position(tr.step);
+        bar.set_message(format!("loss {loss:.4} (avg {:.4})  {rate:.2} steps/s", avg.unwrap()));
+        let mut entry = serde_json::json!({"step": tr.step, "loss": loss});
+        if args.val_every > 0 && tr.step % args.val_every == 0 && !val.items.is_empty() {
+            let vl = tr.validation_loss(&val, args.batch);
+            entry["val_loss"] = vl.into();
+            bar.println(format!("step {}: train loss {:.4}, validation loss {vl:.4}", tr.step, avg.unwrap()));
+        }
+        writeln!(log, "{entry}").with_context(|| format!("cannot write {}", log_path.display()))?;
+        let interrupted = stop.load(Ordering::SeqCst);
+        if tr.step % args.ckpt_every == 0 || tr.step == args.steps || interrupted {
+            last = Some(save(&tr, &args.out, &norm, &args)?);
+        }
+        if interrupted {
+            bar.abandon();
+            println!("interrupted: saved {} at step {}; continue with --resume", last.unwrap().display(), tr.step);
+            return Ok(());
+        }
+    }
+    bar.finish();
+    match last {
+        Some(d) => println!("done: {} steps, checkpoint {}", tr.step, d.display()),
+        None => println!("nothing to do: the run is already at step {}", tr.step),
+    }
+    Ok(())
+}

@@ -1,0 +1,326 @@
+//! The twin denoiser, its baselines and the DDPM sampler: GPU vs CPU, the symmetries the method
+//! relies on, padding, a short training run and `train` + `sample` end to end. Every parameter
+//! (the zero-initialised outputs included) is set to seeded random values first, so that no
+//! output layer makes a check pass trivially.
+
+use duet_tests::{assert_close, cpu, gpu, random};
+use engine::{Device, Tape};
+use model::denoiser::{Arch, Config, Denoiser, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
+use model::diffusion::{self, Clean, Diffusion, Request, Sampler};
+
+const ARCHS: [Arch; 3] = [Arch::Twin, Arch::TwinNoCross, Arch::Single];
+
+fn tiny(dev: &Device, arch: Arch) -> Denoiser {
+    let m = Denoiser::build(dev, &Config::named("tiny").unwrap(), arch);
+    m.params.init(dev, 7, true);
+    m
+}
+
+/// Inputs of B interactions of F frames: host motion [2B, F, 263], state [2B, 4], texts.
+struct Inputs {
+    motion: Vec<f32>,
+    state: Vec<f32>,
+    text: Vec<f32>,
+    text_len: Vec<usize>,
+    text_l: usize,
+    lengths: Vec<usize>,
+    t: Vec<u32>,
+    b: usize,
+    f: usize,
+}
+
+fn inputs(arch: Arch, b: usize, f: usize, lengths: Vec<usize>, seed: u64) -> Inputs {
+    let texts = b * arch.texts_per_pair();
+    let text_l = 5;
+    let text_len: Vec<usize> = (0..texts).map(|i| 5 - i % 3).collect();
+    let mut text = random(texts * text_l * TEXT_IN, seed + 2, 1.0);
+    // Padded token rows are zero, as the encoder gives them.
+    for (i, &n) in text_len.iter().enumerate() {
+        text[(i * text_l + n) * TEXT_IN..(i + 1) * text_l * TEXT_IN].fill(0.0);
+    }
+    Inputs {
+        motion: random(2 * b * f * MOTION_DIM, seed, 1.0),
+        state: random(2 * b * STATE_DIM, seed + 1, 1.0),
+        text,
+        text_len,
+        text_l,
+        lengths,
+        t: (0..b as u32).map(|i| 17 + 400 * i).collect(),
+        b,
+        f,
+    }
+}
+
+impl Inputs {
+    fn text(&self, dev: &Device) -> TextBatch {
+        TextBatch { tokens: dev.tensor(&[self.text_len.len(), self.text_l, TEXT_IN], &self.text), lengths: self.text_len.clone() }
+    }
+}
+
+/// The forward pass's (motion eps, state eps) on the host.
+fn forward(m: &Denoiser, x: &Inputs) -> (Vec<f32>, Vec<f32>) {
+    let dev = m.device();
+    let tape = Tape::no_grad(dev);
+    let v = m.params.bind(&tape);
+    let prep = m.prepare(&tape, &v);
+    let ctx = m.encode_text(&tape, &v, &x.text(dev));
+    let masks = m.masks(dev, &x.lengths, x.f);
+    let motion = tape.constant(&dev.tensor(&[2 * x.b, x.f, MOTION_DIM], &x.motion));
+    let state = tape.constant(&dev.tensor(&[2 * x.b, STATE_DIM], &x.state));
+    let time = tape.constant(&m.time_features(dev, &x.t));
+    let (em, es) = m.forward(&tape, &v, &prep, &motion, &state, &time, &masks, &ctx);
+    (em.value().to_vec(), es.value().to_vec())
+}
+
+#[test]
+fn parameter_counts_match_the_peer() {
+    let dev = cpu();
+    let small = Denoiser::build(&dev, &Config::named("small").unwrap(), Arch::Twin);
+    let n = small.params.count();
+    // twin.py's small config has 4,167,563 parameters; our pooled-text head is the same size.
+    assert_eq!(n, 4_167_563, "small twin has {n} parameters");
+    let paper = Denoiser::build(&dev, &Config::named("paper").unwrap(), Arch::Twin);
+    let n = paper.params.count() as f64 / 1e6;
+    assert!((n - 112.0).abs() < 2.0, "paper twin has {n:.1} M parameters");
+    assert!(small.params.names.iter().any(|s| s == "blocks.3.motion_cross_attn.q.weight"));
+}
+
+#[test]
+fn forward_gpu_matches_cpu() {
+    for arch in ARCHS {
+        let x = inputs(arch, 2, 6, vec![6, 4, 6, 3], 11);
+        let (cm, cs) = forward(&tiny(&cpu(), arch), &x);
+        let (gm, gs) = forward(&tiny(&gpu(), arch), &x);
+        assert_close(&format!("{arch} motion eps"), &gm, &cm, 1e-6, 1e-4);
+        assert_close(&format!("{arch} state eps"), &gs, &cs, 1e-6, 1e-4);
+    }
+}
+
+/// Loss and every parameter's gradient on one backend.
+fn grads(dev: &Device, arch: Arch) -> (f32, Vec<(String, Vec<f32>)>) {
+    let m = tiny(dev, arch);
+    let x = inputs(arch, 2, 5, vec![5, 3, 5, 3], 5);
+    let diff = Diffusion::new(dev);
+    let tape = Tape::new(dev);
+    let v = m.params.bind(&tape);
+    let prep = m.prepare(&tape, &v);
+    let ctx = m.encode_text(&tape, &v, &x.text(dev));
+    let masks = m.masks(dev, &x.lengths, x.f);
+    let clean = Clean { motion: dev.tensor(&[2 * x.b, x.f, MOTION_DIM], &x.motion), state: dev.tensor(&[2 * x.b, STATE_DIM], &x.state), lengths: x.lengths.clone() };
+    let noise = diffusion::training_noise(dev, clean.motion.shape(), 3, 9);
+    let loss = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx);
+    let g = tape.backward(&loss);
+    let out = m.params.names.iter().zip(&v).map(|(n, var)| (n.clone(), g.get(var).unwrap_or_else(|| panic!("{arch}: no gradient for {n}")).to_vec())).collect();
+    (loss.value().to_scalar(), out)
+}
+
+#[test]
+fn gradients_gpu_match_cpu() {
+    for arch in ARCHS {
+        let (lc, gc) = grads(&cpu(), arch);
+        let (lg, gg) = grads(&gpu(), arch);
+        assert_close(&format!("{arch} loss"), &[lg], &[lc], 1e-6, 1e-4);
+        for ((name, c), (_, g)) in gc.iter().zip(&gg) {
+            assert_close(&format!("{arch} d{name}"), g, c, 1e-6, 1e-3);
+        }
+    }
+}
+
+/// The same interactions with person 1 and person 2 exchanged (and their texts and lengths).
+fn swapped(x: &Inputs) -> Inputs {
+    let (b, f) = (x.b, x.f);
+    let half = |v: &[f32], per: usize| -> Vec<f32> { [&v[b * per..], &v[..b * per]].concat() };
+    let tl = x.text_l * TEXT_IN;
+    Inputs {
+        motion: half(&x.motion, f * MOTION_DIM),
+        state: half(&x.state, STATE_DIM),
+        text: half(&x.text, tl),
+        text_len: [&x.text_len[b..], &x.text_len[..b]].concat(),
+        text_l: x.text_l,
+        lengths: [&x.lengths[b..], &x.lengths[..b]].concat(),
+        t: x.t.clone(),
+        b,
+        f,
+    }
+}
+
+#[test]
+fn swapping_the_persons_swaps_the_outputs() {
+    for arch in [Arch::Twin, Arch::TwinNoCross] {
+        let m = tiny(&cpu(), arch);
+        let x = inputs(arch, 2, 6, vec![6, 4, 5, 4], 21);
+        let (m1, s1) = forward(&m, &x);
+        let (m2, s2) = forward(&m, &swapped(&x));
+        let n = 2 * x.f * MOTION_DIM;
+        assert_eq!([&m1[n..], &m1[..n]].concat(), m2, "{arch}: motion outputs are not swapped exactly");
+        assert_eq!([&s1[2 * STATE_DIM..], &s1[..2 * STATE_DIM]].concat(), s2, "{arch}: state outputs are not swapped exactly");
+    }
+}
+
+#[test]
+fn only_the_twin_lets_one_person_see_the_other() {
+    for (arch, coupled) in [(Arch::Twin, true), (Arch::TwinNoCross, false)] {
+        let m = tiny(&cpu(), arch);
+        let x = inputs(arch, 1, 5, vec![5, 5], 31);
+        let (a, _) = forward(&m, &x);
+        let mut y = inputs(arch, 1, 5, vec![5, 5], 31);
+        // Change person 2 (the second half of the motion rows) only.
+        let n = x.f * MOTION_DIM;
+        y.motion[n..].copy_from_slice(&random(n, 99, 1.0));
+        let (b, _) = forward(&m, &y);
+        let diff = a[..n].iter().zip(&b[..n]).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
+        if coupled {
+            assert!(diff > 1e-3, "{arch}: person 1's output ignores person 2 (max change {diff:e})");
+        } else {
+            assert_eq!(diff, 0.0, "{arch}: person 1's output depends on person 2");
+        }
+    }
+}
+
+#[test]
+fn padding_does_not_change_the_real_frames() {
+    for arch in ARCHS {
+        let m = tiny(&cpu(), arch);
+        let (b, short, long) = (2, 4, 7);
+        let lengths = vec![short, short - 1, short, short - 1];
+        let a = inputs(arch, b, short, lengths.clone(), 41);
+        // The same inputs padded with noise to 7 frames.
+        let mut p = inputs(arch, b, long, lengths.clone(), 42);
+        for s in 0..2 * b {
+            let src = &a.motion[s * short * MOTION_DIM..(s + 1) * short * MOTION_DIM];
+            p.motion[s * long * MOTION_DIM..s * long * MOTION_DIM + src.len()].copy_from_slice(src);
+        }
+        p.state = a.state.clone();
+        p.text = a.text.clone();
+        let (ma, sa) = forward(&m, &a);
+        let (mp, sp) = forward(&m, &p);
+        assert_close(&format!("{arch} state eps"), &sp, &sa, 1e-6, 1e-5);
+        for s in 0..2 * b {
+            let l = lengths[s] * MOTION_DIM;
+            let got = &mp[s * long * MOTION_DIM..s * long * MOTION_DIM + l];
+            let want = &ma[s * short * MOTION_DIM..s * short * MOTION_DIM + l];
+            assert_close(&format!("{arch} valid frames of sequence {s}"), got, want, 1e-6, 1e-5);
+        }
+    }
+}
+
+fn sample_steps(dev: &Device, sampler: Sampler, steps: usize, guidance: bool) -> (Vec<f32>, Vec<f32>) {
+    let m = tiny(dev, Arch::Twin);
+    let x = inputs(Arch::Twin, 2, 6, vec![6; 4], 51);
+    let text = x.text(dev);
+    let empty = TextBatch { tokens: dev.zeros(&[4, 1, TEXT_IN]), lengths: vec![0; 4] };
+    let diff = Diffusion::new(dev);
+    let req = Request { frames: 6, seed: 5, sampler, text: &text, guidance: guidance.then_some((2.5, &empty)), stop_after: Some(steps) };
+    let (xm, xs) = diffusion::sample(&m, &diff, &req, |_, _| {});
+    (xm.to_vec(), xs.to_vec())
+}
+
+#[test]
+fn ddpm_sampler_gpu_matches_cpu() {
+    for (sampler, guidance) in [(Sampler::Ddpm, false), (Sampler::Ddpm, true), (Sampler::Ddim { steps: 50 }, false)] {
+        let (cm, cs) = sample_steps(&cpu(), sampler, 4, guidance);
+        let (gm, gs) = sample_steps(&gpu(), sampler, 4, guidance);
+        assert_close(&format!("{sampler:?} guidance {guidance} motion"), &gm, &cm, 1e-6, 1e-4);
+        assert_close(&format!("{sampler:?} guidance {guidance} state"), &gs, &cs, 1e-6, 1e-4);
+    }
+}
+
+#[test]
+fn tiny_training_drops_the_loss() {
+    use model::text::SentenceFeatures;
+    use model::train::{Item, TrainSet, Trainer};
+    let dev = cpu();
+    // Four interactions: smooth motions, two texts.
+    let f = 8;
+    let items = (0..4)
+        .map(|i| {
+            let motion = (0..2 * f * MOTION_DIM).map(|k| ((k % MOTION_DIM) as f32 * 0.05 + i as f32 + (k / MOTION_DIM) as f32 * 0.1).sin()).collect();
+            Item { frames: f, motion, state: random(2 * STATE_DIM, i, 1.0), texts: vec![i as usize % 2, 1 - i as usize % 2] }
+        })
+        .collect();
+    let sentences = (0..2).map(|s| SentenceFeatures { tokens: random(3 * TEXT_IN, 70 + s, 1.0), len: 3, pooled: vec![0.0; TEXT_IN] }).collect();
+    let set = TrainSet { items, sentences };
+    let m = Denoiser::new(&dev, &Config::named("tiny").unwrap(), Arch::Twin, 1);
+    let mut tr = Trainer::new(m, 3);
+    let start = tr.validation_loss(&set, 4);
+    for _ in 0..300 {
+        tr.step(&set, 4, 1e-2, 0.0).unwrap();
+    }
+    let end = tr.validation_loss(&set, 4);
+    eprintln!("validation loss {start:.4} -> {end:.4}");
+    // Predicting zero noise scores 2 (two persons' unit-variance noise); the tiny model's
+    // 16-wide latent cannot carry all 263 noise dimensions, so its floor is not far below that.
+    assert!(end < 0.7 * start && end < 1.95, "training did not lower the loss enough: {start} -> {end}");
+}
+
+fn train_args(data: &std::path::Path, out: &std::path::Path, steps: u64) -> model::train::TrainArgs {
+    model::train::TrainArgs {
+        data: data.to_path_buf(),
+        arch: "twin".into(),
+        config: "tiny".into(),
+        out: out.to_path_buf(),
+        steps,
+        batch: 2,
+        lr: 2e-4,
+        labels: "oracle".into(),
+        cond_drop: 0.2,
+        resume: false,
+        backend: "cpu".into(),
+        seed: 0,
+        val_every: 3,
+        ckpt_every: 4,
+        text_model: None,
+    }
+}
+
+fn sample_args(ckpt: &std::path::Path, out: &std::path::Path) -> model::sample::SampleArgs {
+    model::sample::SampleArgs {
+        checkpoint: ckpt.to_path_buf(),
+        text: None,
+        actor: Some("a person pushes the other person".into()),
+        receiver: Some("a person is pushed by the other person".into()),
+        frames: 12,
+        count: 1,
+        seed: 0,
+        sampler: "ddim".into(),
+        steps: Some(5),
+        guidance: Some(2.0),
+        out: out.to_path_buf(),
+        backend: "cpu".into(),
+        text_model: None,
+    }
+}
+
+#[test]
+fn train_then_sample_end_to_end() {
+    let root = std::env::temp_dir().join(format!("duet-denoiser-e2e-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let data = root.join("data");
+    model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
+    let run = root.join("run");
+    model::train::run(train_args(&data, &run, 6)).unwrap();
+    assert!(run.join("ckpt-4/model.safetensors").is_file() && run.join("ckpt-6/train.safetensors").is_file(), "checkpoints missing");
+
+    // Resuming from step 4 replays steps 5 and 6 exactly.
+    let log = |dir: &std::path::Path| std::fs::read_to_string(dir.join("train-log.jsonl")).unwrap();
+    let first = log(&run);
+    let again = root.join("again");
+    model::train::run(train_args(&data, &again, 4)).unwrap();
+    model::train::run(model::train::TrainArgs { resume: true, ..train_args(&data, &again, 6) }).unwrap();
+    assert_eq!(log(&again), first, "the resumed run's loss curve differs");
+    assert!(model::train::run(train_args(&data, &run, 8)).unwrap_err().to_string().contains("--resume"));
+
+    let out = root.join("sample");
+    model::sample::run(sample_args(&run, &out)).unwrap();
+    for f in ["joints.npy", "features.npy", "state.npy", "person1.bvh", "person2.bvh", "preview.gif"] {
+        assert!(out.join(f).is_file(), "sample did not write {f}");
+    }
+    let joints = model::motion::npy::read(&out.join("joints.npy")).unwrap();
+    assert_eq!(joints.shape, vec![2, 13, 22, 3]);
+    // Bad flags get clear errors.
+    let err = |a: model::sample::SampleArgs| model::sample::run(a).unwrap_err().to_string();
+    assert!(err(model::sample::SampleArgs { frames: 500, ..sample_args(&run, &out) }).contains("--frames"));
+    assert!(err(model::sample::SampleArgs { actor: None, receiver: None, text: Some(" ".into()), ..sample_args(&run, &out) }).contains("empty"));
+    assert!(err(model::sample::SampleArgs { sampler: "ddpm".into(), ..sample_args(&run, &out) }).contains("ddim"));
+    let _ = std::fs::remove_dir_all(&root);
+}
