@@ -3,6 +3,7 @@
 
 mod kernels;
 mod text;
+mod train_step;
 
 use clap::{Parser, Subcommand};
 
@@ -20,6 +21,9 @@ enum Cmd {
     Kernels(kernels::Args),
     /// Sentences per second of the MiniLM text encoder, GPU and CPU.
     Text(text::Args),
+    /// Milliseconds per training step (forward, backward, AdamW) of a transformer block at the
+    /// small model's shapes, GPU and CPU, with the share of time in matmul.
+    TrainStep(train_step::Args),
 }
 
 fn main() {
@@ -27,6 +31,7 @@ fn main() {
     let result = match cli.cmd {
         Cmd::Kernels(args) => kernels::run(&args),
         Cmd::Text(args) => text::run(&args),
+        Cmd::TrainStep(args) => train_step::run(&args),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");

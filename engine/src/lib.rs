@@ -10,6 +10,7 @@ pub mod gpu;
 pub mod ops;
 pub mod optim;
 pub mod tape;
+pub mod trace;
 mod tensor;
 
 pub use cpu::Cpu;
