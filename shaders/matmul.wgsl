@@ -1,31 +1,26 @@
-// C[b] = A[b] · B[b] (+ bias), C row-major [batch, M, N]. Three entry points:
-// - `matmul_pack`: copies a strided matrix into a dense [rows, cols padded to 4] layout, so the
-//   register kernel reads aligned vec4s (A transposed to k-major, B with transpose or odd N).
-// - `matmul_reg`: for CPU adapters (lavapipe). One invocation accumulates a 16x8 tile of C in
-//   registers; the 16 invocations of a workgroup lie along N, so at each k every lane reads the
-//   same four A^T vec4s (a uniform load) and its own two B vec4s. No workgroup memory: on
-//   lavapipe a workgroup is a set of SIMD lanes on one thread and barriers only cost.
-// - `matmul_tiled`: for real GPUs. A 64x64 tile of C per workgroup of 16x16 invocations, A and B
-//   staged through workgroup memory in 16-deep slices (8 KiB), each invocation a 4x4 tile.
+// C[b] = A[b] · B[b] (+ bias), C row-major [batch, M, N], in two variants chosen by adapter type.
+//
+// Register-blocked, for CPU adapters (lavapipe runs a workgroup as SIMD lanes on one thread, so
+// workgroup memory and barriers only cost there): `matmul_reg16/8/4`. One invocation accumulates
+// a 16x8 (8x8, 4x8) tile of C in registers; the 16 invocations of a workgroup lie along N, so at
+// each k all lanes read the same A^T vec4s (one uniform load each) and each lane two vec4s of B.
+// A is read k-major (A^T, so a tile's rows at one k are contiguous) and B as vec4s along N: where
+// the operands are not stored so, `matmul_transpose` / `matmul_pack` make dense copies first.
+//
+// Shared-memory tiled, for real GPUs: `matmul_tiled`. A 64x64 tile of C per workgroup of 16x16
+// invocations (4x4 each), A and B staged through workgroup memory in 16-deep slices (8 KiB).
 
 struct Params {
     m: u32, n: u32, k: u32, has_bias: u32,
     // matmul_tiled: element strides of A and B (a batch stride of 0 shares the matrix).
     a_rs: u32, a_cs: u32, a_bs: u32, _p0: u32,
     b_rs: u32, b_cs: u32, b_bs: u32, _p1: u32,
-    // matmul_reg: vec4s per row and per batch entry of the packed A^T [K, M4] and of B [K, N4].
+    // matmul_reg: vec4s per row and per batch entry of A^T [K, M padded to whole tiles] and of
+    // B [K, N padded to 4] (a batch stride of 0 shares B).
     lda4: u32, a_bs4: u32, ldb4: u32, b_bs4: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c: array<f32>;
-
-fn store(bi: u32, m: u32, n: u32, v: f32) {
-    var o = v;
-    if (p.has_bias != 0u) { o += bias[n]; }
-    c[(bi * p.m + m) * p.n + n] = o;
-}
 
 // ---- packing ----
 
@@ -38,21 +33,53 @@ struct PackParams {
 @group(0) @binding(1) var<storage, read> src: array<f32>;
 @group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
 
-// dst[b][r][q] = src[b*bs + r*rs + (4q+j)*cs] for j < 4, zero past `cols`.
+// dst[b][r][q] = src[b*bs + r*rs + (4q+j)*cs] for j < 4, zero past `cols`. An invocation copies
+// a 4x4 block and neighbouring invocations take neighbouring rows, so a transpose of a row-major
+// matrix (rs = 1) reads each source cache line whole.
 @compute @workgroup_size(64)
 fn matmul_pack(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let t = gid.x + gid.y * nwg.x * 64u;
-    if (t >= pp.batch * pp.rows * pp.cols4) { return; }
-    let q = t % pp.cols4;
-    let r = (t / pp.cols4) % pp.rows;
-    let b = t / (pp.cols4 * pp.rows);
-    let base = b * pp.bs + r * pp.rs;
-    var v = vec4<f32>(0.0);
-    for (var j = 0u; j < 4u; j++) {
-        let col = q * 4u + j;
-        if (col < pp.cols) { v[j] = src[base + col * pp.cs]; }
+    let rows4 = (pp.rows + 3u) / 4u;
+    if (t >= pp.batch * rows4 * pp.cols4) { return; }
+    let rb = t % rows4;
+    let q = (t / rows4) % pp.cols4;
+    let b = t / (rows4 * pp.cols4);
+    for (var i = 0u; i < 4u; i++) {
+        let r = rb * 4u + i;
+        if (r >= pp.rows) { break; }
+        let base = b * pp.bs + r * pp.rs;
+        var v = vec4<f32>(0.0);
+        for (var j = 0u; j < 4u; j++) {
+            let col = q * 4u + j;
+            if (col < pp.cols) { v[j] = src[base + col * pp.cs]; }
+        }
+        dst[(b * pp.rows + r) * pp.cols4 + q] = v;
     }
-    dst[t] = v;
+}
+
+@group(0) @binding(1) var<storage, read> src4: array<vec4<f32>>;
+
+// The common case of the above as whole vec4s: dst[b] = src[b]^T for a row-major src with
+// cols % 4 == 0 (here rows, cols are the destination's: src is [cols, rows]). Rows of dst past
+// `cols4 * 4` repeat the last source row (never read as results).
+@compute @workgroup_size(64)
+fn matmul_transpose(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = gid.x + gid.y * nwg.x * 64u;
+    let rows4 = pp.rows / 4u;
+    if (t >= pp.batch * rows4 * pp.cols4) { return; }
+    let rb = t % rows4;
+    let q = (t / rows4) % pp.cols4;
+    let b = t / (rows4 * pp.cols4);
+    let base = b * pp.bs / 4u + rb;
+    let s0 = src4[base + min(4u * q, pp.cols - 1u) * rows4];
+    let s1 = src4[base + min(4u * q + 1u, pp.cols - 1u) * rows4];
+    let s2 = src4[base + min(4u * q + 2u, pp.cols - 1u) * rows4];
+    let s3 = src4[base + min(4u * q + 3u, pp.cols - 1u) * rows4];
+    let o = (b * pp.rows + 4u * rb) * pp.cols4 + q;
+    dst[o] = vec4(s0.x, s1.x, s2.x, s3.x);
+    dst[o + pp.cols4] = vec4(s0.y, s1.y, s2.y, s3.y);
+    dst[o + 2u * pp.cols4] = vec4(s0.z, s1.z, s2.z, s3.z);
+    dst[o + 3u * pp.cols4] = vec4(s0.w, s1.w, s2.w, s3.w);
 }
 
 // ---- register-blocked (CPU adapters) ----
@@ -60,60 +87,132 @@ fn matmul_pack(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
 @group(0) @binding(1) var<storage, read> at4: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
 
-@compute @workgroup_size(16)
-fn matmul_reg(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg: vec3<u32>) {
-    let n0 = (wg.x * 16u + lid.x) * 8u;
-    let m0 = wg.y * 16u;
-    let bi = wg.z;
-    // Clamp the vec4 columns once, outside the k loop: tiles that overhang M or N read valid
-    // (unused) data instead of paying a guard per load.
-    let ra = m0 / 4u;
-    let la = p.lda4 - 1u;
-    let ia0 = min(ra, la);
-    let ia1 = min(ra + 1u, la);
-    let ia2 = min(ra + 2u, la);
-    let ia3 = min(ra + 3u, la);
-    let lb = p.ldb4 - 1u;
-    let ib0 = min(n0 / 4u, lb);
-    let ib1 = min(n0 / 4u + 1u, lb);
-    var acc: array<vec4<f32>, 32>;
-    var ka = bi * p.a_bs4;
-    var kb = bi * p.b_bs4;
-    for (var kk = 0u; kk < p.k; kk++) {
-        let b0 = b4[kb + ib0];
-        let b1 = b4[kb + ib1];
-        let a0 = at4[ka + ia0];
-        let a1 = at4[ka + ia1];
-        let a2 = at4[ka + ia2];
-        let a3 = at4[ka + ia3];
-        for (var i = 0u; i < 4u; i++) {
-            acc[2u * i] = fma(vec4(a0[i]), b0, acc[2u * i]);
-            acc[2u * i + 1u] = fma(vec4(a0[i]), b1, acc[2u * i + 1u]);
-            acc[2u * i + 8u] = fma(vec4(a1[i]), b0, acc[2u * i + 8u]);
-            acc[2u * i + 9u] = fma(vec4(a1[i]), b1, acc[2u * i + 9u]);
-            acc[2u * i + 16u] = fma(vec4(a2[i]), b0, acc[2u * i + 16u]);
-            acc[2u * i + 17u] = fma(vec4(a2[i]), b1, acc[2u * i + 17u]);
-            acc[2u * i + 24u] = fma(vec4(a3[i]), b0, acc[2u * i + 24u]);
-            acc[2u * i + 25u] = fma(vec4(a3[i]), b1, acc[2u * i + 25u]);
-        }
-        ka += p.lda4;
-        kb += p.ldb4;
+// An invocation's tile is 8 columns by 16, 8 or 4 rows (the entry points below, for small M).
+// `acc` holds it as 2 vec4s per row and lives in registers (every index is constant once the
+// fixed-count loops unroll).
+
+// Column vec4 indices of lane `lane`, clamped once outside the k loop: tiles that overhang N read
+// valid (unused) data instead of paying a guard per load. A^T rows are padded to whole tiles.
+fn b_cols(wg: vec3<u32>, lane: u32) -> vec2<u32> {
+    let q = (wg.x * 16u + lane) * 2u;
+    return min(vec2(q, q + 1u), vec2(p.ldb4 - 1u));
+}
+
+// Rows 4r..4r+3 of the tile += (column of A^T) x (row of B).
+fn fma_quad(acc: ptr<function, array<vec4<f32>, 32>>, r: u32, av: vec4<f32>, b0: vec4<f32>, b1: vec4<f32>) {
+    for (var i = 0u; i < 4u; i++) {
+        (*acc)[8u * r + 2u * i] = fma(vec4(av[i]), b0, (*acc)[8u * r + 2u * i]);
+        (*acc)[8u * r + 2u * i + 1u] = fma(vec4(av[i]), b1, (*acc)[8u * r + 2u * i + 1u]);
     }
-    for (var i = 0u; i < 16u; i++) {
-        let m = m0 + i;
-        if (m >= p.m) { break; }
+}
+
+@group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> c4: array<vec4<f32>>;
+
+// Writes the tile: as whole vec4s where a row of C holds whole vec4s (N % 4 == 0) and the
+// tile's columns lie inside C, else element by element.
+fn store_tile(acc: ptr<function, array<vec4<f32>, 32>>, rows: u32, wg: vec3<u32>, lane: u32) {
+    let m0 = wg.y * rows;
+    let n0 = (wg.x * 16u + lane) * 8u;
+    let rows_here = min(rows, p.m - m0);
+    if (p.n % 4u == 0u && n0 + 8u <= p.n) {
+        var b0 = vec4<f32>(0.0);
+        var b1 = vec4<f32>(0.0);
+        if (p.has_bias != 0u) {
+            b0 = bias4[n0 / 4u];
+            b1 = bias4[n0 / 4u + 1u];
+        }
+        var o = ((wg.z * p.m + m0) * p.n + n0) / 4u;
+        for (var i = 0u; i < rows; i++) {
+            if (i >= rows_here) { break; }
+            c4[o] = (*acc)[2u * i] + b0;
+            c4[o + 1u] = (*acc)[2u * i + 1u] + b1;
+            o += p.n / 4u;
+        }
+        return;
+    }
+    for (var i = 0u; i < rows; i++) {
+        if (i >= rows_here) { break; }
         for (var j = 0u; j < 8u; j++) {
             let n = n0 + j;
             if (n >= p.n) { break; }
-            store(bi, m, n, acc[2u * i + j / 4u][j % 4u]);
+            var v = (*acc)[2u * i + j / 4u][j % 4u];
+            if (p.has_bias != 0u) { v += bias4[n / 4u][n % 4u]; }
+            let e = (wg.z * p.m + m0 + i) * p.n + n;
+            c4[e / 4u][e % 4u] = v;
         }
     }
+}
+
+@compute @workgroup_size(16)
+fn matmul_reg16(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id) wg: vec3<u32>) {
+    let ib = b_cols(wg, lane);
+    var acc: array<vec4<f32>, 32>;
+    var ka = wg.z * p.a_bs4 + wg.y * 4u;
+    var kb = wg.z * p.b_bs4;
+    for (var kk = 0u; kk < p.k; kk++) {
+        let b0 = b4[kb + ib.x];
+        let b1 = b4[kb + ib.y];
+        let a0 = at4[ka];
+        let a1 = at4[ka + 1u];
+        let a2 = at4[ka + 2u];
+        let a3 = at4[ka + 3u];
+        fma_quad(&acc, 0u, a0, b0, b1);
+        fma_quad(&acc, 1u, a1, b0, b1);
+        fma_quad(&acc, 2u, a2, b0, b1);
+        fma_quad(&acc, 3u, a3, b0, b1);
+        ka += p.lda4;
+        kb += p.ldb4;
+    }
+    store_tile(&acc, 16u, wg, lane);
+}
+
+@compute @workgroup_size(16)
+fn matmul_reg8(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id) wg: vec3<u32>) {
+    let ib = b_cols(wg, lane);
+    var acc: array<vec4<f32>, 32>;
+    var ka = wg.z * p.a_bs4 + wg.y * 2u;
+    var kb = wg.z * p.b_bs4;
+    for (var kk = 0u; kk < p.k; kk++) {
+        let b0 = b4[kb + ib.x];
+        let b1 = b4[kb + ib.y];
+        let a0 = at4[ka];
+        let a1 = at4[ka + 1u];
+        fma_quad(&acc, 0u, a0, b0, b1);
+        fma_quad(&acc, 1u, a1, b0, b1);
+        ka += p.lda4;
+        kb += p.ldb4;
+    }
+    store_tile(&acc, 8u, wg, lane);
+}
+
+@compute @workgroup_size(16)
+fn matmul_reg4(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id) wg: vec3<u32>) {
+    let ib = b_cols(wg, lane);
+    var acc: array<vec4<f32>, 32>;
+    var ka = wg.z * p.a_bs4 + wg.y;
+    var kb = wg.z * p.b_bs4;
+    for (var kk = 0u; kk < p.k; kk++) {
+        fma_quad(&acc, 0u, at4[ka], b4[kb + ib.x], b4[kb + ib.y]);
+        ka += p.lda4;
+        kb += p.ldb4;
+    }
+    store_tile(&acc, 4u, wg, lane);
 }
 
 // ---- shared-memory tiled (real GPUs) ----
 
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
+
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> c: array<f32>;
+
+fn store(bi: u32, m: u32, n: u32, v: f32) {
+    var o = v;
+    if (p.has_bias != 0u) { o += bias[n]; }
+    c[(bi * p.m + m) * p.n + n] = o;
+}
 
 var<workgroup> sa: array<array<f32, 64>, 16>; // [k][m]
 var<workgroup> sb: array<array<f32, 64>, 16>; // [k][n]

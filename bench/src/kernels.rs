@@ -3,7 +3,7 @@
 //! overhead. Every GPU/CPU ratio comes from the same run: each figure is the median of
 //! interleaved rounds, so a load spike hits all backends alike.
 
-use engine::ops::matmul::Matmul;
+use engine::ops::matmul::{register_tile_rows, Matmul};
 use engine::{Device, MatmulVariant};
 use serde_json::json;
 use std::time::Instant;
@@ -30,7 +30,15 @@ const MATMULS: &[(&str, usize, usize, usize, Option<f64>)] = &[
     ("style [64,128]x[128,1536]", 64, 128, 1536, Some(1.0 / 12.0)),
 ];
 
-const VARIANTS: &[(MatmulVariant, &str)] = &[(MatmulVariant::Register, "tile16x8"), (MatmulVariant::Tiled, "shared64x64")];
+/// The GPU variants; the register-blocked one is named by the tile it picks for each shape.
+const VARIANTS: [MatmulVariant; 2] = [MatmulVariant::Register, MatmulVariant::Tiled];
+
+fn variant_name(v: MatmulVariant, m: usize, n: usize) -> String {
+    match v {
+        MatmulVariant::Register => format!("tile{}x8", register_tile_rows(1, m, n)),
+        MatmulVariant::Tiled => "shared64x64".into(),
+    }
+}
 
 /// Seconds a timed batch of repetitions should last, so timer and submit noise stay small.
 const TARGET_S: f64 = 0.03;
@@ -59,7 +67,7 @@ pub fn run(args: &Args) -> Result<(), engine::Error> {
         println!("cpu:     {cpu_model} ({} threads); load average {load0:.2} at start", cpu_threads());
         println!("each figure: median of {rounds} interleaved rounds; ratio = GPU / CPU GFLOP/s of the same run\n");
         print!("{:<28}{:>10}", "matmul GFLOP/s", "cpu gemm");
-        for (_, name) in VARIANTS {
+        for name in ["register", "shared64x64"] {
             print!("{name:>13}{:>8}", "ratio");
         }
         println!("   goal");
@@ -73,7 +81,7 @@ pub fn run(args: &Args) -> Result<(), engine::Error> {
         let (ac, bc) = (cpu.tensor(&[m, k], &av), cpu.tensor(&[k, n], &bv));
         let (ag, bg) = (gpu.tensor(&[m, k], &av), gpu.tensor(&[k, n], &bv));
         let mut timers: Vec<Timer> = vec![Timer::new(&cpu, || drop(cpu.matmul(&ac, &bc, Matmul::default())))];
-        for &(v, _) in VARIANTS {
+        for v in VARIANTS {
             let (gpu, ag, bg) = (&gpu, &ag, &bg);
             timers.push(Timer::new(gpu, move || {
                 g.set_matmul_variant(v);
@@ -88,7 +96,8 @@ pub fn run(args: &Args) -> Result<(), engine::Error> {
         } else {
             print!("{label:<28}{cpu_gf:>10.1}");
         }
-        for (vi, (_, name)) in VARIANTS.iter().enumerate() {
+        for (vi, &v) in VARIANTS.iter().enumerate() {
+            let name = variant_name(v, m, n);
             let (gf, ratio) = (gflops[vi + 1], gflops[vi + 1] / cpu_gf);
             if args.json {
                 emit(json!({"op": "matmul", "m": m, "k": k, "n": n, "backend": "gpu", "variant": name, "gflops": r2(gf),
@@ -98,14 +107,14 @@ pub fn run(args: &Args) -> Result<(), engine::Error> {
             }
         }
         // The goal is for the variant this adapter would pick.
-        let vi = VARIANTS.iter().position(|(v, _)| *v == default_variant).unwrap();
+        let vi = VARIANTS.iter().position(|v| *v == default_variant).unwrap();
         let ratio = gflops[vi + 1] / cpu_gf;
         if let Some(goal) = goal {
-            goals.push((label, VARIANTS[vi].1, ratio, goal));
+            goals.push((label, variant_name(default_variant, m, n), ratio, goal));
         }
         if !args.json {
             match goal {
-                Some(goal) => println!("   {} ≥ 1/{:.0} ({})", VARIANTS[vi].1, 1.0 / goal, if ratio >= goal { "met" } else { "NOT met" }),
+                Some(goal) => println!("   {} ≥ 1/{:.0} ({})", variant_name(default_variant, m, n), 1.0 / goal, if ratio >= goal { "met" } else { "NOT met" }),
                 None => println!(),
             }
         }

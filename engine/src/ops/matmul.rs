@@ -4,6 +4,7 @@
 use super::u;
 use crate::gpu::{groups_for, Access, GpuBuf, KernelDef, MatmulVariant, WG};
 use crate::{Device, Gpu, Tensor};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 const PACK: KernelDef = KernelDef {
     name: "matmul_pack",
@@ -11,22 +12,31 @@ const PACK: KernelDef = KernelDef {
     entry: "matmul_pack",
     buffers: &[Access::Read, Access::ReadWrite],
 };
-const REGISTER: KernelDef = KernelDef {
-    name: "matmul_reg",
+const TRANSPOSE: KernelDef = KernelDef {
+    name: "matmul_transpose",
     files: &["matmul.wgsl"],
-    entry: "matmul_reg",
-    buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    entry: "matmul_transpose",
+    buffers: &[Access::Read, Access::ReadWrite],
 };
+/// `matmul_reg` with tiles of 16, 8 and 4 rows (x 8 columns) per invocation.
+const REGISTER: [KernelDef; 3] = [
+    KernelDef { name: "matmul_reg16", files: &["matmul.wgsl"], entry: "matmul_reg16", buffers: REG_BUFFERS },
+    KernelDef { name: "matmul_reg8", files: &["matmul.wgsl"], entry: "matmul_reg8", buffers: REG_BUFFERS },
+    KernelDef { name: "matmul_reg4", files: &["matmul.wgsl"], entry: "matmul_reg4", buffers: REG_BUFFERS },
+];
+const REG_BUFFERS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::ReadWrite];
 const TILED: KernelDef = KernelDef {
     name: "matmul_tiled",
     files: &["matmul.wgsl"],
     entry: "matmul_tiled",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
 };
-pub(crate) const KERNELS: &[&KernelDef] = &[&PACK, &REGISTER, &TILED];
+pub(crate) const KERNELS: &[&KernelDef] = &[&PACK, &TRANSPOSE, &REGISTER[0], &REGISTER[1], &REGISTER[2], &TILED];
 
-/// Output tile of one `matmul_reg` invocation, and its workgroup width (along N).
-const REG_TM: usize = 16;
+/// Rows of the register kernel's tiles (matching `REGISTER`) and their speed relative to the
+/// 16-row tile, as measured on lavapipe (Mesa 25, Xeon): fewer rows re-read B more often.
+const REG_TILES: [(usize, f64); 3] = [(16, 1.0), (8, 0.8), (4, 0.65)];
+/// Output columns of one `matmul_reg` invocation, and its workgroup width (along N).
 const REG_TN: usize = 8;
 const REG_WG: usize = 16;
 /// Output tile of one `matmul_tiled` workgroup.
@@ -90,6 +100,7 @@ impl Device {
         if let Some(bias) = opt.bias {
             assert_eq!(bias.numel(), g.n, "matmul bias {:?} for {} columns", bias.shape(), g.n);
         }
+        crate::trace::record_matmul(a.shape(), b.shape(), opt.ta, opt.tb, opt.bias.is_some());
         let shape: Vec<usize> = if a.rank() == 3 { vec![g.batch, g.m, g.n] } else { vec![g.m, g.n] };
         let c = self.empty(&shape);
         match self {
@@ -106,13 +117,16 @@ fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&Gpu
     let (m, n, k) = (u(g.m), u(g.n), u(g.k));
     match gpu.matmul_variant() {
         MatmulVariant::Register => {
-            // A^T as k-major rows of vec4s: A stored transposed with M % 4 == 0 is that already.
+            let tm = register_tile_rows(g.batch, g.m, g.n);
+            // A^T as k-major rows of vec4s, padded to whole tiles: A stored transposed is that
+            // already when M is a multiple of the tile height.
             let packed_a;
-            let (at, lda4, a_bs4) = if g.a_rs == 1 && g.a_cs == g.m && g.m % 4 == 0 {
+            let (at, lda4, a_bs4) = if g.a_rs == 1 && g.a_cs == g.m && g.m % tm == 0 {
                 (a, g.m / 4, g.a_bs / 4)
             } else {
-                packed_a = pack(gpu, a, g.batch, g.k, g.m, g.a_cs, g.a_rs, g.a_bs);
-                (&packed_a, g.m.div_ceil(4), g.k * g.m.div_ceil(4))
+                let mp = g.m.next_multiple_of(tm);
+                packed_a = pack(gpu, a, g.batch, g.k, g.m, mp, g.a_cs, g.a_rs, g.a_bs);
+                (&packed_a, mp / 4, g.k * mp / 4)
             };
             // B as rows of vec4s along N: row-major B with N % 4 == 0 is that already.
             let packed_b;
@@ -120,12 +134,13 @@ fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&Gpu
                 (b, g.n / 4, g.b_bs / 4)
             } else {
                 let shared = g.b_bs == 0;
-                packed_b = pack(gpu, b, if shared { 1 } else { g.batch }, g.k, g.n, g.b_rs, g.b_cs, g.b_bs);
+                packed_b = pack(gpu, b, if shared { 1 } else { g.batch }, g.k, g.n, g.n.next_multiple_of(4), g.b_rs, g.b_cs, g.b_bs);
                 (&packed_b, g.n.div_ceil(4), if shared { 0 } else { g.k * g.n.div_ceil(4) })
             };
             let w = [m, n, k, has_bias, 0, 0, 0, 0, 0, 0, 0, 0, u(lda4), u(a_bs4), u(ldb4), u(b_bs4)];
-            let groups = [u(g.n.div_ceil(REG_TN * REG_WG)), u(g.m.div_ceil(REG_TM)), u(g.batch)];
-            gpu.dispatch(&REGISTER, &w, &[at, bq, bias, c], groups);
+            let kernel = &REGISTER[REG_TILES.iter().position(|&(rows, _)| rows == tm).unwrap()];
+            let groups = [u(g.n.div_ceil(REG_TN * REG_WG)), u(g.m.div_ceil(tm)), u(g.batch)];
+            gpu.dispatch(kernel, &w, &[at, bq, bias, c], groups);
         }
         MatmulVariant::Tiled => {
             let w = [m, n, k, has_bias, u(g.a_rs), u(g.a_cs), u(g.a_bs), 0, u(g.b_rs), u(g.b_cs), u(g.b_bs), 0];
@@ -135,14 +150,44 @@ fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&Gpu
     }
 }
 
-/// A dense copy [batch, rows, cols rounded up to 4] of the strided matrix whose element (r, c) of
-/// batch entry i is `src[i * bs + r * rs + c * cs]`; the padding columns are zero.
+static FORCED_TILE: AtomicUsize = AtomicUsize::new(0);
+
+/// Makes the register-blocked variant use tiles of `rows` (16, 8 or 4) rows for every product,
+/// or (None) pick per product again: lets tests and benchmarks cover each tile on one adapter.
+pub fn force_register_tile(rows: Option<usize>) {
+    let rows = rows.unwrap_or(0);
+    assert!(rows == 0 || REG_TILES.iter().any(|t| t.0 == rows), "register tiles have {:?} rows, not {rows}", REG_TILES.map(|t| t.0));
+    FORCED_TILE.store(rows, Ordering::Relaxed);
+}
+
+/// Rows of the register kernel's tile for a product of `batch` [M, K]x[K, N]. Lavapipe runs each workgroup on one of
+/// its threads (one per core), so a product of few workgroups leaves cores idle: a shorter tile
+/// is slower per flop but may give more workgroups. Pick the shortest estimated time, modelled as
+/// (workgroups per thread, rounded up) x rows per tile / relative speed of that tile.
+pub fn register_tile_rows(batch: usize, m: usize, n: usize) -> usize {
+    let forced = FORCED_TILE.load(Ordering::Relaxed);
+    if forced != 0 {
+        return forced;
+    }
+    let threads = std::thread::available_parallelism().map(|t| t.get()).unwrap_or(1);
+    let cols = n.div_ceil(REG_TN * REG_WG);
+    let cost = |&(rows, speed): &(usize, f64)| (batch * m.div_ceil(rows) * cols).div_ceil(threads) as f64 * rows as f64 / speed;
+    let best = REG_TILES.iter().fold(REG_TILES[0], |best, t| if cost(t) < cost(&best) { *t } else { best });
+    best.0
+}
+
+/// A dense copy [batch, rows, padded] (padded >= cols, a multiple of 4) of the strided matrix whose
+/// element (r, c) of batch entry i is `src[i * bs + r * rs + c * cs]`; padding columns are zero.
 #[allow(clippy::too_many_arguments)]
-fn pack(gpu: &Gpu, src: &GpuBuf, batch: usize, rows: usize, cols: usize, rs: usize, cs: usize, bs: usize) -> GpuBuf {
-    let cols4 = cols.div_ceil(4);
+fn pack(gpu: &Gpu, src: &GpuBuf, batch: usize, rows: usize, cols: usize, padded: usize, rs: usize, cs: usize, bs: usize) -> GpuBuf {
+    let cols4 = padded / 4;
     let out = gpu.alloc(16 * (batch * rows * cols4) as u64, &|| format!("matmul operand packed to [{batch}, {rows}, {}]", 4 * cols4));
     let w = [u(rows), u(cols), u(batch), u(cols4), u(rs), u(cs), u(bs), 0];
-    gpu.dispatch(&PACK, &w, &[src, &out], groups_for(batch * rows * cols4, WG));
+    if rs == 1 && cs == rows && rows % 4 == 0 {
+        gpu.dispatch(&TRANSPOSE, &w, &[src, &out], groups_for(batch * rows / 4 * cols4, WG));
+        return out;
+    }
+    gpu.dispatch(&PACK, &w, &[src, &out], groups_for(batch * rows.div_ceil(4) * cols4, WG));
     out
 }
 
