@@ -174,7 +174,7 @@ pub fn parse(text: &str, name: &str) -> Result<Bvh> {
         .and_then(|v| v.trim().parse().ok())
         .filter(|v: &f64| *v > 0.0)
         .with_context(|| format!("{name}:{}: expected 'Frame Time: T' (T > 0), found '{}'", i + 1, l.trim()))?;
-    let mut frames = Vec::with_capacity(n_frames);
+    let mut frames = Vec::with_capacity(n_frames.min(lines.len()));
     for (i, l) in rest {
         let values = l
             .split_whitespace()

@@ -92,6 +92,9 @@ impl<'a> Lines<'a> {
 pub fn parse(text: &str, name: &str) -> Result<Recording> {
     let mut lines = Lines { lines: text.lines().collect(), pos: 0, name };
     let (frames, _) = lines.count("the frame count")?;
+    if frames > lines.lines.len() {
+        bail!("{name}:1: claims {frames} frames but the file has only {} lines", lines.lines.len());
+    }
     let mut bodies: Vec<Body> = Vec::new();
     let mut index: HashMap<String, usize> = HashMap::new();
     for f in 0..frames {

@@ -112,7 +112,7 @@ impl Person {
                 let t = f as f64 / FPS;
                 let s = |k: usize| {
                     let w = waves[k];
-                    style.sway * ((w[0] * 6.283 * t + w[1]).sin() + 0.5 * (w[2] * 6.283 * t + w[3]).sin())
+                    style.sway * ((w[0] * std::f64::consts::TAU * t + w[1]).sin() + 0.5 * (w[2] * std::f64::consts::TAU * t + w[3]).sin())
                 };
                 let mut p = base;
                 p.lean += s(0);
