@@ -61,6 +61,9 @@ pub struct Scene {
 /// An orthographic 3/4 view fitted to the whole clip.
 struct Camera {
     center: DVec3,
+    /// Floor axes of the grid: the direction the persons are apart along, and its normal.
+    across: DVec3,
+    side: DVec3,
     right: DVec3,
     up: DVec3,
     toward: DVec3,
@@ -71,14 +74,30 @@ struct Camera {
 
 impl Camera {
     fn fit(scene: &Scene, w: usize, h: usize, top: usize, bottom: usize) -> Self {
-        let roots: Vec<DVec3> = scene.persons.iter().map(|p| p.iter().map(|f| f[0]).sum::<DVec3>() / p.len() as f64).collect();
-        let center_floor = roots.iter().sum::<DVec3>() / roots.len() as f64 * DVec3::new(1.0, 0.0, 1.0);
-        // Look across the line joining the persons, turned 40 degrees, from 25 degrees above.
-        let across = if roots.len() >= 2 {
-            (roots[1] - roots[0]) * DVec3::new(1.0, 0.0, 1.0)
+        let flat = DVec3::new(1.0, 0.0, 1.0);
+        let n = scene.persons.iter().map(|p| p.len()).min().unwrap_or(1);
+        let all = scene.persons.iter().flatten().map(|f| f[0]);
+        let center_floor = all.clone().sum::<DVec3>() / all.count() as f64 * flat;
+        // Screen "across" is the floor direction along which the persons stay apart best (the
+        // 10th percentile of their separation over the clip); the camera then turns 40 degrees
+        // off the side view for a 3/4 view.
+        let across = if scene.persons.len() >= 2 {
+            let gaps: Vec<DVec3> = (0..n).map(|f| (scene.persons[1][f][0] - scene.persons[0][f][0]) * flat).collect();
+            let score = |r: DVec3| {
+                let mut sep: Vec<f64> = gaps.iter().map(|g| g.dot(r).abs()).collect();
+                sep.sort_by(f64::total_cmp);
+                sep[sep.len() / 10]
+            };
+            (0..36)
+                .map(|k| {
+                    let a = (k as f64 * 5.0).to_radians();
+                    DVec3::new(a.cos(), 0.0, a.sin())
+                })
+                .max_by(|a, b| score(*a).total_cmp(&score(*b)))
+                .unwrap_or(DVec3::X)
         } else {
             let p = &scene.persons[0][0];
-            (p[2] - p[1]) * DVec3::new(1.0, 0.0, 1.0)
+            (p[2] - p[1]) * flat
         };
         let across = across.try_normalize().unwrap_or(DVec3::X);
         let side = DVec3::Y.cross(across);
@@ -88,7 +107,7 @@ impl Camera {
         let toward = (horiz * el.cos() + DVec3::Y * el.sin()).normalize();
         let right = DVec3::Y.cross(toward).normalize();
         let up = toward.cross(right);
-        let mut cam = Camera { center: center_floor, right, up, toward, scale: 1.0, cx: 0.0, cy: 0.0 };
+        let mut cam = Camera { center: center_floor, across, side, right, up, toward, scale: 1.0, cx: 0.0, cy: 0.0 };
         let (mut lo, mut hi) = (glam::DVec2::splat(f64::INFINITY), glam::DVec2::splat(f64::NEG_INFINITY));
         for p in scene.persons.iter().flatten().flatten() {
             let (x, y, _) = cam.view(*p);
@@ -184,22 +203,23 @@ fn fit_scale(s: &str, width: usize) -> usize {
 }
 
 fn draw_frame(cv: &mut Canvas, cam: &Camera, scene: &Scene, f: usize) {
-    // Floor grid every 0.5 m around the persons.
-    let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+    // Floor grid every 0.5 m around the persons, laid along the view's floor axes.
+    let (mut lo, mut hi) = (glam::DVec2::splat(f64::INFINITY), glam::DVec2::splat(f64::NEG_INFINITY));
     for p in scene.persons.iter().flatten() {
-        lo = lo.min(p[0]);
-        hi = hi.max(p[0]);
+        let d = p[0] - cam.center;
+        let uv = glam::DVec2::new(d.dot(cam.across), d.dot(cam.side));
+        lo = lo.min(uv);
+        hi = hi.max(uv);
     }
     let step = 0.5;
-    let (x0, x1) = (((lo.x - 1.0) / step).floor() as i64, ((hi.x + 1.0) / step).ceil() as i64);
-    let (z0, z1) = (((lo.z - 1.0) / step).floor() as i64, ((hi.z + 1.0) / step).ceil() as i64);
-    for i in x0..=x1 {
-        let x = i as f64 * step;
-        cv.line(cam.screen(DVec3::new(x, 0.0, z0 as f64 * step)), cam.screen(DVec3::new(x, 0.0, z1 as f64 * step)), 0.5, GRID);
+    let (u0, u1) = (((lo.x - 1.0) / step).floor() as i64, ((hi.x + 1.0) / step).ceil() as i64);
+    let (v0, v1) = (((lo.y - 1.0) / step).floor() as i64, ((hi.y + 1.0) / step).ceil() as i64);
+    let at = |u: i64, v: i64| cam.screen(cam.center + cam.across * (u as f64 * step) + cam.side * (v as f64 * step));
+    for u in u0..=u1 {
+        cv.line(at(u, v0), at(u, v1), 0.5, GRID);
     }
-    for k in z0..=z1 {
-        let z = k as f64 * step;
-        cv.line(cam.screen(DVec3::new(x0 as f64 * step, 0.0, z)), cam.screen(DVec3::new(x1 as f64 * step, 0.0, z)), 0.5, GRID);
+    for v in v0..=v1 {
+        cv.line(at(u0, v), at(u1, v), 0.5, GRID);
     }
     let r = (0.022 * cam.scale).clamp(1.0, 4.0);
     // Shadows on the floor first, then the persons from far to near.
