@@ -8,7 +8,8 @@
 // the operands are not stored so, `matmul_transpose` / `matmul_pack` make dense copies first.
 //
 // Shared-memory tiled, for real GPUs: `matmul_tiled`. A 64x64 tile of C per workgroup of 16x16
-// invocations (4x4 each), A and B staged through workgroup memory in 16-deep slices (8 KiB).
+// invocations (4x4 elements each), A and B staged through workgroup memory in 16-deep slices
+// (8 KiB; WebGPU guarantees 16 KiB and 256 invocations).
 
 struct Params {
     m: u32, n: u32, k: u32, has_bias: u32,
@@ -214,8 +215,9 @@ fn store(bi: u32, m: u32, n: u32, v: f32) {
     c[(bi * p.m + m) * p.n + n] = o;
 }
 
-var<workgroup> sa: array<array<f32, 64>, 16>; // [k][m]
-var<workgroup> sb: array<array<f32, 64>, 16>; // [k][n]
+// [k][m] and [k][n]; rows of 65 so that a transposing store (k fastest) spreads over the banks.
+var<workgroup> sa: array<array<f32, 65>, 16>;
+var<workgroup> sb: array<array<f32, 65>, 16>;
 
 @compute @workgroup_size(16, 16)
 fn matmul_tiled(@builtin(local_invocation_index) li: u32, @builtin(local_invocation_id) lid: vec3<u32>,
@@ -250,19 +252,21 @@ fn matmul_tiled(@builtin(local_invocation_index) li: u32, @builtin(local_invocat
             sb[kb][nn] = w;
         }
         workgroupBarrier();
+        // Invocation (x, y) owns rows y + 16i and columns x + 16j: neighbours read neighbouring
+        // words of workgroup memory (no bank conflicts) and write neighbouring words of C.
         for (var kk = 0u; kk < 16u; kk++) {
-            let bv = vec4(sb[kk][lid.x * 4u], sb[kk][lid.x * 4u + 1u], sb[kk][lid.x * 4u + 2u], sb[kk][lid.x * 4u + 3u]);
+            let bv = vec4(sb[kk][lid.x], sb[kk][lid.x + 16u], sb[kk][lid.x + 32u], sb[kk][lid.x + 48u]);
             for (var i = 0u; i < 4u; i++) {
-                acc[i] = fma(vec4(sa[kk][lid.y * 4u + i]), bv, acc[i]);
+                acc[i] = fma(vec4(sa[kk][lid.y + 16u * i]), bv, acc[i]);
             }
         }
         workgroupBarrier();
     }
     for (var i = 0u; i < 4u; i++) {
-        let m = m_base + lid.y * 4u + i;
+        let m = m_base + lid.y + 16u * i;
         if (m >= p.m) { break; }
         for (var j = 0u; j < 4u; j++) {
-            let n = n_base + lid.x * 4u + j;
+            let n = n_base + lid.x + 16u * j;
             if (n >= p.n) { break; }
             store(bi, m, n, acc[i][j]);
         }
