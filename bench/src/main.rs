@@ -2,7 +2,9 @@
 //! path, measured in the same run. `bench text`: text-encoder sentences per second, GPU and CPU.
 
 mod kernels;
+mod sample;
 mod text;
+mod train;
 mod train_step;
 
 use clap::{Parser, Subcommand};
@@ -24,6 +26,12 @@ enum Cmd {
     /// Milliseconds per training step (forward, backward, AdamW) of a transformer block at the
     /// small model's shapes, GPU and CPU, with the share of time in matmul.
     TrainStep(train_step::Args),
+    /// Milliseconds per training step of the whole denoiser (forward, backward, AdamW), GPU and
+    /// CPU, with the PyTorch peer's workload.
+    Train(train::Args),
+    /// T=1000 sampling throughput of the denoiser, GPU and CPU: s per run, ms and dispatches
+    /// per step, GFLOP/s.
+    Sample(sample::Args),
 }
 
 fn main() {
@@ -32,6 +40,8 @@ fn main() {
         Cmd::Kernels(args) => kernels::run(&args),
         Cmd::Text(args) => text::run(&args),
         Cmd::TrainStep(args) => train_step::run(&args),
+        Cmd::Train(args) => train::run(&args).map_err(engine::Error::Invalid),
+        Cmd::Sample(args) => sample::run(&args).map_err(engine::Error::Invalid),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");

@@ -1,0 +1,114 @@
+//! `bench sample`: T=1000 DDPM sampling throughput of the denoiser on the GPU and the CPU:
+//! seconds per run, ms per step, dispatches per step and the achieved GFLOP/s, measured on a
+//! prefix of the run (`--measure` steps after one warm-up step) and extrapolated to `--steps`.
+
+use engine::{Backend, Device};
+use model::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, TEXT_IN};
+use model::diffusion::{self, Diffusion, Request, Sampler, STEPS};
+use std::time::Instant;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// tiny, small or paper.
+    #[arg(long, default_value = "small")]
+    config: String,
+    #[arg(long, default_value = "twin")]
+    arch: String,
+    /// Interactions sampled as one batch.
+    #[arg(long, default_value_t = 1)]
+    count: usize,
+    #[arg(long, default_value_t = 60)]
+    frames: usize,
+    /// Text tokens per person.
+    #[arg(long, default_value_t = 20)]
+    tokens: usize,
+    /// Steps of the run reported (1000: DDPM; fewer: DDIM).
+    #[arg(long, default_value_t = 1000)]
+    steps: usize,
+    /// Steps actually timed (0: all of them).
+    #[arg(long, default_value_t = 20)]
+    measure: usize,
+    /// gpu, cpu, or both.
+    #[arg(long, default_value = "both")]
+    backend: String,
+}
+
+/// Multiply-adds ×2 of one denoiser pass: every Linear and both attention products (text
+/// keys/values are computed once per sample and not counted).
+pub fn forward_flops(cfg: &Config, arch: Arch, b: usize, f: usize, l: usize) -> f64 {
+    let (d, e, ff) = (cfg.d as f64, cfg.emb() as f64, cfg.ff as f64);
+    let seqs = 2.0 * b as f64;
+    let rows = seqs * (f + 1) as f64;
+    let n = match arch {
+        Arch::Single => 2.0 * (f + 1) as f64,
+        _ => (f + 1) as f64,
+    };
+    let subl = arch.sublayers() as f64;
+    let texts = if arch == Arch::Single { b as f64 } else { seqs };
+    let mut per_block = rows * (3.0 * d * d + d * d + ff * d * 2.0 + subl * d * d);
+    per_block += rows * n * d * 2.0 + rows * l as f64 * d * 2.0;
+    if arch == Arch::Twin {
+        per_block += rows * 3.0 * d * d + rows * n * d * 2.0;
+    }
+    let heads = rows * (263.0 + 4.0) * d * 2.0;
+    let emb = texts * (d * e + e * e + e * cfg.blocks as f64 * subl * 2.0 * d);
+    2.0 * (cfg.blocks as f64 * per_block + heads + emb)
+}
+
+pub fn run(args: &Args) -> Result<(), String> {
+    let cfg = Config::named(&args.config).map_err(|e| e.to_string())?;
+    let arch = args.arch.parse::<Arch>().map_err(|e| e.to_string())?;
+    let backends: Vec<Backend> = match args.backend.as_str() {
+        "both" => vec![Backend::Gpu, Backend::Cpu],
+        b => vec![b.parse::<Backend>().map_err(|e| e.to_string())?],
+    };
+    let sampler = if args.steps >= STEPS { Sampler::Ddpm } else { Sampler::Ddim { steps: args.steps } };
+    let total = diffusion::timesteps(sampler).len();
+    let measure = if args.measure == 0 { total } else { args.measure.min(total) };
+    let (b, f, l) = (args.count, args.frames, args.tokens);
+    let flops = forward_flops(&cfg, arch, b, f, l);
+    println!("sampling: {arch} {}, {b} interaction(s) x {f} frames, {total} steps ({measure} timed), {:.2} GFLOP per step", cfg.name, flops / 1e9);
+    let mut results = Vec::new();
+    for backend in backends {
+        let dev = match Device::open(backend) {
+            Ok(d) => d,
+            Err(e) => {
+                println!("{backend:?}: skipped ({e})");
+                continue;
+            }
+        };
+        let model = Denoiser::new(&dev, &cfg, arch, 1);
+        let texts = b * arch.texts_per_pair();
+        let mut r = SplitMix::new(4);
+        let tokens: Vec<f32> = (0..texts * l * TEXT_IN).map(|_| r.normal() as f32).collect();
+        let text = TextBatch { tokens: dev.tensor(&[texts, l, TEXT_IN], &tokens), lengths: vec![l; texts] };
+        let diff = Diffusion::new(&dev);
+        let run = |steps: usize| {
+            let req = Request { frames: f, seed: 1, sampler, text: &text, guidance: None, stop_after: Some(steps) };
+            let (m, _) = diffusion::sample(&model, &diff, &req, |_, _| {});
+            let _ = m.to_vec();
+        };
+        // Warm-up: pipelines compile and the buffer pool fills.
+        run(1);
+        let d0 = dev.as_gpu().map(|g| g.stats().dispatches);
+        let start = Instant::now();
+        run(measure);
+        let secs = start.elapsed().as_secs_f64();
+        let per_step = secs / measure as f64;
+        let dispatches = dev.as_gpu().map(|g| (g.stats().dispatches - d0.unwrap()) as f64 / measure as f64);
+        println!(
+            "{:<5} {:>8.2} s per {total}-step run, {:>8.2} ms/step, {:>7.2} GFLOP/s{}  on {}",
+            format!("{backend:?}"),
+            per_step * total as f64,
+            per_step * 1e3,
+            flops / per_step / 1e9,
+            dispatches.map_or(String::new(), |d| format!(", {d:.0} dispatches/step")),
+            dev.describe()
+        );
+        results.push(per_step);
+    }
+    if let [g, c] = results[..] {
+        println!("gpu/cpu time ratio {:.2} (compare the GFLOP/s with `bench kernels` on the same machine)", g / c);
+    }
+    Ok(())
+}

@@ -1,0 +1,96 @@
+//! `bench train`: milliseconds per training step of the whole denoiser (forward,
+//! backward, AdamW) on the GPU and the CPU, with the PyTorch peer's workload: B interactions
+//! (2B person sequences) of 60 valid frames and 20 text tokens each.
+
+use engine::{Backend, Device, Tape, Tensor};
+use model::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
+use model::diffusion::{self, Clean};
+use model::train::Trainer;
+use std::time::Instant;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// tiny, small or paper.
+    #[arg(long, default_value = "small")]
+    config: String,
+    /// twin, twin-no-cross or single.
+    #[arg(long, default_value = "twin")]
+    arch: String,
+    /// Interactions per step.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    #[arg(long, default_value_t = 60)]
+    frames: usize,
+    #[arg(long, default_value_t = 20)]
+    tokens: usize,
+    /// Timed steps per backend (after one warm-up step); the median is reported.
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// gpu, cpu, or both.
+    #[arg(long, default_value = "both")]
+    backend: String,
+}
+
+fn values(n: usize, seed: u64) -> Vec<f32> {
+    let mut r = SplitMix::new(seed);
+    (0..n).map(|_| r.normal() as f32).collect()
+}
+
+/// (forward ms, backward ms, AdamW ms) of one step, each synced.
+fn step(tr: &mut Trainer, clean: &Clean, text: &TextBatch, t: &[u32], k: u32) -> [f64; 3] {
+    let dev = tr.model.device().clone();
+    let t0 = Instant::now();
+    let tape = Tape::new(&dev);
+    let (loss, v) = tr.loss(&tape, clean, text, t, k);
+    let _ = loss.value().to_scalar();
+    let t1 = Instant::now();
+    let grads = tape.backward(&loss);
+    let g: Vec<Option<Tensor>> = v.iter().map(|x| grads.get(x).cloned()).collect();
+    dev.sync();
+    let t2 = Instant::now();
+    tr.adam.update(&dev, &g, 2e-4);
+    dev.sync();
+    let t3 = Instant::now();
+    [t1 - t0, t2 - t1, t3 - t2].map(|d| d.as_secs_f64() * 1e3)
+}
+
+pub fn run(args: &Args) -> Result<(), String> {
+    let cfg = Config::named(&args.config).map_err(|e| e.to_string())?;
+    let arch = args.arch.parse::<Arch>().map_err(|e| e.to_string())?;
+    let backends: Vec<Backend> = match args.backend.as_str() {
+        "both" => vec![Backend::Gpu, Backend::Cpu],
+        b => vec![b.parse::<Backend>().map_err(|e| e.to_string())?],
+    };
+    let (b, f, l) = (args.batch, args.frames, args.tokens);
+    let texts = b * arch.texts_per_pair();
+    println!("denoiser training step: {arch} {} ({:.2} M parameters), {b} interactions x {f} frames, {l} text tokens", cfg.name, Denoiser::build(&Device::cpu(), &cfg, arch).params.count() as f64 / 1e6);
+    let mut results = Vec::new();
+    for backend in backends {
+        let dev = match Device::open(backend) {
+            Ok(d) => d,
+            Err(e) => {
+                println!("{backend:?}: skipped ({e})");
+                continue;
+            }
+        };
+        let mut tr = Trainer::new(Denoiser::new(&dev, &cfg, arch, 1), 1);
+        let clean = Clean {
+            motion: dev.tensor(&[2 * b, f, MOTION_DIM], &values(2 * b * f * MOTION_DIM, 1)),
+            state: dev.tensor(&[2 * b, STATE_DIM], &values(2 * b * STATE_DIM, 2)),
+            lengths: vec![f; 2 * b],
+        };
+        let text = TextBatch { tokens: dev.tensor(&[texts, l, TEXT_IN], &values(texts * l * TEXT_IN, 3)), lengths: vec![l; texts] };
+        let t: Vec<u32> = (0..b as u32).map(|i| (i * 31) % diffusion::STEPS as u32).collect();
+        step(&mut tr, &clean, &text, &t, 0);
+        let mut times: Vec<[f64; 3]> = (1..=args.steps as u32).map(|k| step(&mut tr, &clean, &text, &t, k)).collect();
+        times.sort_by(|x, y| x.iter().sum::<f64>().total_cmp(&y.iter().sum::<f64>()));
+        let m = times[times.len() / 2];
+        let total: f64 = m.iter().sum();
+        println!("{:<5} {:>8.1} ms/step  (forward {:.1}, backward {:.1}, AdamW {:.1})  on {}", format!("{backend:?}"), total, m[0], m[1], m[2], dev.describe());
+        results.push((backend, total));
+    }
+    if let [(_, g), (_, c)] = results[..] {
+        println!("gpu/cpu time ratio {:.2}", g / c);
+    }
+    Ok(())
+}
