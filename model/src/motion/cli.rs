@@ -18,12 +18,16 @@ pub enum DataCommand {
         /// Output folder (created; existing samples are overwritten).
         #[arg(long)]
         out: PathBuf,
+        /// Interactions in the train split (performers 0-29).
         #[arg(long, default_value_t = 4000)]
         train: usize,
+        /// Interactions in the val split (performers 30-34).
         #[arg(long, default_value_t = 600)]
         val: usize,
+        /// Interactions in the test split (performers 35-39).
         #[arg(long, default_value_t = 600)]
         test: usize,
+        /// Seed of everything random: performers, samples, roles, annotation ranks.
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
