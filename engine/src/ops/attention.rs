@@ -167,47 +167,51 @@ fn attention_cpu(cpu: &crate::Cpu, q: &Tensor, k: &Tensor, v: &Tensor, valid: &[
     }
 }
 
-/// Plain loops in f64 over each head: P from the scores, then the three gradients.
+/// Per head through gemm: P from the scores and the saved lse, dP = dO·Vᵀ, dS = P ⊙ (dP - D),
+/// then dQ = dS·K, dK = dSᵀ·Q, dV = Pᵀ·dO (scaled as the forward was).
 #[allow(clippy::too_many_arguments)]
 fn attention_backward_cpu(d: &Dims, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor, lse: &Tensor, d_o: &Tensor, valid: &[u32], dq: &Tensor, dk: &Tensor, dv: &Tensor) {
     let (qs, ks, vs, os, ls, dos) = (q.cpu(), k.cpu(), v.cpu(), o.cpu(), lse.cpu(), d_o.cpu());
     let (mut dqs, mut dks, mut dvs) = (dq.cpu_mut(), dk.cpu_mut(), dv.cpu_mut());
-    let (w, dh, scale) = (d.width, d.dh, d.scale as f64);
-    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum::<f64>();
-    let mut gq = vec![0f64; dh];
-    let (mut gk, mut gv) = (vec![0f64; d.lk * dh], vec![0f64; d.lk * dh]);
+    dks.fill(0.0);
+    dvs.fill(0.0);
+    let (w, dh, lq) = (d.width as isize, d.dh, d.lq);
+    let mut p = vec![0f32; lq * d.lk];
+    let mut ds = vec![0f32; lq * d.lk];
+    let none = gemm::Parallelism::None;
     for b in 0..d.b {
         let nk = (valid[b] as usize).min(d.lk);
         for h in 0..d.heads {
-            gk.fill(0.0);
-            gv.fill(0.0);
-            for i in 0..d.lq {
-                let qi = &qs[(b * d.lq + i) * w + h * dh..][..dh];
-                let oi = &os[(b * d.lq + i) * w + h * dh..][..dh];
-                let doi = &dos[(b * d.lq + i) * w + h * dh..][..dh];
-                let lse_i = ls[(b * d.heads + h) * d.lq + i] as f64;
-                let delta = dot(doi, oi);
-                gq.fill(0.0);
-                for j in 0..nk {
-                    let kj = &ks[(b * d.lk + j) * w + h * dh..][..dh];
-                    let vj = &vs[(b * d.lk + j) * w + h * dh..][..dh];
-                    let p = (dot(qi, kj) * scale - lse_i).exp();
-                    let ds = p * (dot(doi, vj) - delta) * scale;
-                    for c in 0..dh {
-                        gq[c] += ds * kj[c] as f64;
-                        gk[j * dh + c] += ds * qi[c] as f64;
-                        gv[j * dh + c] += p * doi[c] as f64;
-                    }
+            let qb = b * lq * d.width + h * dh;
+            let kb = b * d.lk * d.width + h * dh;
+            if nk == 0 {
+                for i in 0..lq {
+                    dqs[qb + i * d.width..qb + i * d.width + dh].fill(0.0);
                 }
-                for c in 0..dh {
-                    dqs[(b * d.lq + i) * w + h * dh + c] = gq[c] as f32;
+                continue;
+            }
+            let n = nk as isize;
+            // Safety: every view below is a [rows, dh] or [lq, nk] block inside its buffer.
+            unsafe {
+                // p = scale q kᵀ, ds = dO vᵀ
+                gemm::gemm(lq, nk, dh, p.as_mut_ptr(), 1, n, false, qs.as_ptr().add(qb), 1, w, ks.as_ptr().add(kb), w, 1, 0.0, d.scale, false, false, false, none);
+                gemm::gemm(lq, nk, dh, ds.as_mut_ptr(), 1, n, false, dos.as_ptr().add(qb), 1, w, vs.as_ptr().add(kb), w, 1, 0.0, 1.0, false, false, false, none);
+            }
+            for i in 0..lq {
+                let lse_i = ls[(b * d.heads + h) * lq + i] as f64;
+                let (oi, doi) = (&os[qb + i * d.width..][..dh], &dos[qb + i * d.width..][..dh]);
+                let delta: f64 = oi.iter().zip(doi).map(|(&x, &y)| x as f64 * y as f64).sum();
+                for j in 0..nk {
+                    let pij = (p[i * nk + j] as f64 - lse_i).exp();
+                    p[i * nk + j] = pij as f32;
+                    ds[i * nk + j] = (pij * (ds[i * nk + j] as f64 - delta) * d.scale as f64) as f32;
                 }
             }
-            for j in 0..d.lk {
-                for c in 0..dh {
-                    dks[(b * d.lk + j) * w + h * dh + c] = gk[j * dh + c] as f32;
-                    dvs[(b * d.lk + j) * w + h * dh + c] = gv[j * dh + c] as f32;
-                }
+            unsafe {
+                // dq = ds k, dk = dsᵀ q, dv = pᵀ dO
+                gemm::gemm(lq, dh, nk, dqs.as_mut_ptr().add(qb), 1, w, false, ds.as_ptr(), 1, n, ks.as_ptr().add(kb), 1, w, 0.0, 1.0, false, false, false, none);
+                gemm::gemm(nk, dh, lq, dks.as_mut_ptr().add(kb), 1, w, false, ds.as_ptr(), n, 1, qs.as_ptr().add(qb), 1, w, 0.0, 1.0, false, false, false, none);
+                gemm::gemm(nk, dh, lq, dvs.as_mut_ptr().add(kb), 1, w, false, p.as_ptr(), n, 1, dos.as_ptr().add(qb), 1, w, 0.0, 1.0, false, false, false, none);
             }
         }
     }

@@ -195,15 +195,21 @@ impl Device {
             Device::Cpu(_) => {
                 let (xa, xb) = (a.cpu(), b.cpu());
                 let mut o = out.cpu_mut();
-                for (i, v) in o.iter_mut().enumerate() {
-                    let (ia, ib) = plan.offsets(i);
-                    let (p, q) = (xa[ia], xb[ib]);
-                    *v = match op {
+                // Along the last collapsed axis each input is contiguous or constant, so index
+                // arithmetic runs once per row.
+                let last = plan.dims.len() - 1;
+                let (run, sa, sb) = (plan.dims[last], plan.sa[last], plan.sb[last]);
+                for (r, row) in o.chunks_mut(run.max(1)).enumerate() {
+                    let (ia, ib) = plan.offsets(r * run);
+                    let f = |p: f32, q: f32| match op {
                         BinaryOp::Add => p + q,
                         BinaryOp::Sub => p - q,
                         BinaryOp::Mul => p * q,
                         BinaryOp::Expand => q,
                     };
+                    for (j, v) in row.iter_mut().enumerate() {
+                        *v = f(xa[ia + j * sa], xb[ib + j * sb]);
+                    }
                 }
             }
             Device::Gpu(g) => {

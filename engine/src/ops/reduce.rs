@@ -40,10 +40,15 @@ impl Device {
             Device::Cpu(_) => {
                 let xs = x.cpu();
                 let mut o = out.cpu_mut();
+                // Rows of `inner` values are added whole, so memory is read in order.
+                let mut acc = vec![0f64; inner];
                 for a in 0..outer {
-                    for i in 0..inner {
-                        let s: f64 = (0..n).map(|j| xs[(a * n + j) * inner + i] as f64).sum();
-                        o[a * inner + i] = if mean { s / n as f64 } else { s } as f32;
+                    acc.fill(0.0);
+                    for row in xs[a * n * inner..(a + 1) * n * inner].chunks(inner.max(1)) {
+                        acc.iter_mut().zip(row).for_each(|(s, &x)| *s += x as f64);
+                    }
+                    for (i, s) in acc.iter().enumerate() {
+                        o[a * inner + i] = if mean { s / n as f64 } else { *s } as f32;
                     }
                 }
             }
