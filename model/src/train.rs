@@ -474,11 +474,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
         let rate = (tr.step - start_step) as f64 / start.elapsed().as_secs_f64();
         bar.set_position(tr.step);
         bar.set_message(format!("loss {loss:.4} (avg {:.4})  {rate:.2} steps/s", avg.unwrap()));
+        // Without a terminal the bar is hidden: log a plain line now and then instead.
+        if bar.is_hidden() && (tr.step % (args.steps / 20).max(1) == 0 || tr.step == args.steps) {
+            let eta = (args.steps - tr.step) as f64 / rate.max(1e-9);
+            println!("step {}/{}: loss {loss:.4} (avg {:.4}), {rate:.2} steps/s, ETA {eta:.0} s", tr.step, args.steps, avg.unwrap());
+        }
         let mut entry = serde_json::json!({"step": tr.step, "loss": loss});
         if args.val_every > 0 && tr.step % args.val_every == 0 && !val.items.is_empty() {
             let vl = tr.validation_loss(&val, args.batch);
             entry["val_loss"] = vl.into();
-            bar.println(format!("step {}: train loss {:.4}, validation loss {vl:.4}", tr.step, avg.unwrap()));
+            bar.suspend(|| println!("step {}: train loss {:.4}, validation loss {vl:.4}", tr.step, avg.unwrap()));
         }
         writeln!(log, "{entry}").with_context(|| format!("cannot write {}", log_path.display()))?;
         let interrupted = stop.load(Ordering::SeqCst);

@@ -322,5 +322,53 @@ fn train_then_sample_end_to_end() {
     assert!(err(model::sample::SampleArgs { frames: 500, ..sample_args(&run, &out) }).contains("--frames"));
     assert!(err(model::sample::SampleArgs { actor: None, receiver: None, text: Some(" ".into()), ..sample_args(&run, &out) }).contains("empty"));
     assert!(err(model::sample::SampleArgs { sampler: "ddpm".into(), ..sample_args(&run, &out) }).contains("ddim"));
+
+    // A checkpoint trained without condition drop refuses guidance.
+    let plain = root.join("plain");
+    model::train::run(model::train::TrainArgs { cond_drop: 0.0, ..train_args(&data, &plain, 2) }).unwrap();
+    assert!(err(sample_args(&plain, &out)).contains("--cond-drop"));
+
+    // `single`: one shared text, no role control.
+    let single = root.join("single");
+    model::train::run(model::train::TrainArgs { arch: "single".into(), ..train_args(&data, &single, 2) }).unwrap();
+    assert!(err(sample_args(&single, &out)).contains("single"));
+    let s_out = root.join("single-sample");
+    model::sample::run(model::sample::SampleArgs { actor: None, receiver: None, text: Some("two people shake hands".into()), guidance: None, count: 2, ..sample_args(&single, &s_out) }).unwrap();
+    assert!(s_out.join("sample-001/preview.gif").is_file());
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn role_labels_and_nan_loss() {
+    let root = std::env::temp_dir().join(format!("duet-denoiser-roles-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let data = root.join("data");
+    let manifest = model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 4 }, false).unwrap();
+    // Labels for every asymmetric sample, the actor slot flipped: accepted.
+    let samples: serde_json::Map<String, serde_json::Value> = manifest
+        .samples
+        .iter()
+        .filter(|e| !e.symmetric)
+        .map(|e| (e.id.clone(), serde_json::json!({"actor_slot": 1 - e.actor_slot.unwrap(), "confidence": 0.9})))
+        .collect();
+    let roles = root.join("roles.json");
+    std::fs::write(&roles, serde_json::json!({"dataset": manifest.hash, "samples": samples}).to_string()).unwrap();
+    let labelled = |out: &str, labels: &std::path::Path| model::train::TrainArgs { labels: labels.display().to_string(), ..train_args(&data, &root.join(out), 2) };
+    model::train::run(labelled("roles", &roles)).unwrap();
+    // Another data set's labels are refused.
+    let stale = root.join("stale.json");
+    std::fs::write(&stale, serde_json::json!({"dataset": "0123", "samples": {}}).to_string()).unwrap();
+    let e = model::train::run(labelled("stale", &stale)).unwrap_err().to_string();
+    assert!(e.contains("hash"), "{e}");
+    let unknown = root.join("unknown.json");
+    std::fs::write(&unknown, serde_json::json!({"dataset": manifest.hash, "samples": {"nope": {"actor_slot": 0, "confidence": 1.0}}}).to_string()).unwrap();
+    let e = model::train::run(labelled("unknown", &unknown)).unwrap_err().to_string();
+    assert!(e.contains("nope"), "{e}");
+
+    // An absurd learning rate blows the loss up: training stops and keeps the good checkpoint.
+    let run = root.join("nan");
+    let e = model::train::run(model::train::TrainArgs { lr: 1e30, ckpt_every: 1, ..train_args(&data, &run, 5) }).unwrap_err().to_string();
+    assert!(e.contains("the last good checkpoint is") && e.contains("ckpt-1"), "{e}");
+    assert_eq!(std::fs::read_to_string(run.join("latest")).unwrap().trim(), "ckpt-1");
     let _ = std::fs::remove_dir_all(&root);
 }
