@@ -49,17 +49,23 @@ fn unary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
 fn binary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * 64u;
     if (i >= bp.n) { return; }
-    // Decompose the output index from the last axis up, accumulating each input's offset.
-    var rest = i;
     var ia = 0u;
     var ib = 0u;
-    for (var d = bp.rank; d > 0u; d--) {
-        let k = d - 1u;
-        let n = bp.dims[k / 4u][k % 4u];
-        let c = rest % n;
-        rest = rest / n;
-        ia += c * bp.sa[k / 4u][k % 4u];
-        ib += c * bp.sb[k / 4u][k % 4u];
+    if (bp.rank == 1u) {
+        // One axis needs no integer division (slow on CPU adapters).
+        ia = i * bp.sa[0][0];
+        ib = i * bp.sb[0][0];
+    } else {
+        // Decompose the output index from the last axis up, accumulating each input's offset.
+        var rest = i;
+        for (var d = bp.rank; d > 0u; d--) {
+            let k = d - 1u;
+            let n = bp.dims[k / 4u][k % 4u];
+            let c = rest % n;
+            rest = rest / n;
+            ia += c * bp.sa[k / 4u][k % 4u];
+            ib += c * bp.sb[k / 4u][k % 4u];
+        }
     }
     let a = ba[ia];
     let b = bb[ib];

@@ -25,6 +25,9 @@ pub struct Args {
     /// Timed steps per backend (after one warm-up step); the median is reported.
     #[arg(long, default_value_t = 7)]
     steps: usize,
+    /// Also time each GPU kernel of one step on its own and list where the time goes.
+    #[arg(long)]
+    profile: bool,
 }
 
 /// Deterministic values in [-scale, scale].
@@ -151,6 +154,16 @@ pub fn run(a: &Args) -> Result<(), engine::Error> {
                 2.0 * (batch * m * n * k) as f64
             })
             .sum();
+        if let (true, Some(g)) = (a.profile, dev.as_gpu()) {
+            g.start_profile();
+            block.step(&dev, &mut opt);
+            let prof = g.take_profile();
+            let total: f64 = prof.iter().map(|p| p.2).sum();
+            println!("gpu kernels of one step, each dispatch awaited alone ({:.1} ms in all):", total * 1e3);
+            for (name, n, t) in prof {
+                println!("  {name:<28} {n:>4} dispatches {:>9.2} ms {:>5.1}%", t * 1e3, 100.0 * t / total);
+            }
+        }
         println!(
             "{:<4} {:>9.2} ms/step  matmul {:>8.2} ms = {:>4.1}% of the step ({} matmuls, {:.2} GFLOP/s in them)  on {}",
             if dev.is_gpu() { "gpu" } else { "cpu" },

@@ -45,6 +45,8 @@ pub struct Gpu {
     /// A 16-byte buffer bound where a kernel's optional input is absent.
     pub(crate) dummy: GpuBuf,
     matmul_variant: Mutex<MatmulVariant>,
+    /// Seconds and count per kernel when profiling (each dispatch then runs alone, awaited).
+    profile: Mutex<Option<HashMap<&'static str, (u64, f64)>>>,
 }
 
 struct Kernel {
@@ -140,6 +142,7 @@ impl Gpu {
             params,
             dummy,
             matmul_variant: Mutex::new(variant),
+            profile: Mutex::new(None),
         })
     }
 
@@ -303,6 +306,30 @@ impl Gpu {
         if full {
             self.flush();
         }
+        if self.profile.lock().unwrap().is_some() {
+            let t0 = std::time::Instant::now();
+            self.sync();
+            let dt = t0.elapsed().as_secs_f64();
+            if let Some(p) = self.profile.lock().unwrap().as_mut() {
+                let e = p.entry(def.name).or_insert((0, 0.0));
+                e.0 += 1;
+                e.1 += dt;
+            }
+        }
+    }
+
+    /// Starts timing every kernel: each dispatch is submitted and awaited on its own, so the
+    /// figures include one submit each and the step runs slower; use for where-does-time-go only.
+    pub fn start_profile(&self) {
+        self.sync();
+        *self.profile.lock().unwrap() = Some(HashMap::new());
+    }
+
+    /// Stops timing and returns (kernel, dispatches, seconds), most time first.
+    pub fn take_profile(&self) -> Vec<(&'static str, u64, f64)> {
+        let mut v: Vec<_> = self.profile.lock().unwrap().take().unwrap_or_default().into_iter().map(|(k, (n, t))| (k, n, t)).collect();
+        v.sort_by(|a, b| b.2.partial_cmp(&a.2).unwrap());
+        v
     }
 
     fn bind_group(&self, def: &'static KernelDef, kernel: &Kernel, buffers: &[&GpuBuf]) -> wgpu::BindGroup {
