@@ -25,6 +25,8 @@ const SHAPES: &[(usize, usize, usize, usize)] = &[
     (4, 7, 127, 65),
     (3, 7, 20, 9),
     (2, 33, 64, 65),
+    // Empty inner size: C = bias (or 0).
+    (2, 5, 0, 6),
 ];
 
 fn run(dev: &Device, a: (&[usize], &[f32]), b: (&[usize], &[f32]), bias: Option<&[f32]>, ta: bool, tb: bool) -> Vec<f32> {
