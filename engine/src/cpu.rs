@@ -30,3 +30,17 @@ impl Cpu {
         format!("CPU: {model} ({} threads)", self.threads)
     }
 }
+
+/// Runs `f(first_unit, chunk)` over `out` cut into chunks of whole units (rows of `unit`
+/// values), in parallel when there is enough work to pay for it.
+pub(crate) fn par_units(out: &mut [f32], unit: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    use rayon::prelude::*;
+    const MIN_CHUNK: usize = 1 << 14;
+    let unit = unit.max(1);
+    let units_per_chunk = MIN_CHUNK.div_ceil(unit).max(1);
+    if out.len() <= units_per_chunk * unit {
+        f(0, out);
+        return;
+    }
+    out.par_chunks_mut(units_per_chunk * unit).enumerate().for_each(|(c, chunk)| f(c * units_per_chunk, chunk));
+}

@@ -2,6 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
+use crate::cpu::par_units;
 use crate::{Device, Tensor};
 
 const UNARY: KernelDef = KernelDef {
@@ -79,15 +80,16 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let xs = x.cpu();
-                let mut ys = y.cpu_mut();
-                for (o, &v) in ys.iter_mut().zip(xs.iter()) {
-                    *o = match op {
-                        UnaryOp::Fill => a,
-                        UnaryOp::Affine => a * v + b,
-                        UnaryOp::Gelu => gelu_ref(v),
-                        UnaryOp::Silu => silu_ref(v),
-                    };
-                }
+                par_units(&mut y.cpu_mut(), 1, |at, ys| {
+                    for (o, &v) in ys.iter_mut().zip(&xs[at..]) {
+                        *o = match op {
+                            UnaryOp::Fill => a,
+                            UnaryOp::Affine => a * v + b,
+                            UnaryOp::Gelu => gelu_ref(v),
+                            UnaryOp::Silu => silu_ref(v),
+                        };
+                    }
+                });
             }
             Device::Gpu(g) => g.dispatch(&UNARY, &[op as u32, u(x.numel()), f(a), f(b)], &[x.buf(), y.buf()], groups_for(x.numel(), WG)),
         }
@@ -129,11 +131,13 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let (xs, ds) = (x.cpu(), dy.cpu());
-                let mut o = dx.cpu_mut();
-                for i in 0..xs.len() {
-                    let d = if op == UnaryOp::Gelu { gelu_grad_ref(xs[i]) } else { silu_grad_ref(xs[i]) };
-                    o[i] = (ds[i] as f64 * d) as f32;
-                }
+                par_units(&mut dx.cpu_mut(), 1, |at, o| {
+                    for (i, v) in o.iter_mut().enumerate() {
+                        let x = xs[at + i];
+                        let d = if op == UnaryOp::Gelu { gelu_grad_ref(x) } else { silu_grad_ref(x) };
+                        *v = (ds[at + i] as f64 * d) as f32;
+                    }
+                });
             }
             Device::Gpu(g) => g.dispatch(&UNARY_BACKWARD, &[op as u32, u(x.numel()), 0, 0], &[x.buf(), dy.buf(), dx.buf()], groups_for(x.numel(), WG)),
         }
@@ -194,23 +198,24 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let (xa, xb) = (a.cpu(), b.cpu());
-                let mut o = out.cpu_mut();
                 // Along the last collapsed axis each input is contiguous or constant, so index
                 // arithmetic runs once per row.
                 let last = plan.dims.len() - 1;
-                let (run, sa, sb) = (plan.dims[last], plan.sa[last], plan.sb[last]);
-                for (r, row) in o.chunks_mut(run.max(1)).enumerate() {
-                    let (ia, ib) = plan.offsets(r * run);
-                    let f = |p: f32, q: f32| match op {
-                        BinaryOp::Add => p + q,
-                        BinaryOp::Sub => p - q,
-                        BinaryOp::Mul => p * q,
-                        BinaryOp::Expand => q,
-                    };
-                    for (j, v) in row.iter_mut().enumerate() {
-                        *v = f(xa[ia + j * sa], xb[ib + j * sb]);
+                let (run, sa, sb) = (plan.dims[last].max(1), plan.sa[last], plan.sb[last]);
+                let f = |p: f32, q: f32| match op {
+                    BinaryOp::Add => p + q,
+                    BinaryOp::Sub => p - q,
+                    BinaryOp::Mul => p * q,
+                    BinaryOp::Expand => q,
+                };
+                par_units(&mut out.cpu_mut(), run, |r0, rows| {
+                    for (r, row) in rows.chunks_mut(run).enumerate() {
+                        let (ia, ib) = plan.offsets((r0 + r) * run);
+                        for (j, v) in row.iter_mut().enumerate() {
+                            *v = f(xa[ia + j * sa], xb[ib + j * sb]);
+                        }
                     }
-                }
+                });
             }
             Device::Gpu(g) => {
                 let n = out.numel();

@@ -2,6 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
+use crate::cpu::par_units;
 use crate::{Device, Tensor};
 
 const LAYERNORM: KernelDef = KernelDef {
@@ -42,23 +43,31 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let xs = x.cpu();
-                let (mut ys, mut st) = (y.cpu_mut(), stats.cpu_mut());
                 let gb = affine.map(|(g, b)| (g.cpu(), b.cpu()));
-                for r in 0..rows {
-                    let row = &xs[r * width..(r + 1) * width];
-                    let mean = row.iter().map(|&v| v as f64).sum::<f64>() / width as f64;
-                    let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / width as f64;
-                    let rstd = 1.0 / (var + eps as f64).sqrt();
-                    for j in 0..width {
-                        let mut h = (row[j] as f64 - mean) * rstd;
-                        if let Some((g, b)) = &gb {
-                            h = h * g[j] as f64 + b[j] as f64;
-                        }
-                        ys[r * width + j] = h as f32;
+                // (mean, 1/std) per row first, then the normalised rows, both in parallel.
+                par_units(&mut stats.cpu_mut(), 2, |r0, st| {
+                    for (r, pair) in st.chunks_mut(2).enumerate() {
+                        let row = &xs[(r0 + r) * width..(r0 + r + 1) * width];
+                        let mean = row.iter().map(|&v| v as f64).sum::<f64>() / width as f64;
+                        let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / width as f64;
+                        pair[0] = mean as f32;
+                        pair[1] = (1.0 / (var + eps as f64).sqrt()) as f32;
                     }
-                    st[2 * r] = mean as f32;
-                    st[2 * r + 1] = rstd as f32;
-                }
+                });
+                let st = stats.cpu();
+                par_units(&mut y.cpu_mut(), width, |r0, ys| {
+                    for (r, out) in ys.chunks_mut(width.max(1)).enumerate() {
+                        let (mean, rstd) = (st[2 * (r0 + r)] as f64, st[2 * (r0 + r) + 1] as f64);
+                        let row = &xs[(r0 + r) * width..];
+                        for j in 0..width {
+                            let mut h = (row[j] as f64 - mean) * rstd;
+                            if let Some((g, b)) = &gb {
+                                h = h * g[j] as f64 + b[j] as f64;
+                            }
+                            out[j] = h as f32;
+                        }
+                    }
+                });
             }
             Device::Gpu(gpu) => {
                 let (g, b) = match affine {
@@ -89,18 +98,26 @@ impl Device {
             Device::Cpu(_) => {
                 let (xs, st, ds) = (x.cpu(), stats.cpu(), dy.cpu());
                 let g = gain.map(|g| g.cpu());
-                let mut o = dx.cpu_mut();
+                let xh = |r: usize, j: usize| (xs[r * width + j] as f64 - st[2 * r] as f64) * st[2 * r + 1] as f64;
+                par_units(&mut dx.cpu_mut(), width, |r0, o| {
+                    for (k, out) in o.chunks_mut(width.max(1)).enumerate() {
+                        let r = r0 + k;
+                        let gy = |j: usize| ds[r * width + j] as f64 * g.as_ref().map_or(1.0, |g| g[j] as f64);
+                        let m1 = (0..width).map(gy).sum::<f64>() / width as f64;
+                        let m2 = (0..width).map(|j| gy(j) * xh(r, j)).sum::<f64>() / width as f64;
+                        let rstd = st[2 * r + 1] as f64;
+                        for j in 0..width {
+                            out[j] = (rstd * (gy(j) - m1 - xh(r, j) * m2)) as f32;
+                        }
+                    }
+                });
                 let (mut dg, mut db) = (vec![0f64; width], vec![0f64; width]);
-                for r in 0..rows {
-                    let (mean, rstd) = (st[2 * r] as f64, st[2 * r + 1] as f64);
-                    let xh = |j: usize| (xs[r * width + j] as f64 - mean) * rstd;
-                    let gy = |j: usize| ds[r * width + j] as f64 * g.as_ref().map_or(1.0, |g| g[j] as f64);
-                    let m1 = (0..width).map(gy).sum::<f64>() / width as f64;
-                    let m2 = (0..width).map(|j| gy(j) * xh(j)).sum::<f64>() / width as f64;
-                    for j in 0..width {
-                        o[r * width + j] = (rstd * (gy(j) - m1 - xh(j) * m2)) as f32;
-                        dg[j] += ds[r * width + j] as f64 * xh(j);
-                        db[j] += ds[r * width + j] as f64;
+                if params.is_some() {
+                    for r in 0..rows {
+                        for j in 0..width {
+                            dg[j] += ds[r * width + j] as f64 * xh(r, j);
+                            db[j] += ds[r * width + j] as f64;
+                        }
                     }
                 }
                 if let Some((pg, pb)) = &params {
