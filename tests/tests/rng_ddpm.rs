@@ -101,3 +101,21 @@ fn rng_polynomials_match_libm() {
         assert!((got - want).abs() < 2e-6, "counter {i}: {got} vs {want}");
     }
 }
+
+#[test]
+fn timestep_embedding_follows_the_formula() {
+    use engine::ops::ddpm::timestep_table;
+    let (steps, dim) = (1000, 128);
+    let table = timestep_table(steps, dim);
+    let ts = [0u32, 1, 500, 999];
+    for d in [gpu(), cpu()] {
+        let got = d.timestep_embedding(&d.tensor(&[steps, dim], &table), &d.ids(&ts)).to_vec();
+        for (r, &t) in ts.iter().enumerate() {
+            for i in [0usize, 1, 17, 63] {
+                let a = t as f64 * 10000f64.powf(-(i as f64) / 64.0);
+                assert!((got[r * dim + i] as f64 - a.cos()).abs() < 1e-6, "{}: cos t={t} i={i}", d.describe());
+                assert!((got[r * dim + 64 + i] as f64 - a.sin()).abs() < 1e-6, "{}: sin t={t} i={i}", d.describe());
+            }
+        }
+    }
+}

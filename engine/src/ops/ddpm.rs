@@ -63,7 +63,28 @@ impl Schedule {
     }
 }
 
+/// Sinusoidal timestep features for t = 0..steps as a [steps, dim] table: cos(t f_i) in the
+/// first half and sin(t f_i) in the second, f_i = 10000^(-i / (dim/2)) (MotionDiffuse's order).
+/// Built on the host once; [`Device::timestep_embedding`] gathers the rows of each step.
+pub fn timestep_table(steps: usize, dim: usize) -> Vec<f32> {
+    let half = dim / 2;
+    let mut out = vec![0f32; steps * dim];
+    for t in 0..steps {
+        for i in 0..half {
+            let a = t as f64 * (-(10000f64.ln()) * i as f64 / half as f64).exp();
+            out[t * dim + i] = a.cos() as f32;
+            out[t * dim + half + i] = a.sin() as f32;
+        }
+    }
+    out
+}
+
 impl Device {
+    /// Rows of a [`timestep_table`] (on this device) for each sequence's timestep: [ts.len(), dim].
+    pub fn timestep_embedding(&self, table: &Tensor, ts: &Ids) -> Tensor {
+        self.gather_rows(table, ts)
+    }
+
     /// The schedule as a device tensor [T, 8] for [`Device::ddpm_step`] and [`Device::q_sample`].
     pub fn schedule_table(&self, s: &Schedule) -> Tensor {
         self.tensor(&[s.steps(), COLUMNS], &s.table())
