@@ -105,10 +105,23 @@ pub fn run(args: &Args) -> Result<(), String> {
             dispatches.map_or(String::new(), |d| format!(", {d:.0} dispatches/step")),
             dev.describe()
         );
+        // The matmul bench's figure at this model's main shape, measured here for the ratio.
+        let rows = 2 * b * (f + 1);
+        let a = dev.tensor(&[rows, cfg.d], &vec![0.5; rows * cfg.d]);
+        let w = dev.tensor(&[cfg.d, 2 * cfg.ff], &vec![0.25; cfg.d * 2 * cfg.ff]);
+        let _ = dev.matmul(&a, &w, Default::default()).to_vec();
+        let reps = 20;
+        let start = Instant::now();
+        for _ in 0..reps {
+            drop(dev.matmul(&a, &w, Default::default()));
+        }
+        dev.sync();
+        let mm = 2.0 * (rows * cfg.d * 2 * cfg.ff) as f64 * reps as f64 / start.elapsed().as_secs_f64() / 1e9;
+        println!("      matmul [{rows}, {}] x [{}, {}]: {mm:.2} GFLOP/s; the sampler reaches {:.0}% of it", cfg.d, cfg.d, 2 * cfg.ff, 100.0 * flops / per_step / 1e9 / mm);
         results.push(per_step);
     }
     if let [g, c] = results[..] {
-        println!("gpu/cpu time ratio {:.2} (compare the GFLOP/s with `bench kernels` on the same machine)", g / c);
+        println!("gpu/cpu time ratio {:.2}", g / c);
     }
     Ok(())
 }

@@ -107,46 +107,55 @@ pub fn timesteps(sampler: Sampler) -> Vec<usize> {
 
 /// Runs the sampler; `progress(done, total)` is called after each step is recorded (on the GPU
 /// the work is submitted but not awaited). Returns normalised motion [2B, F, 263] and state [2B, 4].
-pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
+pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
     let dev = model.device();
     let tape = Tape::no_grad(dev);
     let v = model.params.bind(&tape);
     let prep = model.prepare(&tape, &v);
     let count = req.text.lengths.len() / model.arch.texts_per_pair();
-    let b2 = 2 * count;
     let cond = model.encode_text(&tape, &v, req.text);
     let uncond = req.guidance.map(|(s, t)| (s, model.encode_text(&tape, &v, t)));
-    let masks = model.masks(dev, &vec![req.frames; b2], req.frames);
+    let masks = model.masks(dev, &vec![req.frames; 2 * count], req.frames);
     // Sinusoidal features of every timestep, sliced per step (no upload inside the loop).
     let all_t: Vec<u32> = (0..STEPS as u32).collect();
     let sin = tape.constant(&dev.tensor(&[STEPS, model.cfg.d], &crate::denoiser::timestep_embedding(&all_t, model.cfg.d)));
-
-    let mut xm = dev.randn(&[b2, req.frames, MOTION_DIM], req.seed, 0);
-    let mut xs = dev.randn(&[b2, STATE_DIM], req.seed, 1);
-    let ts = timesteps(req.sampler);
-    let run = req.stop_after.unwrap_or(ts.len()).min(ts.len());
-    for (i, &t) in ts.iter().take(run).enumerate() {
+    let denoise = |xm: &Tensor, xs: &Tensor, t: usize| -> (Tensor, Tensor) {
         let time = tape.slice(&sin, 0, t, 1);
         let eps = |text: &TextContext| -> (Tensor, Tensor) {
-            let (m, s) = model.forward(&tape, &v, &prep, &tape.constant(&xm), &tape.constant(&xs), &time, &masks, text);
+            let (m, s) = model.forward(&tape, &v, &prep, &tape.constant(xm), &tape.constant(xs), &time, &masks, text);
             (m.value().clone(), s.value().clone())
         };
-        let (mut em, mut es) = eps(&cond);
-        if let Some((scale, un)) = &uncond {
+        let (em, es) = eps(&cond);
+        match &uncond {
             // eps_u + s (eps_c - eps_u)
-            let (um, us) = eps(un);
-            em = dev.add(&dev.scale(&em, *scale), &dev.scale(&um, 1.0 - scale));
-            es = dev.add(&dev.scale(&es, *scale), &dev.scale(&us, 1.0 - scale));
+            Some((scale, un)) => {
+                let (um, us) = eps(un);
+                (dev.add(&dev.scale(&em, *scale), &dev.scale(&um, 1.0 - scale)), dev.add(&dev.scale(&es, *scale), &dev.scale(&us, 1.0 - scale)))
+            }
+            None => (em, es),
         }
-        match req.sampler {
+    };
+    run_sampler(dev, diff, 2 * count, req.frames, req.seed, req.sampler, req.stop_after, denoise, progress)
+}
+
+/// The sampling loop around any noise predictor `eps(x_motion, x_state, t)`: x_T from the
+/// device RNG (streams 0 and 1), then DDPM steps (noise streams 2 + 2t and 3 + 2t) or DDIM steps.
+#[allow(clippy::too_many_arguments)]
+pub fn run_sampler(dev: &Device, diff: &Diffusion, seqs: usize, frames: usize, seed: u64, sampler: Sampler, stop_after: Option<usize>, eps: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
+    let mut xm = dev.randn(&[seqs, frames, MOTION_DIM], seed, 0);
+    let mut xs = dev.randn(&[seqs, STATE_DIM], seed, 1);
+    let ts = timesteps(sampler);
+    let run = stop_after.unwrap_or(ts.len()).min(ts.len());
+    for (i, &t) in ts.iter().take(run).enumerate() {
+        let (em, es) = eps(&xm, &xs, t);
+        match sampler {
             Sampler::Ddpm => {
                 let stream = 2 + 2 * t as u32;
-                xm = dev.ddpm_step(&xm, &em, &diff.table, t, req.seed, stream);
-                xs = dev.ddpm_step(&xs, &es, &diff.table, t, req.seed, stream + 1);
+                xm = dev.ddpm_step(&xm, &em, &diff.table, t, seed, stream);
+                xs = dev.ddpm_step(&xs, &es, &diff.table, t, seed, stream + 1);
             }
             Sampler::Ddim { .. } => {
-                let prev = ts.get(i + 1).copied();
-                let (a, b) = ddim_coefficients(&diff.schedule, t, prev);
+                let (a, b) = ddim_coefficients(&diff.schedule, t, ts.get(i + 1).copied());
                 xm = dev.add(&dev.scale(&xm, a), &dev.scale(&em, b));
                 xs = dev.add(&dev.scale(&xs, a), &dev.scale(&es, b));
             }

@@ -151,6 +151,7 @@ fn slot_sentences(manifest: &Manifest, labels: &str) -> Result<HashMap<String, [
 }
 
 /// Reads one split, normalised, with each item's sentences resolved through `sentence_ids`.
+#[allow(clippy::too_many_arguments)]
 fn load_split(dir: &Path, manifest: &Manifest, norm: &Norm, split: &str, arch: Arch, max_frames: usize, texts: &HashMap<String, [String; 2]>, sentence_ids: &mut HashMap<String, usize>, limit: usize) -> Result<Vec<Item>> {
     let mut items = Vec::new();
     for e in manifest.samples.iter().filter(|e| e.split == split).take(limit) {
@@ -475,19 +476,19 @@ pub fn run(args: TrainArgs) -> Result<()> {
         bar.set_position(tr.step);
         bar.set_message(format!("loss {loss:.4} (avg {:.4})  {rate:.2} steps/s", avg.unwrap()));
         // Without a terminal the bar is hidden: log a plain line now and then instead.
-        if bar.is_hidden() && (tr.step % (args.steps / 20).max(1) == 0 || tr.step == args.steps) {
+        if bar.is_hidden() && (tr.step.is_multiple_of((args.steps / 20).max(1)) || tr.step == args.steps) {
             let eta = (args.steps - tr.step) as f64 / rate.max(1e-9);
             println!("step {}/{}: loss {loss:.4} (avg {:.4}), {rate:.2} steps/s, ETA {eta:.0} s", tr.step, args.steps, avg.unwrap());
         }
         let mut entry = serde_json::json!({"step": tr.step, "loss": loss});
-        if args.val_every > 0 && tr.step % args.val_every == 0 && !val.items.is_empty() {
+        if args.val_every > 0 && tr.step.is_multiple_of(args.val_every) && !val.items.is_empty() {
             let vl = tr.validation_loss(&val, args.batch);
             entry["val_loss"] = vl.into();
             bar.suspend(|| println!("step {}: train loss {:.4}, validation loss {vl:.4}", tr.step, avg.unwrap()));
         }
         writeln!(log, "{entry}").with_context(|| format!("cannot write {}", log_path.display()))?;
         let interrupted = stop.load(Ordering::SeqCst);
-        if tr.step % args.ckpt_every == 0 || tr.step == args.steps || interrupted {
+        if tr.step.is_multiple_of(args.ckpt_every) || tr.step == args.steps || interrupted {
             last = Some(save(&tr, &args.out, &norm, &args)?);
         }
         if interrupted {

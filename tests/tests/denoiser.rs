@@ -372,3 +372,26 @@ fn role_labels_and_nan_loss() {
     assert_eq!(std::fs::read_to_string(run.join("latest")).unwrap().trim(), "ckpt-1");
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn samplers_recover_the_data_with_an_oracle_denoiser() {
+    // With the exact noise of a single data point, eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t),
+    // both samplers must end at that point: this checks the schedule, the update and the DDIM
+    // coefficients end to end.
+    let dev = cpu();
+    let diff = Diffusion::new(&dev);
+    let (seqs, f) = (2, 3);
+    let x0m = random(seqs * f * MOTION_DIM, 61, 1.5);
+    let x0s = random(seqs * STATE_DIM, 62, 1.5);
+    let (tm, ts) = (dev.tensor(&[seqs, f, MOTION_DIM], &x0m), dev.tensor(&[seqs, STATE_DIM], &x0s));
+    let oracle = |xm: &engine::Tensor, xs: &engine::Tensor, t: usize| {
+        let ab = diff.schedule.alphas_cumprod[t];
+        let (a, b) = (ab.sqrt() as f32, (1.0 - ab).sqrt() as f32);
+        (dev.scale(&dev.sub(xm, &dev.scale(&tm, a)), 1.0 / b), dev.scale(&dev.sub(xs, &dev.scale(&ts, a)), 1.0 / b))
+    };
+    for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 50 }] {
+        let (m, s) = diffusion::run_sampler(&dev, &diff, seqs, f, 9, sampler, None, oracle, |_, _| {});
+        assert_close(&format!("{sampler:?} motion"), &m.to_vec(), &x0m, 1e-3, 1e-3);
+        assert_close(&format!("{sampler:?} state"), &s.to_vec(), &x0s, 1e-3, 1e-3);
+    }
+}
