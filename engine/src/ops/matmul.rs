@@ -87,10 +87,6 @@ impl Geometry {
         let b_bs = if b.len() == 3 { br * bc } else { 0 };
         Geometry { batch, m, n, k, a_rs, a_cs, a_bs: ar * ac, b_rs, b_cs, b_bs }
     }
-
-    pub fn flops(&self) -> f64 {
-        2.0 * (self.batch * self.m * self.n * self.k) as f64
-    }
 }
 
 impl Device {
@@ -121,7 +117,7 @@ fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&Gpu
             // A^T as k-major rows of vec4s, padded to whole tiles: A stored transposed is that
             // already when M is a multiple of the tile height.
             let packed_a;
-            let (at, lda4, a_bs4) = if g.a_rs == 1 && g.a_cs == g.m && g.m % tm == 0 {
+            let (at, lda4, a_bs4) = if g.a_rs == 1 && g.a_cs == g.m && g.m.is_multiple_of(tm) {
                 (a, g.m / 4, g.a_bs / 4)
             } else {
                 let mp = g.m.next_multiple_of(tm);
@@ -130,7 +126,7 @@ fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&Gpu
             };
             // B as rows of vec4s along N: row-major B with N % 4 == 0 is that already.
             let packed_b;
-            let (bq, ldb4, b_bs4) = if g.b_cs == 1 && g.b_rs == g.n && g.n % 4 == 0 {
+            let (bq, ldb4, b_bs4) = if g.b_cs == 1 && g.b_rs == g.n && g.n.is_multiple_of(4) {
                 (b, g.n / 4, g.b_bs / 4)
             } else {
                 let shared = g.b_bs == 0;
@@ -183,7 +179,7 @@ fn pack(gpu: &Gpu, src: &GpuBuf, batch: usize, rows: usize, cols: usize, padded:
     let cols4 = padded / 4;
     let out = gpu.alloc(16 * (batch * rows * cols4) as u64, &|| format!("matmul operand packed to [{batch}, {rows}, {}]", 4 * cols4));
     let w = [u(rows), u(cols), u(batch), u(cols4), u(rs), u(cs), u(bs), 0];
-    if rs == 1 && cs == rows && rows % 4 == 0 {
+    if rs == 1 && cs == rows && rows.is_multiple_of(4) {
         gpu.dispatch(&TRANSPOSE, &w, &[src, &out], groups_for(batch * rows / 4 * cols4, WG));
         return out;
     }
