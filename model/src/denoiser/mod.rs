@@ -92,7 +92,8 @@ pub struct TextContext {
 
 /// Weights combined once per step (training) or once per sample (sampling).
 pub struct Prepared {
-    /// Every sub-layer's stylization emb Linear side by side: [E, blocks·sublayers·2D] and its bias.
+    /// Every sub-layer's stylization emb Linear side by side: [E, blocks·sublayers·2D], and its
+    /// bias plus 1 on the scale columns, so that the product gives (1 + scale, shift) directly.
     style_w: Var,
     style_b: Var,
 }
@@ -219,7 +220,11 @@ impl Denoiser {
         let styles = self.styles();
         let ws: Vec<&Var> = styles.iter().map(|s| &v[s.emb.w]).collect();
         let bs: Vec<&Var> = styles.iter().map(|s| &v[s.emb.b]).collect();
-        Prepared { style_w: tape.concat(&ws, 1), style_b: tape.concat(&bs, 0) }
+        // The "1 +" of every (1 + scale) folded into the fused bias once, not per sub-layer.
+        let d = self.cfg.d;
+        let ones: Vec<f32> = (0..styles.len() * 2 * d).map(|i| if i % (2 * d) < d { 1.0 } else { 0.0 }).collect();
+        let ones = tape.constant(&tape.device().tensor(&[ones.len()], &ones));
+        Prepared { style_w: tape.concat(&ws, 1), style_b: tape.add(&tape.concat(&bs, 0), &ones) }
     }
 
     fn lin(&self, tape: &Tape, v: &[Var], l: &Linear, x: &Var) -> Var {
@@ -329,10 +334,10 @@ impl Denoiser {
 
         let mut slot = 0;
         let mut styled = |tape: &Tape, s: &Style, y: &Var| -> Var {
-            let scale = tape.reshape(&tape.slice(&style, 1, slot * 2 * d, d), &[rows, 1, d]);
+            let scale1 = tape.reshape(&tape.slice(&style, 1, slot * 2 * d, d), &[rows, 1, d]);
             let shift = tape.reshape(&tape.slice(&style, 1, slot * 2 * d + d, d), &[rows, 1, d]);
             slot += 1;
-            let y = tape.mul(&self.norm(tape, v, &s.norm, y), &tape.affine(&scale, 1.0, 1.0));
+            let y = tape.mul(&self.norm(tape, v, &s.norm, y), &scale1);
             self.lin(tape, v, &s.out, &tape.silu(&tape.add(&y, &shift)))
         };
         for (i, blk) in self.blocks.iter().enumerate() {
