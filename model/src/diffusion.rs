@@ -116,9 +116,8 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
     let cond = model.encode_text(&tape, &v, req.text);
     let uncond = req.guidance.map(|(s, t)| (s, model.encode_text(&tape, &v, t)));
     let masks = model.masks(dev, &vec![req.frames; 2 * count], req.frames);
-    // Sinusoidal features of every timestep, sliced per step (no upload inside the loop).
-    let all_t: Vec<u32> = (0..STEPS as u32).collect();
-    let sin = tape.constant(&dev.tensor(&[STEPS, model.cfg.d], &crate::denoiser::timestep_embedding(&all_t, model.cfg.d)));
+    // The timestep features are sliced from the device table per step (no upload in the loop).
+    let sin = tape.constant(model.time_table());
     let denoise = |xm: &Tensor, xs: &Tensor, t: usize| -> (Tensor, Tensor) {
         let time = tape.slice(&sin, 0, t, 1);
         let eps = |text: &TextContext| -> (Tensor, Tensor) {

@@ -79,6 +79,7 @@ pub struct Denoiser {
     blocks: Vec<Block>,
     motion_out: Linear,
     state_out: Linear,
+    time_table: Tensor,
 }
 
 /// Text encoded for a batch: what every denoising step of one sample reuses.
@@ -195,6 +196,7 @@ impl Denoiser {
             blocks,
             motion_out,
             state_out,
+            time_table: dev.tensor(&[crate::diffusion::STEPS, cfg.d], &engine::ops::ddpm::timestep_table(crate::diffusion::STEPS, cfg.d)),
         }
     }
 
@@ -294,11 +296,16 @@ impl Denoiser {
         }
     }
 
+    /// The sinusoidal features of every timestep, [T, D] on the device.
+    pub fn time_table(&self) -> &Tensor {
+        &self.time_table
+    }
+
     /// Sinusoidal features of timestep `t[b]` per text row (person 1 rows, then person 2 rows;
     /// one row per pair for `single`): [rows, D].
     pub fn time_features(&self, dev: &Device, t: &[u32]) -> Tensor {
         let ts: Vec<u32> = if self.arch == Arch::Single { t.to_vec() } else { t.iter().chain(t).copied().collect() };
-        dev.tensor(&[ts.len(), self.cfg.d], &timestep_embedding(&ts, self.cfg.d))
+        dev.timestep_embedding(&self.time_table, &dev.ids(&ts))
     }
 
     /// Predicted noise for motion [2B, F, 263] and state [2B, 4] with the timestep features
@@ -381,21 +388,6 @@ impl Denoiser {
         let cfg: Config = serde_json::from_str(cfg).map_err(|e| anyhow::anyhow!("checkpoint metadata 'config' is not valid: {e}"))?;
         Ok((cfg, arch))
     }
-}
-
-/// Sinusoidal embedding of each timestep (cos half, then sin half), [len, dim] row-major.
-pub fn timestep_embedding(t: &[u32], dim: usize) -> Vec<f32> {
-    let half = dim / 2;
-    let mut out = vec![0f32; t.len() * dim];
-    for (r, &tv) in t.iter().enumerate() {
-        for i in 0..half {
-            let freq = (-(10000f64.ln()) * i as f64 / half as f64).exp();
-            let a = tv as f64 * freq;
-            out[r * dim + i] = a.cos() as f32;
-            out[r * dim + half + i] = a.sin() as f32;
-        }
-    }
-    out
 }
 
 /// Row maps for `single`: both persons of interaction b share one sequence of 2n slots,
