@@ -1,5 +1,9 @@
 //! Matrix products: C[b] = A[b]·B[b] (+ bias) with optional transposes and batching.
-//! The CPU side runs the gemm crate on all cores.
+//! The CPU side runs the gemm crate on all cores. The GPU side has two variants (see
+//! shaders/matmul.wgsl), picked by adapter type: register-blocked for CPU adapters (lavapipe),
+//! which reads A^T and B as dense vec4 rows and so first copies operands stored otherwise
+//! (a transpose of a row-major A is one cheap pass), and shared-memory tiled for real GPUs,
+//! which reads any strides directly.
 
 use super::u;
 use crate::gpu::{groups_for, Access, GpuBuf, KernelDef, MatmulVariant, WG};
