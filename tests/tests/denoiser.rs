@@ -322,6 +322,10 @@ fn train_then_sample_end_to_end() {
     assert!(err(model::sample::SampleArgs { frames: 500, ..sample_args(&run, &out) }).contains("--frames"));
     assert!(err(model::sample::SampleArgs { actor: None, receiver: None, text: Some(" ".into()), ..sample_args(&run, &out) }).contains("empty"));
     assert!(err(model::sample::SampleArgs { sampler: "ddpm".into(), ..sample_args(&run, &out) }).contains("ddim"));
+    let minilm = model::train::default_text_model().join("model.safetensors");
+    // Another model's file is refused (here for its I64 tensor, before the metadata check).
+    let e = err(sample_args(&minilm, &out));
+    assert!(e.contains("model.safetensors") && (e.contains("not a duet denoiser") || e.contains("expected F32")), "{e}");
 
     // A checkpoint trained without condition drop refuses guidance.
     let plain = root.join("plain");
@@ -394,4 +398,28 @@ fn samplers_recover_the_data_with_an_oracle_denoiser() {
         assert_close(&format!("{sampler:?} motion"), &m.to_vec(), &x0m, 1e-3, 1e-3);
         assert_close(&format!("{sampler:?} state"), &s.to_vec(), &x0s, 1e-3, 1e-3);
     }
+}
+
+#[test]
+fn gpu_sampling_reads_nothing_back_and_allocates_nothing_once_warm() {
+    // A device of its own: the shared one's counters move with the other tests.
+    gpu();
+    let dev = Device::gpu().unwrap();
+    let g = dev.as_gpu().unwrap().clone();
+    let m = tiny(&dev, Arch::Twin);
+    let x = inputs(Arch::Twin, 2, 6, vec![6; 4], 51);
+    let text = x.text(&dev);
+    let diff = Diffusion::new(&dev);
+    let run = |steps: usize| {
+        let req = Request { frames: 6, seed: 5, sampler: Sampler::Ddpm, text: &text, guidance: None, stop_after: Some(steps) };
+        diffusion::sample(&m, &diff, &req, |_, _| {}).0.to_vec()
+    };
+    run(3);
+    let before = g.stats();
+    run(8);
+    let after = g.stats();
+    assert_eq!(after.buffers_created, before.buffers_created, "sampling allocated new buffers once warm");
+    // One submit per step plus the final read: a read inside the loop would add more.
+    let submits = after.submits - before.submits;
+    assert!(submits <= 8 + 1, "{submits} submits for 8 steps");
 }
