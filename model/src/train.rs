@@ -69,6 +69,11 @@ pub struct TrainArgs {
     /// Folder of the MiniLM text encoder.
     #[arg(long)]
     pub text_model: Option<PathBuf>,
+    /// Start from another checkpoint's weights (e.g. a twin-no-cross model for the twin): every
+    /// tensor of the same name is copied; the rest, such as the motion cross-attention whose
+    /// output starts at zero, keep their fresh initialisation.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
 }
 
 /// `roles.json`: which slot is the actor, per sample, for the data set with this hash.
@@ -355,6 +360,17 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
     Ok(paths.dir)
 }
 
+/// Copies the tensors of `path`'s checkpoint into `model` by name; returns how many.
+pub fn init_from(model: &Denoiser, path: &Path) -> Result<usize> {
+    let paths = checkpoint::resolve_checkpoint(path).context("--init")?;
+    let file = checkpoint::read_safetensors(&paths.model).context("--init")?;
+    let loaded = file.load_into(model.device(), &model.params.named(), true).context("--init")?;
+    if loaded.is_empty() {
+        bail!("--init {}: no tensor of that checkpoint belongs to this model", path.display());
+    }
+    Ok(loaded.len())
+}
+
 /// Restores parameters, moments and step from the run's latest checkpoint.
 fn restore(tr: &mut Trainer, run: &Path) -> Result<PathBuf> {
     let paths = checkpoint::resolve_checkpoint(run)?;
@@ -428,6 +444,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let mut tr = Trainer::new(model, args.seed);
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut last = None;
+    if let (Some(init), false) = (&args.init, args.resume) {
+        let n = init_from(&tr.model, init)?;
+        println!("initialised {n} of {} tensors from {}", tr.model.params.names.len(), init.display());
+    }
     if args.resume {
         let dir = restore(&mut tr, &args.out)?;
         println!("resumed from {} at step {}", dir.display(), tr.step);

@@ -270,6 +270,7 @@ fn train_args(data: &std::path::Path, out: &std::path::Path, steps: u64) -> mode
         val_every: 3,
         ckpt_every: 4,
         text_model: None,
+        init: None,
     }
 }
 
@@ -422,4 +423,26 @@ fn gpu_sampling_reads_nothing_back_and_allocates_nothing_once_warm() {
     // One submit per step plus the final read: a read inside the loop would add more.
     let submits = after.submits - before.submits;
     assert!(submits <= 8 + 1, "{submits} submits for 8 steps");
+}
+
+#[test]
+fn a_twin_initialised_from_a_twin_without_cross_attention_starts_identical() {
+    // The method's pretraining: the twin is the single-person model plus the motion
+    // cross-attention, whose zero output keeps the start identical.
+    let dev = cpu();
+    let base = tiny(&dev, Arch::TwinNoCross);
+    let dir = std::env::temp_dir().join(format!("duet-denoiser-init-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let named = base.params.named();
+    let tensors: Vec<(String, &engine::Tensor)> = named.iter().map(|(n, t)| (n.clone(), t)).collect();
+    engine::checkpoint::write_safetensors(&dir.join("model.safetensors"), &tensors, &Default::default()).unwrap();
+    let twin = Denoiser::new(&dev, &Config::named("tiny").unwrap(), Arch::Twin, 3);
+    let n = model::train::init_from(&twin, &dir.join("model.safetensors")).unwrap();
+    assert_eq!(n, base.params.names.len(), "every tensor of the base model is copied");
+    let x = inputs(Arch::Twin, 2, 5, vec![5, 4, 5, 4], 81);
+    let (a, sa) = forward(&base, &x);
+    let (b, sb) = forward(&twin, &x);
+    assert_close("motion eps", &b, &a, 1e-6, 1e-5);
+    assert_close("state eps", &sb, &sa, 1e-6, 1e-5);
+    let _ = std::fs::remove_dir_all(&dir);
 }
