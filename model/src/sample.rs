@@ -148,7 +148,9 @@ pub fn run(args: SampleArgs) -> Result<()> {
     }
     for k in 0..args.count {
         let dir = if args.count == 1 { args.out.clone() } else { args.out.join(format!("sample-{k:03}")) };
-        write_sample(&dir, &motion, &state, &norm, k, args.count, args.frames, &pair)?;
+        // Person 1 is the actor when roles were given.
+        let actor = args.actor.is_some().then_some(0);
+        write_sample(&dir, &motion, &state, &norm, k, args.count, args.frames, &pair, actor)?;
         println!("wrote {}", dir.display());
     }
     Ok(())
@@ -156,7 +158,7 @@ pub fn run(args: SampleArgs) -> Result<()> {
 
 /// Denormalises interaction k of the batch and writes its files.
 #[allow(clippy::too_many_arguments)]
-fn write_sample(dir: &Path, motion: &[f32], state: &[f32], norm: &Norm, k: usize, count: usize, f: usize, captions: &[String; 2]) -> Result<()> {
+fn write_sample(dir: &Path, motion: &[f32], state: &[f32], norm: &Norm, k: usize, count: usize, f: usize, captions: &[String; 2], actor_slot: Option<u8>) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut feats = Vec::with_capacity(2 * f * MOTION_DIM);
     let mut states = Vec::with_capacity(2 * STATE_DIM);
@@ -176,7 +178,7 @@ fn write_sample(dir: &Path, motion: &[f32], state: &[f32], norm: &Norm, k: usize
     npy::write(&dir.join("state.npy"), &Array::new(vec![2, STATE_DIM], states)?)?;
     npy::write(&dir.join("joints.npy"), &Array::new(vec![2, f + 1, NUM_JOINTS, 3], joints)?)?;
     bvh::write_interaction(dir, &persons, synth::FPS)?;
-    let meta = SampleMeta { id: format!("sample-{k:03}"), class_name: "generated".into(), sentences: captions.clone(), actor_slot: None };
+    let meta = SampleMeta { id: format!("sample-{k:03}"), class_name: "generated".into(), sentences: captions.clone(), actor_slot };
     dataset::write_json(&dir.join("meta.json"), &meta)?;
     let scene = render::Scene { persons, captions: captions.to_vec(), title: format!("generated {k}") };
     render::write_gif(&scene, &dir.join("preview.gif"))
