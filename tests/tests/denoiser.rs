@@ -446,3 +446,57 @@ fn a_twin_initialised_from_a_twin_without_cross_attention_starts_identical() {
     assert_close("state eps", &sb, &sa, 1e-6, 1e-5);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn gradients_match_finite_differences() {
+    // The largest-gradient entry of parameters from every part of the network, on the CPU in
+    // f32: central differences with h = 1e-2 agree to about 1e-3 of the gradient here.
+    let dev = cpu();
+    for arch in ARCHS {
+        let m = tiny(&dev, arch);
+        let x = inputs(arch, 2, 4, vec![4, 3, 4, 3], 91);
+        let diff = Diffusion::new(&dev);
+        let clean = Clean { motion: dev.tensor(&[4, 4, MOTION_DIM], &x.motion), state: dev.tensor(&[4, STATE_DIM], &x.state), lengths: x.lengths.clone() };
+        let noise = diffusion::training_noise(&dev, clean.motion.shape(), 3, 9);
+        let loss = |tape: &Tape| {
+            let v = m.params.bind(tape);
+            let prep = m.prepare(tape, &v);
+            let ctx = m.encode_text(tape, &v, &x.text(&dev));
+            let masks = m.masks(&dev, &x.lengths, x.f);
+            (diffusion::loss(&m, &diff, tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx), v)
+        };
+        let tape = Tape::new(&dev);
+        let (l, v) = loss(&tape);
+        let grads = tape.backward(&l);
+        let mut names = vec!["blocks.0.self_attn.q.weight", "blocks.1.text_cross_attn.k.weight", "blocks.1.text_cross_attn.v.bias", "blocks.0.ff.style.emb.weight", "blocks.1.ff.style.out.weight", "text_layers.0.norm1.weight", "text_proj.weight", "time_embed.0.weight", "pos", "state_in.weight", "motion_out.bias"];
+        match arch {
+            Arch::Twin => names.push("blocks.1.motion_cross_attn.kv_norm.weight"),
+            Arch::Single => names.push("person"),
+            Arch::TwinNoCross => {}
+        }
+        for name in names {
+            let i = m.params.names.iter().position(|n| n == name).unwrap_or_else(|| panic!("{arch}: no parameter {name}"));
+            let t = &m.params.tensors[i];
+            let g = grads.get(&v[i]).unwrap().to_vec();
+            let mut vals = t.to_vec();
+            // The entry with the largest gradient, so that the check is not about rounding.
+            let k = (0..g.len()).max_by(|&a, &b| g[a].abs().total_cmp(&g[b].abs())).unwrap();
+            let h = 1e-2;
+            let at = |vals: &Vec<f32>| {
+                dev.write(t, vals);
+                loss(&Tape::no_grad(&dev)).0.value().to_scalar() as f64
+            };
+            let orig = vals[k];
+            vals[k] = orig + h;
+            let up = at(&vals);
+            vals[k] = orig - h;
+            let down = at(&vals);
+            vals[k] = orig;
+            dev.write(t, &vals);
+            let fd = (up - down) / (2.0 * h as f64);
+            assert!(g[k].abs() > 1e-5, "{arch} {name}: gradient {} is too small to check", g[k]);
+            let err = (fd - g[k] as f64).abs();
+            assert!(err <= 5e-3 * g[k].abs() as f64 + 2e-5, "{arch} {name}[{k}]: backward {} vs finite difference {fd}", g[k]);
+        }
+    }
+}
