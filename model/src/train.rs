@@ -278,8 +278,8 @@ impl Trainer {
         Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0 }
     }
 
-    /// One step on `set`; returns the loss before the update, or an error (and no update) when
-    /// it is not finite.
+    /// One step on `set`; returns the loss before the update, or an error when it is not finite
+    /// (the step then does not count, and the parameters must not be saved).
     pub fn step(&mut self, set: &TrainSet, batch: usize, lr: f32, cond_drop: f32) -> Result<f32> {
         let dev = self.model.device().clone();
         let texts = self.model.arch.texts_per_pair();
@@ -287,13 +287,15 @@ impl Trainer {
         let (clean, text) = make_batch(&dev, set, &d.idx, &d.drop);
         let tape = Tape::new(&dev);
         let (loss, v) = self.loss(&tape, &clean, &text, &d.t, self.step as u32);
-        let value = loss.value().to_scalar();
-        if !value.is_finite() {
-            bail!("the loss became {value} at step {}; stopping (the parameters were not updated)", self.step + 1);
-        }
         let grads = tape.backward(&loss);
         let g: Vec<Option<Tensor>> = v.iter().map(|x| grads.get(x).cloned()).collect();
         self.adam.update(&dev, &g, lr);
+        // Read only now, so that the GPU runs the whole step without waiting in the middle; a
+        // bad step has then touched the parameters, but they are never saved.
+        let value = loss.value().to_scalar();
+        if !value.is_finite() {
+            bail!("the loss became {value} at step {}; stopping without saving", self.step + 1);
+        }
         self.step += 1;
         Ok(value)
     }
