@@ -10,6 +10,9 @@ use engine::{Device, Tape, Tensor, Var};
 
 pub const STEPS: usize = 1000;
 
+/// Sampling steps recorded into one GPU submission.
+pub const STEPS_PER_SUBMIT: usize = 4;
+
 pub struct Diffusion {
     pub schedule: Schedule,
     /// The schedule's [T, 8] table on the device.
@@ -159,7 +162,10 @@ pub fn run_sampler(dev: &Device, diff: &Diffusion, seqs: usize, frames: usize, s
                 xs = dev.add(&dev.scale(&xs, a), &dev.scale(&es, b));
             }
         }
-        dev.flush();
+        // Several steps per submit: the GPU runs them while the next ones are recorded.
+        if (i + 1) % STEPS_PER_SUBMIT == 0 {
+            dev.flush();
+        }
         progress(i + 1, run);
     }
     (xm, xs)

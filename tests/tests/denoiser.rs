@@ -420,9 +420,9 @@ fn gpu_sampling_reads_nothing_back_and_allocates_nothing_once_warm() {
     run(8);
     let after = g.stats();
     assert_eq!(after.buffers_created, before.buffers_created, "sampling allocated new buffers once warm");
-    // One submit per step plus the final read: a read inside the loop would add more.
+    // One submit per STEPS_PER_SUBMIT steps plus the final read: a read inside the loop would add more.
     let submits = after.submits - before.submits;
-    assert!(submits <= 8 + 1, "{submits} submits for 8 steps");
+    assert!(submits <= (8 / diffusion::STEPS_PER_SUBMIT + 1) as u64, "{submits} submits for 8 steps");
 }
 
 #[test]
