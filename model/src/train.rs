@@ -373,8 +373,9 @@ pub fn init_from(model: &Denoiser, path: &Path) -> Result<usize> {
     Ok(loaded.len())
 }
 
-/// Restores parameters, moments and step from the run's latest checkpoint.
-fn restore(tr: &mut Trainer, run: &Path) -> Result<PathBuf> {
+/// Restores parameters, moments and step from the run's latest checkpoint; returns its folder
+/// and training metadata.
+fn restore(tr: &mut Trainer, run: &Path) -> Result<(PathBuf, Metadata)> {
     let paths = checkpoint::resolve_checkpoint(run)?;
     let dev = tr.model.device().clone();
     let mf = checkpoint::read_safetensors(&paths.model)?;
@@ -394,7 +395,7 @@ fn restore(tr: &mut Trainer, run: &Path) -> Result<PathBuf> {
     tr.step = meta("step")?.parse().with_context(|| format!("{}: bad step", paths.train.display()))?;
     tr.seed = meta("seed")?.parse().with_context(|| format!("{}: bad seed", paths.train.display()))?;
     tr.adam.step = tr.step;
-    Ok(paths.dir)
+    Ok((paths.dir, tf.metadata))
 }
 
 /// Loads the data set as the run wants it: train and (up to 64) validation items with texts.
@@ -451,8 +452,15 @@ pub fn run(args: TrainArgs) -> Result<()> {
         println!("initialised {n} of {} tensors from {}", tr.model.params.names.len(), init.display());
     }
     if args.resume {
-        let dir = restore(&mut tr, &args.out)?;
+        let (dir, meta) = restore(&mut tr, &args.out)?;
         println!("resumed from {} at step {}", dir.display(), tr.step);
+        // The run stays exact only with the settings it was started with.
+        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone())] {
+            match meta.get(key) {
+                Some(was) if *was != now => eprintln!("warning: --{key} {now} differs from the run's {was}; the continuation is not the same as an uninterrupted run"),
+                _ => {}
+            }
+        }
         last = Some(dir);
     }
     println!(
