@@ -65,7 +65,8 @@ impl Tensor {
     pub fn to_vec(&self) -> Vec<f32> {
         match &*self.data {
             Data::Cpu(v) => v.read().unwrap().clone(),
-            Data::Gpu(b, g) => bytemuck::cast_slice(&g.read(b, 4 * self.numel() as u64)).to_vec(),
+            Data::Gpu(_, _) if self.numel() == 0 => Vec::new(),
+            Data::Gpu(b, g) => bytemuck::pod_collect_to_vec(&g.read(b, 4 * self.numel() as u64)),
         }
     }
 
@@ -139,7 +140,8 @@ impl Ids {
     pub fn to_vec(&self) -> Vec<u32> {
         match &*self.data {
             IdData::Cpu(v) => v.clone(),
-            IdData::Gpu(b, g) => bytemuck::cast_slice(&g.read(b, 4 * self.len as u64)).to_vec(),
+            IdData::Gpu(_, _) if self.len == 0 => Vec::new(),
+            IdData::Gpu(b, g) => bytemuck::pod_collect_to_vec(&g.read(b, 4 * self.len as u64)),
         }
     }
 

@@ -194,3 +194,13 @@ fn oversized_tensor_is_refused_clearly() {
     let msg = r.err().and_then(|e| e.downcast_ref::<String>().cloned()).expect("a 160 MiB tensor must be refused");
     assert!(msg.contains("storage binding limit"), "unclear message: {msg}");
 }
+
+#[test]
+fn empty_tensors_read_back_empty() {
+    for d in [cpu(), gpu()] {
+        assert!(d.zeros(&[0, 5]).to_vec().is_empty(), "{}", d.describe());
+        assert!(d.ids(&[]).to_vec().is_empty(), "{}", d.describe());
+        let a = d.tensor(&[3, 0], &[]);
+        assert_eq!(d.add(&a, &a).shape(), &[3, 0]);
+    }
+}
