@@ -23,12 +23,9 @@ enum Cmd {
     Kernels(kernels::Args),
     /// Sentences per second of the MiniLM text encoder, GPU and CPU.
     Text(text::Args),
-    /// Milliseconds per training step (forward, backward, AdamW) of a transformer block at the
-    /// small model's shapes, GPU and CPU, with the share of time in matmul.
+    /// Milliseconds per training step (forward, backward, AdamW), GPU and CPU: a transformer
+    /// block at the model's shapes with the share of time in matmul, then the whole denoiser.
     TrainStep(train_step::Args),
-    /// Milliseconds per training step of the whole denoiser (forward, backward, AdamW), GPU and
-    /// CPU, with the PyTorch peer's workload.
-    Train(train::Args),
     /// T=1000 sampling throughput of the denoiser, GPU and CPU: s per run, ms and dispatches
     /// per step, GFLOP/s.
     Sample(sample::Args),
@@ -40,7 +37,6 @@ fn main() {
         Cmd::Kernels(args) => kernels::run(&args),
         Cmd::Text(args) => text::run(&args),
         Cmd::TrainStep(args) => train_step::run(&args),
-        Cmd::Train(args) => train::run(&args).map_err(engine::Error::Invalid),
         Cmd::Sample(args) => sample::run(&args).map_err(engine::Error::Invalid),
     };
     if let Err(e) = result {

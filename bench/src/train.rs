@@ -1,4 +1,4 @@
-//! `bench train`: milliseconds per training step of the whole denoiser (forward,
+//! `bench train-step`'s second part: milliseconds per training step of the whole denoiser (forward,
 //! backward, AdamW) on the GPU and the CPU, with the PyTorch peer's workload: B interactions
 //! (2B person sequences) of 60 valid frames and 20 text tokens each.
 
@@ -12,23 +12,23 @@ use std::time::Instant;
 pub struct Args {
     /// tiny, small or paper.
     #[arg(long, default_value = "small")]
-    config: String,
+    pub(crate) config: String,
     /// twin, twin-no-cross or single.
     #[arg(long, default_value = "twin")]
-    arch: String,
+    pub(crate) arch: String,
     /// Interactions per step.
     #[arg(long, default_value_t = 32)]
-    batch: usize,
+    pub(crate) batch: usize,
     #[arg(long, default_value_t = 60)]
-    frames: usize,
+    pub(crate) frames: usize,
     #[arg(long, default_value_t = 20)]
-    tokens: usize,
+    pub(crate) tokens: usize,
     /// Timed steps per backend (after one warm-up step); the median is reported.
     #[arg(long, default_value_t = 5)]
-    steps: usize,
+    pub(crate) steps: usize,
     /// gpu, cpu, or both.
     #[arg(long, default_value = "both")]
-    backend: String,
+    pub(crate) backend: String,
 }
 
 fn values(n: usize, seed: u64) -> Vec<f32> {

@@ -1,6 +1,7 @@
-//! `bench train-step`: milliseconds per training step (forward, backward, AdamW) of one
-//! transformer block at the small model's shapes, on the GPU and the CPU, and the share of the
-//! step spent in matmul (the step's own matmuls, recorded and replayed alone).
+//! `bench train-step [--config small --batch 32]`: milliseconds per training step (forward,
+//! backward, AdamW) on the GPU and the CPU, first of one transformer block at the model's shapes
+//! with the share of the step spent in matmul (the step's own matmuls, recorded and replayed
+//! alone), then of the whole denoiser with the PyTorch peer's workload.
 
 use engine::ops::matmul::Matmul;
 use engine::optim::{AdamConfig, AdamW};
@@ -9,25 +10,26 @@ use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Person sequences per step (2 per interaction; the peer's workload is 32 interactions).
-    #[arg(long, default_value_t = 64)]
-    sequences: usize,
-    /// Tokens per sequence (frame 0's state plus 60 frames).
-    #[arg(long, default_value_t = 61)]
-    tokens: usize,
-    /// Model width, heads and feed-forward width (the small config's).
-    #[arg(long, default_value_t = 128)]
-    width: usize,
-    #[arg(long, default_value_t = 4)]
-    heads: usize,
-    #[arg(long, default_value_t = 256)]
-    ff: usize,
-    /// Timed steps per backend (after one warm-up step); the median is reported.
-    #[arg(long, default_value_t = 7)]
-    steps: usize,
-    /// Also time each GPU kernel of one step on its own and list where the time goes.
+    /// The model whose shapes the block takes and whose whole step is timed after it.
+    #[command(flatten)]
+    model: crate::train::Args,
+    /// Time only the single block.
+    #[arg(long)]
+    block_only: bool,
+    /// Also time each GPU kernel of one block step on its own and list where the time goes.
     #[arg(long)]
     profile: bool,
+}
+
+/// One pre-LN transformer block at the model's width, heads and feed-forward size, over its
+/// 2·batch person sequences of frames + 1 tokens.
+struct Shape {
+    sequences: usize,
+    tokens: usize,
+    width: usize,
+    heads: usize,
+    ff: usize,
+    steps: usize,
 }
 
 /// Deterministic values in [-scale, scale].
@@ -52,7 +54,7 @@ struct Block {
 }
 
 impl Block {
-    fn new(dev: &Device, a: &Args) -> Block {
+    fn new(dev: &Device, a: &Shape) -> Block {
         let (d, ff) = (a.width, a.ff);
         let shapes: [&[usize]; 12] = [&[d], &[d], &[d, 3 * d], &[3 * d], &[d, d], &[d], &[d], &[d], &[d, ff], &[ff], &[ff, d], &[d]];
         let params = shapes
@@ -105,14 +107,16 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-pub fn run(a: &Args) -> Result<(), engine::Error> {
+pub fn run(args: &Args) -> Result<(), engine::Error> {
+    let cfg = model::denoiser::Config::named(&args.model.config).map_err(|e| engine::Error::Invalid(e.to_string()))?;
+    let a = Shape { sequences: 2 * args.model.batch, tokens: args.model.frames + 1, width: cfg.d, heads: cfg.heads, ff: cfg.ff, steps: args.model.steps.max(3) };
     let gpu = Device::gpu()?;
     println!(
-        "train-step: one transformer block, {} sequences x {} tokens, D {}, {} heads, FF {}",
-        a.sequences, a.tokens, a.width, a.heads, a.ff
+        "transformer block training step ({} shapes): {} sequences x {} tokens, D {}, {} heads, FF {}",
+        cfg.name, a.sequences, a.tokens, a.width, a.heads, a.ff
     );
     for dev in [gpu, Device::cpu()] {
-        let block = Block::new(&dev, a);
+        let block = Block::new(&dev, &a);
         let mut opt = AdamW::new(&dev, &block.params, AdamConfig::default());
         engine::trace::start();
         block.step(&dev, &mut opt);
@@ -154,7 +158,7 @@ pub fn run(a: &Args) -> Result<(), engine::Error> {
                 2.0 * (batch * m * n * k) as f64
             })
             .sum();
-        if let (true, Some(g)) = (a.profile, dev.as_gpu()) {
+        if let (true, Some(g)) = (args.profile, dev.as_gpu()) {
             g.start_profile();
             block.step(&dev, &mut opt);
             let prof = g.take_profile();
@@ -175,5 +179,9 @@ pub fn run(a: &Args) -> Result<(), engine::Error> {
             dev.describe()
         );
     }
-    Ok(())
+    if args.block_only {
+        return Ok(());
+    }
+    println!();
+    crate::train::run(&args.model).map_err(engine::Error::Invalid)
 }
