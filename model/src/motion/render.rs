@@ -153,14 +153,23 @@ impl Canvas {
         }
     }
 
-    /// A line of half-width `r` pixels with round ends.
+    /// A line of half-width `r` pixels with round ends. Only a band of 2r + 1 pixels around the
+    /// segment is tested along its major axis, so a wild pose with bones across the whole image
+    /// still draws fast.
     fn line(&mut self, a: (f64, f64), b: (f64, f64), r: f64, c: u8) {
-        let (x0, x1) = ((a.0.min(b.0) - r).floor() as i64, (a.0.max(b.0) + r).ceil() as i64);
-        let (y0, y1) = ((a.1.min(b.1) - r).floor() as i64, (a.1.max(b.1) + r).ceil() as i64);
         let (dx, dy) = (b.0 - a.0, b.1 - a.1);
         let len2 = (dx * dx + dy * dy).max(1e-12);
-        for y in y0.max(0)..=y1.min(self.h as i64 - 1) {
-            for x in x0.max(0)..=x1.min(self.w as i64 - 1) {
+        let steep = dy.abs() > dx.abs();
+        // Major axis u, minor axis v (x and y, swapped for steep lines).
+        let (au, av, du, dv) = if steep { (a.1, a.0, dy, dx) } else { (a.0, a.1, dx, dy) };
+        let (nu, nv) = if steep { (self.h as i64, self.w as i64) } else { (self.w as i64, self.h as i64) };
+        let (u0, u1) = ((au.min(au + du) - r).floor() as i64, (au.max(au + du) + r).ceil() as i64);
+        for u in u0.max(0)..=u1.min(nu - 1) {
+            let t = if du.abs() < 1e-12 { 0.0 } else { ((u as f64 + 0.5 - au) / du).clamp(0.0, 1.0) };
+            let vc = av + t * dv;
+            let (v0, v1) = ((vc - 2.0 * r - 1.0).floor() as i64, (vc + 2.0 * r + 1.0).ceil() as i64);
+            for v in v0.max(0)..=v1.min(nv - 1) {
+                let (x, y) = if steep { (v, u) } else { (u, v) };
                 let (px, py) = (x as f64 + 0.5 - a.0, y as f64 + 0.5 - a.1);
                 let t = ((px * dx + py * dy) / len2).clamp(0.0, 1.0);
                 let (ex, ey) = (px - t * dx, py - t * dy);
