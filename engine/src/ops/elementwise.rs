@@ -198,24 +198,13 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let (xa, xb) = (a.cpu(), b.cpu());
-                // Along the last collapsed axis each input is contiguous or constant, so index
-                // arithmetic runs once per row.
-                let last = plan.dims.len() - 1;
-                let (run, sa, sb) = (plan.dims[last].max(1), plan.sa[last], plan.sb[last]);
-                let f = |p: f32, q: f32| match op {
-                    BinaryOp::Add => p + q,
-                    BinaryOp::Sub => p - q,
-                    BinaryOp::Mul => p * q,
-                    BinaryOp::Expand => q,
-                };
-                par_units(&mut out.cpu_mut(), run, |r0, rows| {
-                    for (r, row) in rows.chunks_mut(run).enumerate() {
-                        let (ia, ib) = plan.offsets((r0 + r) * run);
-                        for (j, v) in row.iter_mut().enumerate() {
-                            *v = f(xa[ia + j * sa], xb[ib + j * sb]);
-                        }
-                    }
-                });
+                let mut o = out.cpu_mut();
+                match op {
+                    BinaryOp::Add => binary_cpu(&plan, &xa, &xb, &mut o, |p, q| p + q),
+                    BinaryOp::Sub => binary_cpu(&plan, &xa, &xb, &mut o, |p, q| p - q),
+                    BinaryOp::Mul => binary_cpu(&plan, &xa, &xb, &mut o, |p, q| p * q),
+                    BinaryOp::Expand => binary_cpu(&plan, &xa, &xb, &mut o, |_, q| q),
+                }
             }
             Device::Gpu(g) => {
                 let n = out.numel();
@@ -232,6 +221,24 @@ impl Device {
         }
         out
     }
+}
+
+/// out = f(a, b) over a broadcast plan. Along the last collapsed axis each input is contiguous
+/// or constant, so index arithmetic runs once per row and the row loops vectorise.
+fn binary_cpu(plan: &Broadcast, xa: &[f32], xb: &[f32], out: &mut [f32], f: impl Fn(f32, f32) -> f32 + Sync) {
+    let last = plan.dims.len() - 1;
+    let (run, sa, sb) = (plan.dims[last].max(1), plan.sa[last], plan.sb[last]);
+    par_units(out, run, |r0, rows| {
+        for (r, row) in rows.chunks_mut(run).enumerate() {
+            let (ia, ib) = plan.offsets((r0 + r) * run);
+            match (sa, sb) {
+                (1, 1) => row.iter_mut().zip(&xa[ia..]).zip(&xb[ib..]).for_each(|((v, &p), &q)| *v = f(p, q)),
+                (1, 0) => row.iter_mut().zip(&xa[ia..]).for_each(|(v, &p)| *v = f(p, xb[ib])),
+                (0, 1) => row.iter_mut().zip(&xb[ib..]).for_each(|(v, &q)| *v = f(xa[ia], q)),
+                _ => row.iter_mut().enumerate().for_each(|(j, v)| *v = f(xa[ia + j * sa], xb[ib + j * sb])),
+            }
+        }
+    });
 }
 
 /// Broadcast of two shapes, collapsed to the fewest axes: neighbouring axes merge when both
