@@ -176,7 +176,7 @@ impl Gpu {
     /// A pooled buffer of at least `bytes` bytes. Refuses sizes above the storage binding limit
     /// (128 MiB under WebGPU's defaults) with a message naming what was asked for.
     pub(crate) fn alloc(&self, bytes: u64, what: &dyn Fn() -> String) -> GpuBuf {
-        let max = self.limits.max_storage_buffer_binding_size as u64;
+        let max = self.limits.max_storage_buffer_binding_size;
         if bytes > max {
             panic!(
                 "{} needs {:.1} MiB, above the device's storage binding limit of {} MiB; split the work into smaller batches",
@@ -206,7 +206,7 @@ impl Gpu {
             self.queue.write_buffer(&buf.buffer, offset, data);
         } else {
             let padded;
-            let bytes = if data.len() % 4 == 0 {
+            let bytes = if data.len().is_multiple_of(4) {
                 data
             } else {
                 padded = [data, &[0u8; 4][..4 - data.len() % 4]].concat();
@@ -286,7 +286,7 @@ impl Gpu {
     pub(crate) fn dispatch(&self, def: &'static KernelDef, params: &[u32], buffers: &[&GpuBuf], groups: [u32; 3]) {
         assert_eq!(buffers.len(), def.buffers.len(), "kernel {} takes {} buffers", def.name, def.buffers.len());
         assert!(params.len() * 4 <= PARAM_SLOT, "kernel {}: too many parameters", def.name);
-        if groups.iter().any(|&g| g == 0) {
+        if groups.contains(&0) {
             return;
         }
         let max = self.limits.max_compute_workgroups_per_dimension;

@@ -55,6 +55,7 @@ impl Device {
     }
 
     /// In place: g' = grad * acc[factor_slot]; m, v moments; p -= lr (m̂ / (sqrt(v̂) + eps) + wd p).
+    #[allow(clippy::too_many_arguments)]
     pub fn adamw_update(&self, p: &Tensor, m: &Tensor, v: &Tensor, grad: &Tensor, acc: &Tensor, factor_slot: usize, s: &AdamStep) {
         assert!(p.numel() == grad.numel() && m.numel() == p.numel() && v.numel() == p.numel(), "adamw: sizes differ for {:?}", p.shape());
         match self {

@@ -106,8 +106,8 @@ impl Device {
                         let m1 = (0..width).map(gy).sum::<f64>() / width as f64;
                         let m2 = (0..width).map(|j| gy(j) * xh(r, j)).sum::<f64>() / width as f64;
                         let rstd = st[2 * r + 1] as f64;
-                        for j in 0..width {
-                            out[j] = (rstd * (gy(j) - m1 - xh(r, j) * m2)) as f32;
+                        for (j, v) in out.iter_mut().enumerate() {
+                            *v = (rstd * (gy(j) - m1 - xh(r, j) * m2)) as f32;
                         }
                     }
                 });

@@ -29,14 +29,14 @@ fn ln_poly(x: f32) -> f32 {
     let bits = x.to_bits();
     let mut e = ((bits >> 23) & 255) as i32 - 127;
     let mut m = f32::from_bits((bits & 0x7fffff) | 0x3f800000);
-    if m > 1.4142135 {
+    if m > std::f32::consts::SQRT_2 {
         m *= 0.5;
         e += 1;
     }
     let s = (m - 1.0) / (m + 1.0);
     let s2 = s * s;
     let p = s * (2.0 + s2 * (0.6666667 + s2 * (0.4 + s2 * (0.2857143 + s2 * 0.2222222))));
-    p + e as f32 * 0.6931472
+    p + e as f32 * std::f32::consts::LN_2
 }
 
 /// cos(2 pi u) for u in [0, 1), the same f32 polynomial as rng.wgsl's `cos_turns`.
