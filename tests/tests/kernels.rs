@@ -159,9 +159,7 @@ fn attention_ignores_padded_keys_and_zeroes_empty_rows() {
                 v2[j * w + c] = -1e4;
             }
         }
-        for i in l * w..2 * l * w {
-            k2[i] = 3e3;
-        }
+        k2[l * w..].fill(3e3);
         let masked = d.attention(&q, &d.tensor(&[b, l, w], &k2), &d.tensor(&[b, l, w], &v2), &valid, 2).to_vec();
         assert_close(&format!("{} padded keys", d.describe()), &masked, &base, 1e-6, 1e-5);
         assert!(base[l * w..].iter().all(|&x| x == 0.0), "{}: batch entry with no valid key must give zeros", d.describe());
