@@ -77,9 +77,12 @@ fn parameter_counts_match_the_peer() {
     let dev = cpu();
     let small = Denoiser::build(&dev, &Config::named("small").unwrap(), Arch::Twin);
     let n = small.params.count();
-    // twin.py's small config has 4,167,563 parameters; our pooled-text head is the same size.
-    assert_eq!(n, 4_167_563, "small twin has {n} parameters");
+    // twin.py's small config has 4,167,563 parameters (our pooled-text head is the same size),
+    // plus the 263 -> 263 skip that a width below the feature count needs.
+    assert_eq!(n, 4_167_563 + 263 * 263 + 263, "small twin has {n} parameters");
+    assert!(small.params.names.iter().any(|s| s == "motion_skip.weight"));
     let paper = Denoiser::build(&dev, &Config::named("paper").unwrap(), Arch::Twin);
+    assert!(!paper.params.names.iter().any(|s| s.starts_with("motion_skip")), "D = 512 needs no skip");
     let n = paper.params.count() as f64 / 1e6;
     assert!((n - 112.0).abs() < 2.0, "paper twin has {n:.1} M parameters");
     assert!(small.params.names.iter().any(|s| s == "blocks.3.motion_cross_attn.q.weight"));
