@@ -49,6 +49,24 @@ pub struct Manifest {
     pub samples: Vec<SampleEntry>,
 }
 
+impl Manifest {
+    /// A manifest in the current format over `samples`, with the 26 classes.
+    pub fn new(source: &str, seed: Option<u64>, fps: f64, hash: String, samples: Vec<SampleEntry>) -> Manifest {
+        Manifest {
+            format: FORMAT.to_string(),
+            source: source.to_string(),
+            seed,
+            fps,
+            joints: NUM_JOINTS,
+            feature_dim: FEATURE_DIM,
+            state_dim: STATE_DIM,
+            hash,
+            classes: class_entries(),
+            samples,
+        }
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct ClassEntry {
     pub id: usize,

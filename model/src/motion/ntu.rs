@@ -16,8 +16,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use sha2::{Digest, Sha256};
 
 use super::classes::{class_of_ntu_action, CLASSES};
-use super::dataset::{self, Manifest, SampleArrays, SampleEntry, SampleMeta, FORMAT};
-use super::features::{FEATURE_DIM, STATE_DIM};
+use super::dataset::{self, Manifest, SampleArrays, SampleEntry, SampleMeta};
 use super::normalize;
 use super::skeleton::{self, Pose, NUM_JOINTS};
 
@@ -340,18 +339,7 @@ pub fn convert_dir(src: &Path, out: &Path, show_progress: bool) -> Result<(Manif
     let order = |s: &str| ["train", "val", "test"].iter().position(|x| *x == s).unwrap_or(3);
     entries.sort_by_key(|e| order(&e.split));
     dataset::assign_ranks(&mut entries, 0);
-    let manifest = Manifest {
-        format: FORMAT.to_string(),
-        source: "ntu".to_string(),
-        seed: None,
-        fps: TARGET_FPS,
-        joints: NUM_JOINTS,
-        feature_dim: FEATURE_DIM,
-        state_dim: STATE_DIM,
-        hash: dataset::hex(&hasher.finalize()),
-        classes: dataset::class_entries(),
-        samples: entries,
-    };
+    let manifest = Manifest::new("ntu", None, TARGET_FPS, dataset::hex(&hasher.finalize()), entries);
     dataset::write_json(&out.join("manifest.json"), &manifest)?;
     if manifest.samples.iter().any(|e| e.split == "train") {
         normalize::write(out, &manifest)?;

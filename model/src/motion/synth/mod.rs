@@ -17,10 +17,9 @@ pub use rng::Rng;
 pub use script::{Style, FPS};
 
 use super::classes::{CLASSES, NUM_CLASSES};
-use super::dataset::{self, Manifest, SampleArrays, SampleEntry, SampleMeta, FORMAT, SPLITS};
-use super::features::{FEATURE_DIM, STATE_DIM};
+use super::dataset::{self, Manifest, SampleArrays, SampleEntry, SampleMeta, SPLITS};
 use super::normalize;
-use super::skeleton::{self, NUM_JOINTS};
+use super::skeleton;
 
 pub const NUM_PERFORMERS: usize = 40;
 
@@ -123,18 +122,7 @@ pub fn write_dataset(out: &Path, cfg: &SynthConfig, show_progress: bool) -> Resu
     }
     bar.finish_and_clear();
     dataset::assign_ranks(&mut entries, cfg.seed);
-    let manifest = Manifest {
-        format: FORMAT.to_string(),
-        source: "synthetic".to_string(),
-        seed: Some(cfg.seed),
-        fps: script::FPS,
-        joints: NUM_JOINTS,
-        feature_dim: FEATURE_DIM,
-        state_dim: STATE_DIM,
-        hash: dataset::hex(&hasher.finalize()),
-        classes: dataset::class_entries(),
-        samples: entries,
-    };
+    let manifest = Manifest::new("synthetic", Some(cfg.seed), script::FPS, dataset::hex(&hasher.finalize()), entries);
     dataset::write_json(&out.join("manifest.json"), &manifest)?;
     normalize::write(out, &manifest)?;
     Ok(manifest)
