@@ -54,7 +54,7 @@ fn step(tr: &mut Trainer, clean: &Clean, text: &TextBatch, t: &[u32], k: u32) ->
     [t1 - t0, t2 - t1, t3 - t2].map(|d| d.as_secs_f64() * 1e3)
 }
 
-pub fn run(args: &Args) -> Result<(), String> {
+pub fn run(args: &Args, profile: bool) -> Result<(), String> {
     let cfg = Config::named(&args.config).map_err(|e| e.to_string())?;
     let arch = args.arch.parse::<Arch>().map_err(|e| e.to_string())?;
     let backends: Vec<Backend> = match args.backend.as_str() {
@@ -86,6 +86,18 @@ pub fn run(args: &Args) -> Result<(), String> {
         times.sort_by(|x, y| x.iter().sum::<f64>().total_cmp(&y.iter().sum::<f64>()));
         let m = times[times.len() / 2];
         let total: f64 = m.iter().sum();
+        if profile {
+            engine::trace::start_ops();
+            let t0 = Instant::now();
+            step(&mut tr, &clean, &text, &t, 0);
+            let wall = t0.elapsed().as_secs_f64();
+            let ops = engine::trace::take_ops();
+            let what = if dev.is_gpu() { "recording (the kernels run asynchronously)" } else { "running" };
+            println!("{backend:?} ops of one step, time {what}; {:.1} ms in ops of a {:.1} ms step:", ops.iter().map(|o| o.seconds).sum::<f64>() * 1e3, wall * 1e3);
+            for o in ops {
+                println!("  {:<22} {:>5} calls {:>9.2} ms {:>5.1}%", o.name, o.calls, o.seconds * 1e3, 100.0 * o.seconds / wall);
+            }
+        }
         println!("{:<5} {:>8.1} ms/step  (forward {:.1}, backward {:.1}, AdamW {:.1})  on {}", format!("{backend:?}"), total, m[0], m[1], m[2], dev.describe());
         results.push((backend, total));
     }

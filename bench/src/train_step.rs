@@ -16,7 +16,8 @@ pub struct Args {
     /// Time only the single block.
     #[arg(long)]
     block_only: bool,
-    /// Also time each GPU kernel of one block step on its own and list where the time goes.
+    /// Also list where the time goes: each GPU kernel of one block step on its own, and the
+    /// time per op of one whole denoiser step.
     #[arg(long)]
     profile: bool,
 }
@@ -186,5 +187,5 @@ pub fn run(args: &Args) -> Result<(), engine::Error> {
         return Ok(());
     }
     println!();
-    crate::train::run(&args.model).map_err(engine::Error::Invalid)
+    crate::train::run(&args.model, args.profile).map_err(engine::Error::Invalid)
 }

@@ -124,7 +124,11 @@ impl Device {
 
     pub fn full(&self, shape: &[usize], value: f32) -> Tensor {
         match self {
-            Device::Cpu(_) => Tensor::from_data(shape, Data::Cpu(vec![value; shape.iter().product()].into())),
+            Device::Cpu(_) => {
+                let mut v = cpu::pool::take(shape.iter().product());
+                v.fill(value);
+                Tensor::from_data(shape, Data::Cpu(v.into()))
+            }
             Device::Gpu(_) => {
                 let t = self.empty(shape);
                 ops::elementwise::fill(self, &t, value);
@@ -137,7 +141,7 @@ impl Device {
     pub(crate) fn empty(&self, shape: &[usize]) -> Tensor {
         let n: usize = shape.iter().product();
         match self {
-            Device::Cpu(_) => Tensor::from_data(shape, Data::Cpu(vec![0.0; n].into())),
+            Device::Cpu(_) => Tensor::from_data(shape, Data::Cpu(cpu::pool::take(n).into())),
             Device::Gpu(g) => {
                 let buf = g.alloc(4 * n as u64, &|| format!("tensor {shape:?}"));
                 Tensor::from_data(shape, Data::Gpu(buf, g.clone()))

@@ -16,6 +16,14 @@ pub(crate) enum Data {
     Gpu(GpuBuf, Arc<Gpu>),
 }
 
+impl Drop for Data {
+    fn drop(&mut self) {
+        if let Data::Cpu(v) = self {
+            crate::cpu::pool::give(std::mem::take(v.get_mut().unwrap_or_else(|e| e.into_inner())));
+        }
+    }
+}
+
 impl Tensor {
     pub(crate) fn from_data(shape: &[usize], data: Data) -> Tensor {
         Tensor { shape: shape.to_vec(), data: Arc::new(data) }

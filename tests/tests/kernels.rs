@@ -38,11 +38,12 @@ fn unary_ops() {
 #[test]
 fn gelu_matches_exact_erf_within_1e6() {
     let xs: Vec<f32> = (0..4001).map(|i| -8.0 + i as f32 * 0.004).collect();
-    let g = gpu();
-    let got = g.gelu(&g.tensor(&[xs.len()], &xs)).to_vec();
-    for (x, y) in xs.iter().zip(got) {
-        let want = engine::ops::elementwise::gelu_ref(*x);
-        assert!((y - want).abs() < 1e-6, "gelu({x}) = {y}, exact {want}");
+    for dev in [gpu(), cpu()] {
+        let got = dev.gelu(&dev.tensor(&[xs.len()], &xs)).to_vec();
+        for (x, y) in xs.iter().zip(got) {
+            let want = engine::ops::elementwise::gelu_ref(*x);
+            assert!((y - want).abs() < 1e-6, "{}: gelu({x}) = {y}, exact {want}", dev.describe());
+        }
     }
 }
 

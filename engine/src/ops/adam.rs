@@ -31,6 +31,7 @@ pub struct AdamStep {
 impl Device {
     /// acc[slot] = sum of x².
     pub fn sumsq_into(&self, x: &Tensor, acc: &Tensor, slot: usize) {
+        let _t = crate::trace::op("sumsq_into");
         match self {
             Device::Cpu(_) => {
                 let s: f64 = x.cpu().iter().map(|&v| v as f64 * v as f64).sum();
@@ -43,6 +44,7 @@ impl Device {
     /// acc[count] = min(1, max_norm / (norm + 1e-6)) (1 when max_norm is 0) and
     /// acc[count + 1] = norm, the global norm sqrt(sum of acc[0..count]).
     pub fn clip_factor(&self, acc: &Tensor, count: usize, max_norm: f32) {
+        let _t = crate::trace::op("clip_factor");
         match self {
             Device::Cpu(_) => {
                 let mut a = acc.cpu_mut();
@@ -57,6 +59,7 @@ impl Device {
     /// In place: g' = grad * acc[factor_slot]; m, v moments; p -= lr (m̂ / (sqrt(v̂) + eps) + wd p).
     #[allow(clippy::too_many_arguments)]
     pub fn adamw_update(&self, p: &Tensor, m: &Tensor, v: &Tensor, grad: &Tensor, acc: &Tensor, factor_slot: usize, s: &AdamStep) {
+        let _t = crate::trace::op("adamw_update");
         assert!(p.numel() == grad.numel() && m.numel() == p.numel() && v.numel() == p.numel(), "adamw: sizes differ for {:?}", p.shape());
         match self {
             Device::Cpu(_) => {

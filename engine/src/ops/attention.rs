@@ -2,6 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
+use crate::cpu::math;
 use crate::{Device, Ids, Tensor};
 
 const ATTENTION: KernelDef = KernelDef {
@@ -73,11 +74,12 @@ impl Device {
 
     /// Attention plus each row's log-sum-exp of the scaled scores, [B, H, Lq].
     pub fn attention_with_lse(&self, q: &Tensor, k: &Tensor, v: &Tensor, valid: &Ids, heads: usize) -> (Tensor, Tensor) {
+        let _t = crate::trace::op("attention_with_lse");
         let d = Dims::new(q, k, v, valid, heads);
         let out = self.empty(&[d.b, d.lq, d.width]);
         let lse = self.empty(&[d.b, heads, d.lq]);
         match self {
-            Device::Cpu(c) => attention_cpu(c, q, k, v, valid.cpu(), heads, d.scale, &out, &lse),
+            Device::Cpu(_) => attention_cpu(q, k, v, valid.cpu(), heads, d.scale, &out, &lse),
             Device::Gpu(g) => g.dispatch(
                 &ATTENTION,
                 &d.params(),
@@ -92,6 +94,7 @@ impl Device {
     /// output gradient `d_o`. Padded keys get zero gradient.
     #[allow(clippy::too_many_arguments)]
     pub fn attention_backward(&self, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor, lse: &Tensor, d_o: &Tensor, valid: &Ids, heads: usize) -> (Tensor, Tensor, Tensor) {
+        let _t = crate::trace::op("attention_backward");
         let d = Dims::new(q, k, v, valid, heads);
         assert!(o.shape() == q.shape() && d_o.shape() == q.shape(), "attention_backward: o {:?} / d_o {:?} vs q {:?}", o.shape(), d_o.shape(), q.shape());
         let (dq, dk, dv) = (self.empty(q.shape()), self.empty(k.shape()), self.empty(v.shape()));
@@ -111,108 +114,95 @@ impl Device {
     }
 }
 
-/// Scores and weighted sums through gemm (strided views of each head); softmax in f64.
+/// One gemm over strided views: c[m, n] = alpha · a[m, k] · b[k, n] (c overwritten), each given
+/// as (pointer, column stride, row stride). Heads are single-threaded: the batch is the parallel axis.
+///
+/// Safety: every view must lie inside its buffer.
 #[allow(clippy::too_many_arguments)]
-fn attention_cpu(cpu: &crate::Cpu, q: &Tensor, k: &Tensor, v: &Tensor, valid: &[u32], heads: usize, scale: f32, out: &Tensor, lse: &Tensor) {
-    let (b, lq, width) = (q.shape()[0], q.shape()[1], q.shape()[2]);
+unsafe fn small_gemm(m: usize, n: usize, k: usize, c: (*mut f32, isize, isize), a: (*const f32, isize, isize), b: (*const f32, isize, isize), alpha: f32) {
+    unsafe { gemm::gemm(m, n, k, c.0, c.1, c.2, false, a.0, a.1, a.2, b.0, b.1, b.2, 0.0, alpha, false, false, false, gemm::Parallelism::None) }
+}
+
+/// Scores and weighted sums through gemm (strided views of each head), the batch in parallel.
+#[allow(clippy::too_many_arguments)]
+fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, valid: &[u32], heads: usize, scale: f32, out: &Tensor, lse: &Tensor) {
+    use rayon::prelude::*;
+    let (lq, width) = (q.shape()[1], q.shape()[2]);
     let lk = k.shape()[1];
-    let dh = width / heads;
+    let (dh, w) = (width / heads, width as isize);
     let (qs, ks, vs) = (q.cpu(), k.cpu(), v.cpu());
     let (mut os, mut ls) = (out.cpu_mut(), lse.cpu_mut());
-    let mut scores = vec![0f32; lq * lk];
-    let par = if lq * lk * dh > 1 << 18 { cpu.parallelism() } else { gemm::Parallelism::None };
-    for bi in 0..b {
+    os.par_chunks_mut(lq * width).zip(ls.par_chunks_mut(heads * lq)).enumerate().for_each(|(bi, (o, l))| {
         let nk = (valid[bi] as usize).min(lk);
-        for h in 0..heads {
-            let o_base = bi * lq * width + h * dh;
-            if nk == 0 {
-                for i in 0..lq {
-                    os[o_base + i * width..o_base + i * width + dh].fill(0.0);
-                    ls[(bi * heads + h) * lq + i] = 0.0;
-                }
-                continue;
-            }
-            let q_base = bi * lq * width + h * dh;
-            let k_base = bi * lk * width + h * dh;
-            // scores[i, j] = scale * sum_d q[i, d] k[j, d]
-            unsafe {
-                gemm::gemm(
-                    lq, nk, dh,
-                    scores.as_mut_ptr(), 1, nk as isize, false,
-                    qs.as_ptr().add(q_base), 1, width as isize,
-                    ks.as_ptr().add(k_base), width as isize, 1,
-                    0.0, scale, false, false, false, par,
-                );
-            }
-            for i in 0..lq {
-                let row = &mut scores[i * nk..(i + 1) * nk];
-                let m = row.iter().fold(f32::MIN, |a, &x| a.max(x)) as f64;
-                let s: f64 = row.iter().map(|&x| (x as f64 - m).exp()).sum();
-                for x in row.iter_mut() {
-                    *x = ((*x as f64 - m).exp() / s) as f32;
-                }
-                ls[(bi * heads + h) * lq + i] = (m + s.ln()) as f32;
-            }
-            // out[i, d] = sum_j p[i, j] v[j, d]
-            unsafe {
-                gemm::gemm(
-                    lq, dh, nk,
-                    os.as_mut_ptr().add(o_base), 1, width as isize, false,
-                    scores.as_ptr(), 1, nk as isize,
-                    vs.as_ptr().add(k_base), 1, width as isize,
-                    0.0, 1.0, false, false, false, par,
-                );
-            }
+        if nk == 0 {
+            o.fill(0.0);
+            l.fill(0.0);
+            return;
         }
-    }
+        let mut scores = vec![0f32; lq * nk];
+        for h in 0..heads {
+            let (qp, kp, vp) = (qs[bi * lq * width + h * dh..].as_ptr(), ks[bi * lk * width + h * dh..].as_ptr(), vs[bi * lk * width + h * dh..].as_ptr());
+            // Safety: each view is a [rows, dh] block of this sequence's head, or the scores.
+            unsafe { small_gemm(lq, nk, dh, (scores.as_mut_ptr(), 1, nk as isize), (qp, 1, w), (kp, w, 1), scale) };
+            for (i, row) in scores.chunks_mut(nk).enumerate() {
+                let m = row.iter().fold(f32::MIN, |a, &x| a.max(x));
+                row.iter_mut().for_each(|x| *x = math::exp(*x - m));
+                let s: f32 = row.iter().sum();
+                row.iter_mut().for_each(|x| *x /= s);
+                l[h * lq + i] = m + s.ln();
+            }
+            unsafe { small_gemm(lq, dh, nk, (o[h * dh..].as_mut_ptr(), 1, w), (scores.as_ptr(), 1, nk as isize), (vp, 1, w), 1.0) };
+        }
+    });
 }
 
 /// Per head through gemm: P from the scores and the saved lse, dP = dO·Vᵀ, dS = P ⊙ (dP - D),
-/// then dQ = dS·K, dK = dSᵀ·Q, dV = Pᵀ·dO (scaled as the forward was).
+/// then dQ = dS·K, dK = dSᵀ·Q, dV = Pᵀ·dO (scaled as the forward was); the batch in parallel.
 #[allow(clippy::too_many_arguments)]
 fn attention_backward_cpu(d: &Dims, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor, lse: &Tensor, d_o: &Tensor, valid: &[u32], dq: &Tensor, dk: &Tensor, dv: &Tensor) {
+    use rayon::prelude::*;
     let (qs, ks, vs, os, ls, dos) = (q.cpu(), k.cpu(), v.cpu(), o.cpu(), lse.cpu(), d_o.cpu());
     let (mut dqs, mut dks, mut dvs) = (dq.cpu_mut(), dk.cpu_mut(), dv.cpu_mut());
-    dks.fill(0.0);
-    dvs.fill(0.0);
-    let (w, dh, lq) = (d.width as isize, d.dh, d.lq);
-    let mut p = vec![0f32; lq * d.lk];
-    let mut ds = vec![0f32; lq * d.lk];
-    let none = gemm::Parallelism::None;
-    for b in 0..d.b {
-        let nk = (valid[b] as usize).min(d.lk);
+    let (width, dh, lq, lk) = (d.width, d.dh, d.lq, d.lk);
+    let w = width as isize;
+    let per_q = lq * width;
+    let per_k = lk * width;
+    dqs.par_chunks_mut(per_q).zip(dks.par_chunks_mut(per_k)).zip(dvs.par_chunks_mut(per_k)).enumerate().for_each(|(b, ((dq, dk), dv))| {
+        let nk = (valid[b] as usize).min(lk);
+        // Padded keys get no gradient; with no key at all the output was constant zero.
+        dk.fill(0.0);
+        dv.fill(0.0);
+        if nk == 0 {
+            dq.fill(0.0);
+            return;
+        }
+        let n = nk as isize;
+        let (mut p, mut ds) = (vec![0f32; lq * nk], vec![0f32; lq * nk]);
         for h in 0..d.heads {
-            let qb = b * lq * d.width + h * dh;
-            let kb = b * d.lk * d.width + h * dh;
-            if nk == 0 {
-                for i in 0..lq {
-                    dqs[qb + i * d.width..qb + i * d.width + dh].fill(0.0);
-                }
-                continue;
-            }
-            let n = nk as isize;
-            // Safety: every view below is a [rows, dh] or [lq, nk] block inside its buffer.
+            let (qb, kb) = (b * per_q + h * dh, b * per_k + h * dh);
+            let (qp, kp, vp, dop) = (qs[qb..].as_ptr(), ks[kb..].as_ptr(), vs[kb..].as_ptr(), dos[qb..].as_ptr());
+            // Safety: every view below is a [rows, dh] block of this sequence's head, or [lq, nk].
             unsafe {
                 // p = scale q kᵀ, ds = dO vᵀ
-                gemm::gemm(lq, nk, dh, p.as_mut_ptr(), 1, n, false, qs.as_ptr().add(qb), 1, w, ks.as_ptr().add(kb), w, 1, 0.0, d.scale, false, false, false, none);
-                gemm::gemm(lq, nk, dh, ds.as_mut_ptr(), 1, n, false, dos.as_ptr().add(qb), 1, w, vs.as_ptr().add(kb), w, 1, 0.0, 1.0, false, false, false, none);
+                small_gemm(lq, nk, dh, (p.as_mut_ptr(), 1, n), (qp, 1, w), (kp, w, 1), d.scale);
+                small_gemm(lq, nk, dh, (ds.as_mut_ptr(), 1, n), (dop, 1, w), (vp, w, 1), 1.0);
             }
             for i in 0..lq {
-                let lse_i = ls[(b * d.heads + h) * lq + i] as f64;
-                let (oi, doi) = (&os[qb + i * d.width..][..dh], &dos[qb + i * d.width..][..dh]);
-                let delta: f64 = oi.iter().zip(doi).map(|(&x, &y)| x as f64 * y as f64).sum();
-                for j in 0..nk {
-                    let pij = (p[i * nk + j] as f64 - lse_i).exp();
-                    p[i * nk + j] = pij as f32;
-                    ds[i * nk + j] = (pij * (ds[i * nk + j] as f64 - delta) * d.scale as f64) as f32;
+                let lse_i = ls[(b * d.heads + h) * lq + i];
+                let (oi, doi) = (&os[qb + i * width..][..dh], &dos[qb + i * width..][..dh]);
+                let delta: f32 = oi.iter().zip(doi).map(|(&x, &y)| x * y).sum();
+                let (pr, dr) = (&mut p[i * nk..(i + 1) * nk], &mut ds[i * nk..(i + 1) * nk]);
+                for (pij, dij) in pr.iter_mut().zip(dr.iter_mut()) {
+                    *pij = math::exp(*pij - lse_i);
+                    *dij = *pij * (*dij - delta) * d.scale;
                 }
             }
             unsafe {
                 // dq = ds k, dk = dsᵀ q, dv = pᵀ dO
-                gemm::gemm(lq, dh, nk, dqs.as_mut_ptr().add(qb), 1, w, false, ds.as_ptr(), 1, n, ks.as_ptr().add(kb), 1, w, 0.0, 1.0, false, false, false, none);
-                gemm::gemm(nk, dh, lq, dks.as_mut_ptr().add(kb), 1, w, false, ds.as_ptr(), n, 1, qs.as_ptr().add(qb), 1, w, 0.0, 1.0, false, false, false, none);
-                gemm::gemm(nk, dh, lq, dvs.as_mut_ptr().add(kb), 1, w, false, p.as_ptr(), n, 1, dos.as_ptr().add(qb), 1, w, 0.0, 1.0, false, false, false, none);
+                small_gemm(lq, dh, nk, (dq[h * dh..].as_mut_ptr(), 1, w), (ds.as_ptr(), 1, n), (kp, 1, w), 1.0);
+                small_gemm(nk, dh, lq, (dk[h * dh..].as_mut_ptr(), 1, w), (ds.as_ptr(), n, 1), (qp, 1, w), 1.0);
+                small_gemm(nk, dh, lq, (dv[h * dh..].as_mut_ptr(), 1, w), (p.as_ptr(), n, 1), (dop, 1, w), 1.0);
             }
         }
-    }
+    });
 }

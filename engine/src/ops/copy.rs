@@ -54,6 +54,7 @@ impl Device {
 
     /// Positions `start..start + len` of axis `ax` (negative counts from the end).
     pub fn slice(&self, x: &Tensor, ax: isize, start: usize, len: usize) -> Tensor {
+        let _t = crate::trace::op("slice");
         let ax = axis(ax, x.rank());
         assert!(start + len <= x.shape()[ax], "slice {start}..{} of axis {ax} with size {}", start + len, x.shape()[ax]);
         let mut shape = x.shape().to_vec();
@@ -65,6 +66,7 @@ impl Device {
 
     /// Joins tensors along `ax`; all other axes must agree.
     pub fn concat(&self, xs: &[&Tensor], ax: isize) -> Tensor {
+        let _t = crate::trace::op("concat");
         assert!(!xs.is_empty(), "concat of no tensors");
         let ax = axis(ax, xs[0].rank());
         let mut shape = xs[0].shape().to_vec();
@@ -89,6 +91,7 @@ impl Device {
 
     /// Rows of `table` [V, D] by id: out [ids.len(), D].
     pub fn gather_rows(&self, table: &Tensor, ids: &Ids) -> Tensor {
+        let _t = crate::trace::op("gather_rows");
         assert_eq!(table.rank(), 2, "gather_rows: table must be [V, D], got {:?}", table.shape());
         let (rows, width) = (table.shape()[0], table.shape()[1]);
         let out = self.empty(&[ids.len(), width]);
@@ -112,6 +115,7 @@ impl Device {
 
     /// The gradient of [`Device::slice`]: `dy` placed at `start` along `ax` in zeros of `shape`.
     pub fn unslice(&self, dy: &Tensor, shape: &[usize], ax: isize, start: usize) -> Tensor {
+        let _t = crate::trace::op("unslice");
         let ax = axis(ax, shape.len());
         let out = self.zeros(shape);
         self.copy_block(dy, 0, &out, start, ax, dy.shape()[ax]);
@@ -120,6 +124,7 @@ impl Device {
 
     /// The gradient of [`Device::gather_rows`]: rows of `d_out` summed into a [rows, D] table.
     pub fn scatter_rows_add(&self, d_out: &Tensor, ids: &Ids, rows: usize) -> Tensor {
+        let _t = crate::trace::op("scatter_rows_add");
         let width = d_out.dim(-1);
         assert_eq!(d_out.numel(), ids.len() * width, "scatter_rows_add: d_out {:?} for {} ids", d_out.shape(), ids.len());
         let out = self.empty(&[rows, width]);

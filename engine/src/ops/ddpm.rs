@@ -82,6 +82,7 @@ pub fn timestep_table(steps: usize, dim: usize) -> Vec<f32> {
 impl Device {
     /// Rows of a [`timestep_table`] (on this device) for each sequence's timestep: [ts.len(), dim].
     pub fn timestep_embedding(&self, table: &Tensor, ts: &Ids) -> Tensor {
+        let _t = crate::trace::op("timestep_embedding");
         self.gather_rows(table, ts)
     }
 
@@ -93,6 +94,7 @@ impl Device {
     /// One reverse step at timestep t: x_{t-1} = (x_t - b_t/sqrt(1-abar_t) eps_hat)/sqrt(a_t) + sigma_t z,
     /// z = 0 at t = 0, element i of z being `normal_at(i, stream, seed)`.
     pub fn ddpm_step(&self, x: &Tensor, eps: &Tensor, table: &Tensor, t: usize, seed: u64, stream: u32) -> Tensor {
+        let _t = crate::trace::op("ddpm_step");
         assert_eq!(x.shape(), eps.shape(), "ddpm_step: x {:?} and eps {:?} differ", x.shape(), eps.shape());
         assert!(t < table.shape()[0], "ddpm_step: t = {t} outside the schedule's {} steps", table.shape()[0]);
         let out = self.empty(x.shape());
@@ -122,6 +124,7 @@ impl Device {
     /// Forward noising x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) eps with t = ts[s] for sequence s
     /// (the leading axis of x0).
     pub fn q_sample(&self, x0: &Tensor, eps: &Tensor, ts: &Ids, table: &Tensor) -> Tensor {
+        let _t = crate::trace::op("q_sample");
         assert_eq!(x0.shape(), eps.shape(), "q_sample: x0 {:?} and eps {:?} differ", x0.shape(), eps.shape());
         let seqs = x0.shape()[0];
         assert_eq!(ts.len(), seqs, "q_sample: {} timesteps for {seqs} sequences", ts.len());

@@ -2,7 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
-use crate::cpu::par_units;
+use crate::cpu::{math, par_units};
 use crate::{Device, Tensor};
 
 const UNARY: KernelDef = KernelDef {
@@ -53,41 +53,27 @@ pub(crate) fn fill(dev: &Device, t: &Tensor, value: f32) {
     }
 }
 
-/// Exact-erf GELU on the CPU side (f64 erf from libm).
+/// Exact-erf GELU in f64: the yardstick for both backends' f32 forms.
 pub fn gelu_ref(x: f32) -> f32 {
     let x = x as f64;
     (0.5 * x * (1.0 + libm::erf(x / std::f64::consts::SQRT_2))) as f32
 }
 
-pub fn silu_ref(x: f32) -> f32 {
-    let x = x as f64;
-    (x / (1.0 + (-x).exp())) as f32
-}
-
-fn gelu_grad_ref(x: f32) -> f64 {
-    let x = x as f64;
-    0.5 * (1.0 + libm::erf(x / std::f64::consts::SQRT_2)) + x * (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt()
-}
-
-fn silu_grad_ref(x: f32) -> f64 {
-    let s = 1.0 / (1.0 + (-(x as f64)).exp());
-    s * (1.0 + x as f64 * (1.0 - s))
-}
-
 impl Device {
     fn unary(&self, x: &Tensor, op: UnaryOp, a: f32, b: f32) -> Tensor {
+        let _t = crate::trace::op(["fill", "affine", "gelu", "silu"][op as usize]);
         let y = self.empty(x.shape());
         match self {
             Device::Cpu(_) => {
                 let xs = x.cpu();
                 par_units(&mut y.cpu_mut(), 1, |at, ys| {
-                    for (o, &v) in ys.iter_mut().zip(&xs[at..]) {
-                        *o = match op {
-                            UnaryOp::Fill => a,
-                            UnaryOp::Affine => a * v + b,
-                            UnaryOp::Gelu => gelu_ref(v),
-                            UnaryOp::Silu => silu_ref(v),
-                        };
+                    let xs = &xs[at..at + ys.len()];
+                    // One loop per op, so that each vectorises.
+                    match op {
+                        UnaryOp::Fill => ys.fill(a),
+                        UnaryOp::Affine => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = a * v + b),
+                        UnaryOp::Gelu => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = math::gelu(v)),
+                        UnaryOp::Silu => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = math::silu(v)),
                     }
                 });
             }
@@ -126,16 +112,18 @@ impl Device {
     }
 
     fn unary_backward(&self, x: &Tensor, dy: &Tensor, op: UnaryOp) -> Tensor {
+        let _t = crate::trace::op(if op == UnaryOp::Gelu { "gelu_backward" } else { "silu_backward" });
         assert_eq!(x.shape(), dy.shape(), "{op:?} backward: x {:?} vs dy {:?}", x.shape(), dy.shape());
         let dx = self.empty(x.shape());
         match self {
             Device::Cpu(_) => {
                 let (xs, ds) = (x.cpu(), dy.cpu());
                 par_units(&mut dx.cpu_mut(), 1, |at, o| {
-                    for (i, v) in o.iter_mut().enumerate() {
-                        let x = xs[at + i];
-                        let d = if op == UnaryOp::Gelu { gelu_grad_ref(x) } else { silu_grad_ref(x) };
-                        *v = (ds[at + i] as f64 * d) as f32;
+                    let (xs, ds) = (&xs[at..at + o.len()], &ds[at..at + o.len()]);
+                    if op == UnaryOp::Gelu {
+                        o.iter_mut().zip(xs).zip(ds).for_each(|((v, &x), &d)| *v = d * math::gelu_grad(x));
+                    } else {
+                        o.iter_mut().zip(xs).zip(ds).for_each(|((v, &x), &d)| *v = d * math::silu_grad(x));
                     }
                 });
             }
@@ -189,6 +177,7 @@ impl Device {
     /// `a op b` with numpy broadcasting: shapes align on the right and any size-1 axis
     /// stretches (e.g. a per-sequence [2B, 1, D] scale over [2B, F+1, D]).
     pub fn binary(&self, a: &Tensor, b: &Tensor, op: BinaryOp) -> Tensor {
+        let _t = crate::trace::op(["add", "sub", "mul", "expand"][op as usize]);
         let mut plan = Broadcast::new(a.shape(), b.shape());
         if op == BinaryOp::Expand {
             // `a` only gives the shape (its data may be smaller): never index it.

@@ -2,7 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
-use crate::cpu::par_units;
+use crate::cpu::{par_units, par_units2};
 use crate::{Device, Tensor};
 
 const LAYERNORM: KernelDef = KernelDef {
@@ -33,6 +33,7 @@ impl Device {
 
     /// Layer norm plus the per-row (mean, 1/std) as [rows, 2], which the backward pass reuses.
     pub fn layer_norm_with_stats(&self, x: &Tensor, affine: Option<(&Tensor, &Tensor)>, eps: f32) -> (Tensor, Tensor) {
+        let _t = crate::trace::op("layer_norm_with_stats");
         let width = x.dim(-1);
         let rows = x.numel() / width.max(1);
         if let Some((g, b)) = affine {
@@ -44,27 +45,17 @@ impl Device {
             Device::Cpu(_) => {
                 let xs = x.cpu();
                 let gb = affine.map(|(g, b)| (g.cpu(), b.cpu()));
-                // (mean, 1/std) per row first, then the normalised rows, both in parallel.
-                par_units(&mut stats.cpu_mut(), 2, |r0, st| {
-                    for (r, pair) in st.chunks_mut(2).enumerate() {
+                let (mut ys, mut st) = (y.cpu_mut(), stats.cpu_mut());
+                par_units2(&mut ys, width, &mut st, 2, |r0, out, pairs| {
+                    for (r, (o, pair)) in out.chunks_mut(width.max(1)).zip(pairs.chunks_mut(2)).enumerate() {
                         let row = &xs[(r0 + r) * width..(r0 + r + 1) * width];
-                        let mean = row.iter().map(|&v| v as f64).sum::<f64>() / width as f64;
-                        let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / width as f64;
-                        pair[0] = mean as f32;
-                        pair[1] = (1.0 / (var + eps as f64).sqrt()) as f32;
-                    }
-                });
-                let st = stats.cpu();
-                par_units(&mut y.cpu_mut(), width, |r0, ys| {
-                    for (r, out) in ys.chunks_mut(width.max(1)).enumerate() {
-                        let (mean, rstd) = (st[2 * (r0 + r)] as f64, st[2 * (r0 + r) + 1] as f64);
-                        let row = &xs[(r0 + r) * width..];
-                        for j in 0..width {
-                            let mut h = (row[j] as f64 - mean) * rstd;
-                            if let Some((g, b)) = &gb {
-                                h = h * g[j] as f64 + b[j] as f64;
-                            }
-                            out[j] = h as f32;
+                        let mean = row.iter().sum::<f32>() / width as f32;
+                        let var = row.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / width as f32;
+                        let rstd = 1.0 / (var + eps).sqrt();
+                        (pair[0], pair[1]) = (mean, rstd);
+                        match &gb {
+                            Some((g, b)) => o.iter_mut().zip(row).zip(g.iter().zip(b.iter())).for_each(|((o, &v), (&g, &b))| *o = (v - mean) * rstd * g + b),
+                            None => o.iter_mut().zip(row).for_each(|(o, &v)| *o = (v - mean) * rstd),
                         }
                     }
                 });
@@ -89,6 +80,7 @@ impl Device {
 impl Device {
     /// Gradients of layer norm: dx, and (dgain, dbias) when `gain` is given (the affine case).
     pub fn layer_norm_backward(&self, x: &Tensor, gain: Option<&Tensor>, stats: &Tensor, dy: &Tensor) -> (Tensor, Option<(Tensor, Tensor)>) {
+        let _t = crate::trace::op("layer_norm_backward");
         let width = x.dim(-1);
         let rows = x.numel() / width.max(1);
         assert_eq!(dy.shape(), x.shape(), "layer_norm_backward: dy {:?} vs x {:?}", dy.shape(), x.shape());
@@ -98,31 +90,37 @@ impl Device {
             Device::Cpu(_) => {
                 let (xs, st, ds) = (x.cpu(), stats.cpu(), dy.cpu());
                 let g = gain.map(|g| g.cpu());
-                let xh = |r: usize, j: usize| (xs[r * width + j] as f64 - st[2 * r] as f64) * st[2 * r + 1] as f64;
+                // (dgain, dbias) summed per chunk of rows, then over chunks.
+                let sums = std::sync::Mutex::new(vec![0f64; 2 * width]);
                 par_units(&mut dx.cpu_mut(), width, |r0, o| {
+                    let (mut xh, mut gy) = (vec![0f32; width], vec![0f32; width]);
+                    let mut part = vec![0f32; if params.is_some() { 2 * width } else { 0 }];
                     for (k, out) in o.chunks_mut(width.max(1)).enumerate() {
                         let r = r0 + k;
-                        let gy = |j: usize| ds[r * width + j] as f64 * g.as_ref().map_or(1.0, |g| g[j] as f64);
-                        let m1 = (0..width).map(gy).sum::<f64>() / width as f64;
-                        let m2 = (0..width).map(|j| gy(j) * xh(r, j)).sum::<f64>() / width as f64;
-                        let rstd = st[2 * r + 1] as f64;
-                        for (j, v) in out.iter_mut().enumerate() {
-                            *v = (rstd * (gy(j) - m1 - xh(r, j) * m2)) as f32;
+                        let (mean, rstd) = (st[2 * r], st[2 * r + 1]);
+                        let (xr, dr) = (&xs[r * width..(r + 1) * width], &ds[r * width..(r + 1) * width]);
+                        xh.iter_mut().zip(xr).for_each(|(h, &v)| *h = (v - mean) * rstd);
+                        match &g {
+                            Some(g) => gy.iter_mut().zip(dr).zip(g.iter()).for_each(|((o, &d), &g)| *o = d * g),
+                            None => gy.copy_from_slice(dr),
                         }
+                        let m1 = gy.iter().sum::<f32>() / width as f32;
+                        let m2 = gy.iter().zip(&xh).map(|(&a, &b)| a * b).sum::<f32>() / width as f32;
+                        out.iter_mut().zip(gy.iter().zip(&xh)).for_each(|(o, (&gy, &xh))| *o = rstd * (gy - m1 - xh * m2));
+                        if !part.is_empty() {
+                            let (pg, pb) = part.split_at_mut(width);
+                            pg.iter_mut().zip(dr.iter().zip(&xh)).for_each(|(a, (&d, &h))| *a += d * h);
+                            pb.iter_mut().zip(dr).for_each(|(a, &d)| *a += d);
+                        }
+                    }
+                    if !part.is_empty() {
+                        sums.lock().unwrap().iter_mut().zip(&part).for_each(|(s, &p)| *s += p as f64);
                     }
                 });
-                let (mut dg, mut db) = (vec![0f64; width], vec![0f64; width]);
-                if params.is_some() {
-                    for r in 0..rows {
-                        for j in 0..width {
-                            dg[j] += ds[r * width + j] as f64 * xh(r, j);
-                            db[j] += ds[r * width + j] as f64;
-                        }
-                    }
-                }
                 if let Some((pg, pb)) = &params {
-                    pg.cpu_mut().iter_mut().zip(&dg).for_each(|(o, v)| *o = *v as f32);
-                    pb.cpu_mut().iter_mut().zip(&db).for_each(|(o, v)| *o = *v as f32);
+                    let sums = sums.into_inner().unwrap();
+                    pg.cpu_mut().iter_mut().zip(&sums[..width]).for_each(|(o, v)| *o = *v as f32);
+                    pb.cpu_mut().iter_mut().zip(&sums[width..]).for_each(|(o, v)| *o = *v as f32);
                 }
             }
             Device::Gpu(gpu) => {

@@ -96,6 +96,7 @@ impl Geometry {
 impl Device {
     /// C = A·B (+ bias); the output is [M, N] or [batch, M, N] as A's rank says.
     pub fn matmul(&self, a: &Tensor, b: &Tensor, opt: Matmul) -> Tensor {
+        let _t = crate::trace::op("matmul");
         let g = Geometry::new(a.shape(), b.shape(), opt.ta, opt.tb);
         if let Some(bias) = opt.bias {
             assert_eq!(bias.numel(), g.n, "matmul bias {:?} for {} columns", bias.shape(), g.n);

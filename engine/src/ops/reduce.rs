@@ -30,6 +30,7 @@ impl Device {
     }
 
     fn reduce(&self, x: &Tensor, ax: isize, mean: bool) -> Tensor {
+        let _t = crate::trace::op(if mean { "mean" } else { "sum" });
         let ax = axis(ax, x.rank());
         let shape = x.shape();
         let (outer, n, inner) = (shape[..ax].iter().product::<usize>(), shape[ax], shape[ax + 1..].iter().product::<usize>());
@@ -62,6 +63,7 @@ impl Device {
 
     /// Softmax over the last axis.
     pub fn softmax(&self, x: &Tensor) -> Tensor {
+        let _t = crate::trace::op("softmax");
         let width = x.dim(-1);
         let rows = x.numel() / width.max(1);
         let out = self.empty(x.shape());

@@ -70,14 +70,16 @@ fn seed_words(seed: u64) -> (u32, u32) {
 impl Device {
     /// Standard normal noise of `shape`: element i is `normal_at(i, stream, seed)`.
     pub fn randn(&self, shape: &[usize], seed: u64, stream: u32) -> Tensor {
+        let _t = crate::trace::op("randn");
         let out = self.empty(shape);
         let n = out.numel();
         match self {
             Device::Cpu(_) => {
-                let mut o = out.cpu_mut();
-                for (i, v) in o.iter_mut().enumerate() {
-                    *v = normal_at(i as u32, stream, seed);
-                }
+                crate::cpu::par_units(&mut out.cpu_mut(), 1, |at, o| {
+                    for (i, v) in o.iter_mut().enumerate() {
+                        *v = normal_at((at + i) as u32, stream, seed);
+                    }
+                });
             }
             Device::Gpu(g) => {
                 let (lo, hi) = seed_words(seed);
@@ -89,6 +91,7 @@ impl Device {
 
     /// The raw stream: 4 words per counter, counters 0..n.
     pub fn rand_u32(&self, n: usize, seed: u64, stream: u32) -> Ids {
+        let _t = crate::trace::op("rand_u32");
         match self {
             Device::Cpu(_) => {
                 let (lo, hi) = seed_words(seed);
