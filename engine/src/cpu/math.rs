@@ -12,12 +12,15 @@ const ROUND: f32 = 12_582_912.0;
 /// e^x (relative error below 2e-7; inputs below -87 give about 1e-38 instead of less).
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let x = x.max(-87.0).min(88.0);
+    // t = 1.5·2²³ + n with n = round(x / ln 2): n sits in t's low mantissa bits, which gives
+    // 2^n without a float-to-int conversion (that would keep the loop from vectorising).
+    let t = x * LOG2E + ROUND;
+    let n = t - ROUND;
     let r = (x - n * LN2_HI) - n * LN2_LO;
     // Taylor to degree 7 on |r| <= ln2/2.
     let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    p * f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23)
 }
 
 /// erf by Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7), as in elementwise.wgsl.

@@ -47,6 +47,106 @@ pub(crate) fn par_units(out: &mut [f32], unit: usize, f: impl Fn(usize, &mut [f3
     out.par_chunks_mut(units_per_chunk * unit).enumerate().for_each(|(c, chunk)| f(c * units_per_chunk, chunk));
 }
 
+/// 2 with AVX-512, 1 with AVX2 and FMA, 0 otherwise.
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn simd_level() -> u8 {
+    static LEVEL: std::sync::OnceLock<u8> = std::sync::OnceLock::new();
+    *LEVEL.get_or_init(|| {
+        if is_x86_feature_detected!("avx512f") {
+            2
+        } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            1
+        } else {
+            0
+        }
+    })
+}
+
+/// Defines a function whose body is compiled three times — for AVX-512, for AVX2 with FMA and
+/// for baseline x86-64 — and runs the widest this CPU has, so that its loops vectorise to that
+/// width while the build still runs anywhere. The body is repeated textually because a closure
+/// called from a `#[target_feature]` function is not reliably inlined into it.
+macro_rules! vectorised {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$m])* $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                unsafe fn wide($($arg: $ty),*) $(-> $ret)? $body
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn mid($($arg: $ty),*) $(-> $ret)? $body
+                // Safety: each path runs only where its features were detected.
+                match $crate::cpu::simd_level() {
+                    2 => return unsafe { wide($($arg),*) },
+                    1 => return unsafe { mid($($arg),*) },
+                    _ => {}
+                }
+            }
+            $body
+        }
+    };
+}
+pub(crate) use vectorised;
+
+/// Σ a·b in f32 over 16 running sums, so that the loop vectorises (a single running sum is a
+/// serial dependency the compiler may not reorder).
+#[inline(always)]
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for i in 0..16 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    let tail: f32 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
+    acc.iter().sum::<f32>() + tail
+}
+
+/// Σ (a - mean)² in f32 over 16 running sums (see [`dot`]).
+#[inline(always)]
+pub(crate) fn sum_sq_dev(a: &[f32], mean: f32) -> f32 {
+    let mut acc = [0f32; 16];
+    let c = a.chunks_exact(16);
+    let tail: f32 = c.remainder().iter().map(|&x| (x - mean) * (x - mean)).sum();
+    for x in c {
+        for i in 0..16 {
+            acc[i] += (x[i] - mean) * (x[i] - mean);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// The largest value (f32::MIN for none) over 16 running maxima (see [`dot`]); written as a
+/// comparison because `f32::max`'s NaN rule keeps the loop scalar.
+#[inline(always)]
+pub(crate) fn max(a: &[f32]) -> f32 {
+    let mut acc = [f32::MIN; 16];
+    let c = a.chunks_exact(16);
+    let tail = c.remainder().iter().fold(f32::MIN, |m, &x| if x > m { x } else { m });
+    for x in c {
+        for i in 0..16 {
+            acc[i] = if x[i] > acc[i] { x[i] } else { acc[i] };
+        }
+    }
+    acc.iter().fold(tail, |m, &x| if x > m { x } else { m })
+}
+
+/// Σ a in f32 over 16 running sums (see [`dot`]).
+#[inline(always)]
+pub(crate) fn sum(a: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let c = a.chunks_exact(16);
+    let tail: f32 = c.remainder().iter().sum();
+    for x in c {
+        for i in 0..16 {
+            acc[i] += x[i];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
 /// [`par_units`] over two outputs cut at the same units: `a` in rows of `unit_a` values and `b`
 /// in rows of `unit_b` (e.g. normalised rows and their statistics).
 pub(crate) fn par_units2(a: &mut [f32], unit_a: usize, b: &mut [f32], unit_b: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) {

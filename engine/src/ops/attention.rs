@@ -2,7 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
-use crate::cpu::math;
+use crate::cpu::{dot, math, max, sum, vectorised};
 use crate::{Device, Ids, Tensor};
 
 const ATTENTION: KernelDef = KernelDef {
@@ -144,13 +144,7 @@ fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, valid: &[u32], heads: usize
             let (qp, kp, vp) = (qs[bi * lq * width + h * dh..].as_ptr(), ks[bi * lk * width + h * dh..].as_ptr(), vs[bi * lk * width + h * dh..].as_ptr());
             // Safety: each view is a [rows, dh] block of this sequence's head, or the scores.
             unsafe { small_gemm(lq, nk, dh, (scores.as_mut_ptr(), 1, nk as isize), (qp, 1, w), (kp, w, 1), scale) };
-            for (i, row) in scores.chunks_mut(nk).enumerate() {
-                let m = row.iter().fold(f32::MIN, |a, &x| a.max(x));
-                row.iter_mut().for_each(|x| *x = math::exp(*x - m));
-                let s: f32 = row.iter().sum();
-                row.iter_mut().for_each(|x| *x /= s);
-                l[h * lq + i] = m + s.ln();
-            }
+            softmax_rows(&mut scores, nk, &mut l[h * lq..(h + 1) * lq]);
             unsafe { small_gemm(lq, dh, nk, (o[h * dh..].as_mut_ptr(), 1, w), (scores.as_ptr(), 1, nk as isize), (vp, 1, w), 1.0) };
         }
     });
@@ -187,16 +181,8 @@ fn attention_backward_cpu(d: &Dims, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tens
                 small_gemm(lq, nk, dh, (p.as_mut_ptr(), 1, n), (qp, 1, w), (kp, w, 1), d.scale);
                 small_gemm(lq, nk, dh, (ds.as_mut_ptr(), 1, n), (dop, 1, w), (vp, w, 1), 1.0);
             }
-            for i in 0..lq {
-                let lse_i = ls[(b * d.heads + h) * lq + i];
-                let (oi, doi) = (&os[qb + i * width..][..dh], &dos[qb + i * width..][..dh]);
-                let delta: f32 = oi.iter().zip(doi).map(|(&x, &y)| x * y).sum();
-                let (pr, dr) = (&mut p[i * nk..(i + 1) * nk], &mut ds[i * nk..(i + 1) * nk]);
-                for (pij, dij) in pr.iter_mut().zip(dr.iter_mut()) {
-                    *pij = math::exp(*pij - lse_i);
-                    *dij = *pij * (*dij - delta) * d.scale;
-                }
-            }
+            let lse_h = &ls[(b * d.heads + h) * lq..][..lq];
+            score_grads(&mut p, &mut ds, nk, lse_h, &os[qb..], &dos[qb..], width, dh, d.scale);
             unsafe {
                 // dq = ds k, dk = dsᵀ q, dv = pᵀ dO
                 small_gemm(lq, dh, nk, (dq[h * dh..].as_mut_ptr(), 1, w), (ds.as_ptr(), 1, n), (kp, 1, w), 1.0);
@@ -205,4 +191,33 @@ fn attention_backward_cpu(d: &Dims, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tens
             }
         }
     });
+}
+
+vectorised! {
+    /// Softmax of each row of nk scores in place, and each row's log-sum-exp.
+    fn softmax_rows(scores: &mut [f32], nk: usize, lse: &mut [f32]) {
+        for (row, l) in scores.chunks_mut(nk).zip(lse.iter_mut()) {
+            let m = max(row);
+            row.iter_mut().for_each(|x| *x = math::exp(*x - m));
+            let s = sum(row);
+            let inv = 1.0 / s;
+            row.iter_mut().for_each(|x| *x *= inv);
+            *l = m + s.ln();
+        }
+    }
+}
+
+vectorised! {
+    /// Row i of `p` (scaled scores) becomes the probabilities exp(p - lse_i) and row i of `ds`
+    /// (dO·Vᵀ) the score gradient p ⊙ (ds - o_i·dO_i) · scale; o and dO rows are `width` apart.
+    #[allow(clippy::too_many_arguments)]
+    fn score_grads(p: &mut [f32], ds: &mut [f32], nk: usize, lse: &[f32], o: &[f32], d_o: &[f32], width: usize, dh: usize, scale: f32) {
+        for (i, (pr, dr)) in p.chunks_mut(nk).zip(ds.chunks_mut(nk)).enumerate() {
+            let delta = dot(&o[i * width..][..dh], &d_o[i * width..][..dh]);
+            for (pij, dij) in pr.iter_mut().zip(dr.iter_mut()) {
+                *pij = math::exp(*pij - lse[i]);
+                *dij = *pij * (*dij - delta) * scale;
+            }
+        }
+    }
 }

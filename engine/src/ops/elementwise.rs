@@ -2,7 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
-use crate::cpu::{math, par_units};
+use crate::cpu::{math, par_units, vectorised};
 use crate::{Device, Tensor};
 
 const UNARY: KernelDef = KernelDef {
@@ -66,16 +66,7 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let xs = x.cpu();
-                par_units(&mut y.cpu_mut(), 1, |at, ys| {
-                    let xs = &xs[at..at + ys.len()];
-                    // One loop per op, so that each vectorises.
-                    match op {
-                        UnaryOp::Fill => ys.fill(a),
-                        UnaryOp::Affine => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = a * v + b),
-                        UnaryOp::Gelu => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = math::gelu(v)),
-                        UnaryOp::Silu => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = math::silu(v)),
-                    }
-                });
+                par_units(&mut y.cpu_mut(), 1, |at, ys| unary_rows(op, a, b, &xs[at..at + ys.len()], ys));
             }
             Device::Gpu(g) => g.dispatch(&UNARY, &[op as u32, u(x.numel()), f(a), f(b)], &[x.buf(), y.buf()], groups_for(x.numel(), WG)),
         }
@@ -118,14 +109,7 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let (xs, ds) = (x.cpu(), dy.cpu());
-                par_units(&mut dx.cpu_mut(), 1, |at, o| {
-                    let (xs, ds) = (&xs[at..at + o.len()], &ds[at..at + o.len()]);
-                    if op == UnaryOp::Gelu {
-                        o.iter_mut().zip(xs).zip(ds).for_each(|((v, &x), &d)| *v = d * math::gelu_grad(x));
-                    } else {
-                        o.iter_mut().zip(xs).zip(ds).for_each(|((v, &x), &d)| *v = d * math::silu_grad(x));
-                    }
-                });
+                par_units(&mut dx.cpu_mut(), 1, |at, o| unary_backward_rows(op, &xs[at..at + o.len()], &ds[at..at + o.len()], o));
             }
             Device::Gpu(g) => g.dispatch(&UNARY_BACKWARD, &[op as u32, u(x.numel()), 0, 0], &[x.buf(), dy.buf(), dx.buf()], groups_for(x.numel(), WG)),
         }
@@ -187,13 +171,8 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let (xa, xb) = (a.cpu(), b.cpu());
-                let mut o = out.cpu_mut();
-                match op {
-                    BinaryOp::Add => binary_cpu(&plan, &xa, &xb, &mut o, |p, q| p + q),
-                    BinaryOp::Sub => binary_cpu(&plan, &xa, &xb, &mut o, |p, q| p - q),
-                    BinaryOp::Mul => binary_cpu(&plan, &xa, &xb, &mut o, |p, q| p * q),
-                    BinaryOp::Expand => binary_cpu(&plan, &xa, &xb, &mut o, |_, q| q),
-                }
+                let run = plan.dims[plan.dims.len() - 1].max(1);
+                par_units(&mut out.cpu_mut(), run, |r0, rows| binary_rows(op, &plan, &xa, &xb, r0, rows));
             }
             Device::Gpu(g) => {
                 let n = out.numel();
@@ -212,22 +191,58 @@ impl Device {
     }
 }
 
-/// out = f(a, b) over a broadcast plan. Along the last collapsed axis each input is contiguous
-/// or constant, so index arithmetic runs once per row and the row loops vectorise.
-fn binary_cpu(plan: &Broadcast, xa: &[f32], xb: &[f32], out: &mut [f32], f: impl Fn(f32, f32) -> f32 + Sync) {
-    let last = plan.dims.len() - 1;
-    let (run, sa, sb) = (plan.dims[last].max(1), plan.sa[last], plan.sb[last]);
-    par_units(out, run, |r0, rows| {
+vectorised! {
+    /// y = op(x) for x and y of one length.
+    fn unary_rows(op: UnaryOp, a: f32, b: f32, xs: &[f32], ys: &mut [f32]) {
+        match op {
+            UnaryOp::Fill => ys.fill(a),
+            UnaryOp::Affine => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = a * v + b),
+            UnaryOp::Gelu => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = math::gelu(v)),
+            UnaryOp::Silu => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = math::silu(v)),
+        }
+    }
+}
+
+vectorised! {
+    /// dx = dy · op'(x).
+    fn unary_backward_rows(op: UnaryOp, xs: &[f32], ds: &[f32], o: &mut [f32]) {
+        if op == UnaryOp::Gelu {
+            o.iter_mut().zip(xs).zip(ds).for_each(|((v, &x), &d)| *v = d * math::gelu_grad(x));
+        } else {
+            o.iter_mut().zip(xs).zip(ds).for_each(|((v, &x), &d)| *v = d * math::silu_grad(x));
+        }
+    }
+}
+
+/// out = op(a, b) for one contiguous run, where each input is contiguous (stride 1) or one value
+/// (stride 0) along it; other strides take the general path.
+#[inline(always)]
+fn binary_run(row: &mut [f32], a: &[f32], sa: usize, b: &[f32], sb: usize, f: impl Fn(f32, f32) -> f32) {
+    match (sa, sb) {
+        (1, 1) => row.iter_mut().zip(a).zip(b).for_each(|((v, &p), &q)| *v = f(p, q)),
+        (1, 0) => row.iter_mut().zip(a).for_each(|(v, &p)| *v = f(p, b[0])),
+        (0, 1) => row.iter_mut().zip(b).for_each(|(v, &q)| *v = f(a[0], q)),
+        _ => row.iter_mut().enumerate().for_each(|(j, v)| *v = f(a[j * sa], b[j * sb])),
+    }
+}
+
+vectorised! {
+    /// Rows `r0..` of the output of a broadcast plan. Along the last collapsed axis each input is
+    /// contiguous or constant, so index arithmetic runs once per row and the row loops vectorise.
+    fn binary_rows(op: BinaryOp, plan: &Broadcast, xa: &[f32], xb: &[f32], r0: usize, rows: &mut [f32]) {
+        let last = plan.dims.len() - 1;
+        let (run, sa, sb) = (plan.dims[last].max(1), plan.sa[last], plan.sb[last]);
         for (r, row) in rows.chunks_mut(run).enumerate() {
             let (ia, ib) = plan.offsets((r0 + r) * run);
-            match (sa, sb) {
-                (1, 1) => row.iter_mut().zip(&xa[ia..]).zip(&xb[ib..]).for_each(|((v, &p), &q)| *v = f(p, q)),
-                (1, 0) => row.iter_mut().zip(&xa[ia..]).for_each(|(v, &p)| *v = f(p, xb[ib])),
-                (0, 1) => row.iter_mut().zip(&xb[ib..]).for_each(|(v, &q)| *v = f(xa[ia], q)),
-                _ => row.iter_mut().enumerate().for_each(|(j, v)| *v = f(xa[ia + j * sa], xb[ib + j * sb])),
+            let (a, b) = (&xa[ia..], &xb[ib..]);
+            match op {
+                BinaryOp::Add => binary_run(row, a, sa, b, sb, |p, q| p + q),
+                BinaryOp::Sub => binary_run(row, a, sa, b, sb, |p, q| p - q),
+                BinaryOp::Mul => binary_run(row, a, sa, b, sb, |p, q| p * q),
+                BinaryOp::Expand => binary_run(row, a, sa, b, sb, |_, q| q),
             }
         }
-    });
+    }
 }
 
 /// Broadcast of two shapes, collapsed to the fewest axes: neighbouring axes merge when both

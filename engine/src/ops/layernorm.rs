@@ -2,7 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
-use crate::cpu::{par_units, par_units2};
+use crate::cpu::{dot, par_units, par_units2, sum, sum_sq_dev, vectorised};
 use crate::{Device, Tensor};
 
 const LAYERNORM: KernelDef = KernelDef {
@@ -46,19 +46,8 @@ impl Device {
                 let xs = x.cpu();
                 let gb = affine.map(|(g, b)| (g.cpu(), b.cpu()));
                 let (mut ys, mut st) = (y.cpu_mut(), stats.cpu_mut());
-                par_units2(&mut ys, width, &mut st, 2, |r0, out, pairs| {
-                    for (r, (o, pair)) in out.chunks_mut(width.max(1)).zip(pairs.chunks_mut(2)).enumerate() {
-                        let row = &xs[(r0 + r) * width..(r0 + r + 1) * width];
-                        let mean = row.iter().sum::<f32>() / width as f32;
-                        let var = row.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / width as f32;
-                        let rstd = 1.0 / (var + eps).sqrt();
-                        (pair[0], pair[1]) = (mean, rstd);
-                        match &gb {
-                            Some((g, b)) => o.iter_mut().zip(row).zip(g.iter().zip(b.iter())).for_each(|((o, &v), (&g, &b))| *o = (v - mean) * rstd * g + b),
-                            None => o.iter_mut().zip(row).for_each(|(o, &v)| *o = (v - mean) * rstd),
-                        }
-                    }
-                });
+                let gb = gb.as_ref().map(|(g, b)| (&g[..], &b[..]));
+                par_units2(&mut ys, width, &mut st, 2, |r0, out, pairs| layer_norm_rows(&xs[r0 * width..], gb, eps, out, pairs));
             }
             Device::Gpu(gpu) => {
                 let (g, b) = match affine {
@@ -92,28 +81,11 @@ impl Device {
                 let g = gain.map(|g| g.cpu());
                 // (dgain, dbias) summed per chunk of rows, then over chunks.
                 let sums = std::sync::Mutex::new(vec![0f64; 2 * width]);
+                let want_params = params.is_some();
                 par_units(&mut dx.cpu_mut(), width, |r0, o| {
-                    let (mut xh, mut gy) = (vec![0f32; width], vec![0f32; width]);
-                    let mut part = vec![0f32; if params.is_some() { 2 * width } else { 0 }];
-                    for (k, out) in o.chunks_mut(width.max(1)).enumerate() {
-                        let r = r0 + k;
-                        let (mean, rstd) = (st[2 * r], st[2 * r + 1]);
-                        let (xr, dr) = (&xs[r * width..(r + 1) * width], &ds[r * width..(r + 1) * width]);
-                        xh.iter_mut().zip(xr).for_each(|(h, &v)| *h = (v - mean) * rstd);
-                        match &g {
-                            Some(g) => gy.iter_mut().zip(dr).zip(g.iter()).for_each(|((o, &d), &g)| *o = d * g),
-                            None => gy.copy_from_slice(dr),
-                        }
-                        let m1 = gy.iter().sum::<f32>() / width as f32;
-                        let m2 = gy.iter().zip(&xh).map(|(&a, &b)| a * b).sum::<f32>() / width as f32;
-                        out.iter_mut().zip(gy.iter().zip(&xh)).for_each(|(o, (&gy, &xh))| *o = rstd * (gy - m1 - xh * m2));
-                        if !part.is_empty() {
-                            let (pg, pb) = part.split_at_mut(width);
-                            pg.iter_mut().zip(dr.iter().zip(&xh)).for_each(|(a, (&d, &h))| *a += d * h);
-                            pb.iter_mut().zip(dr).for_each(|(a, &d)| *a += d);
-                        }
-                    }
-                    if !part.is_empty() {
+                    let rows = o.len() / width.max(1);
+                    let part = layer_norm_backward_rows(&xs[r0 * width..], g.as_ref().map(|g| &g[..]), &st[2 * r0..2 * (r0 + rows)], &ds[r0 * width..], want_params, o);
+                    if want_params {
                         sums.lock().unwrap().iter_mut().zip(&part).for_each(|(s, &p)| *s += p as f64);
                     }
                 });
@@ -133,5 +105,51 @@ impl Device {
             }
         }
         (dx, params)
+    }
+}
+
+vectorised! {
+    /// Normalised rows of `xs` into `out` and their (mean, 1/std) into `stats`.
+    fn layer_norm_rows(xs: &[f32], affine: Option<(&[f32], &[f32])>, eps: f32, out: &mut [f32], stats: &mut [f32]) {
+        let width = out.len() / (stats.len() / 2).max(1);
+        for (r, (o, pair)) in out.chunks_mut(width.max(1)).zip(stats.chunks_mut(2)).enumerate() {
+            let row = &xs[r * width..(r + 1) * width];
+            let mean = sum(row) / width as f32;
+            let centred_sq = sum_sq_dev(row, mean);
+            let rstd = 1.0 / (centred_sq / width as f32 + eps).sqrt();
+            (pair[0], pair[1]) = (mean, rstd);
+            match affine {
+                Some((g, b)) => o.iter_mut().zip(row).zip(g.iter().zip(b)).for_each(|((o, &v), (&g, &b))| *o = (v - mean) * rstd * g + b),
+                None => o.iter_mut().zip(row).for_each(|(o, &v)| *o = (v - mean) * rstd),
+            }
+        }
+    }
+}
+
+vectorised! {
+    /// dx for the rows of `o`; with `want_params` also returns these rows' (dgain, dbias) sums,
+    /// [2 · width].
+    fn layer_norm_backward_rows(xs: &[f32], gain: Option<&[f32]>, stats: &[f32], ds: &[f32], want_params: bool, o: &mut [f32]) -> Vec<f32> {
+        let width = o.len() / (stats.len() / 2).max(1);
+        let (mut xh, mut gy) = (vec![0f32; width], vec![0f32; width]);
+        let mut part = vec![0f32; if want_params { 2 * width } else { 0 }];
+        for (r, out) in o.chunks_mut(width.max(1)).enumerate() {
+            let (mean, rstd) = (stats[2 * r], stats[2 * r + 1]);
+            let (xr, dr) = (&xs[r * width..(r + 1) * width], &ds[r * width..(r + 1) * width]);
+            xh.iter_mut().zip(xr).for_each(|(h, &v)| *h = (v - mean) * rstd);
+            match gain {
+                Some(g) => gy.iter_mut().zip(dr).zip(g).for_each(|((o, &d), &g)| *o = d * g),
+                None => gy.copy_from_slice(dr),
+            }
+            let m1 = sum(&gy) / width as f32;
+            let m2 = dot(&gy, &xh) / width as f32;
+            out.iter_mut().zip(gy.iter().zip(&xh)).for_each(|(o, (&gy, &xh))| *o = rstd * (gy - m1 - xh * m2));
+            if want_params {
+                let (pg, pb) = part.split_at_mut(width);
+                pg.iter_mut().zip(dr.iter().zip(&xh)).for_each(|(a, (&d, &h))| *a += d * h);
+                pb.iter_mut().zip(dr).for_each(|(a, &d)| *a += d);
+            }
+        }
+        part
     }
 }

@@ -10,6 +10,7 @@ const RANDN: KernelDef = KernelDef { name: "randn", files: &["rng.wgsl"], entry:
 pub(crate) const KERNELS: &[&KernelDef] = &[&RAND_U32, &RANDN];
 
 /// pcg4d of Jarzynski & Olano (2020), the same arithmetic as rng.wgsl.
+#[inline(always)]
 pub fn pcg4d(v: [u32; 4]) -> [u32; 4] {
     let mut v = v.map(|x| x.wrapping_mul(1664525).wrapping_add(1013904223));
     let mix = |v: &mut [u32; 4]| {
@@ -25,6 +26,7 @@ pub fn pcg4d(v: [u32; 4]) -> [u32; 4] {
 }
 
 /// ln(x) for normal x > 0, the same f32 polynomial as rng.wgsl's `ln_poly`.
+#[inline(always)]
 fn ln_poly(x: f32) -> f32 {
     let bits = x.to_bits();
     let mut e = ((bits >> 23) & 255) as i32 - 127;
@@ -40,27 +42,36 @@ fn ln_poly(x: f32) -> f32 {
 }
 
 /// cos(2 pi u) for u in [0, 1), the same f32 polynomial as rng.wgsl's `cos_turns`.
+#[inline(always)]
 fn cos_turns(u: f32) -> f32 {
     let q4 = u * 4.0;
-    let q = q4.floor();
-    let x = (q4 - q) * 1.5707964;
+    // floor, written as a truncation (the same for u >= 0) so that it needs no libm call.
+    let q = q4 as i32;
+    let x = (q4 - q as f32) * 1.5707964;
     let x2 = x * x;
     let c = 1.0 - x2 * 0.5 * (1.0 - x2 * 0.083333336 * (1.0 - x2 * 0.033333335 * (1.0 - x2 * 0.017857144 * (1.0 - x2 * 0.011111111 * (1.0 - x2 * 0.0075757574)))));
     let s = x * (1.0 - x2 * 0.16666667 * (1.0 - x2 * 0.05 * (1.0 - x2 * 0.023809524 * (1.0 - x2 * 0.013888889 * (1.0 - x2 * 0.009090909)))));
-    match q as u32 {
-        0 => c,
-        1 => -s,
-        2 => -c,
-        _ => s,
-    }
+    // Quadrants 0..3 give c, -s, -c, s: selects rather than branches, so loops vectorise.
+    let v = if q & 1 == 0 { c } else { s };
+    if q == 1 || q == 2 { -v } else { v }
 }
 
 /// The standard normal for counter `i` of `stream` under `seed` (Box-Muller).
+#[inline(always)]
 pub fn normal_at(i: u32, stream: u32, seed: u64) -> f32 {
     let r = pcg4d([i, stream, seed as u32, (seed >> 32) as u32]);
     let u1 = ((r[0] >> 8) as f32 + 1.0) * (1.0 / 16777216.0);
     let u2 = (r[1] >> 8) as f32 * (1.0 / 16777216.0);
     (-2.0 * ln_poly(u1)).sqrt() * cos_turns(u2)
+}
+
+crate::cpu::vectorised! {
+    /// Counters `at..at + out.len()` of [`normal_at`].
+    fn normals(at: usize, stream: u32, seed: u64, out: &mut [f32]) {
+        for (i, v) in out.iter_mut().enumerate() {
+            *v = normal_at((at + i) as u32, stream, seed);
+        }
+    }
 }
 
 fn seed_words(seed: u64) -> (u32, u32) {
@@ -75,11 +86,7 @@ impl Device {
         let n = out.numel();
         match self {
             Device::Cpu(_) => {
-                crate::cpu::par_units(&mut out.cpu_mut(), 1, |at, o| {
-                    for (i, v) in o.iter_mut().enumerate() {
-                        *v = normal_at((at + i) as u32, stream, seed);
-                    }
-                });
+                crate::cpu::par_units(&mut out.cpu_mut(), 1, |at, o| normals(at, stream, seed, o));
             }
             Device::Gpu(g) => {
                 let (lo, hi) = seed_words(seed);
