@@ -34,7 +34,7 @@ impl Device {
         let _t = crate::trace::op("sumsq_into");
         match self {
             Device::Cpu(_) => {
-                let s: f64 = x.cpu().iter().map(|&v| v as f64 * v as f64).sum();
+                let s = sumsq_f64(&x.cpu());
                 acc.cpu_mut()[slot] = s as f32;
             }
             Device::Gpu(g) => g.dispatch(&SUMSQ_PARTIAL, &[u(x.numel()), u(slot)], &[x.buf(), acc.buf()], [1, 1, 1]),
@@ -65,18 +65,46 @@ impl Device {
             Device::Cpu(_) => {
                 let factor = acc.cpu()[factor_slot];
                 let (mut ps, mut ms, mut vs, gs) = (p.cpu_mut(), m.cpu_mut(), v.cpu_mut(), grad.cpu());
-                for i in 0..ps.len() {
-                    let g = gs[i] * factor;
-                    ms[i] = s.beta1 * ms[i] + (1.0 - s.beta1) * g;
-                    vs[i] = s.beta2 * vs[i] + (1.0 - s.beta2) * g * g;
-                    let update = (ms[i] / s.bc1) / ((vs[i] / s.bc2).sqrt() + s.eps);
-                    ps[i] -= s.lr * (update + s.weight_decay * ps[i]);
-                }
+                use rayon::prelude::*;
+                const CHUNK: usize = 1 << 15;
+                ps.par_chunks_mut(CHUNK)
+                    .zip(ms.par_chunks_mut(CHUNK))
+                    .zip(vs.par_chunks_mut(CHUNK))
+                    .zip(gs.par_chunks(CHUNK))
+                    .for_each(|(((p, m), v), g)| adamw_rows(p, m, v, g, factor, s));
             }
             Device::Gpu(g) => {
                 let w = [u(p.numel()), u(factor_slot), f(s.lr), f(s.beta1), f(s.beta2), f(s.eps), f(s.weight_decay), f(s.bc1), f(s.bc2)];
                 g.dispatch(&ADAMW, &w, &[p.buf(), m.buf(), v.buf(), grad.buf(), acc.buf()], groups_for(p.numel(), WG));
             }
+        }
+    }
+}
+
+crate::cpu::vectorised! {
+    /// Σ x² with f64 running sums, eight of them so that the loop vectorises.
+    fn sumsq_f64(x: &[f32]) -> f64 {
+        let mut acc = [0f64; 8];
+        let c = x.chunks_exact(8);
+        let tail: f64 = c.remainder().iter().map(|&v| v as f64 * v as f64).sum();
+        for x in c {
+            for i in 0..8 {
+                acc[i] += x[i] as f64 * x[i] as f64;
+            }
+        }
+        acc.iter().sum::<f64>() + tail
+    }
+}
+
+crate::cpu::vectorised! {
+    /// The AdamW update of one stretch of a parameter, its moments and its gradient.
+    fn adamw_rows(ps: &mut [f32], ms: &mut [f32], vs: &mut [f32], gs: &[f32], factor: f32, s: &AdamStep) {
+        for (((p, m), v), &g) in ps.iter_mut().zip(ms.iter_mut()).zip(vs.iter_mut()).zip(gs) {
+            let g = g * factor;
+            *m = s.beta1 * *m + (1.0 - s.beta1) * g;
+            *v = s.beta2 * *v + (1.0 - s.beta2) * g * g;
+            let update = (*m / s.bc1) / ((*v / s.bc2).sqrt() + s.eps);
+            *p -= s.lr * (update + s.weight_decay * *p);
         }
     }
 }

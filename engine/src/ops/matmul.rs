@@ -193,27 +193,61 @@ fn pack(gpu: &Gpu, src: &GpuBuf, batch: usize, rows: usize, cols: usize, padded:
 }
 
 pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
-    let par = if g.m * g.n * g.k >= 1 << 15 { cpu.parallelism() } else { gemm::Parallelism::None };
+    let threads = cpu.threads();
+    // A small output with a long inner dimension (weight gradients: K = all rows of a batch)
+    // leaves gemm little to split; split K instead and add the partial products.
+    let split_k = threads > 1 && g.batch == 1 && g.m * g.n <= 1 << 16 && g.k >= 4 * g.m.max(g.n) && g.m * g.n * g.k >= 1 << 20;
     for bi in 0..g.batch {
         let cb = &mut c[bi * g.m * g.n..(bi + 1) * g.m * g.n];
-        let read_dst = if let Some(bias) = bias {
-            for row in cb.chunks_mut(g.n) {
-                row.copy_from_slice(bias);
+        let (ab, bb) = (&a[bi * g.a_bs..], &b[bi * g.b_bs..]);
+        if split_k {
+            use rayon::prelude::*;
+            let per = g.k.div_ceil(threads);
+            let parts: Vec<Vec<f32>> = (0..threads)
+                .into_par_iter()
+                .map(|t| {
+                    let (k0, k1) = (t * per, ((t + 1) * per).min(g.k));
+                    let mut part = vec![0f32; g.m * g.n];
+                    // Safety: as below, on the stretch k0..k1 of the inner dimension.
+                    unsafe { gemm_view(g, k1 - k0, ab[k0 * g.a_cs..].as_ptr(), bb[k0 * g.b_rs..].as_ptr(), part.as_mut_ptr(), gemm::Parallelism::None) };
+                    part
+                })
+                .collect();
+            cb.copy_from_slice(&parts[0]);
+            for p in &parts[1..] {
+                cb.iter_mut().zip(p).for_each(|(c, &x)| *c += x);
             }
-            true
         } else {
-            false
-        };
-        // Safety: the geometry was checked against the tensors' shapes, so every strided access
-        // of gemm stays inside a, b and c.
-        unsafe {
-            gemm::gemm(
-                g.m, g.n, g.k,
-                cb.as_mut_ptr(), 1, g.n as isize, read_dst,
-                a.as_ptr().add(bi * g.a_bs), g.a_cs as isize, g.a_rs as isize,
-                b.as_ptr().add(bi * g.b_bs), g.b_cs as isize, g.b_rs as isize,
-                1.0, 1.0, false, false, false, par,
-            );
+            let par = if g.m * g.n * g.k >= 1 << 15 { cpu.parallelism() } else { gemm::Parallelism::None };
+            // Safety: the geometry was checked against the tensors' shapes, so every strided
+            // access of gemm stays inside a, b and c.
+            unsafe { gemm_view(g, g.k, ab.as_ptr(), bb.as_ptr(), cb.as_mut_ptr(), par) };
+        }
+        if let Some(bias) = bias {
+            crate::cpu::par_units(cb, g.n, |_, rows| add_bias_rows(rows, bias));
+        }
+    }
+}
+
+/// C = A·B for one batch entry of `g` over `k` of its inner dimension.
+///
+/// Safety: a, b and c must hold the strided [m, k], [k, n] and [m, n] views of `g`.
+unsafe fn gemm_view(g: &Geometry, k: usize, a: *const f32, b: *const f32, c: *mut f32, par: gemm::Parallelism) {
+    unsafe {
+        gemm::gemm(
+            g.m, g.n, k,
+            c, 1, g.n as isize, false,
+            a, g.a_cs as isize, g.a_rs as isize,
+            b, g.b_cs as isize, g.b_rs as isize,
+            1.0, 1.0, false, false, false, par,
+        );
+    }
+}
+
+crate::cpu::vectorised! {
+    fn add_bias_rows(rows: &mut [f32], bias: &[f32]) {
+        for row in rows.chunks_mut(bias.len()) {
+            row.iter_mut().zip(bias).for_each(|(c, &b)| *c += b);
         }
     }
 }

@@ -39,19 +39,7 @@ impl Device {
         let out = self.empty(&out_shape);
         match self {
             Device::Cpu(_) => {
-                let xs = x.cpu();
-                let mut o = out.cpu_mut();
-                // Rows of `inner` values are added whole, so memory is read in order.
-                let mut acc = vec![0f64; inner];
-                for a in 0..outer {
-                    acc.fill(0.0);
-                    for row in xs[a * n * inner..(a + 1) * n * inner].chunks(inner.max(1)) {
-                        acc.iter_mut().zip(row).for_each(|(s, &x)| *s += x as f64);
-                    }
-                    for (i, s) in acc.iter().enumerate() {
-                        o[a * inner + i] = if mean { s / n as f64 } else { *s } as f32;
-                    }
-                }
+                reduce_cpu(&x.cpu(), outer, n, inner, mean, &mut out.cpu_mut());
             }
             Device::Gpu(g) => {
                 let total = outer * inner;
@@ -83,5 +71,65 @@ impl Device {
             Device::Gpu(g) => g.dispatch(&SOFTMAX_ROWS, &[u(rows), u(width)], &[x.buf(), out.buf()], groups_for(rows, WG)),
         }
         out
+    }
+}
+
+/// out[a, i] = Σ_j x[a, j, i] (or the mean), in f64: in parallel over `a` when there are
+/// enough of them, else over stretches of `j` whose partial sums are then added.
+fn reduce_cpu(xs: &[f32], outer: usize, n: usize, inner: usize, mean: bool, o: &mut [f32]) {
+    use rayon::prelude::*;
+    let inner = inner.max(1);
+    let scale = if mean { 1.0 / n as f64 } else { 1.0 };
+    let parts = rayon::current_num_threads() * 2;
+    if outer * n * inner < 1 << 16 || outer >= parts {
+        let per = outer.div_ceil(parts).max(1);
+        o.par_chunks_mut(per * inner).enumerate().for_each(|(c, oc)| {
+            let mut acc = vec![0f64; inner];
+            for (k, orow) in oc.chunks_mut(inner).enumerate() {
+                let a = c * per + k;
+                acc.fill(0.0);
+                sum_rows(&xs[a * n * inner..(a + 1) * n * inner], &mut acc);
+                orow.iter_mut().zip(&acc).for_each(|(o, s)| *o = (s * scale) as f32);
+            }
+        });
+        return;
+    }
+    let per = n.div_ceil(parts).max(1);
+    for (a, orow) in o.chunks_mut(inner).enumerate() {
+        let block = &xs[a * n * inner..(a + 1) * n * inner];
+        let total = block
+            .par_chunks(per * inner)
+            .map(|rows| {
+                let mut acc = vec![0f64; inner];
+                sum_rows(rows, &mut acc);
+                acc
+            })
+            .reduce(|| vec![0f64; inner], |mut x, y| {
+                x.iter_mut().zip(&y).for_each(|(a, b)| *a += b);
+                x
+            });
+        orow.iter_mut().zip(&total).for_each(|(o, s)| *o = (s * scale) as f32);
+    }
+}
+
+crate::cpu::vectorised! {
+    /// acc[i] += Σ rows[r][i] over the rows of acc.len() values (whole rows added in order);
+    /// a single row per output (acc of one value) is summed with eight running sums.
+    fn sum_rows(rows: &[f32], acc: &mut [f64]) {
+        if acc.len() == 1 {
+            let mut lanes = [0f64; 8];
+            let c = rows.chunks_exact(8);
+            let tail: f64 = c.remainder().iter().map(|&v| v as f64).sum();
+            for x in c {
+                for i in 0..8 {
+                    lanes[i] += x[i] as f64;
+                }
+            }
+            acc[0] += lanes.iter().sum::<f64>() + tail;
+            return;
+        }
+        for row in rows.chunks(acc.len()) {
+            acc.iter_mut().zip(row).for_each(|(s, &x)| *s += x as f64);
+        }
     }
 }
