@@ -241,6 +241,16 @@ impl Tape {
         self.push(self.dev.silu(&x.value), &[x], move |d, g, _| vec![Some(d.silu_backward(&xv, g))])
     }
 
+    /// SiLU(y · scale + shift) for y [S, L, D] with a scale and shift [S, 1, D] per sequence: the
+    /// stylization of a sub-layer as one op.
+    pub fn scale_shift_silu(&self, y: &Var, scale: &Var, shift: &Var) -> Var {
+        let (yv, sv, hv) = (y.value.clone(), scale.value.clone(), shift.value.clone());
+        self.push(self.dev.scale_shift_silu(&y.value, &scale.value, &shift.value), &[y, scale, shift], move |d, g, _| {
+            let (dy, ds, dh) = d.scale_shift_silu_backward(&yv, &sv, &hv, g);
+            vec![Some(dy), Some(ds), Some(dh)]
+        })
+    }
+
     /// Layer norm over the last axis with optional (gain, bias).
     pub fn layer_norm(&self, x: &Var, affine: Option<(&Var, &Var)>, eps: f32) -> Var {
         let (y, stats) = self.dev.layer_norm_with_stats(&x.value, affine.map(|(g, b)| (&g.value, &b.value)), eps);

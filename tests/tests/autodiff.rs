@@ -103,6 +103,7 @@ fn elementwise_gradients() {
     grad_check("affine", &[(&[7, 3], 1.0)], &|t, x| t.affine(&x[0], -2.5, 1.0));
     grad_check("gelu", &[(&[65], 3.0)], &|t, x| t.gelu(&x[0]));
     grad_check("silu", &[(&[65], 4.0)], &|t, x| t.silu(&x[0]));
+    grad_check("scale_shift_silu", &[(&[3, 5, 7], 2.0), (&[3, 1, 7], 1.0), (&[3, 1, 7], 1.0)], &|t, x| t.scale_shift_silu(&x[0], &x[1], &x[2]));
 }
 
 #[test]

@@ -36,6 +36,26 @@ fn unary_ops() {
 }
 
 #[test]
+fn scale_shift_silu_forward_and_backward() {
+    for (s, l, d) in [(1, 1, 1), (3, 7, 33), (4, 65, 16), (2, 3, 127)] {
+        check("scale_shift_silu", &[(&[s, l, d], 3.0), (&[s, 1, d], 1.5), (&[s, 1, d], 1.0), (&[s, l, d], 1.0)], |dev, x| {
+            let (dy, ds, dh) = dev.scale_shift_silu_backward(&x[0], &x[1], &x[2], &x[3]);
+            vec![dev.scale_shift_silu(&x[0], &x[1], &x[2]), dy, ds, dh]
+        });
+    }
+}
+
+#[test]
+fn scale_shift_silu_equals_its_separate_ops() {
+    for dev in [gpu(), cpu()] {
+        let (y, a, b) = (dev.tensor(&[3, 5, 7], &random(105, 1, 3.0)), dev.tensor(&[3, 1, 7], &random(21, 2, 1.5)), dev.tensor(&[3, 1, 7], &random(21, 3, 1.0)));
+        let fused = dev.scale_shift_silu(&y, &a, &b).to_vec();
+        let separate = dev.silu(&dev.add(&dev.mul(&y, &a), &b)).to_vec();
+        assert_close(&format!("{}: fused vs separate", dev.describe()), &fused, &separate, 1e-6, 1e-5);
+    }
+}
+
+#[test]
 fn gelu_matches_exact_erf_within_1e6() {
     let xs: Vec<f32> = (0..4001).map(|i| -8.0 + i as f32 * 0.004).collect();
     for dev in [gpu(), cpu()] {

@@ -23,13 +23,18 @@ pub fn exp(x: f32) -> f32 {
     p * f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23)
 }
 
+/// The A&S 7.1.26 polynomial of erf: erf(x) = sign(x) (1 - poly(|x|) e^{-x²}).
+#[inline(always)]
+fn erf_poly(a: f32) -> f32 {
+    let t = 1.0 / (1.0 + 0.327_591_1 * a);
+    t * (0.254_829_6 + t * (-0.284_496_74 + t * (1.421_413_7 + t * (-1.453_152_1 + t * 1.061_405_4))))
+}
+
 /// erf by Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7), as in elementwise.wgsl.
 #[inline(always)]
 pub fn erf(x: f32) -> f32 {
     let a = x.abs();
-    let t = 1.0 / (1.0 + 0.327_591_1 * a);
-    let poly = t * (0.254_829_6 + t * (-0.284_496_74 + t * (1.421_413_7 + t * (-1.453_152_1 + t * 1.061_405_4))));
-    (1.0 - poly * exp(-a * a)).copysign(x)
+    (1.0 - erf_poly(a) * exp(-a * a)).copysign(x)
 }
 
 #[inline(always)]
@@ -42,10 +47,13 @@ pub fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
-/// d gelu / dx.
+/// d gelu / dx = Φ(x) + x φ(x); erf(x/√2) and φ(x) share the one e^{-x²/2}.
 #[inline(always)]
 pub fn gelu_grad(x: f32) -> f32 {
-    0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2)) + x * 0.398_942_3 * exp(-0.5 * x * x)
+    let u = x * std::f32::consts::FRAC_1_SQRT_2;
+    let e = exp(-u * u);
+    let erf = (1.0 - erf_poly(u.abs()) * e).copysign(u);
+    0.5 * (1.0 + erf) + x * 0.398_942_3 * e
 }
 
 #[inline(always)]

@@ -12,6 +12,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("rng.wgsl", include_str!("../../../shaders/rng.wgsl")),
     ("ddpm.wgsl", include_str!("../../../shaders/ddpm.wgsl")),
     ("adam.wgsl", include_str!("../../../shaders/adam.wgsl")),
+    ("modulate.wgsl", include_str!("../../../shaders/modulate.wgsl")),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -50,7 +51,7 @@ impl KernelDef {
 /// All kernels of the engine, for validation and warm-up.
 pub fn all_kernels() -> Vec<&'static KernelDef> {
     use crate::ops::*;
-    [matmul::KERNELS, attention::KERNELS, layernorm::KERNELS, elementwise::KERNELS, reduce::KERNELS, copy::KERNELS, rng::KERNELS, ddpm::KERNELS, adam::KERNELS]
+    [matmul::KERNELS, attention::KERNELS, layernorm::KERNELS, elementwise::KERNELS, reduce::KERNELS, copy::KERNELS, rng::KERNELS, ddpm::KERNELS, adam::KERNELS, modulate::KERNELS]
         .concat()
 }
 

@@ -8,6 +8,7 @@ pub mod ddpm;
 pub mod elementwise;
 pub mod layernorm;
 pub mod matmul;
+pub mod modulate;
 pub mod reduce;
 pub mod rng;
 

@@ -350,8 +350,7 @@ impl Denoiser {
             let scale1 = tape.reshape(&tape.slice(&style, 1, slot * 2 * d, d), &[rows, 1, d]);
             let shift = tape.reshape(&tape.slice(&style, 1, slot * 2 * d + d, d), &[rows, 1, d]);
             slot += 1;
-            let y = tape.mul(&self.norm(tape, v, &s.norm, y), &scale1);
-            self.lin(tape, v, &s.out, &tape.silu(&tape.add(&y, &shift)))
+            self.lin(tape, v, &s.out, &tape.scale_shift_silu(&self.norm(tape, v, &s.norm, y), &scale1, &shift))
         };
         for (i, blk) in self.blocks.iter().enumerate() {
             let heads = self.cfg.heads;
