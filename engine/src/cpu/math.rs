@@ -12,7 +12,7 @@ const ROUND: f32 = 12_582_912.0;
 /// e^x (relative error below 2e-7; inputs below -87 give about 1e-38 instead of less).
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
-    let x = x.max(-87.0).min(88.0);
+    let x = x.clamp(-87.0, 88.0);
     // t = 1.5·2²³ + n with n = round(x / ln 2): n sits in t's low mantissa bits, which gives
     // 2^n without a float-to-int conversion (that would keep the loop from vectorising).
     let t = x * LOG2E + ROUND;

@@ -1,6 +1,9 @@
 //! The CPU backend: the correctness oracle and the fast path on machines without a GPU.
 
 pub(crate) mod math;
+mod team;
+
+use team::Chunks;
 
 pub struct Cpu {
     threads: usize,
@@ -16,14 +19,6 @@ impl Cpu {
         self.threads
     }
 
-    pub(crate) fn parallelism(&self) -> gemm::Parallelism {
-        if self.threads > 1 {
-            gemm::Parallelism::Rayon(self.threads)
-        } else {
-            gemm::Parallelism::None
-        }
-    }
-
     pub fn describe(&self) -> String {
         let model = std::fs::read_to_string("/proc/cpuinfo")
             .ok()
@@ -33,18 +28,45 @@ impl Cpu {
     }
 }
 
+/// Below this many output values an op runs on the calling thread alone.
+const MIN_CHUNK: usize = 1 << 14;
+
+/// Runs `f(i)` for i in 0..parts on all cores.
+pub(crate) fn parallel(parts: usize, f: impl Fn(usize) + Sync) {
+    team::team().run(parts, &f);
+}
+
+/// Runs `f(i, chunk_i)` over `out` cut into chunks of `chunk` values, in parallel.
+pub(crate) fn for_chunks(out: &mut [f32], chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    let c = Chunks::new(out, chunk);
+    // Safety: part i takes chunk i only.
+    parallel(c.count(), |i| f(i, unsafe { c.take(i) }));
+}
+
+/// [`for_chunks`] over two outputs cut into the same number of chunks.
+pub(crate) fn for_chunks2(a: &mut [f32], ca: usize, b: &mut [f32], cb: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) {
+    let (a, b) = (Chunks::new(a, ca), Chunks::new(b, cb));
+    // Safety: part i takes chunk i of each only.
+    parallel(a.count(), |i| f(i, unsafe { a.take(i) }, unsafe { b.take(i) }));
+}
+
+/// [`for_chunks`] over three outputs cut into the same number of chunks.
+pub(crate) fn for_chunks3(a: &mut [f32], ca: usize, b: &mut [f32], cb: usize, c: &mut [f32], cc: usize, f: impl Fn(usize, &mut [f32], &mut [f32], &mut [f32]) + Sync) {
+    let (a, b, c) = (Chunks::new(a, ca), Chunks::new(b, cb), Chunks::new(c, cc));
+    // Safety: part i takes chunk i of each only.
+    parallel(a.count(), |i| f(i, unsafe { a.take(i) }, unsafe { b.take(i) }, unsafe { c.take(i) }));
+}
+
 /// Runs `f(first_unit, chunk)` over `out` cut into chunks of whole units (rows of `unit`
 /// values), in parallel when there is enough work to pay for it.
 pub(crate) fn par_units(out: &mut [f32], unit: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
-    use rayon::prelude::*;
-    const MIN_CHUNK: usize = 1 << 14;
     let unit = unit.max(1);
     let units_per_chunk = MIN_CHUNK.div_ceil(unit).max(1);
     if out.len() <= units_per_chunk * unit {
         f(0, out);
         return;
     }
-    out.par_chunks_mut(units_per_chunk * unit).enumerate().for_each(|(c, chunk)| f(c * units_per_chunk, chunk));
+    for_chunks(out, units_per_chunk * unit, |c, chunk| f(c * units_per_chunk, chunk));
 }
 
 /// 2 with AVX-512, 1 with AVX2 and FMA, 0 otherwise.
@@ -150,18 +172,13 @@ pub(crate) fn sum(a: &[f32]) -> f32 {
 /// [`par_units`] over two outputs cut at the same units: `a` in rows of `unit_a` values and `b`
 /// in rows of `unit_b` (e.g. normalised rows and their statistics).
 pub(crate) fn par_units2(a: &mut [f32], unit_a: usize, b: &mut [f32], unit_b: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) {
-    use rayon::prelude::*;
-    const MIN_CHUNK: usize = 1 << 14;
     let (unit_a, unit_b) = (unit_a.max(1), unit_b.max(1));
     let units_per_chunk = MIN_CHUNK.div_ceil(unit_a).max(1);
     if a.len() <= units_per_chunk * unit_a {
         f(0, a, b);
         return;
     }
-    a.par_chunks_mut(units_per_chunk * unit_a)
-        .zip(b.par_chunks_mut(units_per_chunk * unit_b))
-        .enumerate()
-        .for_each(|(c, (x, y))| f(c * units_per_chunk, x, y));
+    for_chunks2(a, units_per_chunk * unit_a, b, units_per_chunk * unit_b, |c, x, y| f(c * units_per_chunk, x, y));
 }
 
 /// Recycled CPU tensor storage: a step frees and allocates the same sizes again, and taking a

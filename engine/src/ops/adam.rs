@@ -65,13 +65,12 @@ impl Device {
             Device::Cpu(_) => {
                 let factor = acc.cpu()[factor_slot];
                 let (mut ps, mut ms, mut vs, gs) = (p.cpu_mut(), m.cpu_mut(), v.cpu_mut(), grad.cpu());
-                use rayon::prelude::*;
                 const CHUNK: usize = 1 << 15;
-                ps.par_chunks_mut(CHUNK)
-                    .zip(ms.par_chunks_mut(CHUNK))
-                    .zip(vs.par_chunks_mut(CHUNK))
-                    .zip(gs.par_chunks(CHUNK))
-                    .for_each(|(((p, m), v), g)| adamw_rows(p, m, v, g, factor, s));
+                if ps.len() <= CHUNK {
+                    adamw_rows(&mut ps, &mut ms, &mut vs, &gs, factor, s);
+                } else {
+                    crate::cpu::for_chunks3(&mut ps, CHUNK, &mut ms, CHUNK, &mut vs, CHUNK, |i, p, m, v| adamw_rows(p, m, v, &gs[i * CHUNK..i * CHUNK + p.len()], factor, s));
+                }
             }
             Device::Gpu(g) => {
                 let w = [u(p.numel()), u(factor_slot), f(s.lr), f(s.beta1), f(s.beta2), f(s.eps), f(s.weight_decay), f(s.bc1), f(s.bc2)];

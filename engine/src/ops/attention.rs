@@ -2,7 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
-use crate::cpu::{dot, math, max, sum, vectorised};
+use crate::cpu::{dot, for_chunks2, for_chunks3, math, max, sum, vectorised};
 use crate::{Device, Ids, Tensor};
 
 const ATTENTION: KernelDef = KernelDef {
@@ -126,13 +126,12 @@ unsafe fn small_gemm(m: usize, n: usize, k: usize, c: (*mut f32, isize, isize), 
 /// Scores and weighted sums through gemm (strided views of each head), the batch in parallel.
 #[allow(clippy::too_many_arguments)]
 fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, valid: &[u32], heads: usize, scale: f32, out: &Tensor, lse: &Tensor) {
-    use rayon::prelude::*;
     let (lq, width) = (q.shape()[1], q.shape()[2]);
     let lk = k.shape()[1];
     let (dh, w) = (width / heads, width as isize);
     let (qs, ks, vs) = (q.cpu(), k.cpu(), v.cpu());
     let (mut os, mut ls) = (out.cpu_mut(), lse.cpu_mut());
-    os.par_chunks_mut(lq * width).zip(ls.par_chunks_mut(heads * lq)).enumerate().for_each(|(bi, (o, l))| {
+    for_chunks2(&mut os, lq * width, &mut ls, heads * lq, |bi, o, l| {
         let nk = (valid[bi] as usize).min(lk);
         if nk == 0 {
             o.fill(0.0);
@@ -154,14 +153,13 @@ fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, valid: &[u32], heads: usize
 /// then dQ = dS·K, dK = dSᵀ·Q, dV = Pᵀ·dO (scaled as the forward was); the batch in parallel.
 #[allow(clippy::too_many_arguments)]
 fn attention_backward_cpu(d: &Dims, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor, lse: &Tensor, d_o: &Tensor, valid: &[u32], dq: &Tensor, dk: &Tensor, dv: &Tensor) {
-    use rayon::prelude::*;
     let (qs, ks, vs, os, ls, dos) = (q.cpu(), k.cpu(), v.cpu(), o.cpu(), lse.cpu(), d_o.cpu());
     let (mut dqs, mut dks, mut dvs) = (dq.cpu_mut(), dk.cpu_mut(), dv.cpu_mut());
     let (width, dh, lq, lk) = (d.width, d.dh, d.lq, d.lk);
     let w = width as isize;
     let per_q = lq * width;
     let per_k = lk * width;
-    dqs.par_chunks_mut(per_q).zip(dks.par_chunks_mut(per_k)).zip(dvs.par_chunks_mut(per_k)).enumerate().for_each(|(b, ((dq, dk), dv))| {
+    for_chunks3(&mut dqs, per_q, &mut dks, per_k, &mut dvs, per_k, |b, dq, dk, dv| {
         let nk = (valid[b] as usize).min(lk);
         // Padded keys get no gradient; with no key at all the output was constant zero.
         dk.fill(0.0);

@@ -2,7 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
-use crate::cpu::{dot, par_units, par_units2, sum, sum_sq_dev, vectorised};
+use crate::cpu::{dot, for_chunks, par_units2, sum, sum_sq_dev, vectorised};
 use crate::{Device, Tensor};
 
 const LAYERNORM: KernelDef = KernelDef {
@@ -79,18 +79,24 @@ impl Device {
             Device::Cpu(_) => {
                 let (xs, st, ds) = (x.cpu(), stats.cpu(), dy.cpu());
                 let g = gain.map(|g| g.cpu());
-                // (dgain, dbias) summed per chunk of rows, then over chunks.
-                let sums = std::sync::Mutex::new(vec![0f64; 2 * width]);
+                // (dgain, dbias) summed per chunk of rows, then over chunks in order (so that
+                // results do not depend on timing).
+                let chunk_rows = (1usize << 14).div_ceil(width.max(1)).max(1);
+                let partial: Vec<std::sync::Mutex<Vec<f32>>> = (0..rows.div_ceil(chunk_rows)).map(|_| Default::default()).collect();
                 let want_params = params.is_some();
-                par_units(&mut dx.cpu_mut(), width, |r0, o| {
-                    let rows = o.len() / width.max(1);
-                    let part = layer_norm_backward_rows(&xs[r0 * width..], g.as_ref().map(|g| &g[..]), &st[2 * r0..2 * (r0 + rows)], &ds[r0 * width..], want_params, o);
-                    if want_params {
-                        sums.lock().unwrap().iter_mut().zip(&part).for_each(|(s, &p)| *s += p as f64);
-                    }
+                let g = g.as_ref().map(|g| &g[..]);
+                for_chunks(&mut dx.cpu_mut(), chunk_rows * width, |c, o| {
+                    let r0 = c * chunk_rows;
+                    let n = o.len() / width.max(1);
+                    *partial[c].lock().unwrap() = layer_norm_backward_rows(&xs[r0 * width..], g, &st[2 * r0..2 * (r0 + n)], &ds[r0 * width..], want_params, o);
                 });
+                let mut sums = vec![0f64; 2 * width];
+                if want_params {
+                    for p in partial {
+                        sums.iter_mut().zip(p.into_inner().unwrap()).for_each(|(s, x)| *s += x as f64);
+                    }
+                }
                 if let Some((pg, pb)) = &params {
-                    let sums = sums.into_inner().unwrap();
                     pg.cpu_mut().iter_mut().zip(&sums[..width]).for_each(|(o, v)| *o = *v as f32);
                     pb.cpu_mut().iter_mut().zip(&sums[width..]).for_each(|(o, v)| *o = *v as f32);
                 }

@@ -193,49 +193,67 @@ fn pack(gpu: &Gpu, src: &GpuBuf, batch: usize, rows: usize, cols: usize, padded:
 }
 
 pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
-    let threads = cpu.threads();
+    let threads = if g.m * g.n * g.k >= 1 << 18 { cpu.threads() } else { 1 };
     // A small output with a long inner dimension (weight gradients: K = all rows of a batch)
-    // leaves gemm little to split; split K instead and add the partial products.
-    let split_k = threads > 1 && g.batch == 1 && g.m * g.n <= 1 << 16 && g.k >= 4 * g.m.max(g.n) && g.m * g.n * g.k >= 1 << 20;
-    for bi in 0..g.batch {
-        let cb = &mut c[bi * g.m * g.n..(bi + 1) * g.m * g.n];
-        let (ab, bb) = (&a[bi * g.a_bs..], &b[bi * g.b_bs..]);
-        if split_k {
-            use rayon::prelude::*;
-            let per = g.k.div_ceil(threads);
-            let parts: Vec<Vec<f32>> = (0..threads)
-                .into_par_iter()
-                .map(|t| {
-                    let (k0, k1) = (t * per, ((t + 1) * per).min(g.k));
-                    let mut part = vec![0f32; g.m * g.n];
-                    // Safety: as below, on the stretch k0..k1 of the inner dimension.
-                    unsafe { gemm_view(g, k1 - k0, ab[k0 * g.a_cs..].as_ptr(), bb[k0 * g.b_rs..].as_ptr(), part.as_mut_ptr(), gemm::Parallelism::None) };
-                    part
-                })
-                .collect();
-            cb.copy_from_slice(&parts[0]);
-            for p in &parts[1..] {
-                cb.iter_mut().zip(p).for_each(|(c, &x)| *c += x);
-            }
-        } else {
-            let par = if g.m * g.n * g.k >= 1 << 15 { cpu.parallelism() } else { gemm::Parallelism::None };
+    // leaves little to split in C; split K instead and add the partial products.
+    let split_k = threads > 1 && g.batch == 1 && g.m * g.n <= 1 << 16 && g.k >= 4 * g.m.max(g.n);
+    // Pointers cross threads as addresses; the parts below touch disjoint pieces of C.
+    let (pa, pb, pc) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize);
+    let none = gemm::Parallelism::None;
+    if split_k {
+        let per = g.k.div_ceil(threads);
+        let parts: Vec<std::sync::Mutex<Vec<f32>>> = (0..threads).map(|_| std::sync::Mutex::new(Vec::new())).collect();
+        crate::cpu::parallel(threads, |t| {
+            let (k0, k1) = (t * per, ((t + 1) * per).min(g.k));
+            let mut part = vec![0f32; g.m * g.n];
             // Safety: the geometry was checked against the tensors' shapes, so every strided
-            // access of gemm stays inside a, b and c.
-            unsafe { gemm_view(g, g.k, ab.as_ptr(), bb.as_ptr(), cb.as_mut_ptr(), par) };
+            // access of gemm stays inside a, b and this part's own buffer.
+            unsafe { gemm_view(g, g.m, g.n, k1 - k0, (pa as *const f32).add(k0 * g.a_cs), (pb as *const f32).add(k0 * g.b_rs), part.as_mut_ptr(), none) };
+            *parts[t].lock().unwrap() = part;
+        });
+        let parts: Vec<Vec<f32>> = parts.into_iter().map(|p| p.into_inner().unwrap()).collect();
+        c.copy_from_slice(&parts[0]);
+        for p in &parts[1..] {
+            c.iter_mut().zip(p).for_each(|(c, &x)| *c += x);
         }
-        if let Some(bias) = bias {
-            crate::cpu::par_units(cb, g.n, |_, rows| add_bias_rows(rows, bias));
+    } else if g.batch >= threads {
+        crate::cpu::parallel(g.batch, |bi| {
+            // Safety: as above, for batch entry bi, which this part alone writes.
+            unsafe { gemm_view(g, g.m, g.n, g.k, (pa as *const f32).add(bi * g.a_bs), (pb as *const f32).add(bi * g.b_bs), (pc as *mut f32).add(bi * g.m * g.n), none) };
+        });
+    } else {
+        // Rows of C (or columns, when there are few rows) in one block per thread.
+        let (along_rows, len) = if g.m >= g.n || g.m >= 64 * threads { (true, g.m) } else { (false, g.n) };
+        let per = len.div_ceil(threads).next_multiple_of(16).min(len.max(1));
+        for bi in 0..g.batch {
+            crate::cpu::parallel(len.div_ceil(per), |t| {
+                let (r0, r1) = (t * per, ((t + 1) * per).min(len));
+                let (a0, b0, c0) = (bi * g.a_bs, bi * g.b_bs, bi * g.m * g.n);
+                // Safety: as above, for the rows (or columns) r0..r1 of C, which this part alone writes.
+                unsafe {
+                    if along_rows {
+                        gemm_view(g, r1 - r0, g.n, g.k, (pa as *const f32).add(a0 + r0 * g.a_rs), (pb as *const f32).add(b0), (pc as *mut f32).add(c0 + r0 * g.n), none);
+                    } else {
+                        gemm_view(g, g.m, r1 - r0, g.k, (pa as *const f32).add(a0), (pb as *const f32).add(b0 + r0 * g.b_cs), (pc as *mut f32).add(c0 + r0), none);
+                    }
+                }
+            });
         }
+    }
+    if let Some(bias) = bias {
+        crate::cpu::par_units(c, g.n, |_, rows| add_bias_rows(rows, bias));
     }
 }
 
-/// C = A·B for one batch entry of `g` over `k` of its inner dimension.
+/// C = A·B over an [m, k] piece of A, a [k, n] piece of B and the [m, n] piece of C they
+/// make, with the strides of `g` (C's rows are g.n apart).
 ///
-/// Safety: a, b and c must hold the strided [m, k], [k, n] and [m, n] views of `g`.
-unsafe fn gemm_view(g: &Geometry, k: usize, a: *const f32, b: *const f32, c: *mut f32, par: gemm::Parallelism) {
+/// Safety: the pointers must start pieces that lie inside their buffers.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b: *const f32, c: *mut f32, par: gemm::Parallelism) {
     unsafe {
         gemm::gemm(
-            g.m, g.n, k,
+            m, n, k,
             c, 1, g.n as isize, false,
             a, g.a_cs as isize, g.a_rs as isize,
             b, g.b_cs as isize, g.b_rs as isize,
@@ -243,7 +261,6 @@ unsafe fn gemm_view(g: &Geometry, k: usize, a: *const f32, b: *const f32, c: *mu
         );
     }
 }
-
 crate::cpu::vectorised! {
     fn add_bias_rows(rows: &mut [f32], bias: &[f32]) {
         for row in rows.chunks_mut(bias.len()) {

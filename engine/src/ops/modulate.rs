@@ -68,11 +68,9 @@ impl Device {
         let (dy, dscale, dshift) = (self.empty(y.shape()), self.empty(scale.shape()), self.empty(shift.shape()));
         match self {
             Device::Cpu(_) => {
-                use rayon::prelude::*;
                 let (ys, sc, sh, gs) = (y.cpu(), scale.cpu(), shift.cpu(), dout.cpu());
                 let (mut dys, mut dsc, mut dsh) = (dy.cpu_mut(), dscale.cpu_mut(), dshift.cpu_mut());
-                let seq = (l * d).max(1);
-                dys.par_chunks_mut(seq).zip(dsc.par_chunks_mut(d.max(1))).zip(dsh.par_chunks_mut(d.max(1))).enumerate().for_each(|(i, ((dy, dsc), dsh))| {
+                crate::cpu::for_chunks3(&mut dys, l * d, &mut dsc, d, &mut dsh, d, |i, dy, dsc, dsh| {
                     let at = i * l * d;
                     backward_seq(&ys[at..at + l * d], &sc[i * d..(i + 1) * d], &sh[i * d..(i + 1) * d], &gs[at..at + l * d], dy, dsc, dsh);
                 });

@@ -77,38 +77,44 @@ impl Device {
 /// out[a, i] = Σ_j x[a, j, i] (or the mean), in f64: in parallel over `a` when there are
 /// enough of them, else over stretches of `j` whose partial sums are then added.
 fn reduce_cpu(xs: &[f32], outer: usize, n: usize, inner: usize, mean: bool, o: &mut [f32]) {
-    use rayon::prelude::*;
     let inner = inner.max(1);
     let scale = if mean { 1.0 / n as f64 } else { 1.0 };
-    let parts = rayon::current_num_threads() * 2;
+    let parts = std::thread::available_parallelism().map(|t| t.get()).unwrap_or(1) * 2;
+    let finish = |orow: &mut [f32], acc: &[f64]| orow.iter_mut().zip(acc).for_each(|(o, s)| *o = (s * scale) as f32);
     if outer * n * inner < 1 << 16 || outer >= parts {
         let per = outer.div_ceil(parts).max(1);
-        o.par_chunks_mut(per * inner).enumerate().for_each(|(c, oc)| {
+        let rows = |c: usize, oc: &mut [f32]| {
             let mut acc = vec![0f64; inner];
             for (k, orow) in oc.chunks_mut(inner).enumerate() {
                 let a = c * per + k;
                 acc.fill(0.0);
                 sum_rows(&xs[a * n * inner..(a + 1) * n * inner], &mut acc);
-                orow.iter_mut().zip(&acc).for_each(|(o, s)| *o = (s * scale) as f32);
+                finish(orow, &acc);
             }
-        });
+        };
+        if outer * n * inner < 1 << 16 {
+            rows(0, o);
+        } else {
+            crate::cpu::for_chunks(o, per * inner, rows);
+        }
         return;
     }
     let per = n.div_ceil(parts).max(1);
     for (a, orow) in o.chunks_mut(inner).enumerate() {
         let block = &xs[a * n * inner..(a + 1) * n * inner];
-        let total = block
-            .par_chunks(per * inner)
-            .map(|rows| {
-                let mut acc = vec![0f64; inner];
-                sum_rows(rows, &mut acc);
-                acc
-            })
-            .reduce(|| vec![0f64; inner], |mut x, y| {
-                x.iter_mut().zip(&y).for_each(|(a, b)| *a += b);
-                x
-            });
-        orow.iter_mut().zip(&total).for_each(|(o, s)| *o = (s * scale) as f32);
+        // Partial sums kept per part and added in order, so that results do not depend on timing.
+        let chunks = n.div_ceil(per);
+        let partial: Vec<std::sync::Mutex<Vec<f64>>> = (0..chunks).map(|_| Default::default()).collect();
+        crate::cpu::parallel(chunks, |c| {
+            let mut acc = vec![0f64; inner];
+            sum_rows(&block[c * per * inner..((c + 1) * per).min(n) * inner], &mut acc);
+            *partial[c].lock().unwrap() = acc;
+        });
+        let mut total = vec![0f64; inner];
+        for p in partial {
+            total.iter_mut().zip(p.into_inner().unwrap()).for_each(|(t, x)| *t += x);
+        }
+        finish(orow, &total);
     }
 }
 

@@ -1,0 +1,250 @@
+//! The CPU backend's worker threads: one per further core, running the parts of one parallel
+//! op at a time with the calling thread.
+//!
+//! A training step is hundreds of short parallel ops with serial work between them. Workers
+//! that sleep between ops must be woken each time, which on a virtual machine costs up to a
+//! fraction of a millisecond (measured: a 0.4 ms matmul took 0.75 ms after 1 ms of idleness);
+//! so, as OpenMP runtimes do, workers spin for a while after each op before they sleep.
+
+use std::cell::UnsafeCell;
+use std::marker::PhantomData;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex, OnceLock};
+use std::time::{Duration, Instant};
+
+/// How long an idle worker spins before it sleeps.
+const SPIN: Duration = Duration::from_millis(5);
+
+type Job = *const (dyn Fn(usize) + Sync);
+
+/// The current job's claim word: epoch (24 bits), part count (20 bits), next part (20 bits).
+/// One word, so that a worker's claim can never mix two jobs.
+const PART_BITS: u32 = 20;
+const PART_MASK: u64 = (1 << PART_BITS) - 1;
+pub(crate) const MAX_PARTS: usize = PART_MASK as usize;
+
+struct Shared {
+    ticket: AtomicU64,
+    /// Parts of the current job that have finished.
+    done: AtomicUsize,
+    /// Written by the caller before it publishes a ticket; read by a worker only after it
+    /// claimed a part of that ticket (the caller then waits for that part).
+    job: UnsafeCell<Option<Job>>,
+    panicked: AtomicBool,
+    sleepers: Mutex<usize>,
+    wake: Condvar,
+}
+
+// Safety: `job` is only written while no worker can be running a part (see above).
+unsafe impl Sync for Shared {}
+unsafe impl Send for Shared {}
+
+pub(crate) struct Team {
+    shared: Arc<Shared>,
+    /// Held by the thread whose job the team runs; others run their parts inline.
+    busy: Mutex<()>,
+    workers: usize,
+}
+
+fn ticket(epoch: u64, parts: usize, next: usize) -> u64 {
+    (epoch << (2 * PART_BITS)) | ((parts as u64) << PART_BITS) | next as u64
+}
+
+fn fields(t: u64) -> (u64, usize, usize) {
+    (t >> (2 * PART_BITS), ((t >> PART_BITS) & PART_MASK) as usize, (t & PART_MASK) as usize)
+}
+
+impl Shared {
+    /// Claims and runs parts of the job of `epoch` until none is left (a panicking part is
+    /// caught, so that the caller always waits for every part before its job goes away).
+    fn work(&self, epoch: u64) {
+        loop {
+            let t = self.ticket.load(Ordering::Acquire);
+            let (e, parts, next) = fields(t);
+            if e != epoch || next >= parts {
+                return;
+            }
+            if self.ticket.compare_exchange_weak(t, t + 1, Ordering::AcqRel, Ordering::Relaxed).is_err() {
+                continue;
+            }
+            // Safety: the part is claimed, so the caller is still waiting on this job.
+            let job = unsafe { (*self.job.get()).unwrap() };
+            let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| unsafe { (*job)(next) })).is_ok();
+            if !ok {
+                self.panicked.store(true, Ordering::Relaxed);
+            }
+            self.done.fetch_add(1, Ordering::AcqRel);
+        }
+    }
+
+    fn worker(&self) {
+        let mut seen = 0;
+        loop {
+            let start = Instant::now();
+            let mut spins = 0u32;
+            let epoch = loop {
+                let (e, _, _) = fields(self.ticket.load(Ordering::Acquire));
+                if e != seen {
+                    break e;
+                }
+                spins += 1;
+                if spins.is_multiple_of(1024) && start.elapsed() > SPIN {
+                    let mut sleepers = self.sleepers.lock().unwrap();
+                    *sleepers += 1;
+                    while fields(self.ticket.load(Ordering::Acquire)).0 == seen {
+                        sleepers = self.wake.wait(sleepers).unwrap();
+                    }
+                    *sleepers -= 1;
+                } else {
+                    std::hint::spin_loop();
+                }
+            };
+            seen = epoch;
+            self.work(epoch);
+        }
+    }
+}
+
+impl Team {
+    fn new(threads: usize) -> Team {
+        let shared = Arc::new(Shared {
+            ticket: AtomicU64::new(0),
+            done: AtomicUsize::new(0),
+            job: UnsafeCell::new(None),
+            panicked: AtomicBool::new(false),
+            sleepers: Mutex::new(0),
+            wake: Condvar::new(),
+        });
+        let workers = threads.saturating_sub(1);
+        for i in 0..workers {
+            let s = shared.clone();
+            std::thread::Builder::new().name(format!("duet-cpu-{i}")).spawn(move || s.worker()).expect("cannot start a CPU worker thread");
+        }
+        Team { shared, busy: Mutex::new(()), workers }
+    }
+
+    /// Runs `f(0..parts)` over the workers and the calling thread, returning when all are done.
+    /// A call made while the team is busy (from inside a part, or from another thread) runs its
+    /// parts on the calling thread.
+    pub(crate) fn run(&self, parts: usize, f: &(dyn Fn(usize) + Sync)) {
+        assert!(parts <= MAX_PARTS, "{parts} parallel parts");
+        let guard = match self.busy.try_lock() {
+            Ok(g) if parts > 1 && self.workers > 0 => g,
+            _ => {
+                (0..parts).for_each(f);
+                return;
+            }
+        };
+        let s = &*self.shared;
+        let epoch = (fields(s.ticket.load(Ordering::Relaxed)).0 + 1) & ((1 << 24) - 1);
+        // Safety: no part of an earlier job is running (each run waits for all of its parts),
+        // and the pointer is only used until this call returns.
+        unsafe { *s.job.get() = Some(std::mem::transmute::<&(dyn Fn(usize) + Sync), Job>(f)) };
+        s.done.store(0, Ordering::Relaxed);
+        s.ticket.store(ticket(epoch, parts, 0), Ordering::Release);
+        if *s.sleepers.lock().unwrap() > 0 {
+            s.wake.notify_all();
+        }
+        s.work(epoch);
+        while s.done.load(Ordering::Acquire) < parts {
+            std::hint::spin_loop();
+        }
+        drop(guard);
+        if s.panicked.swap(false, Ordering::Relaxed) {
+            panic!("a CPU worker panicked running a parallel op");
+        }
+    }
+}
+
+/// The process's team, one thread per available core.
+pub(crate) fn team() -> &'static Team {
+    static TEAM: OnceLock<Team> = OnceLock::new();
+    TEAM.get_or_init(|| Team::new(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)))
+}
+
+/// A mutable slice cut into chunks of `chunk` values that parallel parts take one each.
+pub(crate) struct Chunks<'a> {
+    ptr: *mut f32,
+    len: usize,
+    chunk: usize,
+    _slice: PhantomData<&'a mut [f32]>,
+}
+
+// Safety: parts take distinct chunks (see `take`).
+unsafe impl Sync for Chunks<'_> {}
+
+impl<'a> Chunks<'a> {
+    pub(crate) fn new(s: &'a mut [f32], chunk: usize) -> Chunks<'a> {
+        Chunks { ptr: s.as_mut_ptr(), len: s.len(), chunk: chunk.max(1), _slice: PhantomData }
+    }
+
+    pub(crate) fn count(&self) -> usize {
+        self.len.div_ceil(self.chunk)
+    }
+
+    /// Chunk `i`.
+    ///
+    /// Safety: each chunk may be taken by one part only.
+    #[allow(clippy::mut_from_ref)]
+    pub(crate) unsafe fn take(&self, i: usize) -> &'a mut [f32] {
+        let start = (i * self.chunk).min(self.len);
+        let end = ((i + 1) * self.chunk).min(self.len);
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(start), end - start) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_part_runs_once_also_nested_and_from_many_threads() {
+        let team = Team::new(3);
+        for parts in [0, 1, 2, 7, 1000] {
+            let hits: Vec<AtomicUsize> = (0..parts).map(|_| AtomicUsize::new(0)).collect();
+            team.run(parts, &|i| {
+                hits[i].fetch_add(1, Ordering::Relaxed);
+                // A nested op runs on the calling thread.
+                let inner = AtomicUsize::new(0);
+                team.run(3, &|_| {
+                    inner.fetch_add(1, Ordering::Relaxed);
+                });
+                assert_eq!(inner.load(Ordering::Relaxed), 3);
+            });
+            assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1), "{parts} parts");
+        }
+        std::thread::scope(|s| {
+            for _ in 0..4 {
+                s.spawn(|| {
+                    for _ in 0..200 {
+                        let n = AtomicUsize::new(0);
+                        team.run(5, &|_| {
+                            n.fetch_add(1, Ordering::Relaxed);
+                        });
+                        assert_eq!(n.load(Ordering::Relaxed), 5);
+                    }
+                });
+            }
+        });
+    }
+
+    #[test]
+    fn a_panicking_part_panics_the_caller_after_all_parts_end() {
+        let team = Team::new(2);
+        let ran = AtomicUsize::new(0);
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            team.run(8, &|i| {
+                ran.fetch_add(1, Ordering::Relaxed);
+                assert!(i != 3, "part 3 fails");
+            })
+        }));
+        assert!(r.is_err());
+        assert_eq!(ran.load(Ordering::Relaxed), 8);
+        // The team still works afterwards.
+        let n = AtomicUsize::new(0);
+        team.run(4, &|_| {
+            n.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(n.load(Ordering::Relaxed), 4);
+    }
+}
