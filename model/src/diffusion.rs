@@ -1,6 +1,7 @@
 //! DDPM as DESIGN.md writes it ("Diffusion, precisely"): T = 1000, betas linear 1e-4..0.02,
 //! epsilon prediction, fixed small posterior variance, one t per interaction shared by both
-//! persons, no clipping of x_0. The training loss (eq. 4) and the DDPM / DDIM samplers with
+//! persons, no clipping of x_0; the noise is predicted as a fixed prior plus the network's output
+//! ([`noise_prior`]). The training loss (eq. 4) and the DDPM / DDIM samplers with
 //! optional classifier-free guidance. The sampler's state stays on the device: noise comes from
 //! the device RNG inside `ddpm_step`, nothing is read back until the end.
 
@@ -66,6 +67,10 @@ pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &P
     let xt_s = dev.q_sample(&x0.state, &noise.1, &ts, &diff.table);
     let time = tape.constant(&model.time_features(dev, t));
     let (pm, ps) = model.forward(tape, v, prep, &tape.constant(&xt_m), &tape.constant(&xt_s), &time, masks, text);
+    // The predicted noise is the network's output plus the prior, per interaction's t.
+    let c: Vec<f32> = t.iter().chain(t).map(|&t| noise_prior(&diff.schedule, t as usize)).collect();
+    let pm = tape.add(&pm, &tape.constant(&dev.mul(&xt_m, &dev.tensor(&[b2, 1, 1], &c))));
+    let ps = tape.add(&ps, &tape.constant(&dev.mul(&xt_s, &dev.tensor(&[b2, 1], &c))));
     let (wm, ws) = loss_weights(dev, &x0.lengths, f);
     let lm = tape.weighted_mse(&pm, &tape.constant(&noise.0), &tape.constant(&wm));
     let ps = tape.reshape(&ps, &[b2, 1, STATE_DIM]);
@@ -128,14 +133,17 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
             (m.value().clone(), s.value().clone())
         };
         let (em, es) = eps(&cond);
-        match &uncond {
+        let (em, es) = match &uncond {
             // eps_u + s (eps_c - eps_u)
             Some((scale, un)) => {
                 let (um, us) = eps(un);
                 (dev.add(&dev.scale(&em, *scale), &dev.scale(&um, 1.0 - scale)), dev.add(&dev.scale(&es, *scale), &dev.scale(&us, 1.0 - scale)))
             }
             None => (em, es),
-        }
+        };
+        // The prior is the same for both predictions, so it is added after the mix.
+        let c = noise_prior(&diff.schedule, t);
+        (dev.add(&em, &dev.scale(xm, c)), dev.add(&es, &dev.scale(xs, c)))
     };
     run_sampler(dev, diff, 2 * count, req.frames, req.seed, req.sampler, req.stop_after, denoise, progress)
 }
@@ -169,6 +177,21 @@ pub fn run_sampler(dev: &Device, diff: &Diffusion, seqs: usize, frames: usize, s
         progress(i + 1, run);
     }
     (xm, xs)
+}
+
+/// sqrt(1 - abar_t): times x_t, the best linear prediction of the noise from x_t for data of unit
+/// variance (normalised motion and state). The predicted noise is the network's output plus this
+/// prior, a fixed re-parametrisation (the c_skip of Karras et al. 2022; the output is still the
+/// predicted noise of eq. 2 and 4) that makes the network learn only what a linear guess misses:
+/// - a network narrower than the 263 features (small, D = 128) can only form a D-dimensional
+///   slice of the noise through its latent, while near t = T the noise is almost x_t itself in
+///   every dimension: without the prior the loss has a floor of (263 - D) / 263 per person and
+///   the unpredicted components grow like 1 / sqrt(abar) over sampling (x rose to 190 sigma);
+/// - any network must first learn to pass x_t through to its output; until it has, samples blow
+///   up the same way (the small model's 4 state values still came out at 20 sigma after 500
+///   steps with a prior on the motion alone).
+pub fn noise_prior(s: &Schedule, t: usize) -> f32 {
+    (1.0 - s.alphas_cumprod[t]).sqrt() as f32
 }
 
 /// DDIM (eta = 0) from t to `prev` (None: to x_0) as x_prev = a x_t + b eps:

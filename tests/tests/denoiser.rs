@@ -77,12 +77,9 @@ fn parameter_counts_match_the_peer() {
     let dev = cpu();
     let small = Denoiser::build(&dev, &Config::named("small").unwrap(), Arch::Twin);
     let n = small.params.count();
-    // twin.py's small config has 4,167,563 parameters (our pooled-text head is the same size),
-    // plus the 263 -> 263 skip that a width below the feature count needs.
-    assert_eq!(n, 4_167_563 + 263 * 263 + 263, "small twin has {n} parameters");
-    assert!(small.params.names.iter().any(|s| s == "motion_skip.weight"));
+    // twin.py's small config has 4,167,563 parameters (our pooled-text head is the same size).
+    assert_eq!(n, 4_167_563, "small twin has {n} parameters");
     let paper = Denoiser::build(&dev, &Config::named("paper").unwrap(), Arch::Twin);
-    assert!(!paper.params.names.iter().any(|s| s.starts_with("motion_skip")), "D = 512 needs no skip");
     let n = paper.params.count() as f64 / 1e6;
     assert!((n - 112.0).abs() < 2.0, "paper twin has {n:.1} M parameters");
     assert!(small.params.names.iter().any(|s| s == "blocks.3.motion_cross_attn.q.weight"));
@@ -228,6 +225,47 @@ fn ddpm_sampler_gpu_matches_cpu() {
     }
 }
 
+/// A tiny model whose every parameter is zero: its network predicts zero, what remains is the
+/// noise prior.
+fn zero_tiny(dev: &Device) -> Denoiser {
+    let m = Denoiser::build(dev, &Config::named("tiny").unwrap(), Arch::Twin);
+    for t in &m.params.tensors {
+        dev.write(t, &vec![0.0; t.numel()]);
+    }
+    m
+}
+
+#[test]
+fn the_noise_prior_predicts_the_noise_near_t_max_and_keeps_samples_at_data_scale() {
+    let dev = cpu();
+    let m = zero_tiny(&dev);
+    let x = inputs(Arch::Twin, 2, 5, vec![5; 4], 8);
+    let diff = Diffusion::new(&dev);
+    let loss_at = |t: u32| {
+        let tape = Tape::no_grad(&dev);
+        let v = m.params.bind(&tape);
+        let prep = m.prepare(&tape, &v);
+        let ctx = m.encode_text(&tape, &v, &x.text(&dev));
+        let masks = m.masks(&dev, &x.lengths, x.f);
+        let clean = Clean { motion: dev.tensor(&[2 * x.b, x.f, MOTION_DIM], &x.motion), state: dev.tensor(&[2 * x.b, STATE_DIM], &x.state), lengths: x.lengths.clone() };
+        let noise = diffusion::training_noise(&dev, clean.motion.shape(), 3, 9);
+        diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &[t, t], &noise, &masks, &ctx).value().to_scalar()
+    };
+    // Near t = T, x_t is almost the noise: the prior alone predicts it.
+    let (high, low) = (loss_at(999), loss_at(0));
+    assert!(high < 1e-3, "loss at t = 999 with the prior alone: {high}");
+    assert!(low > 1.5, "at t = 0 the prior predicts nothing, loss {low}");
+    // DDIM with nothing but the prior draws unit-variance motion and state; without it x would
+    // grow by sqrt(abar_0 / abar_980), about 150.
+    let text = x.text(&dev);
+    let req = Request { frames: 5, seed: 5, sampler: Sampler::Ddim { steps: 50 }, text: &text, guidance: None, stop_after: None };
+    let (xm, xs) = diffusion::sample(&m, &diff, &req, |_, _| {});
+    for (name, v) in [("motion", xm.to_vec()), ("state", xs.to_vec())] {
+        let rms = (v.iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+        assert!((0.5..2.0).contains(&rms), "sampled {name} has rms {rms}");
+    }
+}
+
 #[test]
 fn tiny_training_drops_the_loss() {
     use model::text::SentenceFeatures;
@@ -251,9 +289,7 @@ fn tiny_training_drops_the_loss() {
     }
     let end = tr.validation_loss(&set, 4);
     eprintln!("validation loss {start:.4} -> {end:.4}");
-    // Predicting zero noise scores 2 (two persons' unit-variance noise); the tiny model's
-    // 16-wide latent cannot carry all 263 noise dimensions, so its floor is not far below that.
-    assert!(end < 0.7 * start && end < 1.95, "training did not lower the loss enough: {start} -> {end}");
+    assert!(end < 0.5 * start, "training did not lower the loss enough: {start} -> {end}");
 }
 
 fn train_args(data: &std::path::Path, out: &std::path::Path, steps: u64) -> model::train::TrainArgs {

@@ -79,10 +79,6 @@ pub struct Denoiser {
     blocks: Vec<Block>,
     motion_out: Linear,
     state_out: Linear,
-    /// x_t -> eps, zero at the start, when the width is below the 263 features: through a
-    /// narrower latent the head can only produce a D-dimensional slice of the noise, so the loss
-    /// has a floor of (263 - D) / 263 per person and sampling blows up.
-    motion_skip: Option<Linear>,
     time_table: Tensor,
 }
 
@@ -182,7 +178,6 @@ impl Denoiser {
             .collect();
         let motion_out = p.linear(dev, "motion_out", d, MOTION_DIM);
         let state_out = p.linear(dev, "state_out", d, STATE_DIM);
-        let motion_skip = (d < MOTION_DIM).then(|| p.zero_linear(dev, "motion_skip", MOTION_DIM, MOTION_DIM));
         Denoiser {
             cfg: cfg.clone(),
             arch,
@@ -201,7 +196,6 @@ impl Denoiser {
             blocks,
             motion_out,
             state_out,
-            motion_skip,
             time_table: dev.tensor(&[crate::diffusion::STEPS, cfg.d], &engine::ops::ddpm::timestep_table(crate::diffusion::STEPS, cfg.d)),
         }
     }
@@ -382,10 +376,7 @@ impl Denoiser {
             h = tape.reshape(&tape.gather_rows(&tape.reshape(&h, &[b * 2 * n, d]), unpack), &[b2, n, d]);
         }
         let eps_state = tape.reshape(&self.lin(tape, v, &self.state_out, &tape.slice(&h, 1, 0, 1)), &[b2, STATE_DIM]);
-        let mut eps_motion = self.lin(tape, v, &self.motion_out, &tape.slice(&h, 1, 1, f));
-        if let Some(skip) = &self.motion_skip {
-            eps_motion = tape.add(&eps_motion, &self.lin(tape, v, skip, motion));
-        }
+        let eps_motion = self.lin(tape, v, &self.motion_out, &tape.slice(&h, 1, 1, f));
         (eps_motion, eps_state)
     }
 
