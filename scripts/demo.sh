@@ -3,11 +3,11 @@
 # small twin denoiser for a short while, then generate "A pushes B" (person 1 pushes, person 2 is
 # pushed) with DDIM. Outputs land in runs/demo/sample: joints.npy, features.npy, state.npy,
 # person1.bvh, person2.bvh and preview.gif. Run scripts/setup.sh first.
-#   DUET_DEMO_STEPS   training steps (default 300, ~10 minutes on 2 cores; a real model wants tens of thousands)
+#   DUET_DEMO_STEPS   training steps (default 1500, ~6 minutes on 2 cores: humanoid but rough; a real model wants tens of thousands)
 #   DUET_BACKEND      cpu (default: the fast one on machines without a GPU) or gpu
 set -euo pipefail
 cd "$(dirname "$0")/.."
-STEPS=${DUET_DEMO_STEPS:-300}
+STEPS=${DUET_DEMO_STEPS:-1500}
 BACKEND=${DUET_BACKEND:-cpu}
 CLI=target/release/engine-cli
 [ -x "$CLI" ] || cargo build --release -q -p model --bin engine-cli
@@ -18,7 +18,7 @@ fi
 resume=()
 [ -f runs/demo/latest ] && resume=(--resume)
 "$CLI" train --data data/demo --config small --out runs/demo --steps "$STEPS" --batch 16 \
-  --backend "$BACKEND" --val-every 200 --ckpt-every 200 "${resume[@]}"
+  --backend "$BACKEND" --val-every 500 --ckpt-every 500 "${resume[@]}"
 "$CLI" sample --checkpoint runs/demo --backend "$BACKEND" --sampler ddim --steps 50 --frames 60 \
   --actor "a person pushes the other person" --receiver "a person is pushed by the other person" \
   --out runs/demo/sample
