@@ -68,9 +68,7 @@ pub fn load_model(dev: &Device, path: &Path) -> Result<(Denoiser, Norm, f32)> {
     let paths = checkpoint::resolve_checkpoint(path)?;
     let file = checkpoint::read_safetensors(&paths.model)?;
     let name = paths.model.display().to_string();
-    if file.metadata.get("format").map(String::as_str) != Some(train::FORMAT) {
-        bail!("{name}: not a duet denoiser checkpoint (metadata format is not {})", train::FORMAT);
-    }
+    train::check_format(&file.metadata, &name)?;
     let (cfg, arch) = Denoiser::check_meta(&file.metadata).with_context(|| name.clone())?;
     let model = Denoiser::build(dev, &cfg, arch);
     file.load_into(dev, &model.params.named(), false)?;

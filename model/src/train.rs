@@ -23,7 +23,17 @@ use crate::motion::dataset::{self, Manifest, SampleArrays, SampleEntry};
 use crate::motion::normalize::{self, Norm};
 use crate::text::{self, SentenceFeatures, TextEncoder};
 
-pub const FORMAT: &str = "duet-denoiser/1";
+/// The checkpoint format; 2 since the predicted noise includes [`diffusion::noise_prior`].
+pub const FORMAT: &str = "duet-denoiser/2";
+
+/// Checks that a checkpoint's metadata has this build's format (`name` for the message).
+pub fn check_format(meta: &Metadata, name: &str) -> Result<()> {
+    match meta.get("format").map(String::as_str) {
+        Some(FORMAT) => Ok(()),
+        Some("duet-denoiser/1") => bail!("{name}: written by an older duet (format duet-denoiser/1, before the noise prior of duet-denoiser/2): its weights predict the noise differently; train it again"),
+        _ => bail!("{name}: not a duet denoiser checkpoint (metadata format is not {FORMAT})"),
+    }
+}
 
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {
@@ -366,6 +376,10 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
 pub fn init_from(model: &Denoiser, path: &Path) -> Result<usize> {
     let paths = checkpoint::resolve_checkpoint(path).context("--init")?;
     let file = checkpoint::read_safetensors(&paths.model).context("--init")?;
+    // Bare weight files (no format) are welcome; a duet checkpoint must be of this format.
+    if file.metadata.contains_key("format") {
+        check_format(&file.metadata, &paths.model.display().to_string()).context("--init")?;
+    }
     let loaded = file.load_into(model.device(), &model.params.named(), true).context("--init")?;
     if loaded.is_empty() {
         bail!("--init {}: no tensor of that checkpoint belongs to this model", path.display());
@@ -379,6 +393,7 @@ fn restore(tr: &mut Trainer, run: &Path) -> Result<(PathBuf, Metadata)> {
     let paths = checkpoint::resolve_checkpoint(run)?;
     let dev = tr.model.device().clone();
     let mf = checkpoint::read_safetensors(&paths.model)?;
+    check_format(&mf.metadata, &paths.model.display().to_string()).context("--resume")?;
     let (cfg, arch) = Denoiser::check_meta(&mf.metadata).with_context(|| paths.model.display().to_string())?;
     if cfg != tr.model.cfg || arch != tr.model.arch {
         bail!("--resume: {} is a {} {} model, but --arch {} --config {} was given", paths.model.display(), arch, cfg.name, tr.model.arch, tr.model.cfg.name);

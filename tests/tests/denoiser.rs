@@ -539,3 +539,15 @@ fn gradients_match_finite_differences() {
         }
     }
 }
+
+#[test]
+fn checkpoints_of_the_format_before_the_noise_prior_are_refused() {
+    use engine::checkpoint::Metadata;
+    use model::train::{check_format, FORMAT};
+    let meta = |f: &str| Metadata::from([("format".to_string(), f.to_string())]);
+    assert!(check_format(&meta(FORMAT), "m").is_ok());
+    let old = check_format(&meta("duet-denoiser/1"), "runs/x/model.safetensors").unwrap_err().to_string();
+    assert!(old.contains("runs/x/model.safetensors") && old.contains("before the noise prior"), "{old}");
+    let other = check_format(&Metadata::new(), "m").unwrap_err().to_string();
+    assert!(other.contains("not a duet denoiser checkpoint"), "{other}");
+}
