@@ -9,10 +9,14 @@ pub struct Cpu {
     threads: usize,
 }
 
+/// The cores this process may use: the CPU backend's thread count.
+pub(crate) fn cores() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
 impl Cpu {
     pub(crate) fn new() -> Cpu {
-        let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-        Cpu { threads }
+        Cpu { threads: cores() }
     }
 
     pub fn threads(&self) -> usize {
@@ -29,7 +33,7 @@ impl Cpu {
 }
 
 /// Below this many output values an op runs on the calling thread alone.
-const MIN_CHUNK: usize = 1 << 14;
+pub(crate) const MIN_CHUNK: usize = 1 << 14;
 
 /// Runs `f(i)` for i in 0..parts on all cores.
 pub(crate) fn parallel(parts: usize, f: impl Fn(usize) + Sync) {

@@ -159,7 +159,7 @@ impl Team {
 /// The process's team, one thread per available core.
 pub(crate) fn team() -> &'static Team {
     static TEAM: OnceLock<Team> = OnceLock::new();
-    TEAM.get_or_init(|| Team::new(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)))
+    TEAM.get_or_init(|| Team::new(super::cores()))
 }
 
 /// A mutable slice cut into chunks of `chunk` values that parallel parts take one each.

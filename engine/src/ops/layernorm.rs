@@ -2,7 +2,7 @@
 
 use super::{f, u};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
-use crate::cpu::{dot, for_chunks, par_units2, sum, sum_sq_dev, vectorised};
+use crate::cpu::{dot, for_chunks, par_units2, sum, sum_sq_dev, vectorised, MIN_CHUNK};
 use crate::{Device, Tensor};
 
 const LAYERNORM: KernelDef = KernelDef {
@@ -81,7 +81,7 @@ impl Device {
                 let g = gain.map(|g| g.cpu());
                 // (dgain, dbias) summed per chunk of rows, then over chunks in order (so that
                 // results do not depend on timing).
-                let chunk_rows = (1usize << 14).div_ceil(width.max(1)).max(1);
+                let chunk_rows = MIN_CHUNK.div_ceil(width.max(1)).max(1);
                 let partial: Vec<std::sync::Mutex<Vec<f32>>> = (0..rows.div_ceil(chunk_rows)).map(|_| Default::default()).collect();
                 let want_params = params.is_some();
                 let g = g.as_ref().map(|g| &g[..]);

@@ -79,7 +79,7 @@ impl Device {
 fn reduce_cpu(xs: &[f32], outer: usize, n: usize, inner: usize, mean: bool, o: &mut [f32]) {
     let inner = inner.max(1);
     let scale = if mean { 1.0 / n as f64 } else { 1.0 };
-    let parts = std::thread::available_parallelism().map(|t| t.get()).unwrap_or(1) * 2;
+    let parts = crate::cpu::cores() * 2;
     let finish = |orow: &mut [f32], acc: &[f64]| orow.iter_mut().zip(acc).for_each(|(o, s)| *o = (s * scale) as f32);
     if outer * n * inner < 1 << 16 || outer >= parts {
         let per = outer.div_ceil(parts).max(1);
