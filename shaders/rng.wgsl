@@ -64,12 +64,18 @@ fn rand_u32(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     r_out_u32[4u * i + 3u] = r.w;
 }
 
-@group(0) @binding(0) var<uniform> np: Params;
-@group(0) @binding(1) var<storage, read_write> n_out: array<f32>;
+// Normals row by row: element c of row r is normal_at(c, stream, seeds[2r], seeds[2r + 1]), so a
+// row's values depend only on its own seed and not on how many rows share the tensor.
+struct Rows { n: u32, stream: u32, per_row: u32, _pad: u32 }
+
+@group(0) @binding(0) var<uniform> np: Rows;
+@group(0) @binding(1) var<storage, read> n_seeds: array<u32>;
+@group(0) @binding(2) var<storage, read_write> n_out: array<f32>;
 
 @compute @workgroup_size(64)
 fn randn(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * 64u;
     if (i >= np.n) { return; }
-    n_out[i] = normal_at(i, np.stream, np.seed_lo, np.seed_hi);
+    let r = i / np.per_row;
+    n_out[i] = normal_at(i - r * np.per_row, np.stream, n_seeds[2u * r], n_seeds[2u * r + 1u]);
 }

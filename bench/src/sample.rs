@@ -84,7 +84,8 @@ pub fn run(args: &Args) -> Result<(), String> {
         let text = TextBatch { tokens: dev.tensor(&[texts, l, TEXT_IN], &tokens), lengths: vec![l; texts] };
         let diff = Diffusion::new(&dev);
         let run = |steps: usize| {
-            let req = Request { frames: f, seed: 1, sampler, text: &text, guidance: None, stop_after: Some(steps) };
+            let lengths = vec![f; b];
+            let req = Request { lengths: &lengths, seed: 1, first: 0, sampler, text: &text, guidance: None, stop_after: Some(steps) };
             let (m, _) = diffusion::sample(&model, &diff, &req, |_, _| {});
             let _ = m.to_vec();
         };

@@ -6,7 +6,9 @@
 //! the device RNG inside `ddpm_step`, nothing is read back until the end.
 
 use crate::denoiser::{Denoiser, Masks, Prepared, TextBatch, TextContext, MOTION_DIM, STATE_DIM};
+use crate::denoiser::SplitMix;
 use engine::ops::ddpm::Schedule;
+use engine::ops::rng::row_seeds;
 use engine::{Device, Tape, Tensor, Var};
 
 pub const STEPS: usize = 1000;
@@ -86,10 +88,15 @@ pub enum Sampler {
     Ddim { steps: usize },
 }
 
-/// What to sample: `count` interactions of `frames` frames.
+/// What to sample: one interaction per entry of `lengths`, each of its own number of frames
+/// (padded to the longest, and masked).
 pub struct Request<'a> {
-    pub frames: usize,
+    /// Feature frames of each interaction.
+    pub lengths: &'a [usize],
     pub seed: u64,
+    /// Index of the first interaction in the whole request, when a large request is sampled in
+    /// batches: interaction k's noise depends only on (seed, first + k), never on the batch.
+    pub first: u64,
     pub sampler: Sampler,
     /// Texts as the architecture wants them (2·count, or count for `single`).
     pub text: &'a TextBatch,
@@ -97,6 +104,18 @@ pub struct Request<'a> {
     pub guidance: Option<(f32, &'a TextBatch)>,
     /// Stop after this many steps (tests and benchmarks time or compare a prefix).
     pub stop_after: Option<usize>,
+}
+
+impl Request<'_> {
+    /// Frames of the batch: the longest interaction's.
+    pub fn frames(&self) -> usize {
+        self.lengths.iter().copied().max().unwrap_or(0)
+    }
+}
+
+/// The noise seed of person `person` (0, 1) of interaction `index` of a request under `seed`.
+pub fn noise_seed(seed: u64, index: u64, person: u64) -> u64 {
+    SplitMix::derive(seed, 5, 2 * index + person).next_u64()
 }
 
 /// The timesteps a sampler visits, from high to low.
@@ -120,10 +139,13 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
     let tape = Tape::no_grad(dev);
     let v = model.params.bind(&tape);
     let prep = model.prepare(&tape, &v);
-    let count = req.text.lengths.len() / model.arch.texts_per_pair();
+    let count = req.lengths.len();
+    assert_eq!(req.text.lengths.len(), count * model.arch.texts_per_pair(), "sample: {} texts for {count} interactions", req.text.lengths.len());
+    let frames = req.frames();
     let cond = model.encode_text(&tape, &v, req.text);
     let uncond = req.guidance.map(|(s, t)| (s, model.encode_text(&tape, &v, t)));
-    let masks = model.masks(dev, &vec![req.frames; 2 * count], req.frames);
+    let seq_lengths: Vec<usize> = req.lengths.iter().chain(req.lengths).copied().collect();
+    let masks = model.masks(dev, &seq_lengths, frames);
     // The timestep features are sliced from the device table per step (no upload in the loop).
     let sin = tape.constant(model.time_table());
     let denoise = |xm: &Tensor, xs: &Tensor, t: usize| -> (Tensor, Tensor) {
@@ -145,15 +167,20 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
         let c = noise_prior(&diff.schedule, t);
         (dev.add(&em, &dev.scale(xm, c)), dev.add(&es, &dev.scale(xs, c)))
     };
-    run_sampler(dev, diff, 2 * count, req.frames, req.seed, req.sampler, req.stop_after, denoise, progress)
+    let seeds: Vec<u64> = (0..2).flat_map(|p| (0..count as u64).map(move |k| noise_seed(req.seed, req.first + k, p))).collect();
+    run_sampler(dev, diff, &seeds, frames, req.sampler, req.stop_after, denoise, progress)
 }
 
-/// The sampling loop around any noise predictor `eps(x_motion, x_state, t)`: x_T from the
-/// device RNG (streams 0 and 1), then DDPM steps (noise streams 2 + 2t and 3 + 2t) or DDIM steps.
+/// The sampling loop around any noise predictor `eps(x_motion, x_state, t)` for one sequence per
+/// noise seed (see [`noise_seed`]): x_T from the device RNG (streams 0 and 1), then DDPM steps
+/// (noise streams 2 + 2t and 3 + 2t) or DDIM steps. Frame j of a sequence draws the same noise
+/// whatever the padding, the batch size or the other sequences.
 #[allow(clippy::too_many_arguments)]
-pub fn run_sampler(dev: &Device, diff: &Diffusion, seqs: usize, frames: usize, seed: u64, sampler: Sampler, stop_after: Option<usize>, eps: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
-    let mut xm = dev.randn(&[seqs, frames, MOTION_DIM], seed, 0);
-    let mut xs = dev.randn(&[seqs, STATE_DIM], seed, 1);
+pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize, sampler: Sampler, stop_after: Option<usize>, eps: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
+    let seqs = seeds.len();
+    let seeds = row_seeds(dev, seeds);
+    let mut xm = dev.randn_rows(&[seqs, frames, MOTION_DIM], &seeds, 0);
+    let mut xs = dev.randn_rows(&[seqs, STATE_DIM], &seeds, 1);
     let ts = timesteps(sampler);
     let run = stop_after.unwrap_or(ts.len()).min(ts.len());
     for (i, &t) in ts.iter().take(run).enumerate() {
@@ -161,8 +188,8 @@ pub fn run_sampler(dev: &Device, diff: &Diffusion, seqs: usize, frames: usize, s
         match sampler {
             Sampler::Ddpm => {
                 let stream = 2 + 2 * t as u32;
-                xm = dev.ddpm_step(&xm, &em, &diff.table, t, seed, stream);
-                xs = dev.ddpm_step(&xs, &es, &diff.table, t, seed, stream + 1);
+                xm = dev.ddpm_step(&xm, &em, &diff.table, t, &seeds, stream);
+                xs = dev.ddpm_step(&xs, &es, &diff.table, t, &seeds, stream + 1);
             }
             Sampler::Ddim { .. } => {
                 let (a, b) = ddim_coefficients(&diff.schedule, t, ts.get(i + 1).copied());

@@ -2,6 +2,7 @@
 pub mod denoiser;
 pub mod diffusion;
 pub mod motion;
+pub mod quality;
 pub mod sample;
 pub mod text;
 pub mod train;

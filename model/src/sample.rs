@@ -1,6 +1,8 @@
 //! `engine-cli sample`: generate interactions from a trained checkpoint and write them as the
 //! data set layout (`features.npy`, `state.npy`, `joints.npy`), one BVH per person and a GIF
-//! preview captioned with the texts.
+//! preview captioned with the texts. joints.npy and the BVH files hold the same rigid skeleton
+//! fitted to the decoded positions ([`bvh::rigid_fit`]: constant bone lengths); the decoded
+//! positions themselves are in `joints_raw.npy`.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -16,7 +18,7 @@ use crate::motion::dataset::{self, SampleMeta};
 use crate::motion::features::{self, FeatureFrame};
 use crate::motion::normalize::Norm;
 use crate::motion::npy::{self, Array};
-use crate::motion::skeleton::NUM_JOINTS;
+use crate::motion::skeleton::{Pose, NUM_JOINTS};
 use crate::motion::{bvh, render, synth};
 use crate::text::{SentenceFeatures, TextEncoder};
 use crate::train::{self, text_batch};
@@ -126,55 +128,110 @@ pub fn run(args: SampleArgs) -> Result<()> {
     let wanted: Vec<&str> = if model.arch == Arch::Single { vec![&pair[0]] } else { vec![&pair[0], &pair[1]] };
     let enc = encoder.encode(&wanted)?;
     let feats: Vec<SentenceFeatures> = enc.token_rows().into_iter().zip(enc.lengths.iter()).zip(enc.pooled).map(|((tokens, &len), pooled)| SentenceFeatures { tokens, len, pooled }).collect();
-    // Text k of every interaction, person 1 first.
-    let per_seq: Vec<Option<&SentenceFeatures>> = feats.iter().flat_map(|f| std::iter::repeat_n(Some(f), args.count)).collect();
-    let text = text_batch(&dev, &per_seq);
-    let empty = text_batch(&dev, &vec![None; per_seq.len()]);
+    let texts: Vec<&SentenceFeatures> = feats.iter().collect();
+    let items: Vec<Wanted> = (0..args.count).map(|_| Wanted { texts: texts.clone(), frames: args.frames }).collect();
     let diff = Diffusion::new(&dev);
-    let req = Request { frames: args.frames, seed: args.seed, sampler, text: &text, guidance: args.guidance.map(|g| (g, &empty)), stop_after: None };
+    let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch: args.count };
 
-    let total = diffusion::timesteps(sampler).len() as u64;
-    let bar = indicatif::ProgressBar::new(total);
-    bar.set_style(indicatif::ProgressStyle::with_template("sample {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
     let start = Instant::now();
-    let (xm, xs) = diffusion::sample(&model, &diff, &req, |done, _| bar.set_position(done as u64));
-    let (motion, state) = (xm.to_vec(), xs.to_vec());
-    bar.finish_and_clear();
+    let out = generate(&model, &diff, &norm, &items, &opts)?;
+    let total = diffusion::timesteps(sampler).len();
     println!("sampled {} interaction(s) of {} frames with {} steps in {:.1} s on {}", args.count, args.frames, total, start.elapsed().as_secs_f64(), dev.describe());
-    if motion.iter().chain(&state).any(|v| !v.is_finite()) {
-        bail!("the sample contains NaN or infinite values: the checkpoint is probably broken");
-    }
-    for k in 0..args.count {
+    for (k, g) in out.iter().enumerate() {
         let dir = if args.count == 1 { args.out.clone() } else { args.out.join(format!("sample-{k:03}")) };
         // Person 1 is the actor when roles were given.
         let actor = args.actor.is_some().then_some(0);
-        write_sample(&dir, &motion, &state, &norm, k, args.count, args.frames, &pair, actor)?;
+        write_sample(&dir, g, k, &pair, actor)?;
         println!("wrote {}", dir.display());
     }
     Ok(())
 }
 
-/// Denormalises interaction k of the batch and writes its files.
-#[allow(clippy::too_many_arguments)]
-fn write_sample(dir: &Path, motion: &[f32], state: &[f32], norm: &Norm, k: usize, count: usize, f: usize, captions: &[String; 2], actor_slot: Option<u8>) -> Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let mut feats = Vec::with_capacity(2 * f * MOTION_DIM);
-    let mut states = Vec::with_capacity(2 * STATE_DIM);
-    let mut persons = Vec::new();
-    for p in 0..2 {
-        let s = p * count + k;
-        let frames: Vec<FeatureFrame> = (0..f)
-            .map(|t| std::array::from_fn(|i| motion[(s * f + t) * MOTION_DIM + i] * norm.feature_std[i] + norm.feature_mean[i]))
-            .collect();
-        let st: [f32; STATE_DIM] = std::array::from_fn(|i| state[s * STATE_DIM + i] * norm.state_std[i] + norm.state_mean[i]);
-        feats.extend(frames.iter().flatten());
-        states.extend(st);
-        persons.push(features::decode(&frames, &st));
+/// One interaction to generate: its texts as the architecture wants them (person 1's, person
+/// 2's; one for `single`) and its feature frames.
+pub struct Wanted<'a> {
+    pub texts: Vec<&'a SentenceFeatures>,
+    pub frames: usize,
+}
+
+/// How to sample.
+pub struct Options {
+    pub seed: u64,
+    pub sampler: Sampler,
+    /// Classifier-free guidance scale.
+    pub guidance: Option<f32>,
+    /// Interactions per sampler run; the results do not depend on it.
+    pub batch: usize,
+}
+
+/// One generated interaction, denormalised: per person its feature frames and initial state.
+pub struct Generated {
+    pub features: [Vec<FeatureFrame>; 2],
+    pub state: [[f32; STATE_DIM]; 2],
+}
+
+impl Generated {
+    /// Joint positions of both persons as the features give them (bone lengths not enforced).
+    pub fn raw_joints(&self) -> [Vec<Pose>; 2] {
+        std::array::from_fn(|p| features::decode(&self.features[p], &self.state[p]))
     }
-    let joints: Vec<f32> = persons.iter().flat_map(|p| p.iter().flat_map(|pose| pose.iter().flat_map(|v| [v.x as f32, v.y as f32, v.z as f32]))).collect();
+}
+
+/// Samples every wanted interaction (interaction k's noise depends only on (seed, k)), in
+/// batches of `opts.batch`, with a progress bar over all steps.
+pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted], opts: &Options) -> Result<Vec<Generated>> {
+    let dev = model.device();
+    let per = model.arch.texts_per_pair();
+    let steps = diffusion::timesteps(opts.sampler).len();
+    let batches = items.len().div_ceil(opts.batch.max(1));
+    let bar = indicatif::ProgressBar::new((steps * batches) as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("sample {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let mut out = Vec::with_capacity(items.len());
+    for (bi, chunk) in items.chunks(opts.batch.max(1)).enumerate() {
+        assert!(chunk.iter().all(|w| w.texts.len() == per), "generate: each interaction needs {per} texts");
+        // Text k of every interaction, person 1 first.
+        let per_seq: Vec<Option<&SentenceFeatures>> = (0..per).flat_map(|k| chunk.iter().map(move |w| Some(w.texts[k]))).collect();
+        let text = text_batch(dev, &per_seq);
+        let empty = text_batch(dev, &vec![None; per_seq.len()]);
+        let lengths: Vec<usize> = chunk.iter().map(|w| w.frames).collect();
+        let first = (bi * opts.batch.max(1)) as u64;
+        let req = Request { lengths: &lengths, seed: opts.seed, first, sampler: opts.sampler, text: &text, guidance: opts.guidance.map(|g| (g, &empty)), stop_after: None };
+        let (xm, xs) = diffusion::sample(model, diff, &req, |done, _| bar.set_position((bi * steps + done) as u64));
+        let (motion, state) = (xm.to_vec(), xs.to_vec());
+        let f = req.frames();
+        let n = chunk.len();
+        for (k, w) in chunk.iter().enumerate() {
+            let person = |p: usize| -> (Vec<FeatureFrame>, [f32; STATE_DIM]) {
+                let s = p * n + k;
+                let frames = (0..w.frames).map(|t| std::array::from_fn(|i| motion[(s * f + t) * MOTION_DIM + i] * norm.feature_std[i] + norm.feature_mean[i])).collect();
+                (frames, std::array::from_fn(|i| state[s * STATE_DIM + i] * norm.state_std[i] + norm.state_mean[i]))
+            };
+            let ((f1, s1), (f2, s2)) = (person(0), person(1));
+            if f1.iter().chain(&f2).flatten().chain(&s1).chain(&s2).any(|v| !v.is_finite()) {
+                bar.abandon();
+                bail!("interaction {} of the sample contains NaN or infinite values: the checkpoint is probably broken", first as usize + k);
+            }
+            out.push(Generated { features: [f1, f2], state: [s1, s2] });
+        }
+    }
+    bar.finish_and_clear();
+    Ok(out)
+}
+
+/// Writes one generated interaction's files into `dir`.
+fn write_sample(dir: &Path, g: &Generated, k: usize, captions: &[String; 2], actor_slot: Option<u8>) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let f = g.features[0].len();
+    let feats: Vec<f32> = g.features.iter().flatten().flatten().copied().collect();
+    let states: Vec<f32> = g.state.iter().flatten().copied().collect();
+    let raw = g.raw_joints();
+    // joints.npy and the BVH files hold the rigid fit; the decoded positions stay beside them.
+    let persons: Vec<Vec<Pose>> = raw.iter().map(|p| bvh::rigid_fit(p)).collect();
+    let flat = |clips: &[Vec<Pose>]| -> Vec<f32> { clips.iter().flat_map(|p| p.iter().flat_map(|pose| pose.iter().flat_map(|v| [v.x as f32, v.y as f32, v.z as f32]))).collect() };
     npy::write(&dir.join("features.npy"), &Array::new(vec![2, f, MOTION_DIM], feats)?)?;
     npy::write(&dir.join("state.npy"), &Array::new(vec![2, STATE_DIM], states)?)?;
-    npy::write(&dir.join("joints.npy"), &Array::new(vec![2, f + 1, NUM_JOINTS, 3], joints)?)?;
+    npy::write(&dir.join("joints.npy"), &Array::new(vec![2, f + 1, NUM_JOINTS, 3], flat(&persons))?)?;
+    npy::write(&dir.join("joints_raw.npy"), &Array::new(vec![2, f + 1, NUM_JOINTS, 3], flat(&raw))?)?;
     bvh::write_interaction(dir, &persons, synth::FPS)?;
     let meta = SampleMeta { id: format!("sample-{k:03}"), class_name: "generated".into(), sentences: captions.clone(), actor_slot };
     dataset::write_json(&dir.join("meta.json"), &meta)?;

@@ -210,7 +210,7 @@ fn sample_steps(dev: &Device, sampler: Sampler, steps: usize, guidance: bool) ->
     let text = x.text(dev);
     let empty = TextBatch { tokens: dev.zeros(&[4, 1, TEXT_IN]), lengths: vec![0; 4] };
     let diff = Diffusion::new(dev);
-    let req = Request { frames: 6, seed: 5, sampler, text: &text, guidance: guidance.then_some((2.5, &empty)), stop_after: Some(steps) };
+    let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler, text: &text, guidance: guidance.then_some((2.5, &empty)), stop_after: Some(steps) };
     let (xm, xs) = diffusion::sample(&m, &diff, &req, |_, _| {});
     (xm.to_vec(), xs.to_vec())
 }
@@ -258,7 +258,7 @@ fn the_noise_prior_predicts_the_noise_near_t_max_and_keeps_samples_at_data_scale
     // DDIM with nothing but the prior draws unit-variance motion and state; without it x would
     // grow by sqrt(abar_0 / abar_980), about 150.
     let text = x.text(&dev);
-    let req = Request { frames: 5, seed: 5, sampler: Sampler::Ddim { steps: 50 }, text: &text, guidance: None, stop_after: None };
+    let req = Request { lengths: &[5, 5], seed: 5, first: 0, sampler: Sampler::Ddim { steps: 50 }, text: &text, guidance: None, stop_after: None };
     let (xm, xs) = diffusion::sample(&m, &diff, &req, |_, _| {});
     for (name, v) in [("motion", xm.to_vec()), ("state", xs.to_vec())] {
         let rms = (v.iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
@@ -434,7 +434,7 @@ fn samplers_recover_the_data_with_an_oracle_denoiser() {
         (dev.scale(&dev.sub(xm, &dev.scale(&tm, a)), 1.0 / b), dev.scale(&dev.sub(xs, &dev.scale(&ts, a)), 1.0 / b))
     };
     for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 50 }] {
-        let (m, s) = diffusion::run_sampler(&dev, &diff, seqs, f, 9, sampler, None, oracle, |_, _| {});
+        let (m, s) = diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, None, oracle, |_, _| {});
         assert_close(&format!("{sampler:?} motion"), &m.to_vec(), &x0m, 1e-3, 1e-3);
         assert_close(&format!("{sampler:?} state"), &s.to_vec(), &x0s, 1e-3, 1e-3);
     }
@@ -451,7 +451,7 @@ fn gpu_sampling_reads_nothing_back_and_allocates_nothing_once_warm() {
     let text = x.text(&dev);
     let diff = Diffusion::new(&dev);
     let run = |steps: usize| {
-        let req = Request { frames: 6, seed: 5, sampler: Sampler::Ddpm, text: &text, guidance: None, stop_after: Some(steps) };
+        let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler: Sampler::Ddpm, text: &text, guidance: None, stop_after: Some(steps) };
         diffusion::sample(&m, &diff, &req, |_, _| {}).0.to_vec()
     };
     run(3);

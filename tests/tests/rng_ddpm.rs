@@ -57,7 +57,7 @@ fn ddpm_step_matches_cpu_and_formula() {
     let x = random(n, 1, 3.0);
     let e = random(n, 2, 1.0);
     for t in [999usize, 500, 1, 0] {
-        let run = |d: &engine::Device| d.ddpm_step(&d.tensor(&shape, &x), &d.tensor(&shape, &e), &d.schedule_table(&s), t, 77, t as u32).to_vec();
+        let run = |d: &engine::Device| d.ddpm_step(&d.tensor(&shape, &x), &d.tensor(&shape, &e), &d.schedule_table(&s), t, &engine::ops::rng::row_seeds(d, &[77]), t as u32).to_vec();
         let (a, b) = (run(&g), run(&c));
         assert_close(&format!("ddpm_step t={t}"), &a, &b, 1e-6, 1e-4);
         // Against the formula in f64 for one element.

@@ -10,7 +10,7 @@ const DDPM_STEP: KernelDef = KernelDef {
     name: "ddpm_step",
     files: &["rng.wgsl", "ddpm.wgsl"],
     entry: "ddpm_step",
-    buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite],
 };
 const Q_SAMPLE: KernelDef = KernelDef {
     name: "q_sample",
@@ -92,30 +92,38 @@ impl Device {
     }
 
     /// One reverse step at timestep t: x_{t-1} = (x_t - b_t/sqrt(1-abar_t) eps_hat)/sqrt(a_t) + sigma_t z,
-    /// z = 0 at t = 0, element i of z being `normal_at(i, stream, seed)`.
-    pub fn ddpm_step(&self, x: &Tensor, eps: &Tensor, table: &Tensor, t: usize, seed: u64, stream: u32) -> Tensor {
+    /// z = 0 at t = 0, z drawn as [`Device::randn_rows`] draws it with the same `seeds` (one per
+    /// row of x's leading axis, or one for all) and `stream`.
+    pub fn ddpm_step(&self, x: &Tensor, eps: &Tensor, table: &Tensor, t: usize, seeds: &Ids, stream: u32) -> Tensor {
         let _t = crate::trace::op("ddpm_step");
         assert_eq!(x.shape(), eps.shape(), "ddpm_step: x {:?} and eps {:?} differ", x.shape(), eps.shape());
         assert!(t < table.shape()[0], "ddpm_step: t = {t} outside the schedule's {} steps", table.shape()[0]);
+        let n = x.numel();
+        let rows = seeds.len() / 2;
+        assert!(rows >= 1 && n.is_multiple_of(rows), "ddpm_step: {rows} seeds for x of shape {:?}", x.shape());
+        let per_row = n / rows;
         let out = self.empty(x.shape());
         match self {
             Device::Cpu(_) => {
                 let tab = table.cpu();
                 let row = &tab[t * COLUMNS..(t + 1) * COLUMNS];
-                let (xs, es) = (x.cpu(), eps.cpu());
+                let (xs, es, sd) = (x.cpu(), eps.cpu(), seeds.cpu());
                 let mut o = out.cpu_mut();
-                for i in 0..xs.len() {
+                for i in 0..n {
                     let mut v = (xs[i] as f64 - row[2] as f64 * es[i] as f64) * row[3] as f64;
                     if t > 0 {
-                        v += row[4] as f64 * normal_at(i as u32, stream, seed) as f64;
+                        let r = i / per_row;
+                        let seed = sd[2 * r] as u64 | (sd[2 * r + 1] as u64) << 32;
+                        v += row[4] as f64 * normal_at((i - r * per_row) as u32, stream, seed) as f64;
                     }
                     o[i] = v as f32;
                 }
             }
             Device::Gpu(g) => {
-                let n = x.numel();
-                let w = [u(n), u(t), stream, seed as u32, (seed >> 32) as u32];
-                g.dispatch(&DDPM_STEP, &w, &[x.buf(), eps.buf(), table.buf(), out.buf()], groups_for(n, WG));
+                if n > 0 {
+                    let w = [u(n), u(t), stream, u(per_row)];
+                    g.dispatch(&DDPM_STEP, &w, &[x.buf(), eps.buf(), table.buf(), seeds.buf(), out.buf()], groups_for(n, WG));
+                }
             }
         }
         out

@@ -6,7 +6,7 @@ use crate::tensor::IdData;
 use crate::{Device, Ids, Tensor};
 
 const RAND_U32: KernelDef = KernelDef { name: "rand_u32", files: &["rng.wgsl"], entry: "rand_u32", buffers: &[Access::ReadWrite] };
-const RANDN: KernelDef = KernelDef { name: "randn", files: &["rng.wgsl"], entry: "randn", buffers: &[Access::ReadWrite] };
+const RANDN: KernelDef = KernelDef { name: "randn", files: &["rng.wgsl"], entry: "randn", buffers: &[Access::Read, Access::ReadWrite] };
 pub(crate) const KERNELS: &[&KernelDef] = &[&RAND_U32, &RANDN];
 
 /// pcg4d of Jarzynski & Olano (2020), the same arithmetic as rng.wgsl.
@@ -78,19 +78,47 @@ fn seed_words(seed: u64) -> (u32, u32) {
     (seed as u32, (seed >> 32) as u32)
 }
 
+/// Seeds of the rows of a [`Device::randn_rows`] tensor as the device wants them (two words each).
+pub fn row_seeds(dev: &Device, seeds: &[u64]) -> Ids {
+    dev.ids(&seeds.iter().flat_map(|&s| [s as u32, (s >> 32) as u32]).collect::<Vec<_>>())
+}
+
 impl Device {
     /// Standard normal noise of `shape`: element i is `normal_at(i, stream, seed)`.
     pub fn randn(&self, shape: &[usize], seed: u64, stream: u32) -> Tensor {
+        self.randn_rows(shape, &row_seeds(self, &[seed]), stream)
+    }
+
+    /// Standard normal noise of `shape` whose leading axis has one seed per row (from
+    /// [`row_seeds`]; one seed for all rows treats the tensor as one row): element c of row r is
+    /// `normal_at(c, stream, seeds[r])`, so a row does not depend on the others or on their count.
+    pub fn randn_rows(&self, shape: &[usize], seeds: &Ids, stream: u32) -> Tensor {
         let _t = crate::trace::op("randn");
         let out = self.empty(shape);
         let n = out.numel();
+        let rows = seeds.len() / 2;
+        assert!(rows >= 1 && n.is_multiple_of(rows), "randn_rows: {rows} seeds for a tensor of shape {shape:?}");
+        let per_row = n / rows;
         match self {
             Device::Cpu(_) => {
-                crate::cpu::par_units(&mut out.cpu_mut(), 1, |at, o| normals(at, stream, seed, o));
+                let s = seeds.cpu();
+                let mut o = out.cpu_mut();
+                // Chunks of elements, each cut where a row ends.
+                crate::cpu::par_units(&mut o, 1, |at, chunk| {
+                    let (mut i, mut rest) = (at, chunk);
+                    while !rest.is_empty() {
+                        let (r, c) = (i / per_row, i % per_row);
+                        let (head, tail) = rest.split_at_mut((per_row - c).min(rest.len()));
+                        normals(c, stream, s[2 * r] as u64 | (s[2 * r + 1] as u64) << 32, head);
+                        i += head.len();
+                        rest = tail;
+                    }
+                });
             }
             Device::Gpu(g) => {
-                let (lo, hi) = seed_words(seed);
-                g.dispatch(&RANDN, &[u(n), stream, lo, hi], &[out.buf()], groups_for(n, WG));
+                if n > 0 {
+                    g.dispatch(&RANDN, &[u(n), stream, u(per_row), 0], &[seeds.buf(), out.buf()], groups_for(n, WG));
+                }
             }
         }
         out

@@ -18,6 +18,8 @@ enum Cli {
     Train(model::train::TrainArgs),
     /// Generate interactions from a trained checkpoint.
     Sample(model::sample::SampleArgs),
+    /// Measure generated motion against the test split (acceleration, bones, placement, ...).
+    Quality(model::quality::QualityArgs),
 }
 
 fn main() -> ExitCode {
@@ -27,6 +29,7 @@ fn main() -> ExitCode {
         Cli::Bvh(args) => motion::run_bvh(args),
         Cli::Train(args) => model::train::run(args),
         Cli::Sample(args) => model::sample::run(args),
+        Cli::Quality(args) => model::quality::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -368,6 +368,50 @@ fn global_rotations(p: &Pose, offsets: Option<&[DVec3; NUM_JOINTS]>) -> [DQuat; 
     g
 }
 
+/// The clip refitted to one rigid skeleton, the model [`person_to_bvh`] writes: every chain bone
+/// keeps its median length over the clip and points from the fitted parent towards the raw
+/// joint; the children of the two branching joints (pelvis: hips and spine1; spine3: neck and
+/// collars) sit at their mean offsets in the joint's frame. Generated positions drift in bone
+/// length; the fit is what joints.npy and the BVH files share.
+pub fn rigid_fit(raw: &[Pose]) -> Vec<Pose> {
+    if raw.is_empty() {
+        return Vec::new();
+    }
+    let branches = [(0, 3, skeleton::L_HIP, skeleton::R_HIP), (skeleton::SPINE3, skeleton::NECK, 13, 14)];
+    let frame_of = |p: &Pose, j: usize| branches.iter().find(|b| b.0 == j).map(|&(j, main, l, r)| branch_frame(p, j, main, l, r));
+    let n = raw.len() as f64;
+    let mut offsets = [DVec3::ZERO; NUM_JOINTS];
+    let mut lengths = [0.0; NUM_JOINTS];
+    for c in 1..NUM_JOINTS {
+        let j = PARENTS[c];
+        if frame_of(&raw[0], j).is_some() {
+            offsets[c] = raw.iter().map(|p| frame_of(p, j).unwrap().inverse() * (p[c] - p[j])).sum::<DVec3>() / n;
+        } else {
+            let mut l: Vec<f64> = raw.iter().map(|p| (p[c] - p[j]).length()).collect();
+            l.sort_by(f64::total_cmp);
+            lengths[c] = l[l.len() / 2];
+        }
+    }
+    raw.iter()
+        .map(|p| {
+            let mut f = *p;
+            for c in 1..NUM_JOINTS {
+                let j = PARENTS[c];
+                f[c] = match frame_of(p, j) {
+                    // The frame from the fitted joint, so that the fit is rigid around it.
+                    Some(_) => {
+                        let mut q = *p;
+                        q[j] = f[j];
+                        f[j] + frame_of(&q, j).unwrap() * offsets[c]
+                    }
+                    None => f[j] + (p[c] - f[j]).try_normalize().unwrap_or(rest_dir(c)) * lengths[c],
+                };
+            }
+            f
+        })
+        .collect()
+}
+
 /// Builds a BVH for one person: the 22-joint chain, offsets from the clip's mean bone geometry,
 /// root position channels plus ZXY rotations on every joint. For a rigid skeleton (constant
 /// bone lengths and a rigid pelvis and chest) it reproduces the joint positions exactly.

@@ -162,6 +162,11 @@ pub fn encode(joints: &[Pose]) -> Result<PersonFeatures> {
     Ok(PersonFeatures { features: out, state })
 }
 
+/// The heading (yaw about +y, 0 facing +z) that an initial state stores.
+pub fn state_yaw(state: &[f32; STATE_DIM]) -> f64 {
+    2.0 * (state[3] as f64).atan2(state[2] as f64)
+}
+
 /// Reconstructs the F + 1 input frames from F feature frames and the initial state: yaw and root
 /// velocity are integrated, root-relative positions added, and the last frame follows from the
 /// last frame's local velocities. An empty feature list gives no frames.
@@ -170,7 +175,7 @@ pub fn decode(features: &[FeatureFrame], state: &[f32; STATE_DIM]) -> Vec<Pose> 
     if n == 0 {
         return Vec::new();
     }
-    let mut yaw = 2.0 * (state[3] as f64).atan2(state[2] as f64);
+    let mut yaw = state_yaw(state);
     let mut root_x = state[0] as f64;
     let mut root_z = state[1] as f64;
     let mut out = Vec::with_capacity(n + 1);

@@ -1,0 +1,321 @@
+//! `engine-cli quality`: how generated motion compares with the data, measured on the network's
+//! raw output (no smoothing after sampling). Test items are generated with their own texts and
+//! lengths and measured beside the test split's own motion, per class and overall: joint speed
+//! and acceleration, bone-length spread, the rigid fit's residual, foot skating, the two
+//! persons' placement at frame 0 (pelvis distance, facing) and interpenetration.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{anyhow, bail, Result};
+use clap::Args;
+use engine::{Backend, Device};
+use glam::DVec3;
+use serde::Serialize;
+
+use crate::denoiser::Arch;
+use crate::diffusion::{Diffusion, Sampler, STEPS};
+use crate::motion::dataset::{self, SampleArrays};
+use crate::motion::features::{self, FeatureFrame, STATE_DIM};
+use crate::motion::skeleton::{bone_lengths, Pose, FOOT_LEFT, FOOT_RIGHT, NUM_JOINTS};
+use crate::motion::{bvh, synth};
+use crate::sample::{self, Generated, Options, Wanted};
+use crate::text::{self, TextEncoder};
+use crate::train;
+
+#[derive(Args, Clone, Debug)]
+pub struct QualityArgs {
+    /// A run folder (its latest checkpoint), a ckpt-STEP folder or a model.safetensors file.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The data set whose test split is generated and measured.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Test items to generate (spread over the classes; at most the split's size).
+    #[arg(long, default_value_t = 100)]
+    pub samples: usize,
+    /// ddim (default) or ddpm.
+    #[arg(long, default_value = "ddim")]
+    pub sampler: String,
+    /// DDIM steps.
+    #[arg(long, default_value_t = 50)]
+    pub steps: usize,
+    /// Classifier-free guidance scale (a checkpoint trained with --cond-drop > 0).
+    #[arg(long)]
+    pub guidance: Option<f32>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Interactions per sampler run.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// gpu or cpu.
+    #[arg(long, default_value = "cpu")]
+    pub backend: String,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Folder of the MiniLM text encoder.
+    #[arg(long)]
+    pub text_model: Option<PathBuf>,
+}
+
+/// The figures of a set of interactions, each interaction weighing the same.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Figures {
+    pub count: usize,
+    /// Mean joint speed, m/s.
+    pub joint_speed: f64,
+    /// Mean joint acceleration, m/s².
+    pub joint_accel: f64,
+    /// Relative spread (std / mean over time) of each bone's length in the raw positions: mean
+    /// over bones, and the largest.
+    pub bone_spread_mean: f64,
+    pub bone_spread_max: f64,
+    /// Mean distance between the rigid fit (joints.npy) and the raw positions, m.
+    pub fit_residual: f64,
+    /// Mean horizontal speed of the foot joints on frames labelled as in contact, m/s.
+    pub foot_skate: f64,
+    /// Distance between the two pelvises at frame 0, m.
+    pub start_distance: f64,
+    /// Angle between each person's heading and the direction to the other at frame 0, degrees.
+    pub facing_deg: f64,
+    /// Share of frames where a joint of one person comes within 10 cm of one of the other's.
+    pub interpenetration: f64,
+}
+
+/// Per-interaction values, averaged into [`Figures`].
+#[derive(Clone, Copy, Default)]
+struct One {
+    speed: f64,
+    accel: f64,
+    spread_mean: f64,
+    spread_max: f64,
+    residual: f64,
+    skate: f64,
+    distance: f64,
+    facing: f64,
+    interpenetration: f64,
+}
+
+const CONTACT_CLOSER_THAN: f64 = 0.10;
+
+/// Measures one interaction from its features and states (raw joints decoded as `sample` does).
+fn measure(feats: &[Vec<FeatureFrame>; 2], state: &[[f32; STATE_DIM]; 2]) -> One {
+    let fps = synth::FPS;
+    let joints: [Vec<Pose>; 2] = std::array::from_fn(|p| features::decode(&feats[p], &state[p]));
+    let mut o = One::default();
+    let (mut n_speed, mut n_accel, mut n_skate, mut skate) = (0usize, 0usize, 0usize, 0.0);
+    for (p, clip) in joints.iter().enumerate() {
+        for w in clip.windows(2) {
+            o.speed += (0..NUM_JOINTS).map(|j| (w[1][j] - w[0][j]).length() * fps).sum::<f64>();
+            n_speed += NUM_JOINTS;
+        }
+        for w in clip.windows(3) {
+            o.accel += (0..NUM_JOINTS).map(|j| (w[2][j] - 2.0 * w[1][j] + w[0][j]).length() * fps * fps).sum::<f64>();
+            n_accel += NUM_JOINTS;
+        }
+        let lengths: Vec<[f64; NUM_JOINTS]> = clip.iter().map(bone_lengths).collect();
+        let mut spreads = Vec::with_capacity(NUM_JOINTS - 1);
+        for b in 1..NUM_JOINTS {
+            let n = lengths.len() as f64;
+            let mean = lengths.iter().map(|l| l[b]).sum::<f64>() / n;
+            let var = lengths.iter().map(|l| (l[b] - mean).powi(2)).sum::<f64>() / n;
+            spreads.push(if mean > 1e-9 { var.sqrt() / mean } else { 0.0 });
+        }
+        o.spread_mean += spreads.iter().sum::<f64>() / spreads.len() as f64 / 2.0;
+        o.spread_max = o.spread_max.max(spreads.iter().copied().fold(0.0, f64::max));
+        let fit = bvh::rigid_fit(clip);
+        o.residual += fit.iter().zip(clip).map(|(a, b)| (0..NUM_JOINTS).map(|j| (a[j] - b[j]).length()).sum::<f64>()).sum::<f64>() / (clip.len() * NUM_JOINTS) as f64 / 2.0;
+        // Contact labels k = 0..4 of feature frame t describe the step t -> t + 1 of these joints.
+        for (t, f) in feats[p].iter().enumerate() {
+            for (k, &j) in FOOT_LEFT.iter().chain(FOOT_RIGHT.iter()).enumerate() {
+                if f[259 + k] > 0.5 && t + 1 < clip.len() {
+                    let d = clip[t + 1][j] - clip[t][j];
+                    skate += DVec3::new(d.x, 0.0, d.z).length() * fps;
+                    n_skate += 1;
+                }
+            }
+        }
+    }
+    o.speed /= n_speed.max(1) as f64;
+    o.accel /= n_accel.max(1) as f64;
+    o.skate = skate / n_skate.max(1) as f64;
+    let (r1, r2) = (joints[0][0][0], joints[1][0][0]);
+    let between = DVec3::new(r2.x - r1.x, 0.0, r2.z - r1.z);
+    o.distance = between.length();
+    for (p, towards) in [(0, between), (1, -between)] {
+        let yaw = features::state_yaw(&state[p]);
+        let heading = DVec3::new(yaw.sin(), 0.0, yaw.cos());
+        let cos = heading.dot(towards.normalize_or_zero()).clamp(-1.0, 1.0);
+        o.facing += cos.acos().to_degrees() / 2.0;
+    }
+    let frames = joints[0].len().min(joints[1].len());
+    let close = (0..frames).filter(|&t| joints[0][t].iter().any(|a| joints[1][t].iter().any(|b| (*a - *b).length() < CONTACT_CLOSER_THAN))).count();
+    o.interpenetration = close as f64 / frames.max(1) as f64;
+    o
+}
+
+fn average(items: &[One]) -> Figures {
+    let n = items.len().max(1) as f64;
+    let mean = |f: fn(&One) -> f64| items.iter().map(f).sum::<f64>() / n;
+    Figures {
+        count: items.len(),
+        joint_speed: mean(|o| o.speed),
+        joint_accel: mean(|o| o.accel),
+        bone_spread_mean: mean(|o| o.spread_mean),
+        bone_spread_max: items.iter().map(|o| o.spread_max).fold(0.0, f64::max),
+        fit_residual: mean(|o| o.residual),
+        foot_skate: mean(|o| o.skate),
+        start_distance: mean(|o| o.distance),
+        facing_deg: mean(|o| o.facing),
+        interpenetration: mean(|o| o.interpenetration),
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct ClassRow {
+    pub class: String,
+    pub generated: Figures,
+    pub data: Figures,
+}
+
+/// The report: overall and per class, the generated items beside the whole test split.
+#[derive(Debug, Serialize)]
+pub struct Report {
+    pub checkpoint: String,
+    pub sampler: String,
+    pub overall: ClassRow,
+    pub classes: Vec<ClassRow>,
+    /// Largest per-class gap of the mean frame-0 distance (m), and the mean per-class gap of
+    /// the mean facing angle (degrees), generated vs data.
+    pub worst_distance_gap: f64,
+    pub mean_facing_gap: f64,
+}
+
+/// `count` test items spread over the classes: round robin over the classes in manifest order.
+fn pick<T: Clone>(by_class: &BTreeMap<usize, Vec<T>>, count: usize) -> Vec<T> {
+    let mut out = Vec::new();
+    let mut round = 0;
+    while out.len() < count {
+        let before = out.len();
+        for items in by_class.values() {
+            if let Some(x) = items.get(round) {
+                if out.len() < count {
+                    out.push(x.clone());
+                }
+            }
+        }
+        if out.len() == before {
+            break;
+        }
+        round += 1;
+    }
+    out
+}
+
+pub fn run(args: QualityArgs) -> Result<()> {
+    let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
+    let sampler = match args.sampler.as_str() {
+        "ddpm" => Sampler::Ddpm,
+        "ddim" if (1..=STEPS).contains(&args.steps) => Sampler::Ddim { steps: args.steps },
+        "ddim" => bail!("--steps {} must be between 1 and {STEPS}", args.steps),
+        s => bail!("unknown --sampler '{s}': use ddim or ddpm"),
+    };
+    if args.samples == 0 || args.batch == 0 {
+        bail!("--samples and --batch must be at least 1");
+    }
+    let dev = Device::open(backend)?;
+    let (model, norm, _) = sample::load_model(&dev, &args.checkpoint)?;
+    let manifest = dataset::read_manifest(&args.data)?;
+    let test: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
+    if test.is_empty() {
+        bail!("{}: the data set has no test samples", args.data.display());
+    }
+    let mut by_class: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for (i, e) in test.iter().enumerate() {
+        by_class.entry(e.class_id).or_default().push(i);
+    }
+    let chosen = pick(&by_class, args.samples);
+
+    // The data's figures over the whole test split, measured like the generated ones.
+    let mut data: Vec<(usize, One)> = Vec::with_capacity(test.len());
+    for e in &test {
+        let a = SampleArrays::read(&args.data.join(&e.path), Some(e.frames))?;
+        data.push((e.class_id, measure(&a.features, &a.state)));
+    }
+
+    let sentences: Vec<&str> = chosen.iter().flat_map(|&i| test[i].slot_sentences()).collect();
+    let encoder = TextEncoder::load(&args.text_model.clone().unwrap_or_else(train::default_text_model), &Device::cpu())?;
+    let feats = encoder.cached_features(&text::cache_file(&args.data), &sentences)?.features;
+    let max = model.cfg.max_frames;
+    let wanted: Vec<Wanted> = chosen
+        .iter()
+        .enumerate()
+        .map(|(k, &i)| {
+            let texts = if model.arch == Arch::Single { vec![&feats[2 * k]] } else { vec![&feats[2 * k], &feats[2 * k + 1]] };
+            Wanted { texts, frames: test[i].frames.min(max) }
+        })
+        .collect();
+    let diff = Diffusion::new(&dev);
+    let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch: args.batch };
+    let out: Vec<Generated> = sample::generate(&model, &diff, &norm, &wanted, &opts)?;
+    let generated: Vec<(usize, One)> = chosen.iter().zip(&out).map(|(&i, g)| (test[i].class_id, measure(&g.features, &g.state))).collect();
+
+    let of = |set: &[(usize, One)], class: Option<usize>| -> Figures {
+        let items: Vec<One> = set.iter().filter(|(c, _)| class.is_none_or(|k| *c == k)).map(|(_, o)| *o).collect();
+        average(&items)
+    };
+    let mut classes = Vec::new();
+    for &c in by_class.keys() {
+        let g = of(&generated, Some(c));
+        if g.count > 0 {
+            classes.push(ClassRow { class: manifest.classes[c].name.clone(), generated: g, data: of(&data, Some(c)) });
+        }
+    }
+    let worst_distance_gap = classes.iter().map(|r| (r.generated.start_distance - r.data.start_distance).abs()).fold(0.0, f64::max);
+    let mean_facing_gap = classes.iter().map(|r| (r.generated.facing_deg - r.data.facing_deg).abs()).sum::<f64>() / classes.len().max(1) as f64;
+    let report = Report {
+        checkpoint: args.checkpoint.display().to_string(),
+        sampler: match sampler {
+            Sampler::Ddpm => "ddpm".into(),
+            Sampler::Ddim { steps } => format!("ddim {steps}"),
+        },
+        overall: ClassRow { class: "all".into(), generated: of(&generated, None), data: of(&data, None) },
+        classes,
+        worst_distance_gap,
+        mean_facing_gap,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_table(&report);
+    }
+    Ok(())
+}
+
+fn print_table(r: &Report) {
+    println!("{} ({}), generated / test data; raw output, no filtering", r.checkpoint, r.sampler);
+    println!(
+        "{:<28} {:>5} {:>13} {:>13} {:>13} {:>11} {:>13} {:>13} {:>13} {:>11}",
+        "class", "n", "speed m/s", "accel m/s2", "bone spread", "fit res m", "skate m/s", "dist0 m", "facing deg", "interpen"
+    );
+    let row = |name: &str, g: &Figures, d: &Figures| {
+        println!(
+            "{:<28} {:>5} {:>6.2}/{:<6.2} {:>6.2}/{:<6.2} {:>6.3}/{:<6.3} {:>11.3} {:>6.2}/{:<6.2} {:>6.2}/{:<6.2} {:>6.1}/{:<6.1} {:>5.2}/{:<5.2}",
+            name, g.count, g.joint_speed, d.joint_speed, g.joint_accel, d.joint_accel, g.bone_spread_mean, d.bone_spread_mean, g.fit_residual, g.foot_skate, d.foot_skate, g.start_distance, d.start_distance, g.facing_deg, d.facing_deg, g.interpenetration, d.interpenetration
+        );
+    };
+    for c in &r.classes {
+        row(&c.class, &c.generated, &c.data);
+    }
+    row("all", &r.overall.generated, &r.overall.data);
+    let (g, d) = (&r.overall.generated, &r.overall.data);
+    println!(
+        "acceleration {:.2}x the data's, speed {:.2}x; bone spread max {:.3}; frame-0 distance gap per class at most {:.2} m; facing gap {:.1} deg on average",
+        g.joint_accel / d.joint_accel.max(1e-12),
+        g.joint_speed / d.joint_speed.max(1e-12),
+        g.bone_spread_max,
+        r.worst_distance_gap,
+        r.mean_facing_gap
+    );
+}

@@ -1,0 +1,109 @@
+//! Sampling interactions of their own lengths: the noise of interaction k depends only on
+//! (seed, k) and the frame, so a batch gives the same interactions as sampling them one by one,
+//! and the padding of a short interaction never changes a longer one.
+
+use duet_tests::{assert_close, cpu, gpu, random};
+use engine::ops::rng::row_seeds;
+use engine::Device;
+use model::denoiser::{Arch, Config, Denoiser, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
+use model::diffusion::{self, Diffusion, Request, Sampler};
+
+/// Texts of `lengths.len()` interactions (2 per interaction, person 1 of each first).
+fn texts(dev: &Device, which: &[usize]) -> TextBatch {
+    let l = 4;
+    let all: Vec<Vec<f32>> = (0..8).map(|i| random(l * TEXT_IN, 300 + i as u64, 1.0)).collect();
+    let seqs: Vec<usize> = which.iter().map(|&k| 2 * k).chain(which.iter().map(|&k| 2 * k + 1)).collect();
+    let tokens: Vec<f32> = seqs.iter().flat_map(|&s| all[s % 8].clone()).collect();
+    TextBatch { tokens: dev.tensor(&[seqs.len(), l, TEXT_IN], &tokens), lengths: vec![l; seqs.len()] }
+}
+
+/// Interaction k's (motion [2, len, 263], state [2, 4]) of a batch sampled with `lengths`.
+fn run(dev: &Device, m: &Denoiser, lengths: &[usize], which: &[usize], first: u64, sampler: Sampler, stop: Option<usize>) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let diff = Diffusion::new(dev);
+    let text = texts(dev, which);
+    let req = Request { lengths, seed: 3, first, sampler, text: &text, guidance: None, stop_after: stop };
+    let (xm, xs) = diffusion::sample(m, &diff, &req, |_, _| {});
+    let (xm, xs) = (xm.to_vec(), xs.to_vec());
+    let (n, f) = (lengths.len(), req.frames());
+    (0..n)
+        .map(|k| {
+            let mut motion = Vec::new();
+            let mut state = Vec::new();
+            for p in 0..2 {
+                let s = p * n + k;
+                motion.extend_from_slice(&xm[s * f * MOTION_DIM..(s * f + lengths[k]) * MOTION_DIM]);
+                state.extend_from_slice(&xs[s * STATE_DIM..(s + 1) * STATE_DIM]);
+            }
+            (motion, state)
+        })
+        .collect()
+}
+
+fn batch_equals_one_by_one(dev: &Device) {
+    let m = Denoiser::build(dev, &Config::named("tiny").unwrap(), Arch::Twin);
+    m.params.init(dev, 11, true);
+    let lengths = [5, 9, 3, 9];
+    for (sampler, stop) in [(Sampler::Ddim { steps: 8 }, None), (Sampler::Ddpm, Some(12))] {
+        let batch = run(dev, &m, &lengths, &[0, 1, 2, 3], 0, sampler, stop);
+        for (k, &len) in lengths.iter().enumerate() {
+            let alone = run(dev, &m, &[len], &[k], k as u64, sampler, stop);
+            let name = format!("{} {sampler:?}: interaction {k} ({len} frames)", dev.describe());
+            assert_close(&format!("{name} motion"), &batch[k].0, &alone[0].0, 1e-5, 1e-4);
+            assert_close(&format!("{name} state"), &batch[k].1, &alone[0].1, 1e-5, 1e-4);
+        }
+        // And the noise really differs between interactions: two of the same texts and length.
+        let twins = run(dev, &m, &[5, 5], &[0, 0], 0, sampler, stop);
+        assert!(twins[0].0.iter().zip(&twins[1].0).any(|(a, b)| (a - b).abs() > 1e-3), "interactions 0 and 1 drew the same noise");
+    }
+}
+
+#[test]
+fn a_batch_of_several_lengths_samples_what_each_alone_samples_cpu() {
+    batch_equals_one_by_one(&cpu());
+}
+
+#[test]
+fn a_batch_of_several_lengths_samples_what_each_alone_samples_gpu() {
+    batch_equals_one_by_one(&gpu());
+}
+
+fn rows_of_noise_are_independent(dev: &Device) {
+    let seeds = [17u64, 1 << 40 | 5, 99];
+    let all = dev.randn_rows(&[3, 6, 263], &row_seeds(dev, &seeds), 4).to_vec();
+    for (r, &s) in seeds.iter().enumerate() {
+        // A row alone, and a shorter row (less padding): the same values frame by frame.
+        let alone = dev.randn_rows(&[1, 6, 263], &row_seeds(dev, &[s]), 4).to_vec();
+        assert_eq!(&all[r * 6 * 263..(r + 1) * 6 * 263], &alone[..], "row {r}");
+        let short = dev.randn_rows(&[1, 4, 263], &row_seeds(dev, &[s]), 4).to_vec();
+        assert_eq!(&all[r * 6 * 263..r * 6 * 263 + 4 * 263], &short[..], "row {r}, 4 frames");
+    }
+    assert_ne!(all[..263], all[6 * 263..7 * 263], "rows with different seeds agree");
+    // One seed for the whole tensor is the plain stream.
+    assert_eq!(dev.randn(&[2, 5], 17, 4).to_vec(), dev.randn_rows(&[2, 5], &row_seeds(dev, &[17]), 4).to_vec());
+}
+
+#[test]
+fn rows_of_noise_are_independent_cpu() {
+    rows_of_noise_are_independent(&cpu());
+}
+
+#[test]
+fn rows_of_noise_are_independent_gpu() {
+    rows_of_noise_are_independent(&gpu());
+}
+
+#[test]
+fn row_noise_is_the_same_on_gpu_and_cpu() {
+    let seeds = [3u64, 4, 5, 6];
+    let (g, c) = (gpu(), cpu());
+    let a = g.randn_rows(&[4, 7, 263], &row_seeds(&g, &seeds), 9).to_vec();
+    let b = c.randn_rows(&[4, 7, 263], &row_seeds(&c, &seeds), 9).to_vec();
+    assert_close("randn_rows gpu vs cpu", &a, &b, 1e-6, 1e-6);
+    let x = random(4 * 7 * 263, 5, 2.0);
+    let e = random(4 * 7 * 263, 6, 1.0);
+    let step = |d: &Device| {
+        let s = engine::ops::ddpm::Schedule::linear(1000, 1e-4, 0.02);
+        d.ddpm_step(&d.tensor(&[4, 7, 263], &x), &d.tensor(&[4, 7, 263], &e), &d.schedule_table(&s), 500, &row_seeds(d, &seeds), 9).to_vec()
+    };
+    assert_close("ddpm_step with row seeds gpu vs cpu", &step(&g), &step(&c), 1e-6, 1e-4);
+}
