@@ -1,11 +1,11 @@
 //! DDPM as DESIGN.md writes it ("Diffusion, precisely"): T = 1000, betas linear 1e-4..0.02,
-//! epsilon prediction, fixed small posterior variance, one t per interaction shared by both
-//! persons, no clipping of x_0; the noise is predicted as a fixed prior plus the network's output
-//! ([`noise_prior`]). The training loss (eq. 4) and the DDPM / DDIM samplers with
+//! fixed small posterior variance, one t per interaction shared by both persons, no clipping of
+//! x_0. The network predicts the noise (eq. 4) or, for configs narrower than the features, x_0
+//! ([`Target`]); the samplers take either. The training loss and the DDPM / DDIM samplers with
 //! optional classifier-free guidance. The sampler's state stays on the device: noise comes from
 //! the device RNG inside `ddpm_step`, nothing is read back until the end.
 
-use crate::denoiser::{Denoiser, Masks, Prepared, TextBatch, TextContext, MOTION_DIM, STATE_DIM};
+use crate::denoiser::{Denoiser, Masks, Prepared, Target, TextBatch, TextContext, MOTION_DIM, STATE_DIM};
 use crate::denoiser::SplitMix;
 use engine::ops::ddpm::Schedule;
 use engine::ops::rng::row_seeds;
@@ -38,17 +38,18 @@ pub struct Clean {
     pub lengths: Vec<usize>,
 }
 
-/// Per-element loss weights: each person's masked MSE is a mean over its valid frames' 263
-/// values plus its 4 state values; summed over the two persons, averaged over interactions.
-fn loss_weights(dev: &Device, lengths: &[usize], frames: usize) -> (Tensor, Tensor) {
+/// Per-element loss weights: each person's masked MSE over its valid frames' 263 values, plus
+/// `state_weight` times the MSE of its 4 state values; summed over the two persons, averaged
+/// over interactions. The state is weighed on its own: as 4 more values of a mean over
+/// ~263·F, the placement of the two persons had almost no part in the loss.
+fn loss_weights(dev: &Device, lengths: &[usize], frames: usize, state_weight: f32) -> (Tensor, Tensor) {
     let b = lengths.len() / 2;
     let mut wm = vec![0f32; lengths.len() * frames];
     let mut ws = vec![0f32; lengths.len()];
     for (s, &l) in lengths.iter().enumerate() {
         let l = l.min(frames);
-        let w = 1.0 / (b as f64 * (l * MOTION_DIM + STATE_DIM) as f64);
-        wm[s * frames..s * frames + l].fill(w as f32);
-        ws[s] = w as f32;
+        wm[s * frames..s * frames + l].fill((1.0 / (b as f64 * (l * MOTION_DIM) as f64)) as f32);
+        ws[s] = (state_weight as f64 / (b as f64 * STATE_DIM as f64)) as f32;
     }
     (dev.tensor(&[lengths.len(), frames], &wm), dev.tensor(&[lengths.len(), 1], &ws))
 }
@@ -59,9 +60,10 @@ pub fn training_noise(dev: &Device, shape_motion: &[usize], seed: u64, stream: u
 }
 
 /// Eq. 4: noise the clean batch at `t[b]` (shared by both persons of interaction b) with
-/// `noise` and return the masked MSE of the predicted noise, as a [1] variable.
+/// `noise` and return the masked MSE of the network's prediction of its target (the noise, or
+/// x_0), as a [1] variable.
 #[allow(clippy::too_many_arguments)]
-pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &Prepared, x0: &Clean, t: &[u32], noise: &(Tensor, Tensor), masks: &Masks, text: &TextContext) -> Var {
+pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &Prepared, x0: &Clean, t: &[u32], noise: &(Tensor, Tensor), masks: &Masks, text: &TextContext, state_weight: f32) -> Var {
     let dev = tape.device();
     let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
     let ts = dev.ids(&t.iter().chain(t).copied().collect::<Vec<_>>());
@@ -69,14 +71,14 @@ pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &P
     let xt_s = dev.q_sample(&x0.state, &noise.1, &ts, &diff.table);
     let time = tape.constant(&model.time_features(dev, t));
     let (pm, ps) = model.forward(tape, v, prep, &tape.constant(&xt_m), &tape.constant(&xt_s), &time, masks, text);
-    // The predicted noise is the network's output plus the prior, per interaction's t.
-    let c: Vec<f32> = t.iter().chain(t).map(|&t| noise_prior(&diff.schedule, t as usize)).collect();
-    let pm = tape.add(&pm, &tape.constant(&dev.mul(&xt_m, &dev.tensor(&[b2, 1, 1], &c))));
-    let ps = tape.add(&ps, &tape.constant(&dev.mul(&xt_s, &dev.tensor(&[b2, 1], &c))));
-    let (wm, ws) = loss_weights(dev, &x0.lengths, f);
-    let lm = tape.weighted_mse(&pm, &tape.constant(&noise.0), &tape.constant(&wm));
+    let (want_m, want_s) = match model.cfg.target {
+        Target::Eps => (&noise.0, &noise.1),
+        Target::X0 => (&x0.motion, &x0.state),
+    };
+    let (wm, ws) = loss_weights(dev, &x0.lengths, f, state_weight);
+    let lm = tape.weighted_mse(&pm, &tape.constant(want_m), &tape.constant(&wm));
     let ps = tape.reshape(&ps, &[b2, 1, STATE_DIM]);
-    let ls = tape.weighted_mse(&ps, &tape.constant(&noise.1.reshape(&[b2, 1, STATE_DIM])), &tape.constant(&ws));
+    let ls = tape.weighted_mse(&ps, &tape.constant(&want_s.reshape(&[b2, 1, STATE_DIM])), &tape.constant(&ws));
     tape.add(&lm, &ls)
 }
 
@@ -155,46 +157,54 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
             (m.value().clone(), s.value().clone())
         };
         let (em, es) = eps(&cond);
-        let (em, es) = match &uncond {
-            // eps_u + s (eps_c - eps_u)
+        match &uncond {
+            // p_u + s (p_c - p_u), the same for either target (both are linear in x_t's noise).
             Some((scale, un)) => {
                 let (um, us) = eps(un);
                 (dev.add(&dev.scale(&em, *scale), &dev.scale(&um, 1.0 - scale)), dev.add(&dev.scale(&es, *scale), &dev.scale(&us, 1.0 - scale)))
             }
             None => (em, es),
-        };
-        // The prior is the same for both predictions, so it is added after the mix.
-        let c = noise_prior(&diff.schedule, t);
-        (dev.add(&em, &dev.scale(xm, c)), dev.add(&es, &dev.scale(xs, c)))
+        }
     };
     let seeds: Vec<u64> = (0..2).flat_map(|p| (0..count as u64).map(move |k| noise_seed(req.seed, req.first + k, p))).collect();
-    run_sampler(dev, diff, &seeds, frames, req.sampler, req.stop_after, denoise, progress)
+    run_sampler(dev, diff, &seeds, frames, req.sampler, model.cfg.target, req.stop_after, denoise, progress)
 }
 
-/// The sampling loop around any noise predictor `eps(x_motion, x_state, t)` for one sequence per
-/// noise seed (see [`noise_seed`]): x_T from the device RNG (streams 0 and 1), then DDPM steps
-/// (noise streams 2 + 2t and 3 + 2t) or DDIM steps. Frame j of a sequence draws the same noise
-/// whatever the padding, the batch size or the other sequences.
+/// The sampling loop around any predictor `predict(x_motion, x_state, t)` of `target` for one
+/// sequence per noise seed (see [`noise_seed`]): x_T from the device RNG (streams 0 and 1), then
+/// DDPM steps (noise streams 2 + 2t and 3 + 2t) or DDIM steps. Frame j of a sequence draws the
+/// same noise whatever the padding, the batch size or the other sequences.
 #[allow(clippy::too_many_arguments)]
-pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize, sampler: Sampler, stop_after: Option<usize>, eps: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
+pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize, sampler: Sampler, target: Target, stop_after: Option<usize>, predict: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
     let seqs = seeds.len();
     let seeds = row_seeds(dev, seeds);
     let mut xm = dev.randn_rows(&[seqs, frames, MOTION_DIM], &seeds, 0);
     let mut xs = dev.randn_rows(&[seqs, STATE_DIM], &seeds, 1);
     let ts = timesteps(sampler);
     let run = stop_after.unwrap_or(ts.len()).min(ts.len());
+    // a x + b y for two tensors of one shape.
+    let mix = |x: &Tensor, a: f32, y: &Tensor, b: f32| dev.add(&dev.scale(x, a), &dev.scale(y, b));
     for (i, &t) in ts.iter().take(run).enumerate() {
-        let (em, es) = eps(&xm, &xs, t);
+        let (pm, ps) = predict(&xm, &xs, t);
         match sampler {
             Sampler::Ddpm => {
+                // The DDPM kernel takes the noise: from x_0, eps = (x_t - sqrt(abar) x_0) / sqrt(1 - abar).
+                let (em, es) = match target {
+                    Target::Eps => (pm, ps),
+                    Target::X0 => {
+                        let ab = diff.schedule.alphas_cumprod[t];
+                        let (a, b) = ((1.0 / (1.0 - ab).sqrt()) as f32, (-(ab / (1.0 - ab)).sqrt()) as f32);
+                        (mix(&xm, a, &pm, b), mix(&xs, a, &ps, b))
+                    }
+                };
                 let stream = 2 + 2 * t as u32;
                 xm = dev.ddpm_step(&xm, &em, &diff.table, t, &seeds, stream);
                 xs = dev.ddpm_step(&xs, &es, &diff.table, t, &seeds, stream + 1);
             }
             Sampler::Ddim { .. } => {
-                let (a, b) = ddim_coefficients(&diff.schedule, t, ts.get(i + 1).copied());
-                xm = dev.add(&dev.scale(&xm, a), &dev.scale(&em, b));
-                xs = dev.add(&dev.scale(&xs, a), &dev.scale(&es, b));
+                let (a, b) = ddim_coefficients(&diff.schedule, t, ts.get(i + 1).copied(), target);
+                xm = mix(&xm, a, &pm, b);
+                xs = mix(&xs, a, &ps, b);
             }
         }
         // Several steps per submit: the GPU runs them while the next ones are recorded.
@@ -206,27 +216,22 @@ pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize,
     (xm, xs)
 }
 
-/// sqrt(1 - abar_t): times x_t, the best linear prediction of the noise from x_t for data of unit
-/// variance (normalised motion and state). The predicted noise is the network's output plus this
-/// prior, a fixed re-parametrisation (the c_skip of Karras et al. 2022; the output is still the
-/// predicted noise of eq. 2 and 4) that makes the network learn only what a linear guess misses:
-/// - a network narrower than the 263 features (small, D = 128) can only form a D-dimensional
-///   slice of the noise through its latent, while near t = T the noise is almost x_t itself in
-///   every dimension: without the prior the loss has a floor of (263 - D) / 263 per person and
-///   the unpredicted components grow like 1 / sqrt(abar) over sampling (x rose to 190 sigma);
-/// - any network must first learn to pass x_t through to its output; until it has, samples blow
-///   up the same way (the small model's 4 state values still came out at 20 sigma after 500
-///   steps with a prior on the motion alone).
-pub fn noise_prior(s: &Schedule, t: usize) -> f32 {
-    (1.0 - s.alphas_cumprod[t]).sqrt() as f32
-}
-
-/// DDIM (eta = 0) from t to `prev` (None: to x_0) as x_prev = a x_t + b eps:
-/// x0 = (x_t - sqrt(1 - abar_t) eps) / sqrt(abar_t), x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps.
-pub fn ddim_coefficients(s: &Schedule, t: usize, prev: Option<usize>) -> (f32, f32) {
+/// DDIM (eta = 0) from t to `prev` (None: to x_0) as x_prev = a x_t + b p, p the prediction of
+/// `target`: x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps, where
+/// eps: x0 = (x_t - sqrt(1 - abar_t) eps) / sqrt(abar_t);
+/// x0:  eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t).
+pub fn ddim_coefficients(s: &Schedule, t: usize, prev: Option<usize>, target: Target) -> (f32, f32) {
     let ab = s.alphas_cumprod[t];
     let ab_prev = prev.map_or(1.0, |p| s.alphas_cumprod[p]);
-    let a = (ab_prev / ab).sqrt();
-    let b = (1.0 - ab_prev).sqrt() - a * (1.0 - ab).sqrt();
+    let (a, b) = match target {
+        Target::Eps => {
+            let a = (ab_prev / ab).sqrt();
+            (a, (1.0 - ab_prev).sqrt() - a * (1.0 - ab).sqrt())
+        }
+        Target::X0 => {
+            let a = ((1.0 - ab_prev) / (1.0 - ab)).sqrt();
+            (a, ab_prev.sqrt() - a * ab.sqrt())
+        }
+    };
     (a as f32, b as f32)
 }

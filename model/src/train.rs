@@ -23,17 +23,21 @@ use crate::motion::dataset::{self, Manifest, SampleArrays, SampleEntry};
 use crate::motion::normalize::{self, Norm};
 use crate::text::{self, SentenceFeatures, TextEncoder};
 
-/// The checkpoint format; 2 since the predicted noise includes [`diffusion::noise_prior`].
-pub const FORMAT: &str = "duet-denoiser/2";
+/// The checkpoint format; 3 since the config names the prediction target (x_0 or the noise) and
+/// the state stores the heading as (cos, sin).
+pub const FORMAT: &str = "duet-denoiser/3";
 
 /// Checks that a checkpoint's metadata has this build's format (`name` for the message).
 pub fn check_format(meta: &Metadata, name: &str) -> Result<()> {
     match meta.get("format").map(String::as_str) {
         Some(FORMAT) => Ok(()),
-        Some("duet-denoiser/1") => bail!("{name}: written by an older duet (format duet-denoiser/1, before the noise prior of duet-denoiser/2): its weights predict the noise differently; train it again"),
+        Some(old @ ("duet-denoiser/1" | "duet-denoiser/2")) => bail!("{name}: written by an older duet (format {old}; {FORMAT} predicts x_0 in the narrow configs and reads the heading as (cos, sin)): its weights do not fit this build; make the data set again and train it again"),
         _ => bail!("{name}: not a duet denoiser checkpoint (metadata format is not {FORMAT})"),
     }
 }
+
+/// The default of `--state-weight` (README: "The placement").
+pub const DEFAULT_STATE_WEIGHT: f32 = 1.0;
 
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {
@@ -59,9 +63,14 @@ pub struct TrainArgs {
     /// roles.json file of role pseudo-labels.
     #[arg(long, default_value = "oracle")]
     pub labels: String,
-    /// Probability of replacing a text by the all-masked text (classifier-free guidance).
+    /// Probability of replacing both texts of an interaction by the all-masked text
+    /// (classifier-free guidance).
     #[arg(long, default_value_t = 0.0)]
     pub cond_drop: f32,
+    /// Weight of the initial-state (placement) loss beside the motion loss: each person's state
+    /// MSE times this, added to its motion MSE.
+    #[arg(long, default_value_t = DEFAULT_STATE_WEIGHT)]
+    pub state_weight: f32,
     /// Continue the run in --out from its latest checkpoint.
     #[arg(long)]
     pub resume: bool,
@@ -244,7 +253,8 @@ pub fn text_batch(dev: &Device, texts: &[Option<&SentenceFeatures>]) -> TextBatc
 }
 
 /// What one step draws from (seed, step): the samples (shuffled epochs), t per interaction and
-/// which texts are dropped.
+/// which texts are dropped (both texts of an interaction together, as sampling's unconditional
+/// branch masks both).
 pub struct StepDraw {
     pub idx: Vec<usize>,
     pub t: Vec<u32>,
@@ -268,7 +278,8 @@ pub fn draw(seed: u64, step: u64, n: usize, batch: usize, texts: usize, cond_dro
     let mut r = SplitMix::derive(seed, 2, step);
     let t = (0..batch).map(|_| r.below(STEPS) as u32).collect();
     let mut r = SplitMix::derive(seed, 3, step);
-    let drop = (0..batch * texts).map(|_| (r.unit() as f32) < cond_drop).collect();
+    let pairs: Vec<bool> = (0..batch).map(|_| (r.unit() as f32) < cond_drop).collect();
+    let drop = (0..texts).flat_map(|_| pairs.iter().copied()).collect();
     StepDraw { idx, t, drop }
 }
 
@@ -279,13 +290,15 @@ pub struct Trainer {
     pub diff: Diffusion,
     pub seed: u64,
     pub step: u64,
+    /// The weight of the state loss (`--state-weight`).
+    pub state_weight: f32,
 }
 
 impl Trainer {
     pub fn new(model: Denoiser, seed: u64) -> Trainer {
         let dev = model.device().clone();
         let adam = AdamW::new(&dev, &model.params.tensors, AdamConfig { max_grad_norm: 0.5, ..Default::default() });
-        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0 }
+        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, state_weight: DEFAULT_STATE_WEIGHT }
     }
 
     /// One step on `set`; returns the loss before the update, or an error when it is not finite
@@ -318,7 +331,7 @@ impl Trainer {
         let ctx = self.model.encode_text(tape, &v, text);
         let masks = self.model.masks(dev, &clean.lengths, clean.motion.shape()[1]);
         let noise = diffusion::training_noise(dev, clean.motion.shape(), self.seed, stream);
-        (diffusion::loss(&self.model, &self.diff, tape, &v, &prep, clean, t, &noise, &masks, &ctx), v)
+        (diffusion::loss(&self.model, &self.diff, tape, &v, &prep, clean, t, &noise, &masks, &ctx, self.state_weight), v)
     }
 
     /// Mean loss over `set` in batches, with t and noise fixed by the item index (comparable
@@ -366,6 +379,7 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
         ("batch".to_string(), args.batch.to_string()),
         ("lr".to_string(), args.lr.to_string()),
         ("labels".to_string(), args.labels.clone()),
+        ("state_weight".to_string(), args.state_weight.to_string()),
         ("data".to_string(), args.data.display().to_string()),
     ]);
     let paths = checkpoint::save_checkpoint(run, tr.step, &model, &model_metadata(&tr.model, norm, args.cond_drop, tr.step)?, &train, &train_meta)?;
@@ -379,6 +393,11 @@ pub fn init_from(model: &Denoiser, path: &Path) -> Result<usize> {
     // Bare weight files (no format) are welcome; a duet checkpoint must be of this format.
     if file.metadata.contains_key("format") {
         check_format(&file.metadata, &paths.model.display().to_string()).context("--init")?;
+        // Weights trained for another target would start from the wrong output.
+        let (cfg, _) = Denoiser::check_meta(&file.metadata).with_context(|| format!("--init {}", paths.model.display()))?;
+        if cfg.target != model.cfg.target {
+            bail!("--init {}: that model predicts {:?}, this one {:?}", paths.model.display(), cfg.target, model.cfg.target);
+        }
     }
     let loaded = file.load_into(model.device(), &model.params.named(), true).context("--init")?;
     if loaded.is_empty() {
@@ -396,7 +415,7 @@ fn restore(tr: &mut Trainer, run: &Path) -> Result<(PathBuf, Metadata)> {
     check_format(&mf.metadata, &paths.model.display().to_string()).context("--resume")?;
     let (cfg, arch) = Denoiser::check_meta(&mf.metadata).with_context(|| paths.model.display().to_string())?;
     if cfg != tr.model.cfg || arch != tr.model.arch {
-        bail!("--resume: {} is a {} {} model, but --arch {} --config {} was given", paths.model.display(), arch, cfg.name, tr.model.arch, tr.model.cfg.name);
+        bail!("--resume: {} is a {} {} model predicting {:?}, but --arch {} --config {} (predicting {:?}) was given", paths.model.display(), arch, cfg.name, cfg.target, tr.model.arch, tr.model.cfg.name, tr.model.cfg.target);
     }
     mf.load_into(&dev, &tr.model.params.named(), false)?;
     let tf = checkpoint::read_safetensors(&paths.train)?;
@@ -445,6 +464,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if !(0.0..1.0).contains(&args.cond_drop) {
         bail!("--cond-drop {} must be in [0, 1)", args.cond_drop);
     }
+    if !(args.state_weight >= 0.0 && args.state_weight.is_finite()) {
+        bail!("--state-weight {} must be a number of at least 0", args.state_weight);
+    }
     if !(args.lr > 0.0 && args.lr.is_finite()) {
         bail!("--lr {} must be a positive number", args.lr);
     }
@@ -460,6 +482,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let (set, val, norm) = load_data(&args.data, arch, &cfg, &args.labels, &text_model)?;
     let model = Denoiser::new(&dev, &cfg, arch, args.seed);
     let mut tr = Trainer::new(model, args.seed);
+    tr.state_weight = args.state_weight;
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut last = None;
     if let (Some(init), false) = (&args.init, args.resume) {
@@ -470,8 +493,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
         let (dir, meta) = restore(&mut tr, &args.out)?;
         println!("resumed from {} at step {}", dir.display(), tr.step);
         // The run stays exact only with the settings it was started with.
-        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone())] {
-            match meta.get(key) {
+        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone()), ("state-weight", args.state_weight.to_string())] {
+            match meta.get(&key.replace('-', "_")) {
                 Some(was) if *was != now => eprintln!("warning: --{key} {now} differs from the run's {was}; the continuation is not the same as an uninterrupted run"),
                 _ => {}
             }

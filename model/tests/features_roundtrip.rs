@@ -119,3 +119,25 @@ fn too_short_or_invalid_motion_is_an_error() {
     assert!(encode(&bad).unwrap_err().to_string().contains("frame 1"));
     assert!(decode(&[], &[0.0, 0.0, 1.0, 0.0]).is_empty());
 }
+
+#[test]
+fn the_stored_heading_is_continuous_across_a_half_turn() {
+    // The same person turned to just either side of ±180°: the states must be close (the
+    // quaternion's (w, y) jumped from (0, 1) to (0, -1) there), and decode must place both.
+    let joints = &synth::make_sample(3, 0, 2).unwrap().arrays.joints[0];
+    let yaw0 = {
+        let s = encode(joints).unwrap().state;
+        (s[3] as f64).atan2(s[2] as f64)
+    };
+    let mut states = Vec::new();
+    for target in [std::f64::consts::PI - 0.01, -std::f64::consts::PI + 0.01] {
+        let turn = glam::DQuat::from_rotation_y(target - yaw0);
+        let moved: Vec<Pose> = joints.iter().map(|p| p.map(|v| turn * v)).collect();
+        let enc = encode(&moved).unwrap();
+        assert!((enc.state[2] as f64 - target.cos()).abs() < 1e-4 && (enc.state[3] as f64 - target.sin()).abs() < 1e-4, "state {:?} for heading {target}", enc.state);
+        assert!(max_error(&moved, &decode(&enc.features, &enc.state)) < 1e-4);
+        states.push(enc.state);
+    }
+    let gap = (0..4).map(|i| (states[0][i] - states[1][i]).abs()).fold(0f32, f32::max);
+    assert!(gap < 0.03, "headings 0.02 rad apart across ±180° give states {:?} and {:?}", states[0], states[1]);
+}

@@ -154,3 +154,22 @@ fn stored_arrays_decode_to_the_stored_joints() {
         assert!(err < 1e-4, "{err}");
     }
 }
+
+#[test]
+fn a_data_set_of_the_format_with_the_quaternion_heading_is_refused() {
+    let d = temp_dir("synth-old");
+    let m = synth::write_dataset(&d, &SynthConfig { counts: [2, 1, 1], seed: 3 }, false).unwrap();
+    assert_eq!(m.format, dataset::FORMAT);
+    let text = std::fs::read_to_string(d.join("manifest.json")).unwrap().replace(dataset::FORMAT, "duet-interactions/1");
+    std::fs::write(d.join("manifest.json"), text).unwrap();
+    let e = dataset::read_manifest(&d).unwrap_err().to_string();
+    assert!(e.contains("manifest.json") && e.contains("duet-interactions/1") && e.contains("data synth"), "{e}");
+    // The state of every sample holds a unit (cos, sin) heading.
+    for s in &m.samples {
+        let a = SampleArrays::read(&d.join(&s.path), Some(s.frames)).unwrap();
+        for st in a.state {
+            assert!((st[2].hypot(st[3]) - 1.0).abs() < 1e-5, "{}: state {st:?}", s.id);
+        }
+    }
+    std::fs::remove_dir_all(d).ok();
+}

@@ -5,7 +5,7 @@
 
 use duet_tests::{assert_close, cpu, gpu, random};
 use engine::{Device, Tape};
-use model::denoiser::{Arch, Config, Denoiser, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
+use model::denoiser::{Arch, Config, Denoiser, Target, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
 use model::diffusion::{self, Clean, Diffusion, Request, Sampler};
 
 const ARCHS: [Arch; 3] = [Arch::Twin, Arch::TwinNoCross, Arch::Single];
@@ -108,7 +108,7 @@ fn grads(dev: &Device, arch: Arch) -> (f32, Vec<(String, Vec<f32>)>) {
     let masks = m.masks(dev, &x.lengths, x.f);
     let clean = Clean { motion: dev.tensor(&[2 * x.b, x.f, MOTION_DIM], &x.motion), state: dev.tensor(&[2 * x.b, STATE_DIM], &x.state), lengths: x.lengths.clone() };
     let noise = diffusion::training_noise(dev, clean.motion.shape(), 3, 9);
-    let loss = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx);
+    let loss = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx, 1.5);
     let g = tape.backward(&loss);
     let out = m.params.names.iter().zip(&v).map(|(n, var)| (n.clone(), g.get(var).unwrap_or_else(|| panic!("{arch}: no gradient for {n}")).to_vec())).collect();
     (loss.value().to_scalar(), out)
@@ -225,10 +225,10 @@ fn ddpm_sampler_gpu_matches_cpu() {
     }
 }
 
-/// A tiny model whose every parameter is zero: its network predicts zero, what remains is the
-/// noise prior.
-fn zero_tiny(dev: &Device) -> Denoiser {
-    let m = Denoiser::build(dev, &Config::named("tiny").unwrap(), Arch::Twin);
+/// A tiny model (predicting `target`) whose every parameter is zero: its network predicts zero.
+fn zero_tiny(dev: &Device, target: Target) -> Denoiser {
+    let cfg = Config { target, ..Config::named("tiny").unwrap() };
+    let m = Denoiser::build(dev, &cfg, Arch::Twin);
     for t in &m.params.tensors {
         dev.write(t, &vec![0.0; t.numel()]);
     }
@@ -236,34 +236,43 @@ fn zero_tiny(dev: &Device) -> Denoiser {
 }
 
 #[test]
-fn the_noise_prior_predicts_the_noise_near_t_max_and_keeps_samples_at_data_scale() {
+fn the_loss_is_the_masked_mse_of_the_target_with_the_state_weighed_apart() {
+    // With a network that predicts 0 the loss is, per interaction, the sum over both persons of
+    // the mean square of the target over the valid frames, plus state_weight times the mean
+    // square of its state; the padded frames and t do not enter.
     let dev = cpu();
-    let m = zero_tiny(&dev);
-    let x = inputs(Arch::Twin, 2, 5, vec![5; 4], 8);
+    let x = inputs(Arch::Twin, 2, 5, vec![5, 3, 2, 4], 8);
     let diff = Diffusion::new(&dev);
-    let loss_at = |t: u32| {
+    let clean = Clean { motion: dev.tensor(&[4, 5, MOTION_DIM], &x.motion), state: dev.tensor(&[4, STATE_DIM], &x.state), lengths: x.lengths.clone() };
+    let noise = diffusion::training_noise(&dev, clean.motion.shape(), 3, 9);
+    for target in [Target::X0, Target::Eps] {
+        let m = zero_tiny(&dev, target);
         let tape = Tape::no_grad(&dev);
         let v = m.params.bind(&tape);
         let prep = m.prepare(&tape, &v);
         let ctx = m.encode_text(&tape, &v, &x.text(&dev));
         let masks = m.masks(&dev, &x.lengths, x.f);
-        let clean = Clean { motion: dev.tensor(&[2 * x.b, x.f, MOTION_DIM], &x.motion), state: dev.tensor(&[2 * x.b, STATE_DIM], &x.state), lengths: x.lengths.clone() };
-        let noise = diffusion::training_noise(&dev, clean.motion.shape(), 3, 9);
-        diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &[t, t], &noise, &masks, &ctx).value().to_scalar()
-    };
-    // Near t = T, x_t is almost the noise: the prior alone predicts it.
-    let (high, low) = (loss_at(999), loss_at(0));
-    assert!(high < 1e-3, "loss at t = 999 with the prior alone: {high}");
-    assert!(low > 1.5, "at t = 0 the prior predicts nothing, loss {low}");
-    // DDIM with nothing but the prior draws unit-variance motion and state; without it x would
-    // grow by sqrt(abar_0 / abar_980), about 150.
-    let text = x.text(&dev);
-    let req = Request { lengths: &[5, 5], seed: 5, first: 0, sampler: Sampler::Ddim { steps: 50 }, text: &text, guidance: None, stop_after: None };
-    let (xm, xs) = diffusion::sample(&m, &diff, &req, |_, _| {});
-    for (name, v) in [("motion", xm.to_vec()), ("state", xs.to_vec())] {
-        let rms = (v.iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
-        assert!((0.5..2.0).contains(&rms), "sampled {name} has rms {rms}");
+        let got = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &[999, 0], &noise, &masks, &ctx, 2.5).value().to_scalar() as f64;
+        let (wm, ws) = match target {
+            Target::X0 => (x.motion.clone(), x.state.clone()),
+            Target::Eps => (noise.0.to_vec(), noise.1.to_vec()),
+        };
+        let mut want = 0.0;
+        for s in 0..4 {
+            let l = x.lengths[s];
+            let motion = wm[s * 5 * MOTION_DIM..(s * 5 + l) * MOTION_DIM].iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / (l * MOTION_DIM) as f64;
+            let state = ws[s * STATE_DIM..(s + 1) * STATE_DIM].iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / STATE_DIM as f64;
+            want += (motion + 2.5 * state) / 2.0;
+        }
+        assert!((got - want).abs() < 1e-5 * want, "{target:?}: loss {got}, want {want}");
     }
+}
+
+#[test]
+fn narrow_configs_predict_x0_and_the_paper_config_the_noise() {
+    assert_eq!(Config::named("tiny").unwrap().target, Target::X0);
+    assert_eq!(Config::named("small").unwrap().target, Target::X0);
+    assert_eq!(Config::named("paper").unwrap().target, Target::Eps);
 }
 
 #[test]
@@ -303,6 +312,7 @@ fn train_args(data: &std::path::Path, out: &std::path::Path, steps: u64) -> mode
         lr: 2e-4,
         labels: "oracle".into(),
         cond_drop: 0.2,
+        state_weight: 1.0,
         resume: false,
         backend: "cpu".into(),
         seed: 0,
@@ -419,24 +429,30 @@ fn role_labels_and_nan_loss() {
 
 #[test]
 fn samplers_recover_the_data_with_an_oracle_denoiser() {
-    // With the exact noise of a single data point, eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t),
-    // both samplers must end at that point: this checks the schedule, the update and the DDIM
-    // coefficients end to end.
+    // With the exact prediction for a single data point (x0 itself, or the noise
+    // eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t)), both samplers must end at that point
+    // for either target: this checks the schedule, the updates and the DDIM coefficients.
     let dev = cpu();
     let diff = Diffusion::new(&dev);
     let (seqs, f) = (2, 3);
     let x0m = random(seqs * f * MOTION_DIM, 61, 1.5);
     let x0s = random(seqs * STATE_DIM, 62, 1.5);
     let (tm, ts) = (dev.tensor(&[seqs, f, MOTION_DIM], &x0m), dev.tensor(&[seqs, STATE_DIM], &x0s));
-    let oracle = |xm: &engine::Tensor, xs: &engine::Tensor, t: usize| {
+    let eps_oracle = |xm: &engine::Tensor, xs: &engine::Tensor, t: usize| {
         let ab = diff.schedule.alphas_cumprod[t];
         let (a, b) = (ab.sqrt() as f32, (1.0 - ab).sqrt() as f32);
         (dev.scale(&dev.sub(xm, &dev.scale(&tm, a)), 1.0 / b), dev.scale(&dev.sub(xs, &dev.scale(&ts, a)), 1.0 / b))
     };
+    let x0_oracle = |_: &engine::Tensor, _: &engine::Tensor, _: usize| (tm.clone(), ts.clone());
     for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 50 }] {
-        let (m, s) = diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, None, oracle, |_, _| {});
-        assert_close(&format!("{sampler:?} motion"), &m.to_vec(), &x0m, 1e-3, 1e-3);
-        assert_close(&format!("{sampler:?} state"), &s.to_vec(), &x0s, 1e-3, 1e-3);
+        for target in [Target::Eps, Target::X0] {
+            let (m, s) = match target {
+                Target::Eps => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, eps_oracle, |_, _| {}),
+                Target::X0 => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, x0_oracle, |_, _| {}),
+            };
+            assert_close(&format!("{sampler:?} {target:?} motion"), &m.to_vec(), &x0m, 1e-3, 1e-3);
+            assert_close(&format!("{sampler:?} {target:?} state"), &s.to_vec(), &x0s, 1e-3, 1e-3);
+        }
     }
 }
 
@@ -502,7 +518,7 @@ fn gradients_match_finite_differences() {
             let prep = m.prepare(tape, &v);
             let ctx = m.encode_text(tape, &v, &x.text(&dev));
             let masks = m.masks(&dev, &x.lengths, x.f);
-            (diffusion::loss(&m, &diff, tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx), v)
+            (diffusion::loss(&m, &diff, tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx, 1.5), v)
         };
         let tape = Tape::new(&dev);
         let (l, v) = loss(&tape);
@@ -541,13 +557,31 @@ fn gradients_match_finite_differences() {
 }
 
 #[test]
-fn checkpoints_of_the_format_before_the_noise_prior_are_refused() {
+fn checkpoints_of_an_older_format_are_refused() {
     use engine::checkpoint::Metadata;
     use model::train::{check_format, FORMAT};
     let meta = |f: &str| Metadata::from([("format".to_string(), f.to_string())]);
     assert!(check_format(&meta(FORMAT), "m").is_ok());
-    let old = check_format(&meta("duet-denoiser/1"), "runs/x/model.safetensors").unwrap_err().to_string();
-    assert!(old.contains("runs/x/model.safetensors") && old.contains("before the noise prior"), "{old}");
+    for old in ["duet-denoiser/1", "duet-denoiser/2"] {
+        let e = check_format(&meta(old), "runs/x/model.safetensors").unwrap_err().to_string();
+        assert!(e.contains("runs/x/model.safetensors") && e.contains(old) && e.contains("train it again"), "{e}");
+    }
     let other = check_format(&Metadata::new(), "m").unwrap_err().to_string();
     assert!(other.contains("not a duet denoiser checkpoint"), "{other}");
+}
+
+#[test]
+fn condition_drop_takes_both_texts_of_an_interaction_at_the_rate_asked() {
+    let (mut pairs, mut dropped) = (0, 0);
+    for step in 0..400 {
+        let d = model::train::draw(1, step, 100, 16, 2, 0.1);
+        for j in 0..16 {
+            assert_eq!(d.drop[j], d.drop[16 + j], "step {step}: one text of interaction {j} dropped alone");
+            pairs += 1;
+            dropped += d.drop[j] as usize;
+        }
+    }
+    let rate = dropped as f64 / pairs as f64;
+    // 6400 draws: the standard error of the rate is 0.004.
+    assert!((rate - 0.1).abs() < 0.015, "pairs dropped at rate {rate}, asked 0.1");
 }

@@ -24,6 +24,21 @@ pub struct Config {
     pub text_ff: usize,
     /// Longest motion (feature frames) the positional table covers.
     pub max_frames: usize,
+    /// What the network predicts.
+    pub target: Target,
+}
+
+/// The network's prediction target. The paper predicts the noise (eq. 4); a network narrower
+/// than the 263 features cannot, because its output layer spans only D of the 263 directions
+/// while the noise fills all of them: the rest came out as white noise on every frame (joint
+/// acceleration ~80x the data's on the small model). The clean motion lies in few directions
+/// (the synthetic features hold 99.99% of their variance in 128), so narrow configs predict x_0
+/// and the samplers derive the noise from it (as MDM and InterGen do).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Target {
+    Eps,
+    X0,
 }
 
 impl Config {
@@ -35,7 +50,8 @@ impl Config {
             "tiny" => (16, 2, 2, 32, 16, 1, 2, 32),
             _ => bail!("unknown --config '{name}': use tiny, small or paper"),
         };
-        Ok(Config { name: name.to_string(), d, blocks, heads, ff, text_d, text_layers, text_heads, text_ff, max_frames: 196 })
+        let target = if d < MOTION_DIM { Target::X0 } else { Target::Eps };
+        Ok(Config { name: name.to_string(), d, blocks, heads, ff, text_d, text_layers, text_heads, text_ff, max_frames: 196, target })
     }
 
     /// Width of the timestep embedding (MotionDiffuse: 4 D).

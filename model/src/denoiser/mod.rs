@@ -13,7 +13,7 @@
 mod config;
 mod params;
 
-pub use config::{Arch, Config, MOTION_DIM, STATE_DIM, TEXT_IN};
+pub use config::{Arch, Config, Target, MOTION_DIM, STATE_DIM, TEXT_IN};
 pub use params::{Init, Params, SplitMix};
 
 use anyhow::{bail, Result};

@@ -5,7 +5,7 @@
 //! DIR/manifest.json           the Manifest below
 //! DIR/norm.json               per-dimension mean/std of the train split (see normalize.rs)
 //! DIR/<split>/<id>/features.npy  [2, F, 263] f32, raw (unnormalised) features, slot order
-//! DIR/<split>/<id>/state.npy     [2, 4] f32, initial state (x, z, heading w, heading y)
+//! DIR/<split>/<id>/state.npy     [2, 4] f32, initial state (x, z, cos heading, sin heading)
 //! DIR/<split>/<id>/joints.npy    [2, F+1, 22, 3] f32, joint positions in metres
 //! DIR/<split>/<id>/meta.json     class, sentences per slot (used by `engine-cli render`)
 //! ```
@@ -24,7 +24,8 @@ use super::synth::Rng;
 
 pub const SPLITS: [&str; 3] = ["train", "val", "test"];
 
-pub const FORMAT: &str = "duet-interactions/1";
+/// 2 since the state stores the heading as (cos, sin) instead of a quaternion's (w, y).
+pub const FORMAT: &str = "duet-interactions/2";
 
 /// `manifest.json`: everything a training loader needs to enumerate and label the samples.
 ///
@@ -265,6 +266,9 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     let path = dir.join("manifest.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
     let m: Manifest = serde_json::from_str(&text).with_context(|| format!("{}: not a valid manifest", path.display()))?;
+    if m.format == "duet-interactions/1" {
+        bail!("{}: written by an older duet (format duet-interactions/1 stores the heading as a quaternion's (w, y), {FORMAT} as (cos, sin)): make the data set again with `engine-cli data synth` or `data ntu`", path.display());
+    }
     if m.format != FORMAT {
         bail!("{}: format is '{}', expected '{FORMAT}'", path.display(), m.format);
     }

@@ -19,8 +19,9 @@
 //! (the reference restarts arm chains at the root), a yaw step across +-180 degrees keeps its sign,
 //! and motions are not retargeted to one standard skeleton (body size is information here).
 //!
-//! The initial state is `[x, z, w, y]`: the root's x/z at input frame 0 and the w and y parts of
-//! the heading quaternion that turns +z onto the person's facing direction (w >= 0). Features are
+//! The initial state is `[x, z, cos θ, sin θ]`: the root's x/z at input frame 0 and the heading
+//! θ, the yaw that turns +z onto the person's facing direction, as its cosine and sine (continuous
+//! everywhere, where the quaternion's (w, y) that the paper stores jump at ±180°). Features are
 //! invariant to where a person stands and faces; the state places the person back, so the two
 //! persons of an interaction keep their relative placement.
 
@@ -154,17 +155,14 @@ pub fn encode(joints: &[Pose]) -> Result<PersonFeatures> {
         }
         out.push(f);
     }
-    let mut h0 = yaw_quat(yaw[0]);
-    if h0.w < 0.0 {
-        h0 = -h0;
-    }
-    let state = [joints[0][0].x as f32, joints[0][0].z as f32, h0.w as f32, h0.y as f32];
+    let state = [joints[0][0].x as f32, joints[0][0].z as f32, yaw[0].cos() as f32, yaw[0].sin() as f32];
     Ok(PersonFeatures { features: out, state })
 }
 
-/// The heading (yaw about +y, 0 facing +z) that an initial state stores.
+/// The heading (yaw about +y, 0 facing +z) that an initial state stores; a generated (cos, sin)
+/// pair need not have unit length, only its direction counts.
 pub fn state_yaw(state: &[f32; STATE_DIM]) -> f64 {
-    2.0 * (state[3] as f64).atan2(state[2] as f64)
+    (state[3] as f64).atan2(state[2] as f64)
 }
 
 /// Reconstructs the F + 1 input frames from F feature frames and the initial state: yaw and root
