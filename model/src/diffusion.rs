@@ -38,20 +38,37 @@ pub struct Clean {
     pub lengths: Vec<usize>,
 }
 
+/// How the parts of the loss are weighed (README: "Departures from the paper").
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LossWeights {
+    /// The initial state's (placement's) MSE beside the motion's, per person.
+    pub state: f32,
+    /// The MSE of the frame-to-frame change of the predicted x_0 (x_0 targets only): the
+    /// network's x_0 is what the last sampling steps return, and a per-frame error in it is
+    /// jitter.
+    pub velocity: f32,
+}
+
 /// Per-element loss weights: each person's masked MSE over its valid frames' 263 values, plus
-/// `state_weight` times the MSE of its 4 state values; summed over the two persons, averaged
-/// over interactions. The state is weighed on its own: as 4 more values of a mean over
-/// ~263·F, the placement of the two persons had almost no part in the loss.
-fn loss_weights(dev: &Device, lengths: &[usize], frames: usize, state_weight: f32) -> (Tensor, Tensor) {
+/// `w.state` times the MSE of its 4 state values, plus `w.velocity` times the masked MSE of the
+/// change between consecutive valid frames; summed over the two persons, averaged over
+/// interactions. The state is weighed on its own: as 4 more values of a mean over ~263·F, the
+/// placement of the two persons had almost no part in the loss.
+fn loss_weights(dev: &Device, lengths: &[usize], frames: usize, w: LossWeights) -> (Tensor, Tensor, Tensor) {
     let b = lengths.len() / 2;
     let mut wm = vec![0f32; lengths.len() * frames];
     let mut ws = vec![0f32; lengths.len()];
+    let steps = frames.saturating_sub(1);
+    let mut wv = vec![0f32; lengths.len() * steps];
     for (s, &l) in lengths.iter().enumerate() {
         let l = l.min(frames);
         wm[s * frames..s * frames + l].fill((1.0 / (b as f64 * (l * MOTION_DIM) as f64)) as f32);
-        ws[s] = (state_weight as f64 / (b as f64 * STATE_DIM as f64)) as f32;
+        ws[s] = (w.state as f64 / (b as f64 * STATE_DIM as f64)) as f32;
+        if l > 1 {
+            wv[s * steps..s * steps + l - 1].fill((w.velocity as f64 / (b as f64 * ((l - 1) * MOTION_DIM) as f64)) as f32);
+        }
     }
-    (dev.tensor(&[lengths.len(), frames], &wm), dev.tensor(&[lengths.len(), 1], &ws))
+    (dev.tensor(&[lengths.len(), frames], &wm), dev.tensor(&[lengths.len(), 1], &ws), dev.tensor(&[lengths.len(), steps], &wv))
 }
 
 /// The noise of one training step, from the device RNG (streams 2·stream and 2·stream + 1).
@@ -63,7 +80,7 @@ pub fn training_noise(dev: &Device, shape_motion: &[usize], seed: u64, stream: u
 /// `noise` and return the masked MSE of the network's prediction of its target (the noise, or
 /// x_0), as a [1] variable.
 #[allow(clippy::too_many_arguments)]
-pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &Prepared, x0: &Clean, t: &[u32], noise: &(Tensor, Tensor), masks: &Masks, text: &TextContext, state_weight: f32) -> Var {
+pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &Prepared, x0: &Clean, t: &[u32], noise: &(Tensor, Tensor), masks: &Masks, text: &TextContext, weights: LossWeights) -> Var {
     let dev = tape.device();
     let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
     let ts = dev.ids(&t.iter().chain(t).copied().collect::<Vec<_>>());
@@ -75,11 +92,17 @@ pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &P
         Target::Eps => (&noise.0, &noise.1),
         Target::X0 => (&x0.motion, &x0.state),
     };
-    let (wm, ws) = loss_weights(dev, &x0.lengths, f, state_weight);
-    let lm = tape.weighted_mse(&pm, &tape.constant(want_m), &tape.constant(&wm));
+    let (wm, ws, wv) = loss_weights(dev, &x0.lengths, f, weights);
+    let want_m = tape.constant(want_m);
+    let lm = tape.weighted_mse(&pm, &want_m, &tape.constant(&wm));
     let ps = tape.reshape(&ps, &[b2, 1, STATE_DIM]);
     let ls = tape.weighted_mse(&ps, &tape.constant(&want_s.reshape(&[b2, 1, STATE_DIM])), &tape.constant(&ws));
-    tape.add(&lm, &ls)
+    let loss = tape.add(&lm, &ls);
+    if weights.velocity == 0.0 || model.cfg.target != Target::X0 || f < 2 {
+        return loss;
+    }
+    let change = |x: &Var| tape.sub(&tape.slice(x, 1, 1, f - 1), &tape.slice(x, 1, 0, f - 1));
+    tape.add(&loss, &tape.weighted_mse(&change(&pm), &change(&want_m), &tape.constant(&wv)))
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]

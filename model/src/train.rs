@@ -18,7 +18,7 @@ use engine::{Backend, Device, Tape, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
-use crate::diffusion::{self, Clean, Diffusion, STEPS};
+use crate::diffusion::{self, Clean, Diffusion, LossWeights, STEPS};
 use crate::motion::dataset::{self, Manifest, SampleArrays, SampleEntry};
 use crate::motion::normalize::{self, Norm};
 use crate::text::{self, SentenceFeatures, TextEncoder};
@@ -36,8 +36,8 @@ pub fn check_format(meta: &Metadata, name: &str) -> Result<()> {
     }
 }
 
-/// The default of `--state-weight` (README: "The placement").
-pub const DEFAULT_STATE_WEIGHT: f32 = 1.0;
+/// The defaults of `--state-weight` and `--velocity-weight` (README: "Departures from the paper").
+pub const DEFAULT_WEIGHTS: LossWeights = LossWeights { state: 1.0, velocity: 1.0 };
 
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {
@@ -69,8 +69,11 @@ pub struct TrainArgs {
     pub cond_drop: f32,
     /// Weight of the initial-state (placement) loss beside the motion loss: each person's state
     /// MSE times this, added to its motion MSE.
-    #[arg(long, default_value_t = DEFAULT_STATE_WEIGHT)]
+    #[arg(long, default_value_t = DEFAULT_WEIGHTS.state)]
     pub state_weight: f32,
+    /// Weight of the loss on the frame-to-frame change of the predicted motion (x0 configs).
+    #[arg(long, default_value_t = DEFAULT_WEIGHTS.velocity)]
+    pub velocity_weight: f32,
     /// Continue the run in --out from its latest checkpoint.
     #[arg(long)]
     pub resume: bool,
@@ -290,15 +293,15 @@ pub struct Trainer {
     pub diff: Diffusion,
     pub seed: u64,
     pub step: u64,
-    /// The weight of the state loss (`--state-weight`).
-    pub state_weight: f32,
+    /// `--state-weight` and `--velocity-weight`.
+    pub weights: LossWeights,
 }
 
 impl Trainer {
     pub fn new(model: Denoiser, seed: u64) -> Trainer {
         let dev = model.device().clone();
         let adam = AdamW::new(&dev, &model.params.tensors, AdamConfig { max_grad_norm: 0.5, ..Default::default() });
-        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, state_weight: DEFAULT_STATE_WEIGHT }
+        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, weights: DEFAULT_WEIGHTS }
     }
 
     /// One step on `set`; returns the loss before the update, or an error when it is not finite
@@ -331,7 +334,7 @@ impl Trainer {
         let ctx = self.model.encode_text(tape, &v, text);
         let masks = self.model.masks(dev, &clean.lengths, clean.motion.shape()[1]);
         let noise = diffusion::training_noise(dev, clean.motion.shape(), self.seed, stream);
-        (diffusion::loss(&self.model, &self.diff, tape, &v, &prep, clean, t, &noise, &masks, &ctx, self.state_weight), v)
+        (diffusion::loss(&self.model, &self.diff, tape, &v, &prep, clean, t, &noise, &masks, &ctx, self.weights), v)
     }
 
     /// Mean loss over `set` in batches, with t and noise fixed by the item index (comparable
@@ -380,6 +383,7 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
         ("lr".to_string(), args.lr.to_string()),
         ("labels".to_string(), args.labels.clone()),
         ("state_weight".to_string(), args.state_weight.to_string()),
+        ("velocity_weight".to_string(), args.velocity_weight.to_string()),
         ("data".to_string(), args.data.display().to_string()),
     ]);
     let paths = checkpoint::save_checkpoint(run, tr.step, &model, &model_metadata(&tr.model, norm, args.cond_drop, tr.step)?, &train, &train_meta)?;
@@ -464,8 +468,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if !(0.0..1.0).contains(&args.cond_drop) {
         bail!("--cond-drop {} must be in [0, 1)", args.cond_drop);
     }
-    if !(args.state_weight >= 0.0 && args.state_weight.is_finite()) {
-        bail!("--state-weight {} must be a number of at least 0", args.state_weight);
+    for (flag, w) in [("--state-weight", args.state_weight), ("--velocity-weight", args.velocity_weight)] {
+        if !(w >= 0.0 && w.is_finite()) {
+            bail!("{flag} {w} must be a number of at least 0");
+        }
     }
     if !(args.lr > 0.0 && args.lr.is_finite()) {
         bail!("--lr {} must be a positive number", args.lr);
@@ -482,7 +488,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let (set, val, norm) = load_data(&args.data, arch, &cfg, &args.labels, &text_model)?;
     let model = Denoiser::new(&dev, &cfg, arch, args.seed);
     let mut tr = Trainer::new(model, args.seed);
-    tr.state_weight = args.state_weight;
+    tr.weights = LossWeights { state: args.state_weight, velocity: args.velocity_weight };
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut last = None;
     if let (Some(init), false) = (&args.init, args.resume) {
@@ -493,7 +499,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         let (dir, meta) = restore(&mut tr, &args.out)?;
         println!("resumed from {} at step {}", dir.display(), tr.step);
         // The run stays exact only with the settings it was started with.
-        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone()), ("state-weight", args.state_weight.to_string())] {
+        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone()), ("state-weight", args.state_weight.to_string()), ("velocity-weight", args.velocity_weight.to_string())] {
             match meta.get(&key.replace('-', "_")) {
                 Some(was) if *was != now => eprintln!("warning: --{key} {now} differs from the run's {was}; the continuation is not the same as an uninterrupted run"),
                 _ => {}

@@ -6,7 +6,7 @@
 use duet_tests::{assert_close, cpu, gpu, random};
 use engine::{Device, Tape};
 use model::denoiser::{Arch, Config, Denoiser, Target, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
-use model::diffusion::{self, Clean, Diffusion, Request, Sampler};
+use model::diffusion::{self, Clean, Diffusion, LossWeights, Request, Sampler};
 
 const ARCHS: [Arch; 3] = [Arch::Twin, Arch::TwinNoCross, Arch::Single];
 
@@ -108,7 +108,7 @@ fn grads(dev: &Device, arch: Arch) -> (f32, Vec<(String, Vec<f32>)>) {
     let masks = m.masks(dev, &x.lengths, x.f);
     let clean = Clean { motion: dev.tensor(&[2 * x.b, x.f, MOTION_DIM], &x.motion), state: dev.tensor(&[2 * x.b, STATE_DIM], &x.state), lengths: x.lengths.clone() };
     let noise = diffusion::training_noise(dev, clean.motion.shape(), 3, 9);
-    let loss = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx, 1.5);
+    let loss = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx, LossWeights { state: 1.5, velocity: 0.7 });
     let g = tape.backward(&loss);
     let out = m.params.names.iter().zip(&v).map(|(n, var)| (n.clone(), g.get(var).unwrap_or_else(|| panic!("{arch}: no gradient for {n}")).to_vec())).collect();
     (loss.value().to_scalar(), out)
@@ -239,7 +239,8 @@ fn zero_tiny(dev: &Device, target: Target) -> Denoiser {
 fn the_loss_is_the_masked_mse_of_the_target_with_the_state_weighed_apart() {
     // With a network that predicts 0 the loss is, per interaction, the sum over both persons of
     // the mean square of the target over the valid frames, plus state_weight times the mean
-    // square of its state; the padded frames and t do not enter.
+    // square of its state, plus velocity_weight times the mean square change between its
+    // consecutive valid frames (x0 only); the padded frames and t do not enter.
     let dev = cpu();
     let x = inputs(Arch::Twin, 2, 5, vec![5, 3, 2, 4], 8);
     let diff = Diffusion::new(&dev);
@@ -252,7 +253,7 @@ fn the_loss_is_the_masked_mse_of_the_target_with_the_state_weighed_apart() {
         let prep = m.prepare(&tape, &v);
         let ctx = m.encode_text(&tape, &v, &x.text(&dev));
         let masks = m.masks(&dev, &x.lengths, x.f);
-        let got = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &[999, 0], &noise, &masks, &ctx, 2.5).value().to_scalar() as f64;
+        let got = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &[999, 0], &noise, &masks, &ctx, LossWeights { state: 2.5, velocity: 0.5 }).value().to_scalar() as f64;
         let (wm, ws) = match target {
             Target::X0 => (x.motion.clone(), x.state.clone()),
             Target::Eps => (noise.0.to_vec(), noise.1.to_vec()),
@@ -262,7 +263,12 @@ fn the_loss_is_the_masked_mse_of_the_target_with_the_state_weighed_apart() {
             let l = x.lengths[s];
             let motion = wm[s * 5 * MOTION_DIM..(s * 5 + l) * MOTION_DIM].iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / (l * MOTION_DIM) as f64;
             let state = ws[s * STATE_DIM..(s + 1) * STATE_DIM].iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / STATE_DIM as f64;
-            want += (motion + 2.5 * state) / 2.0;
+            // The change between consecutive valid frames, for x0 targets only.
+            let velocity = match target {
+                Target::X0 if l > 1 => (0..(l - 1) * MOTION_DIM).map(|i| (wm[s * 5 * MOTION_DIM + MOTION_DIM + i] as f64 - wm[s * 5 * MOTION_DIM + i] as f64).powi(2)).sum::<f64>() / ((l - 1) * MOTION_DIM) as f64,
+                _ => 0.0,
+            };
+            want += (motion + 2.5 * state + 0.5 * velocity) / 2.0;
         }
         assert!((got - want).abs() < 1e-5 * want, "{target:?}: loss {got}, want {want}");
     }
@@ -313,6 +319,7 @@ fn train_args(data: &std::path::Path, out: &std::path::Path, steps: u64) -> mode
         labels: "oracle".into(),
         cond_drop: 0.2,
         state_weight: 1.0,
+        velocity_weight: 1.0,
         resume: false,
         backend: "cpu".into(),
         seed: 0,
@@ -518,7 +525,7 @@ fn gradients_match_finite_differences() {
             let prep = m.prepare(tape, &v);
             let ctx = m.encode_text(tape, &v, &x.text(&dev));
             let masks = m.masks(&dev, &x.lengths, x.f);
-            (diffusion::loss(&m, &diff, tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx, 1.5), v)
+            (diffusion::loss(&m, &diff, tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx, LossWeights { state: 1.5, velocity: 0.7 }), v)
         };
         let tape = Tape::new(&dev);
         let (l, v) = loss(&tape);
