@@ -12,6 +12,11 @@ BACKEND=${DUET_BACKEND:-cpu}
 CLI=target/release/engine-cli
 [ -x "$CLI" ] || cargo build --release -q -p model --bin engine-cli
 
+# Data (and the run trained on it) from an older duet's format are made again.
+if [ -f data/demo/manifest.json ] && ! grep -q '"duet-interactions/2"' data/demo/manifest.json; then
+  echo "demo: data/demo is in an older format; making it again (and training runs/demo again)"
+  rm -rf data/demo runs/demo
+fi
 if [ ! -f data/demo/manifest.json ]; then
   "$CLI" data synth --out data/demo --train 1000 --val 100 --test 100 --seed 1
 fi
@@ -23,3 +28,4 @@ resume=()
   --actor "a person pushes the other person" --receiver "a person is pushed by the other person" \
   --out runs/demo/sample
 echo "demo: open runs/demo/sample/preview.gif (BVH files beside it)"
+echo "demo: measure the model against the data with: $CLI quality --checkpoint runs/demo --data data/demo"

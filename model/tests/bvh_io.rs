@@ -104,3 +104,34 @@ fn malformed_bvh_is_reported_with_its_line() {
     let e = bvh::cmu_to_joints(&no_joint, "good.bvh").unwrap_err().to_string();
     assert!(e.contains("no joint 'LeftUpLeg'"), "{e}");
 }
+
+#[test]
+fn the_rigid_fit_has_constant_bones_and_its_bvh_reads_back_within_a_millimetre() {
+    // Synthetic motion with every joint jittered by up to 2 cm per frame, as a generated motion
+    // whose bone lengths drift.
+    let clean = &synth::make_sample(3, 0, 4).unwrap().arrays.joints[1];
+    let mut s = 77u64;
+    let mut jitter = || {
+        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((s >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 0.04
+    };
+    let raw: Vec<Pose> = clean.iter().map(|p| p.map(|v| v + glam::DVec3::new(jitter(), jitter(), jitter()))).collect();
+    let fit = bvh::rigid_fit(&raw);
+    assert_eq!(fit.len(), raw.len());
+    let first = bone_lengths(&fit[0]);
+    for (t, p) in fit.iter().enumerate() {
+        let l = bone_lengths(p);
+        for j in 1..NUM_JOINTS {
+            assert!((l[j] - first[j]).abs() < 1e-9, "frame {t}: bone {} is {} long, {} at frame 0", JOINT_NAMES[j], l[j], first[j]);
+        }
+    }
+    let residual = fit.iter().zip(&raw).flat_map(|(a, b)| a.iter().zip(b).map(|(u, v)| (*u - *v).length())).sum::<f64>() / (raw.len() * NUM_JOINTS) as f64;
+    assert!(residual < 0.03, "mean distance of the fit from the raw joints {residual} m");
+    let dir = temp_dir("rigid-fit");
+    let path = dir.join("p.bvh");
+    bvh::write_person(&path, &fit, synth::FPS).unwrap();
+    let (back, _) = bvh::read_person(&path).unwrap();
+    let err = max_error(&back, &fit);
+    assert!(err < 1e-3, "the BVH of the fit reads back {err} m away from it");
+    std::fs::remove_dir_all(dir).ok();
+}
