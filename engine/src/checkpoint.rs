@@ -2,7 +2,8 @@
 //! (parameters by readable names, metadata such as the architecture and config) and
 //! `ckpt-STEP/train.safetensors` (optimizer moments; step, RNG and data-order state in its
 //! metadata), plus a `latest` file naming the newest ckpt directory. Every write goes to a
-//! temporary name first and is renamed into place; `latest` moves last, so an interrupted run
+//! temporary name first and is renamed into place; a directory being replaced is kept as
+//! `ckpt-STEP.old` until its successor is in place; `latest` moves last, so an interrupted run
 //! keeps its previous checkpoint.
 
 use crate::{Device, Error, Tensor};
@@ -104,23 +105,90 @@ pub struct CheckpointPaths {
 
 pub const LATEST: &str = "latest";
 
-/// Saves checkpoint `step` under `run_dir` and moves `latest` to it.
+/// Saves checkpoint `step` under `run_dir` and moves `latest` to it. The files go to
+/// `ckpt-STEP.partial` first; `install_steps` then puts it in place so that a crash at any
+/// point leaves a checkpoint that `resolve_checkpoint` finds.
 pub fn save_checkpoint(run_dir: &Path, step: u64, model: &[(String, &Tensor)], model_meta: &Metadata, train: &[(String, &Tensor)], train_meta: &Metadata) -> Result<CheckpointPaths, Error> {
     let name = format!("ckpt-{step}");
+    write_partial(run_dir, &name, model, model_meta, train, train_meta)?;
+    for s in install_steps(run_dir, &name) {
+        s.run(run_dir)?;
+    }
     let dir = run_dir.join(&name);
+    Ok(CheckpointPaths { model: dir.join("model.safetensors"), train: dir.join("train.safetensors"), dir })
+}
+
+/// Writes the checkpoint's files to `NAME.partial`.
+fn write_partial(run_dir: &Path, name: &str, model: &[(String, &Tensor)], model_meta: &Metadata, train: &[(String, &Tensor)], train_meta: &Metadata) -> Result<(), Error> {
     let partial = run_dir.join(format!("{name}.partial"));
+    // A leftover partial directory is from a crashed save and never the only copy of anything.
     if partial.exists() {
         std::fs::remove_dir_all(&partial).map_err(|e| file_err(&partial, e))?;
     }
     std::fs::create_dir_all(&partial).map_err(|e| file_err(&partial, e))?;
     write_safetensors(&partial.join("model.safetensors"), model, model_meta)?;
     write_safetensors(&partial.join("train.safetensors"), train, train_meta)?;
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir).map_err(|e| file_err(&dir, e))?;
+    sync_dir(&partial)
+}
+
+/// One filesystem change of installing a checkpoint.
+#[derive(Debug)]
+enum Step {
+    Rename(PathBuf, PathBuf),
+    RemoveDir(PathBuf),
+    Latest(String),
+}
+
+impl Step {
+    fn run(&self, run_dir: &Path) -> Result<(), Error> {
+        match self {
+            Step::Rename(from, to) => std::fs::rename(from, to).map_err(|e| file_err(to, format!("renaming {} to it: {e}", from.display())))?,
+            Step::RemoveDir(d) => std::fs::remove_dir_all(d).map_err(|e| file_err(d, e))?,
+            Step::Latest(name) => write_atomic(&run_dir.join(LATEST), format!("{name}\n").as_bytes())?,
+        }
+        sync_dir(run_dir)
     }
-    std::fs::rename(&partial, &dir).map_err(|e| file_err(&dir, e))?;
-    write_atomic(&run_dir.join(LATEST), format!("{name}\n").as_bytes())?;
-    Ok(CheckpointPaths { model: dir.join("model.safetensors"), train: dir.join("train.safetensors"), dir })
+}
+
+/// The steps that move the complete `NAME.partial` to `NAME`. rename(2) cannot replace a
+/// non-empty directory, so an existing `NAME` is first renamed to `NAME.old`, which
+/// `resolve_checkpoint` falls back to while `NAME` is missing, and removed only once the new
+/// one is in place and `latest` names it.
+fn install_steps(run_dir: &Path, name: &str) -> Vec<Step> {
+    let dir = run_dir.join(name);
+    let partial = run_dir.join(format!("{name}.partial"));
+    let old = backup_of(&dir);
+    let replacing = dir.exists();
+    let mut steps = Vec::new();
+    if replacing {
+        // `NAME` is complete (it only ever appears by a rename of a complete partial), so an
+        // older backup beside it is not needed.
+        if old.exists() {
+            steps.push(Step::RemoveDir(old.clone()));
+        }
+        steps.push(Step::Rename(dir.clone(), old.clone()));
+    }
+    steps.push(Step::Rename(partial, dir));
+    steps.push(Step::Latest(name.to_string()));
+    if replacing || old.exists() {
+        steps.push(Step::RemoveDir(old));
+    }
+    steps
+}
+
+fn backup_of(dir: &Path) -> PathBuf {
+    let mut name = dir.file_name().unwrap_or_default().to_os_string();
+    name.push(".old");
+    dir.with_file_name(name)
+}
+
+/// Makes renames and new entries in `dir` durable (a rename is not, until its directory is
+/// synced). Only Unix can open a directory for that.
+fn sync_dir(dir: &Path) -> Result<(), Error> {
+    if !cfg!(unix) {
+        return Ok(());
+    }
+    std::fs::File::open(dir).and_then(|d| d.sync_all()).map_err(|e| file_err(dir, e))
 }
 
 /// Accepts a run directory (its `latest`), a ckpt directory or a model.safetensors file.
@@ -133,15 +201,89 @@ pub fn resolve_checkpoint(path: &Path) -> Result<CheckpointPaths, Error> {
         return Err(file_err(path, "no such checkpoint (give a run directory, a ckpt-STEP directory or a model.safetensors file)"));
     }
     let latest = path.join(LATEST);
-    let dir = if latest.is_file() {
+    let mut dir = path.to_path_buf();
+    if latest.is_file() {
         let name = std::fs::read_to_string(&latest).map_err(|e| file_err(&latest, e))?;
-        path.join(name.trim())
-    } else {
-        path.to_path_buf()
-    };
+        dir = path.join(name.trim());
+        // A save that crashed while replacing the directory `latest` names left the previous one as its backup.
+        let backup = backup_of(&dir);
+        if !dir.join("model.safetensors").is_file() && backup.join("model.safetensors").is_file() {
+            dir = backup;
+        }
+    }
     let model = dir.join("model.safetensors");
     if !model.is_file() {
         return Err(file_err(&model, "missing: not a checkpoint directory"));
     }
     Ok(CheckpointPaths { train: dir.join("train.safetensors"), model, dir })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tagged(tag: &str) -> Metadata {
+        Metadata::from([("tag".to_string(), tag.to_string())])
+    }
+
+    fn save(run: &Path, step: u64, tag: &str) {
+        save_checkpoint(run, step, &[], &tagged(tag), &[], &tagged(tag)).unwrap();
+    }
+
+    /// The tag of the checkpoint the run directory resolves to, read from a complete file.
+    fn resolved_tag(run: &Path) -> String {
+        let paths = resolve_checkpoint(run).unwrap_or_else(|e| panic!("no checkpoint resolves: {e}"));
+        read_safetensors(&paths.train).unwrap();
+        read_safetensors(&paths.model).unwrap().metadata["tag"].clone()
+    }
+
+    fn leftovers(run: &Path) -> Vec<String> {
+        let names = std::fs::read_dir(run).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned());
+        names.filter(|n| n.ends_with(".partial") || n.ends_with(".old") || n.ends_with(".tmp")).collect()
+    }
+
+    /// A save of step 20 that crashes after each of its steps in turn (replacing the ckpt-20
+    /// that `latest` names, or adding ckpt-20 beside ckpt-10) always leaves the old or the new
+    /// checkpoint resolvable, and the next save, of the same step or another, goes through.
+    #[test]
+    fn a_save_interrupted_at_any_step_leaves_a_checkpoint() {
+        for replacing in [true, false] {
+            for next_step in [20, 30] {
+                for crash_after in 0.. {
+                    let run = std::env::temp_dir().join(format!("duet-ckpt-crash-{replacing}-{next_step}-{crash_after}-{}", std::process::id()));
+                    let _ = std::fs::remove_dir_all(&run);
+                    std::fs::create_dir_all(&run).unwrap();
+                    save(&run, 10, "ten");
+                    let before = if replacing {
+                        save(&run, 20, "twenty");
+                        "twenty"
+                    } else {
+                        "ten"
+                    };
+                    write_partial(&run, "ckpt-20", &[], &tagged("new"), &[], &tagged("new")).unwrap();
+                    let steps = install_steps(&run, "ckpt-20");
+                    for s in &steps[..crash_after.min(steps.len())] {
+                        s.run(&run).unwrap();
+                    }
+                    let tag = resolved_tag(&run);
+                    let done = crash_after >= steps.len();
+                    assert!(tag == before || tag == "new", "after {crash_after} of {steps:?}: resolves to {tag}");
+                    if done {
+                        assert_eq!(tag, "new");
+                        assert_eq!(leftovers(&run), Vec::<String>::new());
+                    }
+                    save(&run, next_step, "next");
+                    assert_eq!(resolved_tag(&run), "next", "next save after {crash_after} of {steps:?}");
+                    if next_step == 20 {
+                        assert_eq!(leftovers(&run), Vec::<String>::new(), "after {crash_after} of {steps:?}");
+                    }
+                    assert_eq!(read_safetensors(&run.join("ckpt-10/model.safetensors")).unwrap().metadata["tag"], "ten");
+                    std::fs::remove_dir_all(&run).unwrap();
+                    if done {
+                        break;
+                    }
+                }
+            }
+        }
+    }
 }

@@ -116,3 +116,23 @@ fn an_interrupted_save_keeps_the_previous_checkpoint() {
     assert!(!run.join("ckpt-20.partial").exists());
     read_safetensors(&resolve_checkpoint(&run).unwrap().model).unwrap();
 }
+
+#[test]
+fn saving_a_step_again_replaces_it() {
+    let dev = cpu();
+    let run = tmp("resave");
+    let first = named(&dev);
+    let refs: Vec<(String, &Tensor)> = first.iter().map(|(n, t)| (n.clone(), t)).collect();
+    save_checkpoint(&run, 5, &refs, &Metadata::new(), &refs, &Metadata::new()).unwrap();
+    // Leftovers of a save of step 5 that crashed after the new files were in place.
+    std::fs::create_dir_all(run.join("ckpt-5.old")).unwrap();
+    std::fs::write(run.join("ckpt-5.old/model.safetensors"), b"stale").unwrap();
+    std::fs::create_dir_all(run.join("ckpt-5.partial")).unwrap();
+    let second: Vec<(String, Tensor)> = first.iter().map(|(n, t)| (n.clone(), dev.tensor(t.shape(), &vec![0.5; t.numel()]))).collect();
+    let refs: Vec<(String, &Tensor)> = second.iter().map(|(n, t)| (n.clone(), t)).collect();
+    let paths = save_checkpoint(&run, 5, &refs, &Metadata::new(), &refs, &Metadata::new()).unwrap();
+    assert_eq!(resolve_checkpoint(&run).unwrap(), paths);
+    let file = read_safetensors(&paths.model).unwrap();
+    assert!(file.tensors.iter().all(|(_, _, v)| v.iter().all(|&x| x == 0.5)), "ckpt-5 still holds the first save");
+    assert!(!run.join("ckpt-5.old").exists() && !run.join("ckpt-5.partial").exists());
+}
