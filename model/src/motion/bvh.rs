@@ -12,6 +12,9 @@ use super::skeleton::{self, Pose, JOINT_NAMES, NUM_JOINTS, PARENTS};
 /// CMU's BVH units to metres (the hips then stand about 1 m high).
 pub const CMU_SCALE: f64 = 0.056444;
 
+/// The longest frame time (seconds) a BVH file may give.
+pub const MAX_FRAME_TIME: f64 = 1.0;
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Channel {
     Xposition,
@@ -172,8 +175,10 @@ pub fn parse(text: &str, name: &str) -> Result<Bvh> {
         .trim()
         .strip_prefix("Frame Time:")
         .and_then(|v| v.trim().parse().ok())
-        .filter(|v: &f64| *v > 0.0)
-        .with_context(|| format!("{name}:{}: expected 'Frame Time: T' (T > 0), found '{}'", i + 1, l.trim()))?;
+        // Resampling to 20 fps makes up to 20 T frames per frame: a frame time of 1e30 s would
+        // never finish. BVH files use 1/120 to 1/20 s.
+        .filter(|v: &f64| *v > 0.0 && *v <= MAX_FRAME_TIME)
+        .with_context(|| format!("{name}:{}: expected 'Frame Time: T' (0 < T <= {MAX_FRAME_TIME} s), found '{}'", i + 1, l.trim()))?;
     let mut frames = Vec::with_capacity(n_frames.min(lines.len()));
     for (i, l) in rest {
         let values = l
@@ -316,11 +321,26 @@ pub fn cmu_to_joints(bvh: &Bvh, name: &str) -> Result<Vec<Pose>> {
 
 /// Reads a CMU BVH file as 22-joint poses in metres, resampled to `fps` and placed on the floor.
 pub fn load_cmu(path: &Path, fps: f64) -> Result<Vec<Pose>> {
-    let bvh = read(path)?;
-    let joints = cmu_to_joints(&bvh, &path.display().to_string())?;
+    cmu_clip(&read(path)?, fps, &path.display().to_string())
+}
+
+fn cmu_clip(bvh: &Bvh, fps: f64, name: &str) -> Result<Vec<Pose>> {
+    let joints = cmu_to_joints(bvh, name)?;
     let mut clips = vec![skeleton::resample(&joints, bvh.fps(), fps)];
     skeleton::place_on_floor(&mut clips);
     Ok(clips.remove(0))
+}
+
+/// Reads a duet BVH (one naming the 22 joints, see [`read_person`]) or else a CMU BVH
+/// ([`load_cmu`]) as poses at `fps`. The file is parsed once, so its own error is reported.
+pub fn load(path: &Path, fps: f64) -> Result<Vec<Pose>> {
+    let bvh = read(path)?;
+    let name = path.display().to_string();
+    if bvh.joint_index(JOINT_NAMES[0]).is_some() {
+        Ok(skeleton::resample(&person_poses(&bvh, &name)?, bvh.fps(), fps))
+    } else {
+        cmu_clip(&bvh, fps, &name).with_context(|| format!("{name}: neither a duet BVH (no joint '{}') nor a CMU BVH", JOINT_NAMES[0]))
+    }
 }
 
 fn children(j: usize) -> Vec<usize> {
@@ -473,16 +493,19 @@ pub fn write_person(path: &Path, joints: &[Pose], fps: f64) -> Result<()> {
 /// Reads a BVH written by [`write_person`] (or any BVH naming the 22 joints) back as poses.
 pub fn read_person(path: &Path) -> Result<(Vec<Pose>, f64)> {
     let bvh = read(path)?;
-    let frames = bvh.named_positions(&JOINT_NAMES, 1.0, &path.display().to_string())?;
-    let poses = frames
+    Ok((person_poses(&bvh, &path.display().to_string())?, bvh.fps()))
+}
+
+fn person_poses(bvh: &Bvh, name: &str) -> Result<Vec<Pose>> {
+    let frames = bvh.named_positions(&JOINT_NAMES, 1.0, name)?;
+    Ok(frames
         .iter()
         .map(|f| {
             let mut p = [DVec3::ZERO; NUM_JOINTS];
             p.copy_from_slice(f);
             p
         })
-        .collect();
-    Ok((poses, bvh.fps()))
+        .collect())
 }
 
 /// Writes `person1.bvh`, `person2.bvh`, ... into `dir`. Root positions are world positions,

@@ -101,10 +101,11 @@ pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Array> {
         .map(|s| s.parse::<usize>())
         .collect::<Result<Vec<_>, _>>()
         .with_context(|| format!("{name}: cannot parse shape {shape_text}"))?;
-    let n: usize = shape.iter().product();
     let payload = &bytes[data_start..];
-    if payload.len() != 4 * n {
-        bail!("{name}: shape {shape:?} needs {} data bytes, file has {}", 4 * n, payload.len());
+    let needed = shape.iter().try_fold(4usize, |n, &d| n.checked_mul(d));
+    if needed != Some(payload.len()) {
+        let needed = needed.map_or("more than 2^64".to_string(), |n| n.to_string());
+        bail!("{name}: shape {shape:?} needs {needed} data bytes, file has {}", payload.len());
     }
     let data = payload.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     Ok(Array { shape, data })
