@@ -9,7 +9,7 @@ use super::dataset::{self, SampleArrays, SampleMeta};
 use super::features::{self, FeatureFrame, FEATURE_DIM, STATE_DIM};
 use super::skeleton::{Pose, NUM_JOINTS};
 use super::synth::SynthConfig;
-use super::{bvh, normalize, npy, ntu, render, synth};
+use super::{bounds, bvh, normalize, npy, ntu, render, synth};
 
 #[derive(Subcommand)]
 pub enum DataCommand {
@@ -120,6 +120,8 @@ pub struct Loaded {
     pub persons: Vec<Vec<Pose>>,
     pub captions: Vec<String>,
     pub title: String,
+    /// The file(s) the joint positions come from, for messages.
+    pub source: String,
 }
 
 fn joints_from_array(a: &npy::Array, name: &str) -> Result<Vec<Vec<Pose>>> {
@@ -142,33 +144,31 @@ fn joints_from_array(a: &npy::Array, name: &str) -> Result<Vec<Vec<Pose>>> {
         .collect())
 }
 
-fn decode_features(feats: &npy::Array, state: &npy::Array, name: &str) -> Result<Vec<Vec<Pose>>> {
+/// Decodes features [P, F, 263] with their states [P, 4]; `name` and `state_name` are the files.
+fn decode_features(feats: &npy::Array, state: &npy::Array, name: &str, state_name: &str) -> Result<Vec<Vec<Pose>>> {
     let [p, f, d] = feats.shape.as_slice() else {
         bail!("{name}: features must have shape [P, F, 263], found {:?}", feats.shape);
     };
     if *d != FEATURE_DIM || state.shape != [*p, STATE_DIM] {
-        bail!("{name}: features {:?} and state {:?} do not match [P, F, 263] and [P, 4]", feats.shape, state.shape);
+        bail!("{name}: features {:?} and state {:?} in {state_name} do not match [P, F, 263] and [P, 4]", feats.shape, state.shape);
     }
-    Ok((0..*p)
-        .map(|k| {
-            let frames: Vec<FeatureFrame> = (0..*f)
-                .map(|t| {
-                    let o = (k * f + t) * FEATURE_DIM;
-                    std::array::from_fn(|i| feats.data[o + i])
-                })
-                .collect();
-            let s = &state.data[k * STATE_DIM..(k + 1) * STATE_DIM];
-            features::decode(&frames, &[s[0], s[1], s[2], s[3]])
-        })
-        .collect())
+    let frames: Vec<Vec<FeatureFrame>> = (0..*p)
+        .map(|k| (0..*f).map(|t| std::array::from_fn(|i| feats.data[(k * f + t) * FEATURE_DIM + i])).collect())
+        .collect();
+    let states: Vec<[f32; STATE_DIM]> = state.data.chunks_exact(STATE_DIM).map(|s| [s[0], s[1], s[2], s[3]]).collect();
+    bounds::check_features(&frames, name)?;
+    bounds::check_states(&states, state_name)?;
+    Ok(frames.iter().zip(&states).map(|(f, s)| features::decode(f, s)).collect())
 }
 
-/// Loads any input `render --motion` accepts.
+/// Loads any input `render --motion` accepts. Every joint position is checked against
+/// [`bounds`], so huge values are refused instead of taking minutes to draw.
 pub fn load_motion(path: &Path) -> Result<Loaded> {
     let name = path.display().to_string();
     let mut title = path.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
     let mut captions = Vec::new();
-    let persons = if path.is_dir() {
+    // The joint positions, and the file they come from for error messages.
+    let (persons, source) = if path.is_dir() {
         let meta_path = path.join("meta.json");
         if meta_path.exists() {
             let text = std::fs::read_to_string(&meta_path).with_context(|| format!("cannot read {}", meta_path.display()))?;
@@ -176,11 +176,14 @@ pub fn load_motion(path: &Path) -> Result<Loaded> {
             captions = meta.sentences.to_vec();
             title = format!("{}  [{}]", meta.id, meta.class_name);
         }
-        if path.join("joints.npy").exists() {
-            joints_from_array(&npy::read(&path.join("joints.npy"))?, &name)?
+        let joints_path = path.join("joints.npy");
+        if joints_path.exists() {
+            let source = joints_path.display().to_string();
+            (joints_from_array(&npy::read(&joints_path)?, &source)?, source)
         } else if path.join("features.npy").exists() {
             let s = SampleArrays::read(path, None)?;
-            (0..2).map(|k| features::decode(&s.features[k], &s.state[k])).collect()
+            let decoded = (0..2).map(|k| features::decode(&s.features[k], &s.state[k])).collect();
+            (decoded, format!("joints decoded from {} and {}", path.join("features.npy").display(), path.join("state.npy").display()))
         } else {
             bail!("{name}: folder has neither joints.npy nor features.npy");
         }
@@ -191,30 +194,32 @@ pub fn load_motion(path: &Path) -> Result<Loaded> {
                 if a.shape.last() == Some(&FEATURE_DIM) {
                     let state_path = path.with_file_name("state.npy");
                     let state = npy::read(&state_path).with_context(|| format!("{name}: features need the initial state in {}", state_path.display()))?;
-                    decode_features(&a, &state, &name)?
+                    let state_name = state_path.display().to_string();
+                    (decode_features(&a, &state, &name, &state_name)?, format!("joints decoded from {name} and {state_name}"))
                 } else {
-                    joints_from_array(&a, &name)?
+                    (joints_from_array(&a, &name)?, name.clone())
                 }
             }
-            Some("bvh") => match bvh::read_person(path) {
-                Ok((poses, fps)) => vec![super::skeleton::resample(&poses, fps, synth::FPS)],
-                Err(_) => vec![bvh::load_cmu(path, synth::FPS).with_context(|| format!("{name}: neither a duet BVH nor a CMU BVH"))?],
-            },
+            Some("bvh") => (vec![bvh::load(path, synth::FPS)?], name.clone()),
             _ => bail!("{name}: expected a sample folder, a .npy or a .bvh file"),
         }
     };
     if persons.is_empty() || persons.iter().any(|p| p.is_empty()) {
-        bail!("{name}: no frames to show");
+        bail!("{source}: no frames to show");
     }
+    bounds::check_joints(&persons, &source)?;
     while captions.len() < persons.len() {
         captions.push(format!("person {}", captions.len() + 1));
     }
     captions.truncate(persons.len());
-    Ok(Loaded { persons, captions, title })
+    Ok(Loaded { persons, captions, title, source })
 }
 
 pub fn run_render(args: RenderArgs) -> Result<()> {
     let mut m = load_motion(&args.motion)?;
+    if m.persons.len() > render::MAX_PERSONS {
+        bail!("{}: {} persons; a preview shows at most {}", m.source, m.persons.len(), render::MAX_PERSONS);
+    }
     for (k, c) in args.caption.into_iter().enumerate() {
         if k >= m.captions.len() {
             bail!("--caption given {} times but the motion has {} persons", k + 1, m.captions.len());

@@ -16,6 +16,7 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use super::bounds;
 use super::classes::{ClassInfo, CLASSES};
 use super::features::{self, FeatureFrame, PersonFeatures, FEATURE_DIM, STATE_DIM};
 use super::npy::{self, Array};
@@ -193,11 +194,14 @@ impl SampleArrays {
         Ok(())
     }
 
-    /// Reads a sample folder, checking shapes against each other and against `frames` if given.
+    /// Reads a sample folder, checking shapes against each other and against `frames` if given,
+    /// and every value against [`bounds`].
     pub fn read(dir: &Path, frames: Option<usize>) -> Result<Self> {
-        let feats = npy::read_shaped(&dir.join("features.npy"), &[Some(2), frames, Some(FEATURE_DIM)])?;
+        let feats_path = dir.join("features.npy");
+        let state_path = dir.join("state.npy");
+        let feats = npy::read_shaped(&feats_path, &[Some(2), frames, Some(FEATURE_DIM)])?;
         let f = feats.shape[1];
-        let state = npy::read_shaped(&dir.join("state.npy"), &[Some(2), Some(STATE_DIM)])?;
+        let state = npy::read_shaped(&state_path, &[Some(2), Some(STATE_DIM)])?;
         let joints_path = dir.join("joints.npy");
         let joints = if joints_path.exists() {
             let j = npy::read_shaped(&joints_path, &[Some(2), Some(f + 1), Some(NUM_JOINTS), Some(3)])?;
@@ -213,7 +217,9 @@ impl SampleArrays {
                     })
                     .collect()
             };
-            [person(0), person(1)]
+            let joints = [person(0), person(1)];
+            bounds::check_joints(&joints, &joints_path.display().to_string())?;
+            joints
         } else {
             [Vec::new(), Vec::new()]
         };
@@ -228,7 +234,10 @@ impl SampleArrays {
                 .collect()
         };
         let st = |p: usize| [state.data[4 * p], state.data[4 * p + 1], state.data[4 * p + 2], state.data[4 * p + 3]];
-        Ok(Self { features: [person_feats(0), person_feats(1)], state: [st(0), st(1)], joints })
+        let (features, state) = ([person_feats(0), person_feats(1)], [st(0), st(1)]);
+        bounds::check_features(&features, &feats_path.display().to_string())?;
+        bounds::check_states(&state, &state_path.display().to_string())?;
+        Ok(Self { features, state, joints })
     }
 }
 

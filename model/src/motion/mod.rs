@@ -1,6 +1,7 @@
 //! Motion data: the 22-joint skeleton, HumanML3D features, file formats (BVH, NTU RGB+D
 //! `.skeleton`, `.npy`), the synthetic interaction set, normalisation and previews.
 
+pub mod bounds;
 pub mod bvh;
 pub mod classes;
 pub mod cli;

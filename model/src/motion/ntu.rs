@@ -15,6 +15,7 @@ use glam::DVec3;
 use indicatif::{ProgressBar, ProgressStyle};
 use sha2::{Digest, Sha256};
 
+use super::bounds;
 use super::classes::{class_of_ntu_action, CLASSES};
 use super::dataset::{self, Manifest, SampleArrays, SampleEntry, SampleMeta};
 use super::normalize;
@@ -222,6 +223,7 @@ pub fn interaction(rec: &Recording, name: &str) -> Result<[Vec<Pose>; 2]> {
         bail!("{name}: {} frames at 20 fps, at least 2 are needed", persons[0].len());
     }
     skeleton::place_on_floor(&mut persons);
+    bounds::check_joints(&persons, name)?;
     Ok(persons)
 }
 

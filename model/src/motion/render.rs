@@ -37,7 +37,7 @@ const PALETTE: [[u8; 3]; 16] = [
     [0, 0, 0],
     [0, 0, 0],
 ];
-const MAX_PERSONS: usize = 4;
+pub const MAX_PERSONS: usize = 4;
 
 /// Colour names matching the palette, for captions.
 pub const COLOUR_NAMES: [&str; MAX_PERSONS] = ["blue", "orange", "green", "purple"];
@@ -220,7 +220,11 @@ fn draw_frame(cv: &mut Canvas, cam: &Camera, scene: &Scene, f: usize) {
         lo = lo.min(uv);
         hi = hi.max(uv);
     }
-    let step = 0.5;
+    // Lines every 0.5 m, spaced wider over a floor so large that there would be more than 64.
+    let mut step = 0.5;
+    while (hi - lo).max_element() + 2.0 > 64.0 * step {
+        step *= 2.0;
+    }
     let (u0, u1) = (((lo.x - 1.0) / step).floor() as i64, ((hi.x + 1.0) / step).ceil() as i64);
     let (v0, v1) = (((lo.y - 1.0) / step).floor() as i64, ((hi.y + 1.0) / step).ceil() as i64);
     let at = |u: i64, v: i64| cam.screen(cam.center + cam.across * (u as f64 * step) + cam.side * (v as f64 * step));
