@@ -51,6 +51,8 @@ pub enum DataCommand {
 pub struct RenderArgs {
     /// A sample folder (joints.npy, or features.npy + state.npy), a .npy file of joints
     /// [P, T, 22, 3] / [T, 22, 3] or features [P, F, 263] (with state.npy beside it), or a BVH.
+    /// NaN and values beyond ±1000 (joint coordinates in metres, features, the state's x and z)
+    /// are refused.
     #[arg(long)]
     pub motion: PathBuf,
     /// Animated GIF to write.
