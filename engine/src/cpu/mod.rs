@@ -47,18 +47,19 @@ pub(crate) fn for_chunks(out: &mut [f32], chunk: usize, f: impl Fn(usize, &mut [
     parallel(c.count(), |i| f(i, unsafe { c.take(i) }));
 }
 
-/// [`for_chunks`] over two outputs cut into the same number of chunks.
+/// [`for_chunks`] over two outputs cut into chunks at the same indices: part i gets chunk i
+/// of each, an empty one past an output's end (e.g. no query rows but some key rows).
 pub(crate) fn for_chunks2(a: &mut [f32], ca: usize, b: &mut [f32], cb: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) {
     let (a, b) = (Chunks::new(a, ca), Chunks::new(b, cb));
     // Safety: part i takes chunk i of each only.
-    parallel(a.count(), |i| f(i, unsafe { a.take(i) }, unsafe { b.take(i) }));
+    parallel(a.count().max(b.count()), |i| f(i, unsafe { a.take(i) }, unsafe { b.take(i) }));
 }
 
-/// [`for_chunks`] over three outputs cut into the same number of chunks.
+/// [`for_chunks2`] over three outputs.
 pub(crate) fn for_chunks3(a: &mut [f32], ca: usize, b: &mut [f32], cb: usize, c: &mut [f32], cc: usize, f: impl Fn(usize, &mut [f32], &mut [f32], &mut [f32]) + Sync) {
     let (a, b, c) = (Chunks::new(a, ca), Chunks::new(b, cb), Chunks::new(c, cc));
     // Safety: part i takes chunk i of each only.
-    parallel(a.count(), |i| f(i, unsafe { a.take(i) }, unsafe { b.take(i) }, unsafe { c.take(i) }));
+    parallel(a.count().max(b.count()).max(c.count()), |i| f(i, unsafe { a.take(i) }, unsafe { b.take(i) }, unsafe { c.take(i) }));
 }
 
 /// Runs `f(first_unit, chunk)` over `out` cut into chunks of whole units (rows of `unit`
@@ -229,5 +230,29 @@ pub(crate) mod pool {
             p.bytes += 4 * n;
             p.free.entry(n).or_default().push(v);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn for_chunks2_and_3_write_every_output_when_the_first_is_empty() {
+        // Stale contents (as from the pool) must all be overwritten.
+        let (mut a, mut b, mut c) = (Vec::new(), vec![-1f32; 50_000], vec![-1f32; 7]);
+        for_chunks2(&mut a, 4, &mut b, 10_000, |i, x, y| {
+            assert!(x.is_empty());
+            y.fill(i as f32);
+        });
+        assert!(b.iter().enumerate().all(|(j, &v)| v == (j / 10_000) as f32), "for_chunks2 left values unwritten");
+        b.fill(-1.0);
+        for_chunks3(&mut a, 0, &mut c, 2, &mut b, 20_000, |i, x, y, z| {
+            assert!(x.is_empty());
+            y.fill(i as f32);
+            z.fill(i as f32);
+        });
+        assert_eq!(c, [0., 0., 1., 1., 2., 2., 3.]);
+        assert!(b.iter().enumerate().all(|(j, &v)| v == (j / 20_000) as f32), "for_chunks3 left values unwritten");
     }
 }
