@@ -4,7 +4,10 @@
 //! A training step is hundreds of short parallel ops with serial work between them. Workers
 //! that sleep between ops must be woken each time, which on a virtual machine costs up to a
 //! fraction of a millisecond (measured: a 0.4 ms matmul took 0.75 ms after 1 ms of idleness);
-//! so, as OpenMP runtimes do, workers spin for a while after each op before they sleep.
+//! so, as OpenMP runtimes do, workers spin for a while after each op before they sleep
+//! (`DUET_CPU_SPIN_US` microseconds, 5000 by default; 0 makes them sleep at once). Spinning
+//! threads yield now and then, so that on a machine with more runnable threads than cores
+//! they give the core to whoever needs it.
 
 use std::cell::UnsafeCell;
 use std::marker::PhantomData;
@@ -12,8 +15,24 @@ use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
-/// How long an idle worker spins before it sleeps.
-const SPIN: Duration = Duration::from_millis(5);
+/// How long an idle worker spins before it sleeps, unless `DUET_CPU_SPIN_US` says otherwise.
+const DEFAULT_SPIN: Duration = Duration::from_millis(5);
+/// Busy-wait rounds between two checks of the clock (and yields) while spinning.
+const SPIN_ROUNDS: u32 = 1024;
+
+/// The spin time `DUET_CPU_SPIN_US` asks for (microseconds), or the default.
+fn spin_from_env() -> Duration {
+    match std::env::var("DUET_CPU_SPIN_US") {
+        Ok(v) => match v.trim().parse::<u64>() {
+            Ok(us) => Duration::from_micros(us),
+            Err(_) => {
+                eprintln!("DUET_CPU_SPIN_US={v:?} is not a number of microseconds; using {} us", DEFAULT_SPIN.as_micros());
+                DEFAULT_SPIN
+            }
+        },
+        Err(_) => DEFAULT_SPIN,
+    }
+}
 
 type Job = *const (dyn Fn(usize) + Sync);
 
@@ -33,6 +52,10 @@ struct Shared {
     panicked: AtomicBool,
     sleepers: Mutex<usize>,
     wake: Condvar,
+    /// Set (under `sleepers`) while the caller sleeps until the current job's last part ends.
+    caller_asleep: AtomicBool,
+    finished: Condvar,
+    spin: Duration,
 }
 
 // Safety: `job` is only written while no worker can be running a part (see above).
@@ -73,7 +96,36 @@ impl Shared {
             if !ok {
                 self.panicked.store(true, Ordering::Relaxed);
             }
-            self.done.fetch_add(1, Ordering::AcqRel);
+            // SeqCst with the caller's `caller_asleep` store and `done` load: either it sees this
+            // part done, or this sees it asleep and wakes it (taking the lock it waits under).
+            if self.done.fetch_add(1, Ordering::SeqCst) + 1 == parts && self.caller_asleep.load(Ordering::SeqCst) {
+                let _sleepers = self.sleepers.lock().unwrap();
+                self.finished.notify_one();
+            }
+        }
+    }
+
+    /// The caller's wait for the parts still running on workers: they usually end within
+    /// microseconds, so spin (yielding now and then) for the team's spin time, then sleep until
+    /// the last part wakes it.
+    fn wait_done(&self, parts: usize) {
+        let start = Instant::now();
+        let mut spins = 0u32;
+        while self.done.load(Ordering::Acquire) < parts {
+            spins += 1;
+            if !spins.is_multiple_of(SPIN_ROUNDS) {
+                std::hint::spin_loop();
+            } else if start.elapsed() < self.spin {
+                std::thread::yield_now();
+            } else {
+                let mut sleepers = self.sleepers.lock().unwrap();
+                self.caller_asleep.store(true, Ordering::SeqCst);
+                while self.done.load(Ordering::SeqCst) < parts {
+                    sleepers = self.finished.wait(sleepers).unwrap();
+                }
+                self.caller_asleep.store(false, Ordering::Relaxed);
+                return;
+            }
         }
     }
 
@@ -88,15 +140,17 @@ impl Shared {
                     break e;
                 }
                 spins += 1;
-                if spins.is_multiple_of(1024) && start.elapsed() > SPIN {
+                if !spins.is_multiple_of(SPIN_ROUNDS) {
+                    std::hint::spin_loop();
+                } else if start.elapsed() < self.spin {
+                    std::thread::yield_now();
+                } else {
                     let mut sleepers = self.sleepers.lock().unwrap();
                     *sleepers += 1;
                     while fields(self.ticket.load(Ordering::Acquire)).0 == seen {
                         sleepers = self.wake.wait(sleepers).unwrap();
                     }
                     *sleepers -= 1;
-                } else {
-                    std::hint::spin_loop();
                 }
             };
             seen = epoch;
@@ -106,7 +160,9 @@ impl Shared {
 }
 
 impl Team {
-    fn new(threads: usize) -> Team {
+    /// A team of `threads` threads (the caller and `threads - 1` workers) that spin for `spin`
+    /// before they sleep.
+    fn new(threads: usize, spin: Duration) -> Team {
         let shared = Arc::new(Shared {
             ticket: AtomicU64::new(0),
             done: AtomicUsize::new(0),
@@ -114,6 +170,9 @@ impl Team {
             panicked: AtomicBool::new(false),
             sleepers: Mutex::new(0),
             wake: Condvar::new(),
+            caller_asleep: AtomicBool::new(false),
+            finished: Condvar::new(),
+            spin,
         });
         let workers = threads.saturating_sub(1);
         for i in 0..workers {
@@ -146,9 +205,7 @@ impl Team {
             s.wake.notify_all();
         }
         s.work(epoch);
-        while s.done.load(Ordering::Acquire) < parts {
-            std::hint::spin_loop();
-        }
+        s.wait_done(parts);
         drop(guard);
         if s.panicked.swap(false, Ordering::Relaxed) {
             panic!("a CPU worker panicked running a parallel op");
@@ -159,7 +216,7 @@ impl Team {
 /// The process's team, one thread per available core.
 pub(crate) fn team() -> &'static Team {
     static TEAM: OnceLock<Team> = OnceLock::new();
-    TEAM.get_or_init(|| Team::new(super::cores()))
+    TEAM.get_or_init(|| Team::new(super::cores(), spin_from_env()))
 }
 
 /// A mutable slice cut into chunks of `chunk` values that parallel parts take one each.
@@ -199,7 +256,7 @@ mod tests {
 
     #[test]
     fn every_part_runs_once_also_nested_and_from_many_threads() {
-        let team = Team::new(3);
+        let team = Team::new(3, DEFAULT_SPIN);
         for parts in [0, 1, 2, 7, 1000] {
             let hits: Vec<AtomicUsize> = (0..parts).map(|_| AtomicUsize::new(0)).collect();
             team.run(parts, &|i| {
@@ -228,9 +285,53 @@ mod tests {
         });
     }
 
+    /// Polls `ok` until it holds, failing after 20 s.
+    fn wait_for(what: &str, ok: impl Fn() -> bool) {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while !ok() {
+            assert!(Instant::now() < deadline, "timed out waiting until {what}");
+            std::thread::yield_now();
+        }
+    }
+
+    #[test]
+    fn sleeping_workers_wake_for_the_next_job_and_a_sleeping_caller_is_woken() {
+        let team = Team::new(3, Duration::from_micros(200));
+        let s = &*team.shared;
+        // A lost wake-up would hang the caller: end the process instead of the test run.
+        let finished = Arc::new(AtomicBool::new(false));
+        let watchdog = finished.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_secs(60));
+            if !watchdog.load(Ordering::Relaxed) {
+                eprintln!("the team's sleep/wake test hung");
+                std::process::exit(101);
+            }
+        });
+        let caller = std::thread::current().id();
+        for round in 0..3 {
+            wait_for("both workers sleep", || *s.sleepers.lock().unwrap() == 2);
+            let (running, out) = (AtomicUsize::new(0), [0, 1, 2].map(|_| AtomicUsize::new(0)));
+            team.run(3, &|i| {
+                // All three parts run at once, so two of them ran on the woken workers.
+                running.fetch_add(1, Ordering::SeqCst);
+                wait_for("all three threads run a part", || running.load(Ordering::SeqCst) == 3);
+                // The workers' parts outlast the caller's spin: it must sleep, and the last
+                // part must wake it.
+                if std::thread::current().id() != caller {
+                    wait_for("the caller sleeps", || s.caller_asleep.load(Ordering::SeqCst));
+                }
+                out[i].store(100 * round + i, Ordering::Relaxed);
+            });
+            assert_eq!(out.map(|o| o.into_inner()), [0, 1, 2].map(|i| 100 * round + i), "round {round}");
+            assert!(!s.caller_asleep.load(Ordering::SeqCst));
+        }
+        finished.store(true, Ordering::Relaxed);
+    }
+
     #[test]
     fn a_panicking_part_panics_the_caller_after_all_parts_end() {
-        let team = Team::new(2);
+        let team = Team::new(2, DEFAULT_SPIN);
         let ran = AtomicUsize::new(0);
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             team.run(8, &|i| {
