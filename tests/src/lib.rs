@@ -1,8 +1,29 @@
-//! Helpers shared by the integration tests: the shared GPU device, random inputs and the
-//! per-tensor tolerance check of DESIGN.md (max|gpu - cpu| <= atol + rtol * max|cpu|).
+//! Helpers shared by the integration tests: the shared GPU device, one test per backend
+//! ([`test_device!`]), random inputs, the f64 [`oracle`] and the per-tensor tolerance check of
+//! DESIGN.md (max|got - want| <= atol + rtol * max|want|), with normalised MSE against the oracle.
+
+pub mod oracle;
 
 use engine::Device;
 use std::sync::OnceLock;
+
+/// Makes one test per backend from a body taking `&Device` (candle's `test_device!`):
+/// `test_device!(body, body_cpu, body_gpu)` defines the tests `body_cpu`, which runs (and can
+/// pass) on a machine without any adapter, and `body_gpu`, which fails there with the hint.
+#[macro_export]
+macro_rules! test_device {
+    ($body:ident, $cpu:ident, $gpu:ident) => {
+        #[test]
+        fn $cpu() {
+            $body(&$crate::cpu());
+        }
+
+        #[test]
+        fn $gpu() {
+            $body(&$crate::gpu());
+        }
+    };
+}
 
 /// The GPU device of this test process (lavapipe on CI). Panics, so the test FAILS, when there
 /// is no adapter, saying how to install one.
@@ -61,4 +82,36 @@ pub fn assert_close(name: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
         got[at],
         want[at]
     );
+}
+
+/// The normalised MSE that f32 results must stay within against the f64 oracle, as ggml's
+/// test-backend-ops asserts.
+pub const MAX_NMSE: f64 = 1e-7;
+
+/// Checks one tensor against the f64 oracle: max|got - want| <= atol + rtol * max|want| and
+/// NMSE = Σ (got - want)² / Σ want² <= [`MAX_NMSE`] (not defined, so not checked, when the
+/// oracle is all zeros); prints both figures on failure.
+pub fn assert_oracle(name: &str, got: &[f32], want: &[f64], atol: f64, rtol: f64) {
+    assert_eq!(got.len(), want.len(), "{name}: {} values vs {} expected", got.len(), want.len());
+    let scale = want.iter().fold(0f64, |a, &b| a.max(b.abs()));
+    let (mut worst, mut at, mut err2, mut ref2) = (0f64, 0, 0f64, 0f64);
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        let d = (g as f64 - w).abs();
+        if d > worst || d.is_nan() {
+            worst = if d.is_nan() { f64::INFINITY } else { d };
+            at = i;
+        }
+        err2 += d * d;
+        ref2 += w * w;
+    }
+    let nmse = if ref2 > 0.0 { err2 / ref2 } else { 0.0 };
+    let bound = atol + rtol * scale;
+    let show = || {
+        format!(
+            "{name}: max|got - want| = {worst:.3e} at {at} (got {}, want {}) vs bound {bound:.3e} (atol {atol:e} + rtol {rtol:e} * max|want| {scale:.3e}); NMSE {nmse:.3e} vs {MAX_NMSE:e}",
+            got.get(at).copied().unwrap_or(f32::NAN),
+            want.get(at).copied().unwrap_or(f64::NAN)
+        )
+    };
+    assert!(worst <= bound && nmse <= MAX_NMSE && !nmse.is_nan(), "{}", show());
 }
