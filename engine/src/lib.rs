@@ -81,6 +81,13 @@ impl Device {
         Device::Cpu(CPU.get_or_init(|| Arc::new(Cpu::new())).clone())
     }
 
+    /// A CPU backend of its own that splits each large matmul into `parts` parts (the default
+    /// backend makes one per core): lets a small machine run, and tests check, the splits of a
+    /// large one. Tensors it makes work on every CPU backend.
+    pub fn cpu_with_matmul_parts(parts: usize) -> Device {
+        Device::Cpu(Arc::new(Cpu::with_matmul_parts(parts)))
+    }
+
     /// Opens a GPU adapter; fails with installation advice when there is none.
     pub fn gpu() -> Result<Device, Error> {
         Ok(Device::Gpu(Arc::new(Gpu::open()?)))

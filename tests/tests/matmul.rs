@@ -1,8 +1,9 @@
-//! Both GPU matmul variants against the CPU path (gemm), over transposes, awkward shapes,
-//! batching, a B shared across the batch, and bias.
+//! Every matmul path against the f64 oracle: both GPU variants (each register tile) and every
+//! way the CPU backend splits a product (split K, batch-parallel, rows, columns), over
+//! transposes, awkward shapes, batching, a B shared across the batch, and bias.
 
 use duet_tests::*;
-use engine::ops::matmul::{force_register_tile, Matmul};
+use engine::ops::matmul::{cpu_plan, force_register_tile, CpuPlan, CpuSplit, Matmul};
 use engine::{Device, MatmulVariant};
 use std::sync::Mutex;
 
@@ -34,64 +35,73 @@ fn run(dev: &Device, a: (&[usize], &[f32]), b: (&[usize], &[f32]), bias: Option<
     dev.matmul(&dev.tensor(a.0, a.1), &dev.tensor(b.0, b.1), Matmul { ta, tb, bias: bias.as_ref() }).to_vec()
 }
 
+/// Storage shapes of A and B for a (batch, M, K, N) product.
+fn shapes((batch, m, k, n): (usize, usize, usize, usize), ta: bool, tb: bool, shared_b: bool) -> (Vec<usize>, Vec<usize>) {
+    let mut sa = if ta { vec![k, m] } else { vec![m, k] };
+    let mut sb = if tb { vec![n, k] } else { vec![k, n] };
+    if batch > 1 {
+        sa.insert(0, batch);
+        if !shared_b {
+            sb.insert(0, batch);
+        }
+    }
+    (sa, sb)
+}
+
+/// Every transpose, shared or batched B, with and without bias, of one product shape on `dev`
+/// against the oracle; `plan` (CPU only) must hold for each. Returns the products checked.
+fn products(dev: &Device, label: &str, shape: (usize, usize, usize, usize), seed: u64, plan: Option<&dyn Fn(&[usize], &[usize], bool, bool)>) -> usize {
+    let mut cases = 0;
+    for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+        for shared_b in [false, true] {
+            if shared_b && shape.0 == 1 {
+                continue;
+            }
+            let (sa, sb) = shapes(shape, ta, tb, shared_b);
+            if let Some(plan) = plan {
+                plan(&sa, &sb, ta, tb);
+            }
+            for with_bias in [false, true] {
+                let seed = seed * 64 + cases as u64;
+                let av = random(sa.iter().product(), seed, 1.0);
+                let bv = random(sb.iter().product(), seed + 1, 1.0);
+                let biasv = with_bias.then(|| random(shape.3, seed + 2, 1.0));
+                let got = run(dev, (&sa, &av), (&sb, &bv), biasv.as_deref(), ta, tb);
+                let want = oracle::matmul(&av, &sa, &bv, &sb, ta, tb, biasv.as_deref());
+                let name = format!("{label} A{sa:?}{} · B{sb:?}{}{}", if ta { "ᵀ" } else { "" }, if tb { "ᵀ" } else { "" }, if with_bias { " + bias" } else { "" });
+                assert_oracle(&name, &got, &want, 1e-6, 1e-4);
+                cases += 1;
+            }
+        }
+    }
+    cases
+}
+
 fn check(variant: MatmulVariant, tile: Option<usize>) {
     let _turn = VARIANT.lock().unwrap_or_else(|e| e.into_inner());
     let g = gpu();
     g.as_gpu().unwrap().set_matmul_variant(variant);
     force_register_tile(tile);
-    let c = cpu();
-    let mut cases = 0;
-    for (si, &(batch, m, k, n)) in SHAPES.iter().enumerate() {
-        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
-            for shared_b in [false, true] {
-                if shared_b && batch == 1 {
-                    continue;
-                }
-                for with_bias in [false, true] {
-                    let seed = (si * 64 + cases) as u64;
-                    let mut sa = if ta { vec![k, m] } else { vec![m, k] };
-                    let mut sb = if tb { vec![n, k] } else { vec![k, n] };
-                    if batch > 1 {
-                        sa.insert(0, batch);
-                        if !shared_b {
-                            sb.insert(0, batch);
-                        }
-                    }
-                    let av = random(sa.iter().product(), seed, 1.0);
-                    let bv = random(sb.iter().product(), seed + 1, 1.0);
-                    let biasv = with_bias.then(|| random(n, seed + 2, 1.0));
-                    let got = run(&g, (&sa, &av), (&sb, &bv), biasv.as_deref(), ta, tb);
-                    let want = run(&c, (&sa, &av), (&sb, &bv), biasv.as_deref(), ta, tb);
-                    let name = format!(
-                        "{variant:?} (tile {tile:?}) A{sa:?}{} · B{sb:?}{}{}",
-                        if ta { "ᵀ" } else { "" },
-                        if tb { "ᵀ" } else { "" },
-                        if with_bias { " + bias" } else { "" }
-                    );
-                    assert_close(&name, &got, &want, 1e-6, 1e-4);
-                    cases += 1;
-                }
-            }
-        }
-    }
+    let label = format!("{variant:?} (tile {tile:?})");
+    let cases: usize = SHAPES.iter().enumerate().map(|(si, &shape)| products(&g, &label, shape, si as u64, None)).sum();
     force_register_tile(None);
-    eprintln!("{variant:?} (tile rows {tile:?}): {cases} products match the CPU path");
+    eprintln!("{label}: {cases} products match the oracle");
 }
 
 #[test]
-fn register_variant_matches_cpu() {
+fn register_variant_matches_the_oracle_gpu() {
     check(MatmulVariant::Register, None);
 }
 
 #[test]
-fn register_variant_each_tile_matches_cpu() {
+fn register_variant_each_tile_matches_the_oracle_gpu() {
     for rows in [16, 8, 4] {
         check(MatmulVariant::Register, Some(rows));
     }
 }
 
 #[test]
-fn tiled_variant_matches_cpu() {
+fn tiled_variant_matches_the_oracle_gpu() {
     check(MatmulVariant::Tiled, None);
 }
 
@@ -99,18 +109,58 @@ fn tiled_variant_matches_cpu() {
 /// multiple of the tile height, B row-major with N % 4 == 0) skip the packing copies; check that
 /// path with tiles overhanging N.
 #[test]
-fn register_variant_direct_operands() {
+fn register_variant_direct_operands_gpu() {
     let _turn = VARIANT.lock().unwrap_or_else(|e| e.into_inner());
     let g = gpu();
     g.as_gpu().unwrap().set_matmul_variant(MatmulVariant::Register);
-    let c = cpu();
     for (batch, m, k, n) in [(1, 16, 5, 4), (1, 48, 19, 132), (2, 32, 33, 44), (1, 36, 8, 12)] {
         let sa = if batch > 1 { vec![batch, k, m] } else { vec![k, m] };
         let sb = vec![k, n];
         let av = random(sa.iter().product(), 7, 1.0);
         let bv = random(sb.iter().product(), 8, 1.0);
         let got = run(&g, (&sa, &av), (&sb, &bv), None, true, false);
-        let want = run(&c, (&sa, &av), (&sb, &bv), None, true, false);
-        assert_close(&format!("Register direct A{sa:?}ᵀ · B{sb:?}"), &got, &want, 1e-6, 1e-4);
+        let want = oracle::matmul(&av, &sa, &bv, &sb, true, false, None);
+        assert_oracle(&format!("Register direct A{sa:?}ᵀ · B{sb:?}"), &got, &want, 1e-6, 1e-4);
+    }
+}
+
+#[test]
+fn every_shape_matches_the_oracle_cpu() {
+    let c = cpu();
+    let cases: usize = SHAPES.iter().enumerate().map(|(si, &shape)| products(&c, "CPU", shape, si as u64, None)).sum();
+    eprintln!("CPU: {cases} products match the oracle");
+}
+
+/// Each way the CPU splits a product, at shapes that take it, for splits into as many parts as
+/// 2- to 64-core machines make (the worker team is this machine's either way). The split-K
+/// shapes are the ones whose last parts ran past K before parts were counted from K.
+#[test]
+fn every_cpu_split_matches_the_oracle_cpu() {
+    // (parts, (batch, M, K, N), the split, the number of parts it runs in)
+    let cases: &[(usize, (usize, usize, usize, usize), CpuSplit, usize)] = &[
+        (15, (1, 40, 166, 40), CpuSplit::K, 14),
+        (33, (1, 23, 529, 23), CpuSplit::K, 32),
+        (64, (1, 16, 1025, 16), CpuSplit::K, 61),
+        (2, (1, 16, 1025, 16), CpuSplit::K, 2),
+        (7, (1, 64, 4099, 48), CpuSplit::K, 7),
+        (4, (5, 64, 70, 80), CpuSplit::Batch, 5),
+        (64, (64, 9, 9, 9), CpuSplit::Batch, 64),
+        (2, (1, 200, 70, 300), CpuSplit::Rows, 2),
+        (15, (1, 300, 70, 250), CpuSplit::Rows, 10),
+        (33, (2, 600, 30, 40), CpuSplit::Rows, 2 * 19),
+        (2, (1, 16, 128, 1536), CpuSplit::Columns, 2),
+        (15, (1, 16, 128, 1536), CpuSplit::Columns, 14),
+        (64, (3, 20, 200, 300), CpuSplit::Columns, 3 * 19),
+    ];
+    for (ci, &(parts, shape, split, runs)) in cases.iter().enumerate() {
+        let dev = Device::cpu_with_matmul_parts(parts);
+        let check = |sa: &[usize], sb: &[usize], ta: bool, tb: bool| {
+            let CpuPlan { split: s, parts: p, .. } = cpu_plan(sa, sb, ta, tb, parts);
+            // Row and column splits run their parts once per batch entry.
+            let p = if matches!(s, CpuSplit::Rows | CpuSplit::Columns) { p * shape.0 } else { p };
+            assert_eq!((s, p), (split, runs), "{shape:?} (A{sa:?}, B{sb:?}) in {parts} parts");
+        };
+        let n = products(&dev, &format!("CPU in {parts} parts, {split:?}"), shape, 100 + ci as u64, Some(&check));
+        eprintln!("{shape:?} in {parts} parts: {split:?} over {runs} parts, {n} products match the oracle");
     }
 }

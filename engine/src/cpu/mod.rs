@@ -7,6 +7,7 @@ use team::Chunks;
 
 pub struct Cpu {
     threads: usize,
+    matmul_parts: usize,
 }
 
 /// The cores this process may use: the CPU backend's thread count.
@@ -15,12 +16,26 @@ pub(crate) fn cores() -> usize {
 }
 
 impl Cpu {
+    /// The backend on all cores, each matmul split into one part per core.
     pub(crate) fn new() -> Cpu {
-        Cpu { threads: cores() }
+        Cpu::with_matmul_parts(cores())
     }
 
+    /// The backend on all cores, each large matmul split into (up to) `parts` parts. The worker
+    /// team stays one thread per core, so a 2-core machine can run the splits a 64-core one makes.
+    pub(crate) fn with_matmul_parts(parts: usize) -> Cpu {
+        assert!((1..=team::MAX_PARTS).contains(&parts), "a matmul splits into 1 to {} parts, not {parts}", team::MAX_PARTS);
+        Cpu { threads: cores(), matmul_parts: parts }
+    }
+
+    /// Threads of the worker team (with the calling thread).
     pub fn threads(&self) -> usize {
         self.threads
+    }
+
+    /// How many parts a large matmul is split into.
+    pub fn matmul_parts(&self) -> usize {
+        self.matmul_parts
     }
 
     pub fn describe(&self) -> String {

@@ -192,52 +192,95 @@ fn pack(gpu: &Gpu, src: &GpuBuf, batch: usize, rows: usize, cols: usize, padded:
     out
 }
 
-pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
-    let threads = if g.m * g.n * g.k >= 1 << 18 { cpu.threads() } else { 1 };
+/// How the CPU backend splits one product over its worker team.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CpuSplit {
+    /// Stretches of K, whose partial products are then added (in a fixed order).
+    K,
+    /// One batch entry per part.
+    Batch,
+    /// Blocks of rows of C (per batch entry).
+    Rows,
+    /// Blocks of columns of C (per batch entry).
+    Columns,
+}
+
+/// The split of a CPU product and the number of parts it runs in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CpuPlan {
+    pub split: CpuSplit,
+    pub parts: usize,
+    /// K positions (split K) or rows or columns (per batch entry) of each part but the last.
+    pub per: usize,
+}
+
+/// The plan [`Device::matmul`] follows on a CPU backend that splits products into `parts`
+/// parts, for A and B of these shapes (see [`Matmul`] for `ta` and `tb`).
+pub fn cpu_plan(a: &[usize], b: &[usize], ta: bool, tb: bool, parts: usize) -> CpuPlan {
+    plan_cpu(&Geometry::new(a, b, ta, tb), parts)
+}
+
+fn plan_cpu(g: &Geometry, parts: usize) -> CpuPlan {
+    let parts = if g.m * g.n * g.k >= 1 << 18 { parts } else { 1 };
     // A small output with a long inner dimension (weight gradients: K = all rows of a batch)
     // leaves little to split in C; split K instead and add the partial products.
-    let split_k = threads > 1 && g.batch == 1 && g.m * g.n <= 1 << 16 && g.k >= 4 * g.m.max(g.n);
+    if parts > 1 && g.batch == 1 && g.m * g.n <= 1 << 16 && g.k >= 4 * g.m.max(g.n) {
+        // Stretches of whole `per` positions: fewer parts than asked when that does not divide K.
+        let per = g.k.div_ceil(parts);
+        return CpuPlan { split: CpuSplit::K, parts: g.k.div_ceil(per), per };
+    }
+    if g.batch >= parts {
+        return CpuPlan { split: CpuSplit::Batch, parts: g.batch, per: 1 };
+    }
+    // Rows of C (or columns, when there are few rows) in one block per part.
+    let (split, len) = if g.m >= g.n || g.m >= 64 * parts { (CpuSplit::Rows, g.m) } else { (CpuSplit::Columns, g.n) };
+    let per = len.div_ceil(parts).next_multiple_of(16).min(len).max(1);
+    CpuPlan { split, parts: len.div_ceil(per), per }
+}
+
+pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
+    let plan = plan_cpu(g, cpu.matmul_parts());
+    let per = plan.per;
     // Pointers cross threads as addresses; the parts below touch disjoint pieces of C.
     let (pa, pb, pc) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize);
     let none = gemm::Parallelism::None;
-    if split_k {
-        let per = g.k.div_ceil(threads);
-        let parts: Vec<std::sync::Mutex<Vec<f32>>> = (0..threads).map(|_| std::sync::Mutex::new(Vec::new())).collect();
-        crate::cpu::parallel(threads, |t| {
-            let (k0, k1) = (t * per, ((t + 1) * per).min(g.k));
-            let mut part = vec![0f32; g.m * g.n];
-            // Safety: the geometry was checked against the tensors' shapes, so every strided
-            // access of gemm stays inside a, b and this part's own buffer.
-            unsafe { gemm_view(g, g.m, g.n, k1 - k0, (pa as *const f32).add(k0 * g.a_cs), (pb as *const f32).add(k0 * g.b_rs), part.as_mut_ptr(), none) };
-            *parts[t].lock().unwrap() = part;
-        });
-        let parts: Vec<Vec<f32>> = parts.into_iter().map(|p| p.into_inner().unwrap()).collect();
-        c.copy_from_slice(&parts[0]);
-        for p in &parts[1..] {
-            c.iter_mut().zip(p).for_each(|(c, &x)| *c += x);
+    match plan.split {
+        CpuSplit::K => {
+            let parts: Vec<std::sync::Mutex<Vec<f32>>> = (0..plan.parts).map(|_| Default::default()).collect();
+            crate::cpu::parallel(plan.parts, |t| {
+                let (k0, k1) = (t * per, ((t + 1) * per).min(g.k));
+                let mut part = vec![0f32; g.m * g.n];
+                // Safety: the geometry was checked against the tensors' shapes and k0 < k1 <= K,
+                // so every strided access of gemm stays inside a, b and this part's own buffer.
+                unsafe { gemm_view(g, g.m, g.n, k1 - k0, (pa as *const f32).add(k0 * g.a_cs), (pb as *const f32).add(k0 * g.b_rs), part.as_mut_ptr(), none) };
+                *parts[t].lock().unwrap() = part;
+            });
+            let parts: Vec<Vec<f32>> = parts.into_iter().map(|p| p.into_inner().unwrap()).collect();
+            c.copy_from_slice(&parts[0]);
+            for p in &parts[1..] {
+                c.iter_mut().zip(p).for_each(|(c, &x)| *c += x);
+            }
         }
-    } else if g.batch >= threads {
-        crate::cpu::parallel(g.batch, |bi| {
+        CpuSplit::Batch => crate::cpu::parallel(g.batch, |bi| {
             // Safety: as above, for batch entry bi, which this part alone writes.
             unsafe { gemm_view(g, g.m, g.n, g.k, (pa as *const f32).add(bi * g.a_bs), (pb as *const f32).add(bi * g.b_bs), (pc as *mut f32).add(bi * g.m * g.n), none) };
-        });
-    } else {
-        // Rows of C (or columns, when there are few rows) in one block per thread.
-        let (along_rows, len) = if g.m >= g.n || g.m >= 64 * threads { (true, g.m) } else { (false, g.n) };
-        let per = len.div_ceil(threads).next_multiple_of(16).min(len.max(1));
-        for bi in 0..g.batch {
-            crate::cpu::parallel(len.div_ceil(per), |t| {
-                let (r0, r1) = (t * per, ((t + 1) * per).min(len));
-                let (a0, b0, c0) = (bi * g.a_bs, bi * g.b_bs, bi * g.m * g.n);
-                // Safety: as above, for the rows (or columns) r0..r1 of C, which this part alone writes.
-                unsafe {
-                    if along_rows {
-                        gemm_view(g, r1 - r0, g.n, g.k, (pa as *const f32).add(a0 + r0 * g.a_rs), (pb as *const f32).add(b0), (pc as *mut f32).add(c0 + r0 * g.n), none);
-                    } else {
-                        gemm_view(g, g.m, r1 - r0, g.k, (pa as *const f32).add(a0), (pb as *const f32).add(b0 + r0 * g.b_cs), (pc as *mut f32).add(c0 + r0), none);
+        }),
+        CpuSplit::Rows | CpuSplit::Columns => {
+            let len = if plan.split == CpuSplit::Rows { g.m } else { g.n };
+            for bi in 0..g.batch {
+                crate::cpu::parallel(plan.parts, |t| {
+                    let (r0, r1) = (t * per, ((t + 1) * per).min(len));
+                    let (a0, b0, c0) = (bi * g.a_bs, bi * g.b_bs, bi * g.m * g.n);
+                    // Safety: as above, for the rows (or columns) r0..r1 of C, which this part alone writes.
+                    unsafe {
+                        if plan.split == CpuSplit::Rows {
+                            gemm_view(g, r1 - r0, g.n, g.k, (pa as *const f32).add(a0 + r0 * g.a_rs), (pb as *const f32).add(b0), (pc as *mut f32).add(c0 + r0 * g.n), none);
+                        } else {
+                            gemm_view(g, g.m, r1 - r0, g.k, (pa as *const f32).add(a0), (pb as *const f32).add(b0 + r0 * g.b_cs), (pc as *mut f32).add(c0 + r0), none);
+                        }
                     }
-                }
-            });
+                });
+            }
         }
     }
     if let Some(bias) = bias {
