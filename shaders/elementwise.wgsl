@@ -24,8 +24,14 @@ fn gelu(x: f32) -> f32 {
     return 0.5 * x * (1.0 + erf_as(x * 0.70710678118654752));
 }
 
+// exp(-x) clamped as the CPU's exp is: unclamped it overflows for x < -88, and WGSL lets the
+// compiler assume that no infinity occurs.
+fn sigmoid(x: f32) -> f32 {
+    return 1.0 / (1.0 + exp(clamp(-x, -87.0, 88.0)));
+}
+
 fn silu(x: f32) -> f32 {
-    return x / (1.0 + exp(-x));
+    return x * sigmoid(x);
 }
 
 @compute @workgroup_size(64)
@@ -92,7 +98,7 @@ fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
         // d/dx [x Phi(x)] = Phi(x) + x phi(x)
         d = 0.5 * (1.0 + erf_as(x * 0.70710678118654752)) + x * 0.3989422804014327 * exp(-0.5 * x * x);
     } else {
-        let s = 1.0 / (1.0 + exp(-x));
+        let s = sigmoid(x);
         d = s * (1.0 + x * (1.0 - s));
     }
     dx_out[i] = dx_dy[i] * d;

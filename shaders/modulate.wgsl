@@ -4,8 +4,10 @@
 
 struct Dims { n: u32, len: u32, width: u32 }
 
+// exp(-x) clamped as the CPU's exp is: unclamped it overflows for x < -88, and WGSL lets the
+// compiler assume that no infinity occurs.
 fn sigmoid(x: f32) -> f32 {
-    return 1.0 / (1.0 + exp(-x));
+    return 1.0 / (1.0 + exp(clamp(-x, -87.0, 88.0)));
 }
 
 // d SiLU(u) / du
