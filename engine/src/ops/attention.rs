@@ -161,10 +161,11 @@ fn attention_backward_cpu(d: &Dims, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tens
     let per_k = lk * width;
     for_chunks3(&mut dqs, per_q, &mut dks, per_k, &mut dvs, per_k, |b, dq, dk, dv| {
         let nk = (valid[b] as usize).min(lk);
-        // Padded keys get no gradient; with no key at all the output was constant zero.
+        // Padded keys get no gradient; with no key at all the output was constant zero, and
+        // with no query no output depends on the keys.
         dk.fill(0.0);
         dv.fill(0.0);
-        if nk == 0 {
+        if nk == 0 || lq == 0 {
             dq.fill(0.0);
             return;
         }
