@@ -1,74 +1,97 @@
-//! Every non-matmul kernel against its CPU reference on the GPU adapter (lavapipe on CI), over
-//! random inputs and awkward shapes, with the per-tensor tolerance of DESIGN.md.
+//! Every non-matmul kernel on each backend against the f64 oracle, over random inputs and
+//! awkward shapes, with the per-tensor tolerance of DESIGN.md and normalised MSE: one test per
+//! backend, so that the CPU half runs on a machine without any adapter.
 
 use duet_tests::*;
+use engine::ops::adam::AdamStep;
 use engine::{Device, Tensor};
 
-const ATOL: f32 = 1e-6;
-const RTOL: f32 = 1e-4;
+const ATOL: f64 = 1e-6;
+const RTOL: f64 = 1e-4;
 
-/// Runs `op` on both backends with the same inputs and compares every output tensor.
-fn check(name: &str, inputs: &[(&[usize], f32)], op: impl Fn(&Device, &[Tensor]) -> Vec<Tensor>) {
-    let (g, c) = (gpu(), cpu());
-    let data: Vec<(Vec<usize>, Vec<f32>)> = inputs
-        .iter()
-        .enumerate()
-        .map(|(i, (shape, scale))| (shape.to_vec(), random(shape.iter().product(), 1000 + i as u64, *scale)))
-        .collect();
-    let make = |d: &Device| data.iter().map(|(s, v)| d.tensor(s, v)).collect::<Vec<_>>();
-    let got = op(&g, &make(&g));
-    let want = op(&c, &make(&c));
-    for (i, (a, b)) in got.iter().zip(&want).enumerate() {
-        assert_eq!(a.shape(), b.shape(), "{name} output {i}: shapes differ");
-        assert_close(&format!("{name} output {i} {:?}", a.shape()), &a.to_vec(), &b.to_vec(), ATOL, RTOL);
+/// Runs `op` on `dev` over seeded random inputs of the given (shape, scale) and compares each
+/// output tensor with the oracle's, computed from the same host values.
+fn check(dev: &Device, name: &str, inputs: &[(&[usize], f32)], op: impl Fn(&Device, &[Tensor]) -> Vec<Tensor>, want: impl Fn(&[Vec<f32>]) -> Vec<Vec<f64>>) {
+    let data: Vec<Vec<f32>> = inputs.iter().enumerate().map(|(i, (shape, scale))| random(shape.iter().product(), 1000 + i as u64, *scale)).collect();
+    let tensors: Vec<Tensor> = inputs.iter().zip(&data).map(|((s, _), v)| dev.tensor(s, v)).collect();
+    let got = op(dev, &tensors);
+    let want = want(&data);
+    assert_eq!(got.len(), want.len(), "{name}: outputs");
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert_oracle(&format!("{} {name} output {i} {:?}", dev.describe(), g.shape()), &g.to_vec(), w, ATOL, RTOL);
     }
 }
 
 const SIZES: &[usize] = &[1, 7, 33, 65, 127];
 
-#[test]
-fn unary_ops() {
+fn unary_ops(dev: &Device) {
     for &n in SIZES {
-        check("gelu", &[(&[3, n], 6.0)], |d, x| vec![d.gelu(&x[0])]);
-        check("silu", &[(&[3, n], 8.0)], |d, x| vec![d.silu(&x[0])]);
-        check("affine", &[(&[n, 2], 3.0)], |d, x| vec![d.affine(&x[0], -1.5, 0.25)]);
+        let s: &[usize] = &[3, n];
+        check(dev, "gelu", &[(s, 6.0)], |d, x| vec![d.gelu(&x[0])], |x| vec![oracle::map(&x[0], oracle::gelu)]);
+        check(dev, "silu", &[(s, 8.0)], |d, x| vec![d.silu(&x[0])], |x| vec![oracle::map(&x[0], oracle::silu)]);
+        check(dev, "affine", &[(&[n, 2], 3.0)], |d, x| vec![d.affine(&x[0], -1.5, 0.25)], |x| vec![oracle::map(&x[0], |v| -1.5 * v as f64 + 0.25)]);
+        check(dev, "gelu_backward", &[(s, 6.0), (s, 1.0)], |d, x| vec![d.gelu_backward(&x[0], &x[1])], |x| vec![oracle::map_backward(&x[0], &x[1], oracle::gelu_grad)]);
+        check(dev, "silu_backward", &[(s, 8.0), (s, 1.0)], |d, x| vec![d.silu_backward(&x[0], &x[1])], |x| vec![oracle::map_backward(&x[0], &x[1], oracle::silu_grad)]);
     }
 }
+test_device!(unary_ops, unary_ops_cpu, unary_ops_gpu);
 
-#[test]
-fn scale_shift_silu_forward_and_backward() {
-    for (s, l, d) in [(1, 1, 1), (3, 7, 33), (4, 65, 16), (2, 3, 127)] {
-        check("scale_shift_silu", &[(&[s, l, d], 3.0), (&[s, 1, d], 1.5), (&[s, 1, d], 1.0), (&[s, l, d], 1.0)], |dev, x| {
+/// SiLU and sigmoid far into the tails, where e^{-x} leaves f32's range (|x| > 88): the kernels
+/// clamp its argument as the CPU does, instead of relying on infinity.
+fn silu_and_sigmoid_tails(dev: &Device) {
+    let xs: Vec<f32> = [0.0f32, 1.0, 20.0, 87.0, 88.0, 88.5, 89.0, 100.0, 150.0, 1e3, 1e4].iter().flat_map(|&x| [x, -x]).collect();
+    let n = xs.len();
+    let x = dev.tensor(&[1, n, 1], &xs);
+    let ones = dev.full(&[1, n, 1], 1.0);
+    let (zero, one) = (dev.zeros(&[1, 1, 1]), dev.full(&[1, 1, 1], 1.0));
+    let (dy, _, _) = dev.scale_shift_silu_backward(&x, &one, &zero, &ones);
+    let outputs = [
+        ("silu", dev.silu(&x), oracle::map(&xs, oracle::silu)),
+        ("silu_backward", dev.silu_backward(&x, &ones), oracle::map(&xs, oracle::silu_grad)),
+        ("scale_shift_silu", dev.scale_shift_silu(&x, &one, &zero), oracle::map(&xs, oracle::silu)),
+        ("scale_shift_silu_backward dy", dy, oracle::map(&xs, oracle::silu_grad)),
+    ];
+    for (name, got, want) in outputs {
+        let got = got.to_vec();
+        assert!(got.iter().all(|v| v.is_finite()), "{}: {name} of {xs:?} gave {got:?}", dev.describe());
+        assert_oracle(&format!("{} {name} of |x| up to 1e4", dev.describe()), &got, &want, ATOL, RTOL);
+    }
+}
+test_device!(silu_and_sigmoid_tails, silu_and_sigmoid_tails_cpu, silu_and_sigmoid_tails_gpu);
+
+fn scale_shift_silu_forward_and_backward(dev: &Device) {
+    for (s, l, d) in [(1, 1, 1), (3, 7, 33), (4, 65, 16), (2, 3, 127), (2, 0, 5)] {
+        let dims = (s, l, d);
+        check(dev, "scale_shift_silu", &[(&[s, l, d], 3.0), (&[s, 1, d], 1.5), (&[s, 1, d], 1.0), (&[s, l, d], 1.0)], |dev, x| {
             let (dy, ds, dh) = dev.scale_shift_silu_backward(&x[0], &x[1], &x[2], &x[3]);
             vec![dev.scale_shift_silu(&x[0], &x[1], &x[2]), dy, ds, dh]
+        }, |x| {
+            let (dy, ds, dh) = oracle::scale_shift_silu_backward(&x[0], dims, &x[1], &x[2], &x[3]);
+            vec![oracle::scale_shift_silu(&x[0], dims, &x[1], &x[2]), dy, ds, dh]
         });
     }
 }
+test_device!(scale_shift_silu_forward_and_backward, scale_shift_silu_forward_and_backward_cpu, scale_shift_silu_forward_and_backward_gpu);
 
-#[test]
-fn scale_shift_silu_equals_its_separate_ops() {
-    for dev in [gpu(), cpu()] {
-        let (y, a, b) = (dev.tensor(&[3, 5, 7], &random(105, 1, 3.0)), dev.tensor(&[3, 1, 7], &random(21, 2, 1.5)), dev.tensor(&[3, 1, 7], &random(21, 3, 1.0)));
-        let fused = dev.scale_shift_silu(&y, &a, &b).to_vec();
-        let separate = dev.silu(&dev.add(&dev.mul(&y, &a), &b)).to_vec();
-        assert_close(&format!("{}: fused vs separate", dev.describe()), &fused, &separate, 1e-6, 1e-5);
-    }
+fn scale_shift_silu_equals_its_separate_ops(dev: &Device) {
+    let (y, a, b) = (dev.tensor(&[3, 5, 7], &random(105, 1, 3.0)), dev.tensor(&[3, 1, 7], &random(21, 2, 1.5)), dev.tensor(&[3, 1, 7], &random(21, 3, 1.0)));
+    let fused = dev.scale_shift_silu(&y, &a, &b).to_vec();
+    let separate = dev.silu(&dev.add(&dev.mul(&y, &a), &b)).to_vec();
+    assert_close(&format!("{}: fused vs separate", dev.describe()), &fused, &separate, 1e-6, 1e-5);
 }
+test_device!(scale_shift_silu_equals_its_separate_ops, scale_shift_silu_equals_its_separate_ops_cpu, scale_shift_silu_equals_its_separate_ops_gpu);
 
-#[test]
-fn gelu_matches_exact_erf_within_1e6() {
+fn gelu_matches_exact_erf_within_1e6(dev: &Device) {
     let xs: Vec<f32> = (0..4001).map(|i| -8.0 + i as f32 * 0.004).collect();
-    for dev in [gpu(), cpu()] {
-        let got = dev.gelu(&dev.tensor(&[xs.len()], &xs)).to_vec();
-        for (x, y) in xs.iter().zip(got) {
-            let want = engine::ops::elementwise::gelu_ref(*x);
-            assert!((y - want).abs() < 1e-6, "{}: gelu({x}) = {y}, exact {want}", dev.describe());
-        }
+    let got = dev.gelu(&dev.tensor(&[xs.len()], &xs)).to_vec();
+    for (x, y) in xs.iter().zip(got) {
+        let want = oracle::gelu(*x);
+        assert!((y as f64 - want).abs() < 1e-6, "{}: gelu({x}) = {y}, exact {want}", dev.describe());
     }
 }
+test_device!(gelu_matches_exact_erf_within_1e6, gelu_matches_exact_erf_within_1e6_cpu, gelu_matches_exact_erf_within_1e6_gpu);
 
-#[test]
-fn broadcasting_binary_ops() {
+fn broadcasting_binary_ops(dev: &Device) {
     // A per-sequence [2B, 1, D] scale over [2B, F+1, D], a row vector, a column, a scalar.
     let cases: &[(&[usize], &[usize])] = &[
         (&[6, 33, 7], &[6, 1, 7]),
@@ -79,114 +102,191 @@ fn broadcasting_binary_ops() {
         (&[2, 1, 5], &[1, 4, 1]),
         (&[127], &[127]),
     ];
-    for (a, b) in cases {
-        check("add", &[(a, 1.0), (b, 1.0)], |d, x| vec![d.add(&x[0], &x[1])]);
-        check("sub", &[(b, 1.0), (a, 1.0)], |d, x| vec![d.sub(&x[0], &x[1])]);
-        check("mul", &[(a, 2.0), (b, 2.0)], |d, x| vec![d.mul(&x[0], &x[1])]);
+    for &(a, b) in cases {
+        let op = |f: fn(f64, f64) -> f64, sa: &'static [usize], sb: &'static [usize]| move |x: &[Vec<f32>]| vec![oracle::binary(&x[0], sa, &x[1], sb, f).1];
+        check(dev, "add", &[(a, 1.0), (b, 1.0)], |d, x| vec![d.add(&x[0], &x[1])], op(|p, q| p + q, a, b));
+        check(dev, "sub", &[(b, 1.0), (a, 1.0)], |d, x| vec![d.sub(&x[0], &x[1])], op(|p, q| p - q, b, a));
+        check(dev, "mul", &[(a, 2.0), (b, 2.0)], |d, x| vec![d.mul(&x[0], &x[1])], op(|p, q| p * q, a, b));
+        // The broadcast itself and its gradient, the sum back down to the smaller shape.
+        let out = oracle::broadcast_shape(a, b);
+        if out.iter().product::<usize>() == a.iter().product::<usize>() {
+            let shape_only = vec![0.0; out.iter().product()];
+            check(dev, "expand", &[(b, 1.0)], |d, x| vec![d.expand(&x[0], &out)], |x| vec![oracle::binary(&shape_only, &out, &x[0], b, |_, q| q).1]);
+            check(dev, "sum_to", &[(&out, 1.0)], |d, x| vec![d.sum_to(&x[0], b)], |x| vec![oracle::sum_to(&x[0], &out, b)]);
+        }
     }
 }
+test_device!(broadcasting_binary_ops, broadcasting_binary_ops_cpu, broadcasting_binary_ops_gpu);
 
-#[test]
-fn broadcast_is_exact_on_the_cpu() {
-    let c = cpu();
+fn broadcast_is_exact(c: &Device) {
     let a = c.tensor(&[2, 3], &[1., 2., 3., 4., 5., 6.]);
     let b = c.tensor(&[2, 1], &[10., 20.]);
     assert_eq!(c.add(&a, &b).to_vec(), vec![11., 12., 13., 24., 25., 26.]);
     let r = c.tensor(&[3], &[1., 0., -1.]);
     assert_eq!(c.mul(&a, &r).to_vec(), vec![1., 0., -3., 4., 0., -6.]);
 }
+test_device!(broadcast_is_exact, broadcast_is_exact_cpu, broadcast_is_exact_gpu);
 
-#[test]
-fn reductions() {
+fn reductions(dev: &Device) {
     for &n in SIZES {
         for ax in 0..3 {
-            check("sum", &[(&[3, n, 5], 1.0)], |d, x| vec![d.sum(&x[0], ax)]);
-            check("mean", &[(&[n, 4, 2], 1.0)], |d, x| vec![d.mean(&x[0], ax)]);
+            let (s1, s2): (&[usize], &[usize]) = (&[3, n, 5], &[n, 4, 2]);
+            check(dev, "sum", &[(s1, 1.0)], |d, x| vec![d.sum(&x[0], ax as isize)], |x| vec![oracle::reduce(&x[0], s1, ax, false)]);
+            check(dev, "mean", &[(s2, 1.0)], |d, x| vec![d.mean(&x[0], ax as isize)], |x| vec![oracle::reduce(&x[0], s2, ax, true)]);
         }
-        check("softmax", &[(&[5, n], 10.0)], |d, x| vec![d.softmax(&x[0])]);
+        check(dev, "softmax", &[(&[5, n], 10.0)], |d, x| vec![d.softmax(&x[0])], |x| vec![oracle::softmax(&x[0], n)]);
     }
-    // A long reduction (bias-gradient sized).
-    check("sum long", &[(&[7680, 3], 1.0)], |d, x| vec![d.sum(&x[0], 0)]);
+    // Long reductions (bias-gradient sized), over the leading and the last axis.
+    check(dev, "sum long", &[(&[7680, 3], 1.0)], |d, x| vec![d.sum(&x[0], 0)], |x| vec![oracle::reduce(&x[0], &[7680, 3], 0, false)]);
+    check(dev, "sum long rows", &[(&[3, 70_000], 1.0)], |d, x| vec![d.sum(&x[0], 1)], |x| vec![oracle::reduce(&x[0], &[3, 70_000], 1, false)]);
 }
+test_device!(reductions, reductions_cpu, reductions_gpu);
 
-#[test]
-fn layer_norm() {
+fn layer_norm(dev: &Device) {
     for &n in SIZES {
-        check("layer_norm affine", &[(&[7, n], 3.0), (&[n], 1.0), (&[n], 1.0)], |d, x| {
+        let rows = 7;
+        check(dev, "layer_norm affine", &[(&[rows, n], 3.0), (&[n], 1.0), (&[n], 1.0), (&[rows, n], 1.0)], |d, x| {
             let (y, s) = d.layer_norm_with_stats(&x[0], Some((&x[1], &x[2])), 1e-5);
-            vec![y, s]
+            let (dx, p) = d.layer_norm_backward(&x[0], Some(&x[1]), &s, &x[3]);
+            let (dg, db) = p.unwrap();
+            vec![y, s, dx, dg, db]
+        }, |x| {
+            let (y, s) = oracle::layer_norm(&x[0], n, Some((&x[1], &x[2])), 1e-5);
+            let (dx, dg, db) = oracle::layer_norm_backward(&x[0], n, Some(&x[1]), &x[3], 1e-5);
+            vec![y, s, dx, dg, db]
         });
-        check("layer_norm plain", &[(&[2, 3, n], 1.0)], |d, x| vec![d.layer_norm(&x[0], None, 1e-12)]);
+        let s: &[usize] = &[2, 3, n];
+        check(dev, "layer_norm plain", &[(s, 1.0), (s, 1.0)], |d, x| {
+            let (y, st) = d.layer_norm_with_stats(&x[0], None, 1e-12);
+            let (dx, p) = d.layer_norm_backward(&x[0], None, &st, &x[1]);
+            assert!(p.is_none());
+            vec![y, dx]
+        }, |x| vec![oracle::layer_norm(&x[0], n, None, 1e-12).0, oracle::layer_norm_backward(&x[0], n, None, &x[1], 1e-12).0]);
     }
+    // Many rows: the parameter gradients are long sums.
+    check(dev, "layer_norm long", &[(&[3000, 24], 2.0), (&[24], 1.0), (&[24], 1.0), (&[3000, 24], 1.0)], |d, x| {
+        let (_, s) = d.layer_norm_with_stats(&x[0], Some((&x[1], &x[2])), 1e-5);
+        let (dx, p) = d.layer_norm_backward(&x[0], Some(&x[1]), &s, &x[3]);
+        let (dg, db) = p.unwrap();
+        vec![dx, dg, db]
+    }, |x| {
+        let (dx, dg, db) = oracle::layer_norm_backward(&x[0], 24, Some(&x[1]), &x[3], 1e-5);
+        vec![dx, dg, db]
+    });
 }
+test_device!(layer_norm, layer_norm_cpu, layer_norm_gpu);
 
-#[test]
-fn slice_concat_gather() {
+fn slice_concat_gather(dev: &Device) {
     for &n in SIZES {
-        check("slice", &[(&[3, n, 4], 1.0)], |d, x| vec![d.slice(&x[0], 1, n / 2, n - n / 2), d.slice(&x[0], -1, 1, 2), d.slice(&x[0], 0, 2, 1)]);
-        check("concat", &[(&[2, n, 3], 1.0), (&[2, 5, 3], 1.0), (&[2, 1, 3], 1.0)], |d, x| {
-            vec![d.concat(&[&x[0], &x[1], &x[2]], 1), d.concat(&[&x[0], &x[0]], 0), d.concat(&[&x[1], &x[1]], -1)]
+        let s: &[usize] = &[3, n, 4];
+        check(dev, "slice", &[(s, 1.0)], |d, x| vec![d.slice(&x[0], 1, n / 2, n - n / 2), d.slice(&x[0], -1, 1, 2), d.slice(&x[0], 0, 2, 1)], |x| {
+            vec![oracle::slice(&x[0], s, 1, n / 2, n - n / 2), oracle::slice(&x[0], s, 2, 1, 2), oracle::slice(&x[0], s, 0, 2, 1)]
         });
+        let (a, b, c): (&[usize], &[usize], &[usize]) = (&[2, n, 3], &[2, 5, 3], &[2, 1, 3]);
+        check(dev, "concat", &[(a, 1.0), (b, 1.0), (c, 1.0)], |d, x| {
+            vec![d.concat(&[&x[0], &x[1], &x[2]], 1), d.concat(&[&x[0], &x[0]], 0), d.concat(&[&x[1], &x[1]], -1)]
+        }, |x| {
+            vec![
+                oracle::concat(&[(&x[0], a), (&x[1], b), (&x[2], c)], 1),
+                oracle::concat(&[(&x[0], a), (&x[0], a)], 0),
+                oracle::concat(&[(&x[1], b), (&x[1], b)], 2),
+            ]
+        });
+        let part: &[usize] = &[3, n - n / 2, 4];
+        check(dev, "unslice", &[(part, 1.0)], |d, x| vec![d.unslice(&x[0], s, 1, n / 2)], |x| vec![oracle::unslice(&x[0], s, 1, n / 2)]);
     }
     let ids = [0u32, 6, 3, 3, 1, 6];
-    check("gather_rows", &[(&[7, 33], 1.0)], |d, x| vec![d.gather_rows(&x[0], &d.ids(&ids))]);
+    check(dev, "gather_rows", &[(&[7, 33], 1.0)], |d, x| vec![d.gather_rows(&x[0], &d.ids(&ids))], |x| vec![oracle::gather_rows(&x[0], 33, &ids)]);
+    check(dev, "scatter_rows_add", &[(&[6, 33], 1.0)], |d, x| vec![d.scatter_rows_add(&x[0], &d.ids(&ids), 7)], |x| vec![oracle::scatter_rows_add(&x[0], 33, &ids, 7)]);
 }
+test_device!(slice_concat_gather, slice_concat_gather_cpu, slice_concat_gather_gpu);
 
-#[test]
-fn concat_then_slice_is_identity() {
-    let c = cpu();
+fn concat_then_slice_is_identity(c: &Device) {
     let a = c.tensor(&[2, 2], &[1., 2., 3., 4.]);
     let b = c.tensor(&[2, 1], &[9., 8.]);
     let ab = c.concat(&[&a, &b], 1);
     assert_eq!(ab.to_vec(), vec![1., 2., 9., 3., 4., 8.]);
     assert_eq!(c.slice(&ab, 1, 2, 1).to_vec(), vec![9., 8.]);
 }
+test_device!(concat_then_slice_is_identity, concat_then_slice_is_identity_cpu, concat_then_slice_is_identity_gpu);
 
-/// Attention with valid-key counts, Q and K of different lengths, a batch entry with no valid key.
-#[test]
-fn attention_masks() {
+/// Attention and its backward with valid-key counts, Q and K of different lengths, a batch
+/// entry with no valid key, and no queries at all (the key gradients must still be zero).
+fn attention_masks(dev: &Device) {
     let cases: &[(usize, usize, usize, usize, &[u32])] = &[
-        // (batch, lq, lk, heads x dh packed as width, valid)
+        // (batch, lq, lk, heads, valid)
         (2, 7, 7, 4, &[7, 3]),
         (3, 33, 5, 2, &[5, 1, 0]),
         (1, 1, 65, 1, &[65]),
         (2, 65, 127, 4, &[100, 127]),
+        (2, 0, 9, 2, &[9, 4]),
     ];
     for &(b, lq, lk, heads, valid) in cases {
         for dh in [8usize, 32, 64] {
             let w = heads * dh;
-            check(&format!("attention b{b} lq{lq} lk{lk} h{heads} dh{dh}"), &[(&[b, lq, w], 2.0), (&[b, lk, w], 2.0), (&[b, lk, w], 1.0)], |d, x| {
-                let (o, lse) = d.attention_with_lse(&x[0], &x[1], &x[2], &d.ids(valid), heads);
-                vec![o, lse]
+            let a = oracle::Attn { b, lq, lk, heads, dh };
+            check(dev, &format!("attention b{b} lq{lq} lk{lk} h{heads} dh{dh}"), &[(&[b, lq, w], 2.0), (&[b, lk, w], 2.0), (&[b, lk, w], 1.0), (&[b, lq, w], 1.0)], |d, x| {
+                let ids = d.ids(valid);
+                let (o, lse) = d.attention_with_lse(&x[0], &x[1], &x[2], &ids, heads);
+                let (dq, dk, dv) = d.attention_backward(&x[0], &x[1], &x[2], &o, &lse, &x[3], &ids, heads);
+                vec![o, lse, dq, dk, dv]
+            }, |x| {
+                let (o, lse) = oracle::attention(&x[0], &x[1], &x[2], a, valid);
+                let (dq, dk, dv) = oracle::attention_backward(&x[0], &x[1], &x[2], &x[3], a, valid);
+                vec![o, lse, dq, dk, dv]
             });
         }
     }
 }
+test_device!(attention_masks, attention_masks_cpu, attention_masks_gpu);
 
-#[test]
-fn attention_ignores_padded_keys_and_zeroes_empty_rows() {
-    for d in [cpu(), gpu()] {
-        let (b, l, w) = (2, 6, 8);
-        let q = d.tensor(&[b, l, w], &random(b * l * w, 1, 1.0));
-        let k = random(b * l * w, 2, 1.0);
-        let v = random(b * l * w, 3, 1.0);
-        let valid = d.ids(&[4, 0]);
-        let base = d.attention(&q, &d.tensor(&[b, l, w], &k), &d.tensor(&[b, l, w], &v), &valid, 2).to_vec();
-        // Garbage (huge values) in the padded keys and values must not change anything.
-        let (mut k2, mut v2) = (k.clone(), v.clone());
-        for j in 4..l {
-            for c in 0..w {
-                k2[j * w + c] = 1e4;
-                v2[j * w + c] = -1e4;
-            }
+fn attention_ignores_padded_keys_and_zeroes_empty_rows(d: &Device) {
+    let (b, l, w) = (2, 6, 8);
+    let q = d.tensor(&[b, l, w], &random(b * l * w, 1, 1.0));
+    let k = random(b * l * w, 2, 1.0);
+    let v = random(b * l * w, 3, 1.0);
+    let valid = d.ids(&[4, 0]);
+    let base = d.attention(&q, &d.tensor(&[b, l, w], &k), &d.tensor(&[b, l, w], &v), &valid, 2).to_vec();
+    // Garbage (huge values) in the padded keys and values must not change anything.
+    let (mut k2, mut v2) = (k.clone(), v.clone());
+    for j in 4..l {
+        for c in 0..w {
+            k2[j * w + c] = 1e4;
+            v2[j * w + c] = -1e4;
         }
-        k2[l * w..].fill(3e3);
-        let masked = d.attention(&q, &d.tensor(&[b, l, w], &k2), &d.tensor(&[b, l, w], &v2), &valid, 2).to_vec();
-        assert_close(&format!("{} padded keys", d.describe()), &masked, &base, 1e-6, 1e-5);
-        assert!(base[l * w..].iter().all(|&x| x == 0.0), "{}: batch entry with no valid key must give zeros", d.describe());
-        assert!(base.iter().all(|x| x.is_finite()));
+    }
+    k2[l * w..].fill(3e3);
+    let masked = d.attention(&q, &d.tensor(&[b, l, w], &k2), &d.tensor(&[b, l, w], &v2), &valid, 2).to_vec();
+    assert_close(&format!("{} padded keys", d.describe()), &masked, &base, 1e-6, 1e-5);
+    assert!(base[l * w..].iter().all(|&x| x == 0.0), "{}: batch entry with no valid key must give zeros", d.describe());
+    assert!(base.iter().all(|x| x.is_finite()));
+}
+test_device!(attention_ignores_padded_keys_and_zeroes_empty_rows, attention_ignores_padded_keys_and_zeroes_empty_rows_cpu, attention_ignores_padded_keys_and_zeroes_empty_rows_gpu);
+
+/// The optimizer's kernels: sums of squares, the clip factor and an AdamW step with weight
+/// decay, on a parameter long enough to be split into chunks on the CPU.
+fn adamw_step(dev: &Device) {
+    let n = 100_003;
+    let (p, m, g) = (random(n, 1, 1.0), random(n, 2, 0.1), random(n, 3, 2.0));
+    let v: Vec<f32> = random(n, 4, 0.1).iter().map(|x| x * x).collect();
+    let small = random(77, 5, 3.0);
+    let (pt, mt, vt) = (dev.tensor(&[n], &p), dev.tensor(&[n], &m), dev.tensor(&[n], &v));
+    let acc = dev.zeros(&[4]);
+    dev.sumsq_into(&dev.tensor(&[n], &g), &acc, 0);
+    dev.sumsq_into(&dev.tensor(&[77], &small), &acc, 1);
+    dev.clip_factor(&acc, 2, 50.0);
+    let (factor, norm) = oracle::clip_factor(&[oracle::sumsq(&g), oracle::sumsq(&small)], 50.0);
+    assert!(factor < 1.0, "the test should clip");
+    assert_oracle(&format!("{} sums of squares, clip factor, norm", dev.describe()), &acc.to_vec(), &[oracle::sumsq(&g), oracle::sumsq(&small), factor, norm], ATOL, RTOL);
+    let h = oracle::Adam { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01, t: 3 };
+    let step = AdamStep { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01, bc1: 1.0 - 0.9f32.powi(3), bc2: 1.0 - 0.999f32.powi(3) };
+    dev.adamw_update(&pt, &mt, &vt, &dev.tensor(&[n], &g), &acc, 2, &step);
+    let (wp, wm, wv) = oracle::adamw(&p, &m, &v, &g, factor, h);
+    for (name, got, want) in [("p", pt, wp), ("m", mt, wm), ("v", vt, wv)] {
+        assert_oracle(&format!("{} AdamW {name}", dev.describe()), &got.to_vec(), &want, ATOL, RTOL);
     }
 }
+test_device!(adamw_step, adamw_step_cpu, adamw_step_gpu);
 
 #[test]
 fn pool_reuses_buffers_after_warm_up() {
@@ -214,12 +314,10 @@ fn oversized_tensor_is_refused_clearly() {
     assert!(msg.contains("storage binding limit"), "unclear message: {msg}");
 }
 
-#[test]
-fn empty_tensors_read_back_empty() {
-    for d in [cpu(), gpu()] {
-        assert!(d.zeros(&[0, 5]).to_vec().is_empty(), "{}", d.describe());
-        assert!(d.ids(&[]).to_vec().is_empty(), "{}", d.describe());
-        let a = d.tensor(&[3, 0], &[]);
-        assert_eq!(d.add(&a, &a).shape(), &[3, 0]);
-    }
+fn empty_tensors_read_back_empty(d: &Device) {
+    assert!(d.zeros(&[0, 5]).to_vec().is_empty(), "{}", d.describe());
+    assert!(d.ids(&[]).to_vec().is_empty(), "{}", d.describe());
+    let a = d.tensor(&[3, 0], &[]);
+    assert_eq!(d.add(&a, &a).shape(), &[3, 0]);
 }
+test_device!(empty_tensors_read_back_empty, empty_tensors_read_back_empty_cpu, empty_tensors_read_back_empty_gpu);
