@@ -1,29 +1,28 @@
-//! The counter-based RNG and the DDPM kernels against their CPU twins.
+//! The counter-based RNG and the DDPM kernels on each backend against the oracle's
+//! definitions (pcg4d bit for bit, Box-Muller and the DDPM formulas in f64).
 
 use duet_tests::*;
 use engine::ops::ddpm::Schedule;
 use engine::ops::rng::{normal_at, pcg4d};
+use engine::Device;
 
-#[test]
-fn rng_u32_stream_is_bit_identical() {
-    let (g, c) = (gpu(), cpu());
+fn rng_u32_stream_is_bit_exact(dev: &Device) {
     for (seed, stream) in [(0u64, 0u32), (42, 7), (u64::MAX - 3, 999)] {
-        let a = g.rand_u32(10_000, seed, stream).to_vec();
-        let b = c.rand_u32(10_000, seed, stream).to_vec();
-        assert_eq!(a, b, "seed {seed} stream {stream}");
+        let got = dev.rand_u32(10_000, seed, stream).to_vec();
+        let want: Vec<u32> = (0..10_000).flat_map(|i| oracle::pcg4d([i, stream, seed as u32, (seed >> 32) as u32])).collect();
+        assert_eq!(got, want, "{}: seed {seed} stream {stream}", dev.describe());
     }
     assert_ne!(pcg4d([0, 0, 0, 0]), pcg4d([1, 0, 0, 0]));
 }
+test_device!(rng_u32_stream_is_bit_exact, rng_u32_stream_is_bit_exact_cpu, rng_u32_stream_is_bit_exact_gpu);
 
-#[test]
-fn rng_normals_match_and_are_standard() {
-    let (g, c) = (gpu(), cpu());
+fn rng_normals_match_and_are_standard(dev: &Device) {
     let n = 200_000;
-    let a = g.randn(&[n], 1234, 5).to_vec();
-    let b = c.randn(&[n], 1234, 5).to_vec();
-    let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
-    assert!(worst <= 1e-6, "GPU and CPU normals differ by {worst:e}");
-    assert_eq!(b[17], normal_at(17, 5, 1234));
+    let a = dev.randn(&[n], 1234, 5).to_vec();
+    // The f32 polynomials for ln and cos against Box-Muller in f64.
+    let want: Vec<f64> = (0..n as u32).map(|i| oracle::normal(i, 5, 1234)).collect();
+    assert_oracle(&format!("{} randn", dev.describe()), &a, &want, 2e-6, 0.0);
+    assert_eq!(a[17], normal_at(17, 5, 1234));
     let mean = a.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
     let var = a.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n as f64;
     // Standard error of the mean is 1/sqrt(n) ~ 0.0022; of the variance ~ sqrt(2/n) ~ 0.0032.
@@ -32,9 +31,10 @@ fn rng_normals_match_and_are_standard() {
     let lag1 = a.windows(2).map(|w| (w[0] as f64 - mean) * (w[1] as f64 - mean)).sum::<f64>() / n as f64;
     assert!(lag1.abs() < 0.01, "neighbouring counters correlate: {lag1}");
     // Different streams and seeds give different noise.
-    assert_ne!(c.randn(&[8], 1234, 6).to_vec(), c.randn(&[8], 1234, 5).to_vec());
-    assert_ne!(c.randn(&[8], 1235, 5).to_vec(), c.randn(&[8], 1234, 5).to_vec());
+    assert_ne!(dev.randn(&[8], 1234, 6).to_vec(), dev.randn(&[8], 1234, 5).to_vec());
+    assert_ne!(dev.randn(&[8], 1235, 5).to_vec(), dev.randn(&[8], 1234, 5).to_vec());
 }
+test_device!(rng_normals_match_and_are_standard, rng_normals_match_and_are_standard_cpu, rng_normals_match_and_are_standard_gpu);
 
 #[test]
 fn schedule_is_as_written() {
@@ -48,46 +48,29 @@ fn schedule_is_as_written() {
     assert!((t[999 * 8] as f64 - s.alphas_cumprod[999].sqrt()).abs() < 1e-9);
 }
 
-#[test]
-fn ddpm_step_matches_cpu_and_formula() {
-    let (g, c) = (gpu(), cpu());
+fn ddpm_step_matches_the_oracle(dev: &Device) {
     let s = Schedule::linear(1000, 1e-4, 0.02);
     let shape = [4, 61, 263];
     let n: usize = shape.iter().product();
     let x = random(n, 1, 3.0);
     let e = random(n, 2, 1.0);
     for t in [999usize, 500, 1, 0] {
-        let run = |d: &engine::Device| d.ddpm_step(&d.tensor(&shape, &x), &d.tensor(&shape, &e), &d.schedule_table(&s), t, 77, t as u32).to_vec();
-        let (a, b) = (run(&g), run(&c));
-        assert_close(&format!("ddpm_step t={t}"), &a, &b, 1e-6, 1e-4);
-        // Against the formula in f64 for one element.
-        let i = 12345;
-        let (bt, abt) = (s.betas[t], s.alphas_cumprod[t]);
-        let abp = if t == 0 { 1.0 } else { s.alphas_cumprod[t - 1] };
-        let z = if t == 0 { 0.0 } else { normal_at(i as u32, t as u32, 77) as f64 };
-        let want = (x[i] as f64 - bt / (1.0 - abt).sqrt() * e[i] as f64) / (1.0 - bt).sqrt() + (bt * (1.0 - abp) / (1.0 - abt)).sqrt() * z;
-        assert!((b[i] as f64 - want).abs() < 1e-5, "t={t}: {} vs {want}", b[i]);
+        let got = dev.ddpm_step(&dev.tensor(&shape, &x), &dev.tensor(&shape, &e), &dev.schedule_table(&s), t, 77, t as u32).to_vec();
+        assert_oracle(&format!("{} ddpm_step t={t}", dev.describe()), &got, &oracle::ddpm_step(&x, &e, t, 77, t as u32), 1e-6, 1e-4);
     }
 }
+test_device!(ddpm_step_matches_the_oracle, ddpm_step_matches_the_oracle_cpu, ddpm_step_matches_the_oracle_gpu);
 
-#[test]
-fn q_sample_uses_each_sequences_t() {
-    let (g, c) = (gpu(), cpu());
+fn q_sample_uses_each_sequences_t(dev: &Device) {
     let s = Schedule::linear(1000, 1e-4, 0.02);
     let shape = [3, 7, 5];
     let x0 = random(105, 3, 1.0);
     let e = random(105, 4, 1.0);
     let ts = [0u32, 999, 321];
-    let run = |d: &engine::Device| d.q_sample(&d.tensor(&shape, &x0), &d.tensor(&shape, &e), &d.ids(&ts), &d.schedule_table(&s)).to_vec();
-    let (a, b) = (run(&g), run(&c));
-    assert_close("q_sample", &a, &b, 1e-6, 1e-4);
-    for (seq, &t) in ts.iter().enumerate() {
-        let i = seq * 35 + 10;
-        let ab = s.alphas_cumprod[t as usize];
-        let want = ab.sqrt() * x0[i] as f64 + (1.0 - ab).sqrt() * e[i] as f64;
-        assert!((b[i] as f64 - want).abs() < 1e-6, "sequence {seq}: {} vs {want}", b[i]);
-    }
+    let got = dev.q_sample(&dev.tensor(&shape, &x0), &dev.tensor(&shape, &e), &dev.ids(&ts), &dev.schedule_table(&s)).to_vec();
+    assert_oracle(&format!("{} q_sample", dev.describe()), &got, &oracle::q_sample(&x0, &e, &ts), 1e-6, 1e-4);
 }
+test_device!(q_sample_uses_each_sequences_t, q_sample_uses_each_sequences_t_cpu, q_sample_uses_each_sequences_t_gpu);
 
 #[test]
 fn rng_polynomials_match_libm() {
@@ -102,20 +85,18 @@ fn rng_polynomials_match_libm() {
     }
 }
 
-#[test]
-fn timestep_embedding_follows_the_formula() {
+fn timestep_embedding_follows_the_formula(d: &Device) {
     use engine::ops::ddpm::timestep_table;
     let (steps, dim) = (1000, 128);
     let table = timestep_table(steps, dim);
     let ts = [0u32, 1, 500, 999];
-    for d in [gpu(), cpu()] {
-        let got = d.timestep_embedding(&d.tensor(&[steps, dim], &table), &d.ids(&ts)).to_vec();
-        for (r, &t) in ts.iter().enumerate() {
-            for i in [0usize, 1, 17, 63] {
-                let a = t as f64 * 10000f64.powf(-(i as f64) / 64.0);
-                assert!((got[r * dim + i] as f64 - a.cos()).abs() < 1e-6, "{}: cos t={t} i={i}", d.describe());
-                assert!((got[r * dim + 64 + i] as f64 - a.sin()).abs() < 1e-6, "{}: sin t={t} i={i}", d.describe());
-            }
+    let got = d.timestep_embedding(&d.tensor(&[steps, dim], &table), &d.ids(&ts)).to_vec();
+    for (r, &t) in ts.iter().enumerate() {
+        for i in [0usize, 1, 17, 63] {
+            let a = t as f64 * 10000f64.powf(-(i as f64) / 64.0);
+            assert!((got[r * dim + i] as f64 - a.cos()).abs() < 1e-6, "{}: cos t={t} i={i}", d.describe());
+            assert!((got[r * dim + 64 + i] as f64 - a.sin()).abs() < 1e-6, "{}: sin t={t} i={i}", d.describe());
         }
     }
 }
+test_device!(timestep_embedding_follows_the_formula, timestep_embedding_follows_the_formula_cpu, timestep_embedding_follows_the_formula_gpu);
