@@ -1,5 +1,6 @@
-//! Tape gradients of every op: against central finite differences on the CPU backend, and the
-//! GPU backward against the CPU backward.
+//! Tape gradients of every op on each backend: against central finite differences of that
+//! backend's forward pass, the GPU's also against the CPU backward, and the matmul's (whose
+//! backward is made of matmuls on the tape) against the oracle.
 //!
 //! The loss is L = Σ y·R for the op's output y and a fixed random R. Finite differences use
 //! step 1e-2 on inputs of scale ~1 with f32 forward passes, so they carry ~1e-4 truncation and
@@ -36,15 +37,14 @@ fn tape_grads(dev: &Device, data: &[(Vec<usize>, Vec<f32>)], r_seed: u64, op: &O
     (g, r)
 }
 
-fn grad_check(name: &str, inputs: &[(&[usize], f32)], op: &Op) {
+fn grad_check(dev: &Device, name: &str, inputs: &[(&[usize], f32)], op: &Op) {
     let data: Vec<(Vec<usize>, Vec<f32>)> = inputs
         .iter()
         .enumerate()
         .map(|(i, (s, scale))| (s.to_vec(), random(s.iter().product(), 500 + i as u64, *scale)))
         .collect();
-    let c = cpu();
-    let (cpu_grads, r) = tape_grads(&c, &data, 99, op);
-    // Finite differences on the CPU backend.
+    let (grads, r) = tape_grads(dev, &data, 99, op);
+    // Finite differences of this backend's forward pass.
     let eps = 1e-2f32;
     for (k, (shape, values)) in data.iter().enumerate() {
         let n = values.len();
@@ -60,99 +60,128 @@ fn grad_check(name: &str, inputs: &[(&[usize], f32)], op: &Op) {
                         if j == k {
                             v[i] += delta;
                         }
-                        c.tensor(s, &v)
+                        dev.tensor(s, &v)
                     })
                     .collect();
-                loss_of(&c, &ts, &r, op)
+                loss_of(dev, &ts, &r, op)
             };
             fd.push(((eval(eps) - eval(-eps)) / (2.0 * eps as f64)) as f32);
-            an.push(cpu_grads[k][i]);
+            an.push(grads[k][i]);
         }
-        assert_close(&format!("{name}: d/d input {k} {shape:?}, tape vs finite differences"), &an, &fd, 2e-3, 1e-2);
+        assert_close(&format!("{} {name}: d/d input {k} {shape:?}, tape vs finite differences", dev.describe()), &an, &fd, 2e-3, 1e-2);
     }
-    // The GPU backward against the CPU backward.
-    let (gpu_grads, _) = tape_grads(&gpu(), &data, 99, op);
-    for (k, (g, w)) in gpu_grads.iter().zip(&cpu_grads).enumerate() {
-        assert_close(&format!("{name}: d/d input {k}, GPU vs CPU"), g, w, 1e-6, 1e-3);
+    // The GPU backward against the CPU backward, more tightly than finite differences can.
+    if dev.is_gpu() {
+        let (cpu_grads, _) = tape_grads(&cpu(), &data, 99, op);
+        for (k, (g, w)) in grads.iter().zip(&cpu_grads).enumerate() {
+            assert_close(&format!("{name}: d/d input {k}, GPU vs CPU"), g, w, 1e-6, 1e-3);
+        }
     }
 }
 
-#[test]
-fn matmul_gradients() {
-    grad_check("linear+bias", &[(&[7, 5], 1.0), (&[5, 33], 1.0), (&[33], 1.0)], &|t, x| t.linear(&x[0], &x[1], Some(&x[2])));
-    grad_check("linear 3d", &[(&[2, 3, 5], 1.0), (&[5, 4], 1.0)], &|t, x| t.linear(&x[0], &x[1], None));
+fn matmul_gradients(dev: &Device) {
+    grad_check(dev, "linear+bias", &[(&[7, 5], 1.0), (&[5, 33], 1.0), (&[33], 1.0)], &|t, x| t.linear(&x[0], &x[1], Some(&x[2])));
+    grad_check(dev, "linear 3d", &[(&[2, 3, 5], 1.0), (&[5, 4], 1.0)], &|t, x| t.linear(&x[0], &x[1], None));
     for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
         let a: &[usize] = if ta { &[5, 7] } else { &[7, 5] };
         let b: &[usize] = if tb { &[6, 5] } else { &[5, 6] };
-        grad_check(&format!("matmul ta={ta} tb={tb}"), &[(a, 1.0), (b, 1.0)], &move |t, x| t.matmul(&x[0], &x[1], ta, tb, None));
+        grad_check(dev, &format!("matmul ta={ta} tb={tb}"), &[(a, 1.0), (b, 1.0)], &move |t, x| t.matmul(&x[0], &x[1], ta, tb, None));
         let a3: &[usize] = if ta { &[3, 5, 7] } else { &[3, 7, 5] };
         let b3: &[usize] = if tb { &[3, 6, 5] } else { &[3, 5, 6] };
-        grad_check(&format!("batched matmul ta={ta} tb={tb}"), &[(a3, 1.0), (b3, 1.0)], &move |t, x| t.matmul(&x[0], &x[1], ta, tb, None));
+        grad_check(dev, &format!("batched matmul ta={ta} tb={tb}"), &[(a3, 1.0), (b3, 1.0)], &move |t, x| t.matmul(&x[0], &x[1], ta, tb, None));
         if !ta {
-            grad_check(&format!("matmul with shared B tb={tb}"), &[(a3, 1.0), (b, 1.0), (&[6], 1.0)], &move |t, x| t.matmul(&x[0], &x[1], false, tb, Some(&x[2])));
+            grad_check(dev, &format!("matmul with shared B tb={tb}"), &[(a3, 1.0), (b, 1.0), (&[6], 1.0)], &move |t, x| t.matmul(&x[0], &x[1], false, tb, Some(&x[2])));
         }
     }
 }
+test_device!(matmul_gradients, matmul_gradients_cpu, matmul_gradients_gpu);
 
-#[test]
-fn elementwise_gradients() {
-    grad_check("add broadcast", &[(&[4, 3, 5], 1.0), (&[4, 1, 5], 1.0)], &|t, x| t.add(&x[0], &x[1]));
-    grad_check("sub broadcast", &[(&[5], 1.0), (&[3, 5], 1.0)], &|t, x| t.sub(&x[0], &x[1]));
-    grad_check("mul broadcast", &[(&[4, 3, 5], 1.0), (&[4, 3, 1], 1.0)], &|t, x| t.mul(&x[0], &x[1]));
-    grad_check("mul same", &[(&[33], 1.0), (&[33], 1.0)], &|t, x| t.mul(&x[0], &x[1]));
-    grad_check("affine", &[(&[7, 3], 1.0)], &|t, x| t.affine(&x[0], -2.5, 1.0));
-    grad_check("gelu", &[(&[65], 3.0)], &|t, x| t.gelu(&x[0]));
-    grad_check("silu", &[(&[65], 4.0)], &|t, x| t.silu(&x[0]));
-    grad_check("scale_shift_silu", &[(&[3, 5, 7], 2.0), (&[3, 1, 7], 1.0), (&[3, 1, 7], 1.0)], &|t, x| t.scale_shift_silu(&x[0], &x[1], &x[2]));
+/// The tape's matmul backward (itself matmuls, with transposes) against the oracle's dA, dB and
+/// dbias, at sizes that also take the CPU's split-K path (the weight gradient [40, 300]·[300, 24]).
+fn matmul_gradients_match_the_oracle(dev: &Device) {
+    // (batch, 1 for rank-2 A; M, K, N; B shared across the batch)
+    for (batch, m, k, n, shared) in [(1, 7, 5, 6, false), (3, 7, 5, 6, false), (3, 7, 5, 6, true), (1, 300, 40, 24, false), (4, 70, 33, 20, true)] {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            if ta && shared {
+                continue; // not supported by the tape (it asserts)
+            }
+            let mut sa = if ta { vec![k, m] } else { vec![m, k] };
+            let mut sb = if tb { vec![n, k] } else { vec![k, n] };
+            if batch > 1 {
+                sa.insert(0, batch);
+                if !shared {
+                    sb.insert(0, batch);
+                }
+            }
+            let data = [(sa.clone(), random(sa.iter().product(), 1, 1.0)), (sb.clone(), random(sb.iter().product(), 2, 1.0)), (vec![n], random(n, 3, 1.0))];
+            let (grads, r) = tape_grads(dev, &data, 4, &move |t, x| t.matmul(&x[0], &x[1], ta, tb, Some(&x[2])));
+            let (da, db, dbias) = oracle::matmul_backward(&data[0].1, &sa, &data[1].1, &sb, ta, tb, &r);
+            let name = format!("{} d(A{sa:?}{} · B{sb:?}{} + bias)", dev.describe(), if ta { "ᵀ" } else { "" }, if tb { "ᵀ" } else { "" });
+            for (what, got, want) in [("dA", &grads[0], da), ("dB", &grads[1], db), ("dbias", &grads[2], dbias)] {
+                assert_oracle(&format!("{name} {what}"), got, &want, 1e-6, 1e-4);
+            }
+        }
+    }
 }
+test_device!(matmul_gradients_match_the_oracle, matmul_gradients_match_the_oracle_cpu, matmul_gradients_match_the_oracle_gpu);
 
-#[test]
-fn normalisation_and_reduction_gradients() {
-    grad_check("layer_norm affine", &[(&[6, 33], 2.0), (&[33], 1.0), (&[33], 1.0)], &|t, x| t.layer_norm(&x[0], Some((&x[1], &x[2])), 1e-5));
-    grad_check("layer_norm plain", &[(&[2, 3, 7], 2.0)], &|t, x| t.layer_norm(&x[0], None, 1e-5));
-    grad_check("sum axis 1", &[(&[3, 7, 2], 1.0)], &|t, x| t.sum(&x[0], 1));
-    grad_check("mean axis 0", &[(&[5, 4], 1.0)], &|t, x| t.mean(&x[0], 0));
-    grad_check("sum_all", &[(&[5, 4], 1.0)], &|t, x| t.sum_all(&x[0]));
-    grad_check("weighted_mse", &[(&[2, 5, 3], 1.0), (&[2, 5, 3], 1.0), (&[2, 5], 1.0)], &|t, x| t.weighted_mse(&x[0], &x[1], &x[2]));
+fn elementwise_gradients(dev: &Device) {
+    grad_check(dev, "add broadcast", &[(&[4, 3, 5], 1.0), (&[4, 1, 5], 1.0)], &|t, x| t.add(&x[0], &x[1]));
+    grad_check(dev, "sub broadcast", &[(&[5], 1.0), (&[3, 5], 1.0)], &|t, x| t.sub(&x[0], &x[1]));
+    grad_check(dev, "mul broadcast", &[(&[4, 3, 5], 1.0), (&[4, 3, 1], 1.0)], &|t, x| t.mul(&x[0], &x[1]));
+    grad_check(dev, "mul same", &[(&[33], 1.0), (&[33], 1.0)], &|t, x| t.mul(&x[0], &x[1]));
+    grad_check(dev, "affine", &[(&[7, 3], 1.0)], &|t, x| t.affine(&x[0], -2.5, 1.0));
+    grad_check(dev, "gelu", &[(&[65], 3.0)], &|t, x| t.gelu(&x[0]));
+    grad_check(dev, "silu", &[(&[65], 4.0)], &|t, x| t.silu(&x[0]));
+    grad_check(dev, "scale_shift_silu", &[(&[3, 5, 7], 2.0), (&[3, 1, 7], 1.0), (&[3, 1, 7], 1.0)], &|t, x| t.scale_shift_silu(&x[0], &x[1], &x[2]));
 }
+test_device!(elementwise_gradients, elementwise_gradients_cpu, elementwise_gradients_gpu);
 
-#[test]
-fn attention_gradients() {
+fn normalisation_and_reduction_gradients(dev: &Device) {
+    grad_check(dev, "layer_norm affine", &[(&[6, 33], 2.0), (&[33], 1.0), (&[33], 1.0)], &|t, x| t.layer_norm(&x[0], Some((&x[1], &x[2])), 1e-5));
+    grad_check(dev, "layer_norm plain", &[(&[2, 3, 7], 2.0)], &|t, x| t.layer_norm(&x[0], None, 1e-5));
+    grad_check(dev, "sum axis 1", &[(&[3, 7, 2], 1.0)], &|t, x| t.sum(&x[0], 1));
+    grad_check(dev, "mean axis 0", &[(&[5, 4], 1.0)], &|t, x| t.mean(&x[0], 0));
+    grad_check(dev, "sum_all", &[(&[5, 4], 1.0)], &|t, x| t.sum_all(&x[0]));
+    grad_check(dev, "weighted_mse", &[(&[2, 5, 3], 1.0), (&[2, 5, 3], 1.0), (&[2, 5], 1.0)], &|t, x| t.weighted_mse(&x[0], &x[1], &x[2]));
+}
+test_device!(normalisation_and_reduction_gradients, normalisation_and_reduction_gradients_cpu, normalisation_and_reduction_gradients_gpu);
+
+fn attention_gradients(dev: &Device) {
     for (b, lq, lk, heads, dh, valid) in [(2usize, 5usize, 5usize, 2usize, 4usize, vec![5u32, 3]), (3, 4, 7, 1, 8, vec![7, 1, 0]), (1, 6, 3, 4, 2, vec![3])] {
         let w = heads * dh;
         let name = format!("attention b{b} lq{lq} lk{lk} h{heads} valid {valid:?}");
-        grad_check(&name, &[(&[b, lq, w], 1.0), (&[b, lk, w], 1.0), (&[b, lk, w], 1.0)], &move |t, x| {
+        grad_check(dev, &name, &[(&[b, lq, w], 1.0), (&[b, lk, w], 1.0), (&[b, lk, w], 1.0)], &move |t, x| {
             let ids: Ids = t.device().ids(&valid);
             t.attention(&x[0], &x[1], &x[2], &ids, heads)
         });
     }
 }
+test_device!(attention_gradients, attention_gradients_cpu, attention_gradients_gpu);
 
-#[test]
-fn data_movement_gradients() {
-    grad_check("slice", &[(&[3, 7, 2], 1.0)], &|t, x| t.slice(&x[0], 1, 2, 4));
-    grad_check("concat", &[(&[3, 2, 2], 1.0), (&[3, 5, 2], 1.0)], &|t, x| t.concat(&[&x[0], &x[1]], 1));
-    grad_check("reshape", &[(&[3, 4], 1.0)], &|t, x| t.reshape(&x[0], &[2, 6]));
-    grad_check("gather_rows", &[(&[6, 5], 1.0)], &|t, x| t.gather_rows(&x[0], &t.device().ids(&[0, 5, 2, 2, 4, 0, 0])));
+fn data_movement_gradients(dev: &Device) {
+    grad_check(dev, "slice", &[(&[3, 7, 2], 1.0)], &|t, x| t.slice(&x[0], 1, 2, 4));
+    grad_check(dev, "concat", &[(&[3, 2, 2], 1.0), (&[3, 5, 2], 1.0)], &|t, x| t.concat(&[&x[0], &x[1]], 1));
+    grad_check(dev, "reshape", &[(&[3, 4], 1.0)], &|t, x| t.reshape(&x[0], &[2, 6]));
+    grad_check(dev, "gather_rows", &[(&[6, 5], 1.0)], &|t, x| t.gather_rows(&x[0], &t.device().ids(&[0, 5, 2, 2, 4, 0, 0])));
 }
+test_device!(data_movement_gradients, data_movement_gradients_cpu, data_movement_gradients_gpu);
 
-#[test]
-fn a_variable_used_twice_accumulates_both_paths() {
+fn a_variable_used_twice_accumulates_both_paths(c: &Device) {
     // y = x * x + 3 x: dy/dx = 2x + 3.
-    let c = cpu();
-    let tape = Tape::new(&c);
+    let tape = Tape::new(c);
     let x = tape.param(&c.tensor(&[3], &[1.0, -2.0, 0.5]));
     let y = tape.add(&tape.mul(&x, &x), &tape.affine(&x, 3.0, 0.0));
     let g = tape.backward(&tape.sum_all(&y));
     assert_eq!(g.get(&x).unwrap().to_vec(), vec![5.0, -1.0, 4.0]);
 }
+test_device!(a_variable_used_twice_accumulates_both_paths, a_variable_used_twice_accumulates_both_paths_cpu, a_variable_used_twice_accumulates_both_paths_gpu);
 
-#[test]
-fn no_grad_tape_records_nothing() {
-    let c = cpu();
-    let tape = Tape::no_grad(&c);
+fn no_grad_tape_records_nothing(c: &Device) {
+    let tape = Tape::no_grad(c);
     let x = tape.param(&c.tensor(&[2], &[1.0, 2.0]));
     let y = tape.gelu(&tape.affine(&x, 2.0, 0.0));
     assert_eq!(tape.len(), 0);
     assert_eq!(y.value().to_vec(), c.gelu(&c.tensor(&[2], &[2.0, 4.0])).to_vec());
 }
+test_device!(no_grad_tape_records_nothing, no_grad_tape_records_nothing_cpu, no_grad_tape_records_nothing_gpu);
