@@ -21,46 +21,44 @@ fn named(dev: &Device) -> Vec<(String, Tensor)> {
     ]
 }
 
-#[test]
-fn round_trip_is_bit_exact_on_both_backends() {
-    for dev in [cpu(), gpu()] {
-        let run = tmp(if dev.is_gpu() { "rt-gpu" } else { "rt-cpu" });
-        let params = named(&dev);
-        let tensors: Vec<Tensor> = params.iter().map(|(_, t)| t.clone()).collect();
-        let mut opt = AdamW::new(&dev, &tensors, AdamConfig::default());
-        let grads: Vec<Option<Tensor>> = tensors.iter().map(|t| Some(dev.tensor(t.shape(), &random(t.numel(), 7, 1.0)))).collect();
-        opt.update(&dev, &grads, 1e-3);
-        let mut meta = Metadata::new();
-        meta.insert("arch".into(), "twin".into());
-        let refs: Vec<(String, &Tensor)> = params.iter().map(|(n, t)| (n.clone(), t)).collect();
-        let moments: Vec<(String, &Tensor)> = params.iter().zip(&opt.m).map(|((n, _), m)| (format!("adam.m.{n}"), m)).collect();
-        let mut tmeta = Metadata::new();
-        tmeta.insert("step".into(), opt.step.to_string());
-        let paths = save_checkpoint(&run, 1, &refs, &meta, &moments, &tmeta).unwrap();
-        assert_eq!(std::fs::read_to_string(run.join("latest")).unwrap().trim(), "ckpt-1");
-        // Every accepted form of the path resolves to the same files.
-        assert_eq!(resolve_checkpoint(&run).unwrap(), paths);
-        assert_eq!(resolve_checkpoint(&paths.dir).unwrap(), paths);
-        assert_eq!(resolve_checkpoint(&paths.model).unwrap(), paths);
-        // Load into fresh tensors: bits equal.
-        let fresh: Vec<(String, Tensor)> = params.iter().map(|(n, t)| (n.clone(), dev.zeros(t.shape()))).collect();
-        let file = read_safetensors(&paths.model).unwrap();
-        assert_eq!(file.metadata.get("arch").map(String::as_str), Some("twin"));
-        file.load_into(&dev, &fresh, false).unwrap();
-        for ((n, a), (_, b)) in params.iter().zip(&fresh) {
-            let (x, y) = (a.to_vec(), b.to_vec());
-            assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "{n} differs after the round trip");
-        }
-        let train = read_safetensors(&paths.train).unwrap();
-        assert_eq!(train.metadata.get("step").map(String::as_str), Some("1"));
-        let m0 = train.get("adam.m.motion_out.weight").unwrap().1.to_vec();
-        assert_eq!(m0.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), opt.m[2].to_vec().iter().map(|v| v.to_bits()).collect::<Vec<_>>());
-        // A later checkpoint moves `latest`; the earlier one stays.
-        save_checkpoint(&run, 2, &refs, &meta, &moments, &tmeta).unwrap();
-        assert_eq!(resolve_checkpoint(&run).unwrap().dir, run.join("ckpt-2"));
-        assert!(run.join("ckpt-1/model.safetensors").is_file());
+fn round_trip_is_bit_exact(dev: &Device) {
+    let run = tmp(if dev.is_gpu() { "rt-gpu" } else { "rt-cpu" });
+    let params = named(dev);
+    let tensors: Vec<Tensor> = params.iter().map(|(_, t)| t.clone()).collect();
+    let mut opt = AdamW::new(dev, &tensors, AdamConfig::default());
+    let grads: Vec<Option<Tensor>> = tensors.iter().map(|t| Some(dev.tensor(t.shape(), &random(t.numel(), 7, 1.0)))).collect();
+    opt.update(dev, &grads, 1e-3);
+    let mut meta = Metadata::new();
+    meta.insert("arch".into(), "twin".into());
+    let refs: Vec<(String, &Tensor)> = params.iter().map(|(n, t)| (n.clone(), t)).collect();
+    let moments: Vec<(String, &Tensor)> = params.iter().zip(&opt.m).map(|((n, _), m)| (format!("adam.m.{n}"), m)).collect();
+    let mut tmeta = Metadata::new();
+    tmeta.insert("step".into(), opt.step.to_string());
+    let paths = save_checkpoint(&run, 1, &refs, &meta, &moments, &tmeta).unwrap();
+    assert_eq!(std::fs::read_to_string(run.join("latest")).unwrap().trim(), "ckpt-1");
+    // Every accepted form of the path resolves to the same files.
+    assert_eq!(resolve_checkpoint(&run).unwrap(), paths);
+    assert_eq!(resolve_checkpoint(&paths.dir).unwrap(), paths);
+    assert_eq!(resolve_checkpoint(&paths.model).unwrap(), paths);
+    // Load into fresh tensors: bits equal.
+    let fresh: Vec<(String, Tensor)> = params.iter().map(|(n, t)| (n.clone(), dev.zeros(t.shape()))).collect();
+    let file = read_safetensors(&paths.model).unwrap();
+    assert_eq!(file.metadata.get("arch").map(String::as_str), Some("twin"));
+    file.load_into(dev, &fresh, false).unwrap();
+    for ((n, a), (_, b)) in params.iter().zip(&fresh) {
+        let (x, y) = (a.to_vec(), b.to_vec());
+        assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "{n} differs after the round trip");
     }
+    let train = read_safetensors(&paths.train).unwrap();
+    assert_eq!(train.metadata.get("step").map(String::as_str), Some("1"));
+    let m0 = train.get("adam.m.motion_out.weight").unwrap().1.to_vec();
+    assert_eq!(m0.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), opt.m[2].to_vec().iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+    // A later checkpoint moves `latest`; the earlier one stays.
+    save_checkpoint(&run, 2, &refs, &meta, &moments, &tmeta).unwrap();
+    assert_eq!(resolve_checkpoint(&run).unwrap().dir, run.join("ckpt-2"));
+    assert!(run.join("ckpt-1/model.safetensors").is_file());
 }
+test_device!(round_trip_is_bit_exact, round_trip_is_bit_exact_cpu, round_trip_is_bit_exact_gpu);
 
 #[test]
 fn bad_checkpoints_give_clear_errors() {

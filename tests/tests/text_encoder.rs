@@ -87,25 +87,23 @@ fn gpu_equals_cpu() {
     }
 }
 
-#[test]
-fn a_padded_batch_equals_one_sentence_at_a_time() {
-    for gpu_backend in [false, true] {
-        let enc = encoder(gpu_backend);
-        let sentences = [HANDS, BREAD, PUSHES];
-        let batch = enc.encode(&sentences).unwrap();
-        let rows = batch.token_rows();
-        // Padded rows are zeroed, so text cross-attention never sees stale values.
-        let all = batch.tokens.to_vec();
-        let len = batch.tokens.dim(1);
-        assert!(all[batch.lengths[0] * HIDDEN..len * HIDDEN].iter().all(|&x| x == 0.0));
-        for (i, s) in sentences.iter().enumerate() {
-            let one = enc.encode(&[s]).unwrap();
-            let name = format!("{} sentence {i}", if gpu_backend { "gpu" } else { "cpu" });
-            assert_close(&format!("{name} tokens"), &rows[i], &one.token_rows()[0], 1e-6, 1e-4);
-            assert_close(&format!("{name} pooled"), &batch.pooled[i], &one.pooled[0], 1e-6, 1e-5);
-        }
+fn a_padded_batch_equals_one_sentence_at_a_time(dev: &Device) {
+    let enc = encoder(dev.is_gpu());
+    let sentences = [HANDS, BREAD, PUSHES];
+    let batch = enc.encode(&sentences).unwrap();
+    let rows = batch.token_rows();
+    // Padded rows are zeroed, so text cross-attention never sees stale values.
+    let all = batch.tokens.to_vec();
+    let len = batch.tokens.dim(1);
+    assert!(all[batch.lengths[0] * HIDDEN..len * HIDDEN].iter().all(|&x| x == 0.0));
+    for (i, s) in sentences.iter().enumerate() {
+        let one = enc.encode(&[s]).unwrap();
+        let name = format!("{} sentence {i}", dev.describe());
+        assert_close(&format!("{name} tokens"), &rows[i], &one.token_rows()[0], 1e-6, 1e-4);
+        assert_close(&format!("{name} pooled"), &batch.pooled[i], &one.pooled[0], 1e-6, 1e-5);
     }
 }
+test_device!(a_padded_batch_equals_one_sentence_at_a_time, a_padded_batch_equals_one_sentence_at_a_time_cpu, a_padded_batch_equals_one_sentence_at_a_time_gpu);
 
 #[test]
 fn a_batch_of_several_chunks_equals_one_sentence_at_a_time() {

@@ -1,5 +1,6 @@
-//! Training on the GPU with the tape and AdamW: a two-layer MLP and a one-block transformer on
-//! toy targets drive the loss down by at least 10x, and follow the CPU run step by step.
+//! Training with the tape and AdamW on each backend: a two-layer MLP and a one-block
+//! transformer on toy targets drive the loss down by at least 10x; on the GPU they also follow
+//! the CPU run step by step.
 
 use duet_tests::*;
 use engine::optim::{AdamConfig, AdamW};
@@ -33,17 +34,21 @@ fn train(dev: &Device, params: &[Tensor], steps: usize, lr: f32, forward: &dyn F
     losses
 }
 
-fn check_training(name: &str, gpu_losses: &[f32], cpu_losses: &[f32]) {
-    let (first, last) = (gpu_losses[0], *gpu_losses.last().unwrap());
-    eprintln!("{name}: loss {first:.5} -> {last:.6} on the GPU");
+/// `losses` (of `run(dev, steps)`) must fall at least 10x; a GPU run's first steps must match
+/// the CPU's.
+fn check_training(dev: &Device, name: &str, run: impl Fn(&Device, usize) -> Vec<f32>) {
+    let losses = run(dev, 300);
+    let (first, last) = (losses[0], *losses.last().unwrap());
+    eprintln!("{name}: loss {first:.5} -> {last:.6} on {}", dev.describe());
     assert!(last * 10.0 <= first, "{name}: loss went from {first} to {last}, less than 10x down");
-    for (s, (g, c)) in gpu_losses.iter().zip(cpu_losses).take(5).enumerate() {
-        assert!((g - c).abs() <= 1e-4 * c.abs().max(1e-3), "{name} step {s}: GPU loss {g} vs CPU {c}");
+    if dev.is_gpu() {
+        for (s, (g, c)) in losses.iter().zip(run(&cpu(), 5)).enumerate() {
+            assert!((g - c).abs() <= 1e-4 * c.abs().max(1e-3), "{name} step {s}: GPU loss {g} vs CPU {c}");
+        }
     }
 }
 
-#[test]
-fn mlp_learns_a_toy_function() {
+fn mlp_learns_a_toy_function(dev: &Device) {
     let (n, din, hidden, dout) = (64, 8, 32, 4);
     let x = random(n * din, 1, 1.0);
     // Target: a fixed smooth nonlinear map of x.
@@ -53,21 +58,21 @@ fn mlp_learns_a_toy_function() {
             (0..din).map(|k| x[i * din + k] * (((j + 1) * (k + 2)) as f32 * 0.37).sin()).sum::<f32>().tanh()
         })
         .collect();
-    let run = |dev: &Device| {
+    let run = |dev: &Device, steps: usize| {
         let params = init(dev, &[&[din, hidden], &[hidden], &[hidden, dout], &[dout]], 10);
         let (xt, yt) = (dev.tensor(&[n, din], &x), dev.tensor(&[n, dout], &y));
-        train(dev, &params, 300, 1e-2, &|t, p| {
+        train(dev, &params, steps, 1e-2, &|t, p| {
             let h = t.gelu(&t.linear(&t.constant(&xt), &p[0], Some(&p[1])));
             let out = t.linear(&h, &p[2], Some(&p[3]));
             let d = t.sub(&out, &t.constant(&yt));
             t.affine(&t.sum_all(&t.mul(&d, &d)), 1.0 / (n * dout) as f32, 0.0)
         })
     };
-    check_training("mlp", &run(&gpu()), &run(&cpu()));
+    check_training(dev, "mlp", run);
 }
+test_device!(mlp_learns_a_toy_function, mlp_learns_a_toy_function_cpu, mlp_learns_a_toy_function_gpu);
 
-#[test]
-fn one_block_transformer_learns_a_sequence_task() {
+fn one_block_transformer_learns_a_sequence_task(dev: &Device) {
     // Each output position must give the mean over the sequence's valid positions of a linear
     // map of the input, plus its own input: attention has to do the mixing.
     let (b, l, d, heads, ff) = (4, 12, 16, 2, 32);
@@ -85,7 +90,7 @@ fn one_block_transformer_learns_a_sequence_task() {
     }
     // Loss only on valid positions.
     let w: Vec<f32> = (0..b * l).map(|r| if (r % l) < valid[r / l] as usize { 1.0 / (valid.iter().sum::<u32>() as f32 * d as f32) } else { 0.0 }).collect();
-    let run = |dev: &Device| {
+    let run = |dev: &Device, steps: usize| {
         let shapes: &[&[usize]] = &[&[d], &[d], &[d, 3 * d], &[3 * d], &[d, d], &[d], &[d], &[d], &[d, ff], &[ff], &[ff, d], &[d]];
         let params = init(dev, shapes, 20);
         // Layer-norm gains start at 1.
@@ -94,7 +99,7 @@ fn one_block_transformer_learns_a_sequence_task() {
         }
         let (xt, yt, wt) = (dev.tensor(&[b, l, d], &x), dev.tensor(&[b, l, d], &y), dev.tensor(&[b, l], &w));
         let ids: Ids = dev.ids(&valid);
-        train(dev, &params, 300, 3e-3, &move |t, p| {
+        train(dev, &params, steps, 3e-3, &move |t, p| {
             let h0 = t.constant(&xt);
             let n1 = t.layer_norm(&h0, Some((&p[0], &p[1])), 1e-5);
             let qkv = t.linear(&n1, &p[2], Some(&p[3]));
@@ -107,26 +112,25 @@ fn one_block_transformer_learns_a_sequence_task() {
             t.weighted_mse(&out, &t.constant(&yt), &t.constant(&wt))
         })
     };
-    check_training("transformer block", &run(&gpu()), &run(&cpu()));
+    check_training(dev, "transformer block", run);
 }
+test_device!(one_block_transformer_learns_a_sequence_task, one_block_transformer_learns_a_sequence_task_cpu, one_block_transformer_learns_a_sequence_task_gpu);
 
-#[test]
-fn gradient_clipping_bounds_the_update_norm() {
+fn gradient_clipping_bounds_the_update_norm(dev: &Device) {
     // With max_grad_norm 0.5 and a huge gradient, Adam's first step still moves each weight by lr
     // (Adam normalises), but the reported pre-clip norm is the true one.
-    for dev in [cpu(), gpu()] {
-        let p = dev.tensor(&[4], &[0.0; 4]);
-        let mut opt = AdamW::new(&dev, std::slice::from_ref(&p), AdamConfig::default());
-        let g = dev.tensor(&[4], &[300.0, -400.0, 0.0, 0.0]);
-        opt.update(&dev, &[Some(g)], 0.1);
-        assert!((opt.last_grad_norm() - 500.0).abs() < 1e-2, "{}: norm {}", dev.describe(), opt.last_grad_norm());
-        let v = p.to_vec();
-        assert!((v[0] + 0.1).abs() < 1e-5 && (v[1] - 0.1).abs() < 1e-5 && v[2] == 0.0, "{}: {v:?}", dev.describe());
-        // Second moment holds the clipped gradient: (300 * 0.5/500)^2 * (1 - beta2).
-        let m2 = opt.v[0].to_vec()[0];
-        assert!((m2 - 0.09 * 0.001).abs() < 1e-7, "{}: v = {m2}", dev.describe());
-    }
+    let p = dev.tensor(&[4], &[0.0; 4]);
+    let mut opt = AdamW::new(dev, std::slice::from_ref(&p), AdamConfig::default());
+    let g = dev.tensor(&[4], &[300.0, -400.0, 0.0, 0.0]);
+    opt.update(dev, &[Some(g)], 0.1);
+    assert!((opt.last_grad_norm() - 500.0).abs() < 1e-2, "{}: norm {}", dev.describe(), opt.last_grad_norm());
+    let v = p.to_vec();
+    assert!((v[0] + 0.1).abs() < 1e-5 && (v[1] - 0.1).abs() < 1e-5 && v[2] == 0.0, "{}: {v:?}", dev.describe());
+    // Second moment holds the clipped gradient: (300 * 0.5/500)^2 * (1 - beta2).
+    let m2 = opt.v[0].to_vec()[0];
+    assert!((m2 - 0.09 * 0.001).abs() < 1e-7, "{}: v = {m2}", dev.describe());
 }
+test_device!(gradient_clipping_bounds_the_update_norm, gradient_clipping_bounds_the_update_norm_cpu, gradient_clipping_bounds_the_update_norm_gpu);
 
 #[test]
 fn lr_schedule_warms_up_and_decays() {
