@@ -339,13 +339,13 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], a: Attn, valid: &[u32]) -> (Ve
 pub fn attention_backward(q: &[f32], k: &[f32], v: &[f32], d_o: &[f32], a: Attn, valid: &[u32]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let (w, scale) = (a.width(), 1.0 / (a.dh as f64).sqrt());
     let (mut dq, mut dk, mut dv) = (vec![0f64; q.len()], vec![0f64; k.len()], vec![0f64; v.len()]);
-    for bi in 0..a.b {
-        let nk = (valid[bi] as usize).min(a.lk);
+    for (bi, &n) in valid.iter().enumerate().take(a.b) {
+        let nk = (n as usize).min(a.lk);
+        if nk == 0 {
+            continue;
+        }
         for h in 0..a.heads {
             for i in 0..a.lq {
-                if nk == 0 {
-                    continue;
-                }
                 let s = a.scores(q, k, bi, h, i, nk);
                 let m = s.iter().fold(f64::MIN, |x, &y| x.max(y));
                 let total: f64 = s.iter().map(|x| (x - m).exp()).sum();

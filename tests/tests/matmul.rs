@@ -10,8 +10,13 @@ use std::sync::Mutex;
 /// The variant is a setting of the shared device: tests that force one take turns.
 static VARIANT: Mutex<()> = Mutex::new(());
 
-/// (batch, M, K, N)
-const SHAPES: &[(usize, usize, usize, usize)] = &[
+/// (batch, M, K, N) of a product.
+type Shape = (usize, usize, usize, usize);
+
+/// A check of the CPU plan for A and B of these shapes and transposes.
+type PlanCheck<'a> = &'a dyn Fn(&[usize], &[usize], bool, bool);
+
+const SHAPES: &[Shape] = &[
     (1, 1, 1, 1),
     (1, 2, 5, 3),
     (1, 7, 33, 65),
@@ -36,7 +41,7 @@ fn run(dev: &Device, a: (&[usize], &[f32]), b: (&[usize], &[f32]), bias: Option<
 }
 
 /// Storage shapes of A and B for a (batch, M, K, N) product.
-fn shapes((batch, m, k, n): (usize, usize, usize, usize), ta: bool, tb: bool, shared_b: bool) -> (Vec<usize>, Vec<usize>) {
+fn shapes((batch, m, k, n): Shape, ta: bool, tb: bool, shared_b: bool) -> (Vec<usize>, Vec<usize>) {
     let mut sa = if ta { vec![k, m] } else { vec![m, k] };
     let mut sb = if tb { vec![n, k] } else { vec![k, n] };
     if batch > 1 {
@@ -50,7 +55,7 @@ fn shapes((batch, m, k, n): (usize, usize, usize, usize), ta: bool, tb: bool, sh
 
 /// Every transpose, shared or batched B, with and without bias, of one product shape on `dev`
 /// against the oracle; `plan` (CPU only) must hold for each. Returns the products checked.
-fn products(dev: &Device, label: &str, shape: (usize, usize, usize, usize), seed: u64, plan: Option<&dyn Fn(&[usize], &[usize], bool, bool)>) -> usize {
+fn products(dev: &Device, label: &str, shape: Shape, seed: u64, plan: Option<PlanCheck>) -> usize {
     let mut cases = 0;
     for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
         for shared_b in [false, true] {
@@ -137,7 +142,7 @@ fn every_shape_matches_the_oracle_cpu() {
 #[test]
 fn every_cpu_split_matches_the_oracle_cpu() {
     // (parts, (batch, M, K, N), the split, the number of parts it runs in)
-    let cases: &[(usize, (usize, usize, usize, usize), CpuSplit, usize)] = &[
+    let cases: &[(usize, Shape, CpuSplit, usize)] = &[
         (15, (1, 40, 166, 40), CpuSplit::K, 14),
         (33, (1, 23, 529, 23), CpuSplit::K, 32),
         (64, (1, 16, 1025, 16), CpuSplit::K, 61),
