@@ -86,7 +86,7 @@ fn parameter_counts_match_the_peer() {
 }
 
 #[test]
-fn forward_gpu_matches_cpu() {
+fn forward_matches_the_cpu_on_gpu() {
     for arch in ARCHS {
         let x = inputs(arch, 2, 6, vec![6, 4, 6, 3], 11);
         let (cm, cs) = forward(&tiny(&cpu(), arch), &x);
@@ -115,7 +115,7 @@ fn grads(dev: &Device, arch: Arch) -> (f32, Vec<(String, Vec<f32>)>) {
 }
 
 #[test]
-fn gradients_gpu_match_cpu() {
+fn gradients_match_the_cpu_on_gpu() {
     for arch in ARCHS {
         let (lc, gc) = grads(&cpu(), arch);
         let (lg, gg) = grads(&gpu(), arch);
@@ -216,7 +216,7 @@ fn sample_steps(dev: &Device, sampler: Sampler, steps: usize, guidance: bool) ->
 }
 
 #[test]
-fn ddpm_sampler_gpu_matches_cpu() {
+fn ddpm_sampler_matches_the_cpu_on_gpu() {
     for (sampler, guidance) in [(Sampler::Ddpm, false), (Sampler::Ddpm, true), (Sampler::Ddim { steps: 50 }, false)] {
         let (cm, cs) = sample_steps(&cpu(), sampler, 4, guidance);
         let (gm, gs) = sample_steps(&gpu(), sampler, 4, guidance);
@@ -441,7 +441,7 @@ fn samplers_recover_the_data_with_an_oracle_denoiser() {
 }
 
 #[test]
-fn gpu_sampling_reads_nothing_back_and_allocates_nothing_once_warm() {
+fn sampling_reads_nothing_back_and_allocates_nothing_once_warm_on_gpu() {
     // A device of its own: the shared one's counters move with the other tests.
     gpu();
     let dev = Device::gpu().unwrap();

@@ -289,7 +289,7 @@ fn adamw_step(dev: &Device) {
 test_device!(adamw_step, adamw_step_cpu, adamw_step_gpu);
 
 #[test]
-fn pool_reuses_buffers_after_warm_up() {
+fn pool_reuses_buffers_after_warm_up_gpu() {
     let g = gpu();
     let gp = g.as_gpu().unwrap();
     let x = g.tensor(&[64, 48], &random(64 * 48, 5, 1.0));

@@ -75,7 +75,7 @@ fn embeddings_match_the_reference_on_cpu() {
 }
 
 #[test]
-fn gpu_equals_cpu() {
+fn encoder_matches_the_cpu_on_gpu() {
     let sentences = [FOOD, BREAD, PUSHES, PUSHED, HANDS, "a person kicks the other person in the leg"];
     let c = encoder(false).encode(&sentences).unwrap();
     let g = encoder(true).encode(&sentences).unwrap();
