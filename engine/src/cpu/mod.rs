@@ -1,4 +1,5 @@
-//! The CPU backend: the correctness oracle and the fast path on machines without a GPU.
+//! The CPU backend: the fast path on machines without a GPU (the tests check it, as they do the
+//! GPU kernels, against a plain f64 oracle).
 
 pub(crate) mod math;
 mod team;
