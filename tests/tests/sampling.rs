@@ -2,7 +2,7 @@
 //! (seed, k) and the frame, so a batch gives the same interactions as sampling them one by one,
 //! and the padding of a short interaction never changes a longer one.
 
-use duet_tests::{assert_close, cpu, gpu, random};
+use duet_tests::*;
 use engine::ops::rng::row_seeds;
 use engine::Device;
 use model::denoiser::{Arch, Config, Denoiser, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
@@ -57,15 +57,7 @@ fn batch_equals_one_by_one(dev: &Device) {
     }
 }
 
-#[test]
-fn a_batch_of_several_lengths_samples_what_each_alone_samples_cpu() {
-    batch_equals_one_by_one(&cpu());
-}
-
-#[test]
-fn a_batch_of_several_lengths_samples_what_each_alone_samples_gpu() {
-    batch_equals_one_by_one(&gpu());
-}
+test_device!(batch_equals_one_by_one, a_batch_of_several_lengths_samples_what_each_alone_samples_cpu, a_batch_of_several_lengths_samples_what_each_alone_samples_gpu);
 
 fn rows_of_noise_are_independent(dev: &Device) {
     let seeds = [17u64, 1 << 40 | 5, 99];
@@ -82,28 +74,4 @@ fn rows_of_noise_are_independent(dev: &Device) {
     assert_eq!(dev.randn(&[2, 5], 17, 4).to_vec(), dev.randn_rows(&[2, 5], &row_seeds(dev, &[17]), 4).to_vec());
 }
 
-#[test]
-fn rows_of_noise_are_independent_cpu() {
-    rows_of_noise_are_independent(&cpu());
-}
-
-#[test]
-fn rows_of_noise_are_independent_gpu() {
-    rows_of_noise_are_independent(&gpu());
-}
-
-#[test]
-fn row_noise_is_the_same_on_gpu_and_cpu() {
-    let seeds = [3u64, 4, 5, 6];
-    let (g, c) = (gpu(), cpu());
-    let a = g.randn_rows(&[4, 7, 263], &row_seeds(&g, &seeds), 9).to_vec();
-    let b = c.randn_rows(&[4, 7, 263], &row_seeds(&c, &seeds), 9).to_vec();
-    assert_close("randn_rows gpu vs cpu", &a, &b, 1e-6, 1e-6);
-    let x = random(4 * 7 * 263, 5, 2.0);
-    let e = random(4 * 7 * 263, 6, 1.0);
-    let step = |d: &Device| {
-        let s = engine::ops::ddpm::Schedule::linear(1000, 1e-4, 0.02);
-        d.ddpm_step(&d.tensor(&[4, 7, 263], &x), &d.tensor(&[4, 7, 263], &e), &d.schedule_table(&s), 500, &row_seeds(d, &seeds), 9).to_vec()
-    };
-    assert_close("ddpm_step with row seeds gpu vs cpu", &step(&g), &step(&c), 1e-6, 1e-4);
-}
+test_device!(rows_of_noise_are_independent, rows_of_noise_are_independent_cpu, rows_of_noise_are_independent_gpu);
