@@ -40,6 +40,7 @@ pub struct Gpu {
     pool: Arc<Mutex<Pool>>,
     kernels: Mutex<HashMap<&'static str, Arc<Kernel>>>,
     bind_groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
+    /// Locked before `pool` where both are held (`submit`, `stats`), never after it.
     rec: Mutex<Recorder>,
     params: wgpu::Buffer,
     /// A 16-byte buffer bound where a kernel's optional input is absent.
@@ -166,9 +167,9 @@ impl Gpu {
     }
 
     pub fn stats(&self) -> GpuStats {
-        let p = self.pool.lock().unwrap();
-        let mut s = p.stats;
+        // The recorder before the pool, as in `submit`: one lock order everywhere.
         let r = self.rec.lock().unwrap();
+        let mut s = self.pool.lock().unwrap().stats;
         s.dispatches += r.dispatches as u64;
         s
     }
