@@ -38,3 +38,43 @@ fn kernels_stay_within_webgpu_default_limits() {
         assert!(k.buffers.len() <= limits as usize, "kernel {} binds {} storage buffers", k.name, k.buffers.len());
     }
 }
+
+/// Each KernelDef against its entry point as naga reflects it: binding 0 is a uniform struct of
+/// the size of the kernel's params struct, bindings 1..=n are the storage buffers in order,
+/// read-only exactly where the definition says `Access::Read`, and the entry point uses no
+/// other binding (a mismatch would fail only when the pipeline is made, on a GPU).
+#[test]
+fn kernel_definitions_match_the_wgsl_bindings() {
+    use engine::gpu::Access;
+    use naga::{AddressSpace, StorageAccess};
+    for k in all_kernels() {
+        let src = k.source();
+        let module = naga::front::wgsl::parse_str(&src).unwrap();
+        let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty()).validate(&module).unwrap();
+        let mut layouter = naga::proc::Layouter::default();
+        layouter.update(module.to_ctx()).unwrap();
+        let ep = module.entry_points.iter().position(|e| e.name == k.entry).unwrap();
+        let uses = info.get_entry_point(ep);
+        let mut bound: Vec<(u32, &naga::GlobalVariable)> = module
+            .global_variables
+            .iter()
+            .filter(|(h, _)| !uses[*h].is_empty())
+            .filter_map(|(_, g)| g.binding.as_ref().map(|b| {
+                assert_eq!(b.group, 0, "kernel {}: {:?} is not in group 0", k.name, g.name);
+                (b.binding, g)
+            }))
+            .collect();
+        bound.sort_by_key(|(b, _)| *b);
+        let numbers: Vec<u32> = bound.iter().map(|(b, _)| *b).collect();
+        assert_eq!(numbers, (0..=k.buffers.len() as u32).collect::<Vec<_>>(), "kernel {}: the entry point uses bindings {numbers:?}, the definition declares params + {} buffers", k.name, k.buffers.len());
+        let (_, params) = bound[0];
+        assert_eq!(params.space, AddressSpace::Uniform, "kernel {}: binding 0 ({:?}) is not a uniform", k.name, params.name);
+        let size = layouter[params.ty].size as usize;
+        assert_eq!(k.params, size, "kernel {}: params struct of {} bytes, WGSL {:?} is {size}", k.name, k.params, params.name);
+        for ((binding, g), access) in bound[1..].iter().zip(k.buffers) {
+            let AddressSpace::Storage { access: declared } = g.space else { panic!("kernel {}: binding {binding} ({:?}) is not a storage buffer", k.name, g.name) };
+            let read_only = !declared.contains(StorageAccess::STORE);
+            assert_eq!(read_only, *access == Access::Read, "kernel {}: binding {binding} ({:?}) is {declared:?} in the WGSL, {access:?} in the definition", k.name, g.name);
+        }
+    }
+}

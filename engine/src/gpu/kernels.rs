@@ -30,6 +30,9 @@ pub struct KernelDef {
     pub entry: &'static str,
     /// Storage buffers at bindings 1.. in order.
     pub buffers: &'static [Access],
+    /// Size in bytes of its parameter struct (the uniform at binding 0), a `#[repr(C)]` Pod
+    /// struct beside the definition: checked at each dispatch and against the WGSL in the tests.
+    pub params: usize,
 }
 
 impl KernelDef {

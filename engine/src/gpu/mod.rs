@@ -282,11 +282,13 @@ impl Gpu {
         k
     }
 
-    /// Records one dispatch of `def` with `params` (at most 64 words) and `buffers` bound in order
-    /// at bindings 1.. . Nothing runs until [`Gpu::flush`] or a read.
-    pub(crate) fn dispatch(&self, def: &'static KernelDef, params: &[u32], buffers: &[&GpuBuf], groups: [u32; 3]) {
+    /// Records one dispatch of `def` with its parameter struct `params` (at most 256 bytes) and
+    /// `buffers` bound in order at bindings 1.. . Nothing runs until [`Gpu::flush`] or a read.
+    pub(crate) fn dispatch<P: bytemuck::Pod>(&self, def: &'static KernelDef, params: &P, buffers: &[&GpuBuf], groups: [u32; 3]) {
         assert_eq!(buffers.len(), def.buffers.len(), "kernel {} takes {} buffers", def.name, def.buffers.len());
-        assert!(params.len() * 4 <= PARAM_SLOT, "kernel {}: too many parameters", def.name);
+        let params = bytemuck::bytes_of(params);
+        assert_eq!(params.len(), def.params, "kernel {}: parameters of {} bytes for a struct of {}", def.name, params.len(), def.params);
+        assert!(params.len() <= PARAM_SLOT, "kernel {}: too many parameters", def.name);
         if groups.contains(&0) {
             return;
         }
@@ -298,7 +300,7 @@ impl Gpu {
             let mut rec = self.rec.lock().unwrap();
             let slot = rec.dispatches as u32;
             let mut words = [0u8; PARAM_SLOT];
-            words[..params.len() * 4].copy_from_slice(bytemuck::cast_slice(params));
+            words[..params.len()].copy_from_slice(params);
             rec.params.extend_from_slice(&words);
             rec.cmds.push(Cmd::Dispatch { kernel, bind_group, slot, groups });
             rec.dispatches += 1;

@@ -1,17 +1,50 @@
 //! The optimizer's kernels: per-gradient sums of squares, the global-norm clip factor and the
 //! in-place AdamW update, all on the device so a training step needs no read-back.
 
-use super::{f, u};
+use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::{Device, Tensor};
 
-const SUMSQ_PARTIAL: KernelDef = KernelDef { name: "sumsq_partial", files: &["adam.wgsl"], entry: "sumsq_partial", buffers: &[Access::Read, Access::ReadWrite] };
-const CLIP_FACTOR: KernelDef = KernelDef { name: "clip_factor", files: &["adam.wgsl"], entry: "clip_factor", buffers: &[Access::ReadWrite] };
+/// adam.wgsl's `SumSq`: x's sum of squares into acc[slot].
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct SumSqParams {
+    n: u32,
+    slot: u32,
+}
+
+/// adam.wgsl's `Clip`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ClipParams {
+    count: u32,
+    max_norm: f32,
+}
+
+/// adam.wgsl's `Adam`: one step's hyper-parameters, the clip factor at acc[factor_slot].
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AdamParams {
+    n: u32,
+    factor_slot: u32,
+    lr: f32,
+    beta1: f32,
+    beta2: f32,
+    eps: f32,
+    weight_decay: f32,
+    bc1: f32,
+    bc2: f32,
+}
+
+const SUMSQ_PARTIAL: KernelDef =
+    KernelDef { name: "sumsq_partial", files: &["adam.wgsl"], entry: "sumsq_partial", buffers: &[Access::Read, Access::ReadWrite], params: size_of::<SumSqParams>() };
+const CLIP_FACTOR: KernelDef = KernelDef { name: "clip_factor", files: &["adam.wgsl"], entry: "clip_factor", buffers: &[Access::ReadWrite], params: size_of::<ClipParams>() };
 const ADAMW: KernelDef = KernelDef {
     name: "adamw",
     files: &["adam.wgsl"],
     entry: "adamw",
     buffers: &[Access::ReadWrite, Access::ReadWrite, Access::ReadWrite, Access::Read, Access::Read],
+    params: size_of::<AdamParams>(),
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&SUMSQ_PARTIAL, &CLIP_FACTOR, &ADAMW];
 
@@ -37,7 +70,7 @@ impl Device {
                 let s = sumsq_f64(&x.cpu());
                 acc.cpu_mut()[slot] = s as f32;
             }
-            Device::Gpu(g) => g.dispatch(&SUMSQ_PARTIAL, &[u(x.numel()), u(slot)], &[x.buf(), acc.buf()], [1, 1, 1]),
+            Device::Gpu(g) => g.dispatch(&SUMSQ_PARTIAL, &SumSqParams { n: u(x.numel()), slot: u(slot) }, &[x.buf(), acc.buf()], [1, 1, 1]),
         }
     }
 
@@ -52,7 +85,7 @@ impl Device {
                 a[count] = if max_norm > 0.0 { (max_norm as f64 / (norm + 1e-6)).min(1.0) as f32 } else { 1.0 };
                 a[count + 1] = norm as f32;
             }
-            Device::Gpu(g) => g.dispatch(&CLIP_FACTOR, &[u(count), f(max_norm)], &[acc.buf()], [1, 1, 1]),
+            Device::Gpu(g) => g.dispatch(&CLIP_FACTOR, &ClipParams { count: u(count), max_norm }, &[acc.buf()], [1, 1, 1]),
         }
     }
 
@@ -73,7 +106,17 @@ impl Device {
                 }
             }
             Device::Gpu(g) => {
-                let w = [u(p.numel()), u(factor_slot), f(s.lr), f(s.beta1), f(s.beta2), f(s.eps), f(s.weight_decay), f(s.bc1), f(s.bc2)];
+                let w = AdamParams {
+                    n: u(p.numel()),
+                    factor_slot: u(factor_slot),
+                    lr: s.lr,
+                    beta1: s.beta1,
+                    beta2: s.beta2,
+                    eps: s.eps,
+                    weight_decay: s.weight_decay,
+                    bc1: s.bc1,
+                    bc2: s.bc2,
+                };
                 g.dispatch(&ADAMW, &w, &[p.buf(), m.buf(), v.buf(), grad.buf(), acc.buf()], groups_for(p.numel(), WG));
             }
         }

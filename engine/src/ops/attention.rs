@@ -1,33 +1,57 @@
 //! Multi-head softmax attention with key-padding masks given as valid-key counts.
 
-use super::{f, u};
+use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::cpu::{dot, for_chunks2, for_chunks3, math, max, sum, vectorised};
 use crate::{Device, Ids, Tensor};
+
+/// attention.wgsl's `Params`: rows of q, k, v and out are `*_stride` apart, heads start at `*_off`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AttentionParams {
+    batch: u32,
+    heads: u32,
+    lq: u32,
+    lk: u32,
+    dh: u32,
+    q_stride: u32,
+    q_off: u32,
+    k_stride: u32,
+    k_off: u32,
+    v_stride: u32,
+    v_off: u32,
+    o_stride: u32,
+    scale: f32,
+}
+const PARAMS: usize = size_of::<AttentionParams>();
 
 const ATTENTION: KernelDef = KernelDef {
     name: "attention",
     files: &["attention.wgsl"],
     entry: "attention",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite, Access::ReadWrite],
+    params: PARAMS,
 };
 const ATTENTION_DELTA: KernelDef = KernelDef {
     name: "attention_delta",
     files: &["attention.wgsl"],
     entry: "attention_delta",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    params: PARAMS,
 };
 const ATTENTION_BACKWARD_DQ: KernelDef = KernelDef {
     name: "attention_backward_dq",
     files: &["attention.wgsl"],
     entry: "attention_backward_dq",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    params: PARAMS,
 };
 const ATTENTION_BACKWARD_DKV: KernelDef = KernelDef {
     name: "attention_backward_dkv",
     files: &["attention.wgsl"],
     entry: "attention_backward_dkv",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite, Access::ReadWrite],
+    params: PARAMS,
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&ATTENTION, &ATTENTION_DELTA, &ATTENTION_BACKWARD_DQ, &ATTENTION_BACKWARD_DKV];
 
@@ -55,9 +79,23 @@ impl Dims {
         Dims { b, lq, lk, width, heads, dh, scale: 1.0 / (dh as f32).sqrt() }
     }
 
-    fn params(&self) -> [u32; 13] {
+    fn params(&self) -> AttentionParams {
         let w = u(self.width);
-        [u(self.b), u(self.heads), u(self.lq), u(self.lk), u(self.dh), w, 0, w, 0, w, 0, w, f(self.scale)]
+        AttentionParams {
+            batch: u(self.b),
+            heads: u(self.heads),
+            lq: u(self.lq),
+            lk: u(self.lk),
+            dh: u(self.dh),
+            q_stride: w,
+            q_off: 0,
+            k_stride: w,
+            k_off: 0,
+            v_stride: w,
+            v_off: 0,
+            o_stride: w,
+            scale: self.scale,
+        }
     }
 }
 

@@ -4,23 +4,49 @@ use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::{axis, Device, Ids, Tensor};
 
+/// copy.wgsl's `Block`: `count` positions of an axis (of `n_src` / `n_dst`) from `s0` to `d0`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct BlockParams {
+    total: u32,
+    inner: u32,
+    count: u32,
+    n_src: u32,
+    s0: u32,
+    n_dst: u32,
+    d0: u32,
+}
+
+/// copy.wgsl's `Gather` and `Scatter`: rows of `width` by id; `rows` is the table's row count
+/// (gather) or the number of ids (scatter).
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RowsParams {
+    total: u32,
+    width: u32,
+    rows: u32,
+}
+
 const COPY_BLOCK: KernelDef = KernelDef {
     name: "copy_block",
     files: &["copy.wgsl"],
     entry: "copy_block",
     buffers: &[Access::Read, Access::ReadWrite],
+    params: size_of::<BlockParams>(),
 };
 const GATHER_ROWS: KernelDef = KernelDef {
     name: "gather_rows",
     files: &["copy.wgsl"],
     entry: "gather_rows",
     buffers: &[Access::Read, Access::Read, Access::ReadWrite],
+    params: size_of::<RowsParams>(),
 };
 const SCATTER_ROWS_ADD: KernelDef = KernelDef {
     name: "scatter_rows_add",
     files: &["copy.wgsl"],
     entry: "scatter_rows_add",
     buffers: &[Access::Read, Access::Read, Access::ReadWrite],
+    params: size_of::<RowsParams>(),
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&COPY_BLOCK, &GATHER_ROWS, &SCATTER_ROWS_ADD];
 
@@ -46,7 +72,7 @@ impl Device {
             }
             Device::Gpu(g) => {
                 let total = outer * count * inner;
-                let w = [u(total), u(inner), u(count), u(n_src), u(s0), u(n_dst), u(d0)];
+                let w = BlockParams { total: u(total), inner: u(inner), count: u(count), n_src: u(n_src), s0: u(s0), n_dst: u(n_dst), d0: u(d0) };
                 g.dispatch(&COPY_BLOCK, &w, &[src.buf(), dst.buf()], groups_for(total, WG));
             }
         }
@@ -107,7 +133,7 @@ impl Device {
             }
             Device::Gpu(g) => {
                 let total = ids.len() * width;
-                g.dispatch(&GATHER_ROWS, &[u(total), u(width), u(rows)], &[table.buf(), ids.buf(), out.buf()], groups_for(total, WG));
+                g.dispatch(&GATHER_ROWS, &RowsParams { total: u(total), width: u(width), rows: u(rows) }, &[table.buf(), ids.buf(), out.buf()], groups_for(total, WG));
             }
         }
         out
@@ -143,7 +169,7 @@ impl Device {
             }
             Device::Gpu(g) => {
                 let total = rows * width;
-                g.dispatch(&SCATTER_ROWS_ADD, &[u(total), u(width), u(ids.len())], &[d_out.buf(), ids.buf(), out.buf()], groups_for(total, WG));
+                g.dispatch(&SCATTER_ROWS_ADD, &RowsParams { total: u(total), width: u(width), rows: u(ids.len()) }, &[d_out.buf(), ids.buf(), out.buf()], groups_for(total, WG));
             }
         }
         out

@@ -6,17 +6,38 @@ use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::ops::rng::normal_at;
 use crate::{Device, Ids, Tensor};
 
+/// ddpm.wgsl's `Step`: the update at timestep t, its noise from `stream` under the seed.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct StepParams {
+    n: u32,
+    t: u32,
+    stream: u32,
+    seed_lo: u32,
+    seed_hi: u32,
+}
+
+/// ddpm.wgsl's `QSample`: one timestep per `per_seq` elements.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct QSampleParams {
+    n: u32,
+    per_seq: u32,
+}
+
 const DDPM_STEP: KernelDef = KernelDef {
     name: "ddpm_step",
     files: &["rng.wgsl", "ddpm.wgsl"],
     entry: "ddpm_step",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    params: size_of::<StepParams>(),
 };
 const Q_SAMPLE: KernelDef = KernelDef {
     name: "q_sample",
     files: &["rng.wgsl", "ddpm.wgsl"],
     entry: "q_sample",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    params: size_of::<QSampleParams>(),
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&DDPM_STEP, &Q_SAMPLE];
 
@@ -114,7 +135,7 @@ impl Device {
             }
             Device::Gpu(g) => {
                 let n = x.numel();
-                let w = [u(n), u(t), stream, seed as u32, (seed >> 32) as u32];
+                let w = StepParams { n: u(n), t: u(t), stream, seed_lo: seed as u32, seed_hi: (seed >> 32) as u32 };
                 g.dispatch(&DDPM_STEP, &w, &[x.buf(), eps.buf(), table.buf(), out.buf()], groups_for(n, WG));
             }
         }
@@ -146,7 +167,7 @@ impl Device {
             }
             Device::Gpu(g) => {
                 let n = x0.numel();
-                g.dispatch(&Q_SAMPLE, &[u(n), u(per_seq)], &[x0.buf(), eps.buf(), ts.buf(), table.buf(), out.buf()], groups_for(n, WG));
+                g.dispatch(&Q_SAMPLE, &QSampleParams { n: u(n), per_seq: u(per_seq) }, &[x0.buf(), eps.buf(), ts.buf(), table.buf(), out.buf()], groups_for(n, WG));
             }
         }
         out

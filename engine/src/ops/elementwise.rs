@@ -1,27 +1,53 @@
 //! Element-wise ops: fill, affine, GELU (exact erf), SiLU, and add/sub/mul with broadcasting.
 
-use super::{f, u};
+use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::cpu::{math, par_units, vectorised};
 use crate::{Device, Tensor};
+
+/// elementwise.wgsl's `Unary`: op (a `UnaryOp`) on n elements with the affine's (or fill's) a, b.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct UnaryParams {
+    op: u32,
+    n: u32,
+    a: f32,
+    b: f32,
+}
+
+/// elementwise.wgsl's `Binary`: a broadcast plan of at most 8 collapsed axes.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct BinaryParams {
+    op: u32,
+    n: u32,
+    rank: u32,
+    _pad: u32,
+    dims: [u32; 8],
+    sa: [u32; 8],
+    sb: [u32; 8],
+}
 
 const UNARY: KernelDef = KernelDef {
     name: "unary",
     files: &["elementwise.wgsl"],
     entry: "unary",
     buffers: &[Access::Read, Access::ReadWrite],
+    params: size_of::<UnaryParams>(),
 };
 const BINARY: KernelDef = KernelDef {
     name: "binary",
     files: &["elementwise.wgsl"],
     entry: "binary",
     buffers: &[Access::Read, Access::Read, Access::ReadWrite],
+    params: size_of::<BinaryParams>(),
 };
 const UNARY_BACKWARD: KernelDef = KernelDef {
     name: "unary_backward",
     files: &["elementwise.wgsl"],
     entry: "unary_backward",
     buffers: &[Access::Read, Access::Read, Access::ReadWrite],
+    params: size_of::<UnaryParams>(),
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&UNARY, &BINARY, &UNARY_BACKWARD];
 
@@ -48,7 +74,7 @@ pub(crate) fn fill(dev: &Device, t: &Tensor, value: f32) {
         Device::Cpu(_) => t.cpu_mut().iter_mut().for_each(|x| *x = value),
         Device::Gpu(g) => {
             let b = t.buf();
-            g.dispatch(&UNARY, &[UnaryOp::Fill as u32, u(t.numel()), f(value), 0], &[&g.dummy, b], groups_for(t.numel(), WG));
+            g.dispatch(&UNARY, &UnaryParams { op: UnaryOp::Fill as u32, n: u(t.numel()), a: value, b: 0.0 }, &[&g.dummy, b], groups_for(t.numel(), WG));
         }
     }
 }
@@ -68,7 +94,7 @@ impl Device {
                 let xs = x.cpu();
                 par_units(&mut y.cpu_mut(), 1, |at, ys| unary_rows(op, a, b, &xs[at..at + ys.len()], ys));
             }
-            Device::Gpu(g) => g.dispatch(&UNARY, &[op as u32, u(x.numel()), f(a), f(b)], &[x.buf(), y.buf()], groups_for(x.numel(), WG)),
+            Device::Gpu(g) => g.dispatch(&UNARY, &UnaryParams { op: op as u32, n: u(x.numel()), a, b }, &[x.buf(), y.buf()], groups_for(x.numel(), WG)),
         }
         y
     }
@@ -111,7 +137,7 @@ impl Device {
                 let (xs, ds) = (x.cpu(), dy.cpu());
                 par_units(&mut dx.cpu_mut(), 1, |at, o| unary_backward_rows(op, &xs[at..at + o.len()], &ds[at..at + o.len()], o));
             }
-            Device::Gpu(g) => g.dispatch(&UNARY_BACKWARD, &[op as u32, u(x.numel()), 0, 0], &[x.buf(), dy.buf(), dx.buf()], groups_for(x.numel(), WG)),
+            Device::Gpu(g) => g.dispatch(&UNARY_BACKWARD, &UnaryParams { op: op as u32, n: u(x.numel()), a: 0.0, b: 0.0 }, &[x.buf(), dy.buf(), dx.buf()], groups_for(x.numel(), WG)),
         }
         dx
     }
@@ -176,14 +202,12 @@ impl Device {
             }
             Device::Gpu(g) => {
                 let n = out.numel();
-                let mut w = vec![op as u32, u(n), u(plan.dims.len()), 0];
-                for v in [&plan.dims, &plan.sa, &plan.sb] {
+                let axes = |v: &[usize]| {
                     let mut block = [0u32; 8];
-                    for (k, &x) in v.iter().enumerate() {
-                        block[k] = u(x);
-                    }
-                    w.extend_from_slice(&block);
-                }
+                    block.iter_mut().zip(v).for_each(|(b, &x)| *b = u(x));
+                    block
+                };
+                let w = BinaryParams { op: op as u32, n: u(n), rank: u(plan.dims.len()), _pad: 0, dims: axes(&plan.dims), sa: axes(&plan.sa), sb: axes(&plan.sb) };
                 g.dispatch(&BINARY, &w, &[a.buf(), b.buf(), out.buf()], groups_for(n, WG));
             }
         }

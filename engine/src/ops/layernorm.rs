@@ -1,27 +1,41 @@
 //! Layer norm over the last axis, with optional gain and bias.
 
-use super::{f, u};
+use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::cpu::{dot, for_chunks, par_units2, sum, sum_sq_dev, vectorised, MIN_CHUNK};
 use crate::{Device, Tensor};
+
+/// layernorm.wgsl's `Params` (eps unused backward; `affine`: gain and bias given).
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct LayerNormParams {
+    rows: u32,
+    width: u32,
+    eps: f32,
+    affine: u32,
+}
+const PARAMS: usize = size_of::<LayerNormParams>();
 
 const LAYERNORM: KernelDef = KernelDef {
     name: "layernorm",
     files: &["layernorm.wgsl"],
     entry: "layernorm",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite, Access::ReadWrite],
+    params: PARAMS,
 };
 const LAYERNORM_BACKWARD_DX: KernelDef = KernelDef {
     name: "layernorm_backward_dx",
     files: &["layernorm.wgsl"],
     entry: "layernorm_backward_dx",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    params: PARAMS,
 };
 const LAYERNORM_BACKWARD_PARAMS: KernelDef = KernelDef {
     name: "layernorm_backward_params",
     files: &["layernorm.wgsl"],
     entry: "layernorm_backward_params",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite, Access::ReadWrite],
+    params: PARAMS,
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&LAYERNORM, &LAYERNORM_BACKWARD_DX, &LAYERNORM_BACKWARD_PARAMS];
 
@@ -56,7 +70,7 @@ impl Device {
                 };
                 gpu.dispatch(
                     &LAYERNORM,
-                    &[u(rows), u(width), f(eps), affine.is_some() as u32],
+                    &LayerNormParams { rows: u(rows), width: u(width), eps, affine: affine.is_some() as u32 },
                     &[x.buf(), g, b, y.buf(), stats.buf()],
                     groups_for(rows, WG),
                 );
@@ -102,7 +116,7 @@ impl Device {
                 }
             }
             Device::Gpu(gpu) => {
-                let w = [u(rows), u(width), 0, gain.is_some() as u32];
+                let w = LayerNormParams { rows: u(rows), width: u(width), eps: 0.0, affine: gain.is_some() as u32 };
                 let g = gain.map(|g| g.buf()).unwrap_or(&gpu.dummy);
                 gpu.dispatch(&LAYERNORM_BACKWARD_DX, &w, &[x.buf(), g, stats.buf(), dy.buf(), dx.buf()], groups_for(rows, WG));
                 if let Some((pg, pb)) = &params {

@@ -10,23 +10,64 @@ use crate::gpu::{groups_for, Access, GpuBuf, KernelDef, MatmulVariant, WG};
 use crate::{Device, Gpu, Tensor};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+/// matmul.wgsl's `PackParams`: a strided [batch, rows, cols] matrix copied to dense rows of vec4s.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PackParams {
+    rows: u32,
+    cols: u32,
+    batch: u32,
+    cols4: u32,
+    rs: u32,
+    cs: u32,
+    bs: u32,
+    _pad: u32,
+}
+
 const PACK: KernelDef = KernelDef {
     name: "matmul_pack",
     files: &["matmul.wgsl"],
     entry: "matmul_pack",
     buffers: &[Access::Read, Access::ReadWrite],
+    params: size_of::<PackParams>(),
 };
 const TRANSPOSE: KernelDef = KernelDef {
     name: "matmul_transpose",
     files: &["matmul.wgsl"],
     entry: "matmul_transpose",
     buffers: &[Access::Read, Access::ReadWrite],
+    params: size_of::<PackParams>(),
 };
+
+/// matmul.wgsl's `Params`, shared by both variants (each reads its own strides).
+#[repr(C)]
+#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct MatmulParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    has_bias: u32,
+    /// `matmul_tiled`: element strides of A and B.
+    a_rs: u32,
+    a_cs: u32,
+    a_bs: u32,
+    _p0: u32,
+    b_rs: u32,
+    b_cs: u32,
+    b_bs: u32,
+    _p1: u32,
+    /// `matmul_reg`: vec4 strides of A^T and B.
+    lda4: u32,
+    a_bs4: u32,
+    ldb4: u32,
+    b_bs4: u32,
+}
+
 /// `matmul_reg` with tiles of 16, 8 and 4 rows (x 8 columns) per invocation.
 const REGISTER: [KernelDef; 3] = [
-    KernelDef { name: "matmul_reg16", files: &["matmul.wgsl"], entry: "matmul_reg16", buffers: REG_BUFFERS },
-    KernelDef { name: "matmul_reg8", files: &["matmul.wgsl"], entry: "matmul_reg8", buffers: REG_BUFFERS },
-    KernelDef { name: "matmul_reg4", files: &["matmul.wgsl"], entry: "matmul_reg4", buffers: REG_BUFFERS },
+    KernelDef { name: "matmul_reg16", files: &["matmul.wgsl"], entry: "matmul_reg16", buffers: REG_BUFFERS, params: size_of::<MatmulParams>() },
+    KernelDef { name: "matmul_reg8", files: &["matmul.wgsl"], entry: "matmul_reg8", buffers: REG_BUFFERS, params: size_of::<MatmulParams>() },
+    KernelDef { name: "matmul_reg4", files: &["matmul.wgsl"], entry: "matmul_reg4", buffers: REG_BUFFERS, params: size_of::<MatmulParams>() },
 ];
 const REG_BUFFERS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::ReadWrite];
 const TILED: KernelDef = KernelDef {
@@ -34,6 +75,7 @@ const TILED: KernelDef = KernelDef {
     files: &["matmul.wgsl"],
     entry: "matmul_tiled",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    params: size_of::<MatmulParams>(),
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&PACK, &TRANSPOSE, &REGISTER[0], &REGISTER[1], &REGISTER[2], &TILED];
 
@@ -113,9 +155,8 @@ impl Device {
 }
 
 fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&GpuBuf>, c: &GpuBuf) {
-    let has_bias = bias.is_some() as u32;
+    let base = MatmulParams { m: u(g.m), n: u(g.n), k: u(g.k), has_bias: bias.is_some() as u32, ..Default::default() };
     let bias = bias.unwrap_or(&gpu.dummy);
-    let (m, n, k) = (u(g.m), u(g.n), u(g.k));
     match gpu.matmul_variant() {
         MatmulVariant::Register => {
             let tm = register_tile_rows(g.batch, g.m, g.n);
@@ -138,15 +179,15 @@ fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&Gpu
                 packed_b = pack(gpu, b, if shared { 1 } else { g.batch }, g.k, g.n, g.n.next_multiple_of(4), g.b_rs, g.b_cs, g.b_bs);
                 (&packed_b, g.n.div_ceil(4), if shared { 0 } else { g.k * g.n.div_ceil(4) })
             };
-            let w = [m, n, k, has_bias, 0, 0, 0, 0, 0, 0, 0, 0, u(lda4), u(a_bs4), u(ldb4), u(b_bs4)];
             let kernel = &REGISTER[REG_TILES.iter().position(|&(rows, _)| rows == tm).unwrap()];
+            let p = MatmulParams { lda4: u(lda4), a_bs4: u(a_bs4), ldb4: u(ldb4), b_bs4: u(b_bs4), ..base };
             let groups = [u(g.n.div_ceil(REG_TN * REG_WG)), u(g.m.div_ceil(tm)), u(g.batch)];
-            gpu.dispatch(kernel, &w, &[at, bq, bias, c], groups);
+            gpu.dispatch(kernel, &p, &[at, bq, bias, c], groups);
         }
         MatmulVariant::Tiled => {
-            let w = [m, n, k, has_bias, u(g.a_rs), u(g.a_cs), u(g.a_bs), 0, u(g.b_rs), u(g.b_cs), u(g.b_bs), 0];
+            let p = MatmulParams { a_rs: u(g.a_rs), a_cs: u(g.a_cs), a_bs: u(g.a_bs), b_rs: u(g.b_rs), b_cs: u(g.b_cs), b_bs: u(g.b_bs), ..base };
             let groups = [u(g.n.div_ceil(TILE)), u(g.m.div_ceil(TILE)), u(g.batch)];
-            gpu.dispatch(&TILED, &w, &[a, b, bias, c], groups);
+            gpu.dispatch(&TILED, &p, &[a, b, bias, c], groups);
         }
     }
 }
@@ -183,7 +224,7 @@ pub fn register_tile_rows(batch: usize, m: usize, n: usize) -> usize {
 fn pack(gpu: &Gpu, src: &GpuBuf, batch: usize, rows: usize, cols: usize, padded: usize, rs: usize, cs: usize, bs: usize) -> GpuBuf {
     let cols4 = padded / 4;
     let out = gpu.alloc(16 * (batch * rows * cols4) as u64, &|| format!("matmul operand packed to [{batch}, {rows}, {}]", 4 * cols4));
-    let w = [u(rows), u(cols), u(batch), u(cols4), u(rs), u(cs), u(bs), 0];
+    let w = PackParams { rows: u(rows), cols: u(cols), batch: u(batch), cols4: u(cols4), rs: u(rs), cs: u(cs), bs: u(bs), _pad: 0 };
     if rs == 1 && cs == rows && rows.is_multiple_of(4) {
         gpu.dispatch(&TRANSPOSE, &w, &[src, &out], groups_for(batch * rows / 4 * cols4, WG));
         return out;

@@ -12,11 +12,6 @@ pub mod modulate;
 pub mod reduce;
 pub mod rng;
 
-/// f32 parameter as a uniform word.
-pub(crate) fn f(x: f32) -> u32 {
-    x.to_bits()
-}
-
 /// usize parameter as a uniform word (shapes are checked to fit when tensors are made).
 pub(crate) fn u(x: usize) -> u32 {
     u32::try_from(x).expect("size above u32")

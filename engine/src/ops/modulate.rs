@@ -7,23 +7,36 @@ use crate::cpu::{math, vectorised};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::{Device, Tensor};
 
+/// modulate.wgsl's `Dims`: n items over sequences of `len` positions of `width` values.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct DimsParams {
+    n: u32,
+    len: u32,
+    width: u32,
+}
+const PARAMS: usize = size_of::<DimsParams>();
+
 const FORWARD: KernelDef = KernelDef {
     name: "scale_shift_silu",
     files: &["modulate.wgsl"],
     entry: "scale_shift_silu",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    params: PARAMS,
 };
 const BACKWARD_INPUT: KernelDef = KernelDef {
     name: "scale_shift_silu_backward_input",
     files: &["modulate.wgsl"],
     entry: "scale_shift_silu_backward_input",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    params: PARAMS,
 };
 const BACKWARD_PARAMS: KernelDef = KernelDef {
     name: "scale_shift_silu_backward_params",
     files: &["modulate.wgsl"],
     entry: "scale_shift_silu_backward_params",
     buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite, Access::ReadWrite],
+    params: PARAMS,
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&FORWARD, &BACKWARD_INPUT, &BACKWARD_PARAMS];
 
@@ -53,7 +66,7 @@ impl Device {
             }
             Device::Gpu(g) => {
                 let n = y.numel();
-                g.dispatch(&FORWARD, &[u(n), u(l), u(d)], &[y.buf(), scale.buf(), shift.buf(), out.buf()], groups_for(n, WG));
+                g.dispatch(&FORWARD, &DimsParams { n: u(n), len: u(l), width: u(d) }, &[y.buf(), scale.buf(), shift.buf(), out.buf()], groups_for(n, WG));
             }
         }
         out
@@ -78,8 +91,8 @@ impl Device {
             Device::Gpu(g) => {
                 let n = y.numel();
                 let ins = [y.buf(), scale.buf(), shift.buf(), dout.buf()];
-                g.dispatch(&BACKWARD_INPUT, &[u(n), u(l), u(d)], &[&ins[..], &[dy.buf()]].concat(), groups_for(n, WG));
-                g.dispatch(&BACKWARD_PARAMS, &[u(s * d), u(l), u(d)], &[&ins[..], &[dscale.buf(), dshift.buf()]].concat(), groups_for(s * d, WG));
+                g.dispatch(&BACKWARD_INPUT, &DimsParams { n: u(n), len: u(l), width: u(d) }, &[&ins[..], &[dy.buf()]].concat(), groups_for(n, WG));
+                g.dispatch(&BACKWARD_PARAMS, &DimsParams { n: u(s * d), len: u(l), width: u(d) }, &[&ins[..], &[dscale.buf(), dshift.buf()]].concat(), groups_for(s * d, WG));
             }
         }
         (dy, dscale, dshift)

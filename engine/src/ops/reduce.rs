@@ -4,17 +4,37 @@ use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::{axis, Device, Tensor};
 
+/// reduce.wgsl's `Reduce`: [outer, n, inner] summed (or averaged) over n; total = outer · inner.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ReduceParams {
+    total: u32,
+    n: u32,
+    inner: u32,
+    mean: u32,
+}
+
+/// reduce.wgsl's `Rows`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RowsParams {
+    rows: u32,
+    width: u32,
+}
+
 const REDUCE_AXIS: KernelDef = KernelDef {
     name: "reduce_axis",
     files: &["reduce.wgsl"],
     entry: "reduce_axis",
     buffers: &[Access::Read, Access::ReadWrite],
+    params: size_of::<ReduceParams>(),
 };
 const SOFTMAX_ROWS: KernelDef = KernelDef {
     name: "softmax_rows",
     files: &["reduce.wgsl"],
     entry: "softmax_rows",
     buffers: &[Access::Read, Access::ReadWrite],
+    params: size_of::<RowsParams>(),
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&REDUCE_AXIS, &SOFTMAX_ROWS];
 
@@ -43,7 +63,7 @@ impl Device {
             }
             Device::Gpu(g) => {
                 let total = outer * inner;
-                g.dispatch(&REDUCE_AXIS, &[u(total), u(n), u(inner), mean as u32], &[x.buf(), out.buf()], groups_for(total, WG));
+                g.dispatch(&REDUCE_AXIS, &ReduceParams { total: u(total), n: u(n), inner: u(inner), mean: mean as u32 }, &[x.buf(), out.buf()], groups_for(total, WG));
             }
         }
         out
@@ -68,7 +88,7 @@ impl Device {
                     }
                 }
             }
-            Device::Gpu(g) => g.dispatch(&SOFTMAX_ROWS, &[u(rows), u(width)], &[x.buf(), out.buf()], groups_for(rows, WG)),
+            Device::Gpu(g) => g.dispatch(&SOFTMAX_ROWS, &RowsParams { rows: u(rows), width: u(width) }, &[x.buf(), out.buf()], groups_for(rows, WG)),
         }
         out
     }

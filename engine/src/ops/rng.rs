@@ -5,8 +5,18 @@ use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::tensor::IdData;
 use crate::{Device, Ids, Tensor};
 
-const RAND_U32: KernelDef = KernelDef { name: "rand_u32", files: &["rng.wgsl"], entry: "rand_u32", buffers: &[Access::ReadWrite] };
-const RANDN: KernelDef = KernelDef { name: "randn", files: &["rng.wgsl"], entry: "randn", buffers: &[Access::ReadWrite] };
+/// rng.wgsl's `Params`: counters 0..n of one stream under a 64-bit seed.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RngParams {
+    n: u32,
+    stream: u32,
+    seed_lo: u32,
+    seed_hi: u32,
+}
+
+const RAND_U32: KernelDef = KernelDef { name: "rand_u32", files: &["rng.wgsl"], entry: "rand_u32", buffers: &[Access::ReadWrite], params: size_of::<RngParams>() };
+const RANDN: KernelDef = KernelDef { name: "randn", files: &["rng.wgsl"], entry: "randn", buffers: &[Access::ReadWrite], params: size_of::<RngParams>() };
 pub(crate) const KERNELS: &[&KernelDef] = &[&RAND_U32, &RANDN];
 
 /// pcg4d of Jarzynski & Olano (2020), the same arithmetic as rng.wgsl.
@@ -89,8 +99,8 @@ impl Device {
                 crate::cpu::par_units(&mut out.cpu_mut(), 1, |at, o| normals(at, stream, seed, o));
             }
             Device::Gpu(g) => {
-                let (lo, hi) = seed_words(seed);
-                g.dispatch(&RANDN, &[u(n), stream, lo, hi], &[out.buf()], groups_for(n, WG));
+                let (seed_lo, seed_hi) = seed_words(seed);
+                g.dispatch(&RANDN, &RngParams { n: u(n), stream, seed_lo, seed_hi }, &[out.buf()], groups_for(n, WG));
             }
         }
         out
@@ -107,8 +117,8 @@ impl Device {
             }
             Device::Gpu(g) => {
                 let buf = g.alloc(16 * n as u64, &|| format!("{n} random words"));
-                let (lo, hi) = seed_words(seed);
-                g.dispatch(&RAND_U32, &[u(n), stream, lo, hi], &[&buf], groups_for(n, WG));
+                let (seed_lo, seed_hi) = seed_words(seed);
+                g.dispatch(&RAND_U32, &RngParams { n: u(n), stream, seed_lo, seed_hi }, &[&buf], groups_for(n, WG));
                 Ids::from_data(4 * n, IdData::Gpu(buf, g.clone()))
             }
         }
