@@ -19,9 +19,19 @@ struct Params {
     // matmul_reg: vec4s per row and per batch entry of A^T [K, M padded to whole tiles] and of
     // B [K, N padded to 4] (a batch stride of 0 shares B).
     lda4: u32, a_bs4: u32, ldb4: u32, b_bs4: u32,
+    // Output tiles along N and M, and batch entries: see `tile_of`.
+    tiles_n: u32, tiles_m: u32, batch: u32, _p2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+
+// The (N tile, M tile, batch entry) of a workgroup. The dispatch is the flat list of all tiles
+// folded over x, y and z (WebGPU allows 65535 workgroups per axis, fewer than a large batch
+// needs), so the list may end in spare workgroups, whose batch entry is past the last.
+fn tile_of(wg: vec3<u32>, nwg: vec3<u32>) -> vec3<u32> {
+    let i = wg.x + nwg.x * (wg.y + nwg.y * wg.z);
+    return vec3(i % p.tiles_n, (i / p.tiles_n) % p.tiles_m, i / (p.tiles_n * p.tiles_m));
+}
 
 // ---- packing ----
 
@@ -146,7 +156,10 @@ fn store_tile(acc: ptr<function, array<vec4<f32>, 32>>, rows: u32, wg: vec3<u32>
 }
 
 @compute @workgroup_size(16)
-fn matmul_reg16(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id) wg: vec3<u32>) {
+fn matmul_reg16(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                @builtin(num_workgroups) nwg: vec3<u32>) {
+    let wg = tile_of(wid, nwg);
+    if (wg.z >= p.batch) { return; }
     let ib = b_cols(wg, lane);
     var acc: array<vec4<f32>, 32>;
     var ka = wg.z * p.a_bs4 + wg.y * 4u;
@@ -169,7 +182,10 @@ fn matmul_reg16(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_i
 }
 
 @compute @workgroup_size(16)
-fn matmul_reg8(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id) wg: vec3<u32>) {
+fn matmul_reg8(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                @builtin(num_workgroups) nwg: vec3<u32>) {
+    let wg = tile_of(wid, nwg);
+    if (wg.z >= p.batch) { return; }
     let ib = b_cols(wg, lane);
     var acc: array<vec4<f32>, 32>;
     var ka = wg.z * p.a_bs4 + wg.y * 2u;
@@ -188,7 +204,10 @@ fn matmul_reg8(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id
 }
 
 @compute @workgroup_size(16)
-fn matmul_reg4(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id) wg: vec3<u32>) {
+fn matmul_reg4(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                @builtin(num_workgroups) nwg: vec3<u32>) {
+    let wg = tile_of(wid, nwg);
+    if (wg.z >= p.batch) { return; }
     let ib = b_cols(wg, lane);
     var acc: array<vec4<f32>, 32>;
     var ka = wg.z * p.a_bs4 + wg.y;
@@ -221,7 +240,9 @@ var<workgroup> sb: array<array<f32, 65>, 16>;
 
 @compute @workgroup_size(16, 16)
 fn matmul_tiled(@builtin(local_invocation_index) li: u32, @builtin(local_invocation_id) lid: vec3<u32>,
-                @builtin(workgroup_id) wg: vec3<u32>) {
+                @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let wg = tile_of(wid, nwg);
+    if (wg.z >= p.batch) { return; }
     let m_base = wg.y * 64u;
     let n_base = wg.x * 64u;
     let bi = wg.z;

@@ -118,6 +118,29 @@ impl Device {
         }
     }
 
+    /// The most f32 values one tensor may hold here: on the GPU the storage binding limit
+    /// (128 MiB under WebGPU's defaults), on the CPU what one allocation can address.
+    pub fn max_tensor_elements(&self) -> usize {
+        match self {
+            Device::Cpu(_) => isize::MAX as usize / 4,
+            Device::Gpu(g) => (g.limits.max_storage_buffer_binding_size / 4) as usize,
+        }
+    }
+
+    /// Whether a tensor of `shape` can be made here. Sizes a user picks are checked with this
+    /// where the work is planned, before any op runs: an op asked for a larger tensor panics.
+    pub fn check_tensor_size(&self, shape: &[usize]) -> Result<(), Error> {
+        let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        match n {
+            Some(n) if n <= self.max_tensor_elements() => Ok(()),
+            _ => Err(Error::Invalid(format!(
+                "a tensor of shape {shape:?} needs {:.1} MiB, above the device's storage binding limit of {} MiB",
+                shape.iter().map(|&d| d as f64).product::<f64>() * 4.0 / (1 << 20) as f64,
+                self.max_tensor_elements() >> 18
+            ))),
+        }
+    }
+
     pub fn zeros(&self, shape: &[usize]) -> Tensor {
         self.full(shape, 0.0)
     }

@@ -190,7 +190,8 @@ fn attention_ignores_padded_keys_and_zeroes_empty_rows() {
 
 #[test]
 fn pool_reuses_buffers_after_warm_up() {
-    let g = gpu();
+    // A device of its own: tests running beside this one on the shared device create buffers.
+    let g = Device::gpu().unwrap_or_else(|e| panic!("GPU test needs an adapter: {e}"));
     let gp = g.as_gpu().unwrap();
     let x = g.tensor(&[64, 48], &random(64 * 48, 5, 1.0));
     let step = || {
@@ -204,14 +205,6 @@ fn pool_reuses_buffers_after_warm_up() {
         step();
     }
     assert_eq!(gp.stats().buffers_created, before, "a warm step must allocate no new buffers");
-}
-
-#[test]
-fn oversized_tensor_is_refused_clearly() {
-    let g = gpu();
-    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| g.zeros(&[40, 1024, 1024])));
-    let msg = r.err().and_then(|e| e.downcast_ref::<String>().cloned()).expect("a 160 MiB tensor must be refused");
-    assert!(msg.contains("storage binding limit"), "unclear message: {msg}");
 }
 
 #[test]

@@ -437,6 +437,17 @@ impl Gpu {
     }
 }
 
+/// Workgroups [x, y, z], each at most 65535 (WebGPU's default per axis), covering a flat list of
+/// `n` workgroups; kernels decode x + X (y + Y z) and skip the spare ones at the end.
+pub fn fold_groups(n: usize) -> [u32; 3] {
+    const MAX: usize = 65535;
+    let x = n.min(MAX);
+    let y = n.div_ceil(x.max(1)).min(MAX);
+    let z = n.div_ceil((x * y).max(1));
+    assert!(z <= MAX, "{n} workgroups are more than one dispatch can hold");
+    [x as u32, y as u32, z as u32]
+}
+
 /// Workgroup counts covering `n` items with `per_group` items each; past 65535 groups the count
 /// folds into y (kernels compute `gid.x + gid.y * num_workgroups.x * WG`).
 pub fn groups_for(n: usize, per_group: u32) -> [u32; 3] {

@@ -6,7 +6,7 @@
 //! which reads any strides directly.
 
 use super::u;
-use crate::gpu::{groups_for, Access, GpuBuf, KernelDef, MatmulVariant, WG};
+use crate::gpu::{fold_groups, groups_for, Access, GpuBuf, KernelDef, MatmulVariant, WG};
 use crate::{Device, Gpu, Tensor};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -61,6 +61,11 @@ struct MatmulParams {
     a_bs4: u32,
     ldb4: u32,
     b_bs4: u32,
+    /// The tile grid, dispatched folded (see `tile_of` in the shader).
+    tiles_n: u32,
+    tiles_m: u32,
+    batch: u32,
+    _p2: u32,
 }
 
 /// `matmul_reg` with tiles of 16, 8 and 4 rows (x 8 columns) per invocation.
@@ -155,8 +160,10 @@ impl Device {
 }
 
 fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&GpuBuf>, c: &GpuBuf) {
-    let base = MatmulParams { m: u(g.m), n: u(g.n), k: u(g.k), has_bias: bias.is_some() as u32, ..Default::default() };
+    let base = MatmulParams { m: u(g.m), n: u(g.n), k: u(g.k), has_bias: bias.is_some() as u32, batch: u(g.batch), ..Default::default() };
     let bias = bias.unwrap_or(&gpu.dummy);
+    // One workgroup per output tile, the grid folded into at most 65535 per axis.
+    let grid = |tiles_n: usize, tiles_m: usize| (u(tiles_n), u(tiles_m), fold_groups(tiles_n * tiles_m * g.batch));
     match gpu.matmul_variant() {
         MatmulVariant::Register => {
             let tm = register_tile_rows(g.batch, g.m, g.n);
@@ -180,13 +187,13 @@ fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&Gpu
                 (&packed_b, g.n.div_ceil(4), if shared { 0 } else { g.k * g.n.div_ceil(4) })
             };
             let kernel = &REGISTER[REG_TILES.iter().position(|&(rows, _)| rows == tm).unwrap()];
-            let p = MatmulParams { lda4: u(lda4), a_bs4: u(a_bs4), ldb4: u(ldb4), b_bs4: u(b_bs4), ..base };
-            let groups = [u(g.n.div_ceil(REG_TN * REG_WG)), u(g.m.div_ceil(tm)), u(g.batch)];
+            let (tiles_n, tiles_m, groups) = grid(g.n.div_ceil(REG_TN * REG_WG), g.m.div_ceil(tm));
+            let p = MatmulParams { lda4: u(lda4), a_bs4: u(a_bs4), ldb4: u(ldb4), b_bs4: u(b_bs4), tiles_n, tiles_m, ..base };
             gpu.dispatch(kernel, &p, &[at, bq, bias, c], groups);
         }
         MatmulVariant::Tiled => {
-            let p = MatmulParams { a_rs: u(g.a_rs), a_cs: u(g.a_cs), a_bs: u(g.a_bs), b_rs: u(g.b_rs), b_cs: u(g.b_cs), b_bs: u(g.b_bs), ..base };
-            let groups = [u(g.n.div_ceil(TILE)), u(g.m.div_ceil(TILE)), u(g.batch)];
+            let (tiles_n, tiles_m, groups) = grid(g.n.div_ceil(TILE), g.m.div_ceil(TILE));
+            let p = MatmulParams { a_rs: u(g.a_rs), a_cs: u(g.a_cs), a_bs: u(g.a_bs), b_rs: u(g.b_rs), b_cs: u(g.b_cs), b_bs: u(g.b_bs), tiles_n, tiles_m, ..base };
             gpu.dispatch(&TILED, &p, &[a, b, bias, c], groups);
         }
     }
