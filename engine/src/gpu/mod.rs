@@ -22,6 +22,8 @@ const PARAM_SLOTS: usize = 4096;
 pub const WG: u32 = 64;
 /// WebGPU's default `maxStorageBuffersPerShaderStage`, the most any kernel may bind.
 pub const WEBGPU_STORAGE_BUFFERS_PER_STAGE: u32 = 8;
+/// WebGPU's default `maxStorageBufferBindingSize`: the largest tensor a browser can bind.
+pub const WEBGPU_MAX_BINDING_BYTES: u64 = 128 << 20;
 
 /// What the matmul dispatcher picks: lavapipe wants register blocking, real GPUs shared memory.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -17,6 +17,7 @@ pub use config::{Arch, Config, MOTION_DIM, STATE_DIM, TEXT_IN};
 pub use params::{Init, Params, SplitMix};
 
 use anyhow::{bail, Result};
+use engine::gpu::WEBGPU_MAX_BINDING_BYTES;
 use engine::{Device, Ids, Tape, Tensor, Var};
 use params::{Linear, Norm, P};
 
@@ -34,7 +35,7 @@ struct Attn {
 }
 
 /// emb -> SiLU -> Linear -> (scale, shift); h' = LN(y)(1 + scale) + shift -> SiLU -> zero Linear.
-/// The emb Linears of all sub-layers are applied as one fused matmul ([`Denoiser::prepare`]).
+/// The emb Linears of all sub-layers are applied as one fused matmul per part ([`Denoiser::prepare`]).
 struct Style {
     emb: Linear,
     norm: Norm,
@@ -93,10 +94,11 @@ pub struct TextContext {
 
 /// Weights combined once per step (training) or once per sample (sampling).
 pub struct Prepared {
-    /// Every sub-layer's stylization emb Linear side by side: [E, blocks·sublayers·2D], and its
-    /// bias plus 1 on the scale columns, so that the product gives (1 + scale, shift) directly.
-    style_w: Var,
-    style_b: Var,
+    /// The stylization emb Linears of consecutive sub-layers side by side, `per_part` of them
+    /// per part: [E, per_part·2D], and its bias plus 1 on the scale columns, so that the product
+    /// gives (1 + scale, shift) directly.
+    style: Vec<(Var, Var)>,
+    per_part: usize,
 }
 
 /// Key-padding counts and, for `single`, the packing of both persons into one sequence.
@@ -217,16 +219,34 @@ impl Denoiser {
         s
     }
 
-    /// Concatenates the stylization emb Linears so a step projects them all in one matmul.
+    /// Stylised sub-layers whose emb Linears are fused into one weight: all of them, unless
+    /// that weight would pass WebGPU's binding limit (`paper`: 32 x [2048, 1024] is 256 MiB),
+    /// then as many as split them evenly into parts within it. The same on every backend.
+    pub fn style_sublayers_per_part(&self) -> usize {
+        let total = self.styles().len();
+        let per_sublayer = self.cfg.emb() * 2 * self.cfg.d;
+        let fit = (WEBGPU_MAX_BINDING_BYTES as usize / 4 / per_sublayer).clamp(1, total.max(1));
+        total.div_ceil(total.div_ceil(fit).max(1))
+    }
+
+    /// Concatenates the stylization emb Linears so a step projects them all in one matmul per
+    /// part (one part for tiny and small, two for paper).
     pub fn prepare(&self, tape: &Tape, v: &[Var]) -> Prepared {
         let styles = self.styles();
-        let ws: Vec<&Var> = styles.iter().map(|s| &v[s.emb.w]).collect();
-        let bs: Vec<&Var> = styles.iter().map(|s| &v[s.emb.b]).collect();
-        // The "1 +" of every (1 + scale) folded into the fused bias once, not per sub-layer.
+        let per_part = self.style_sublayers_per_part();
         let d = self.cfg.d;
-        let ones: Vec<f32> = (0..styles.len() * 2 * d).map(|i| if i % (2 * d) < d { 1.0 } else { 0.0 }).collect();
-        let ones = tape.constant(&tape.device().tensor(&[ones.len()], &ones));
-        Prepared { style_w: tape.concat(&ws, 1), style_b: tape.add(&tape.concat(&bs, 0), &ones) }
+        let style = styles
+            .chunks(per_part)
+            .map(|part| {
+                let ws: Vec<&Var> = part.iter().map(|s| &v[s.emb.w]).collect();
+                let bs: Vec<&Var> = part.iter().map(|s| &v[s.emb.b]).collect();
+                // The "1 +" of every (1 + scale) folded into the fused bias once, not per sub-layer.
+                let ones: Vec<f32> = (0..part.len() * 2 * d).map(|i| if i % (2 * d) < d { 1.0 } else { 0.0 }).collect();
+                let ones = tape.constant(&tape.device().tensor(&[ones.len()], &ones));
+                (tape.concat(&ws, 1), tape.add(&tape.concat(&bs, 0), &ones))
+            })
+            .collect();
+        Prepared { style, per_part }
     }
 
     fn lin(&self, tape: &Tape, v: &[Var], l: &Linear, x: &Var) -> Var {
@@ -324,8 +344,9 @@ impl Denoiser {
 
         let temb = self.lin(tape, v, &self.time2, &tape.silu(&self.lin(tape, v, &self.time1, time)));
         let emb = tape.add(&text.emb, &temb);
-        // Every sub-layer's (scale, shift) for this step in one product.
-        let style = tape.matmul(&tape.silu(&emb), &prep.style_w, false, false, Some(&prep.style_b));
+        // Every sub-layer's (scale, shift) for this step in one product per part.
+        let emb = tape.silu(&emb);
+        let style: Vec<Var> = prep.style.iter().map(|(w, b)| tape.matmul(&emb, w, false, false, Some(b))).collect();
 
         // Tokens: the state token, then the frames with learned positions.
         let hs = tape.reshape(&self.lin(tape, v, &self.state_in, state), &[b2, 1, d]);
@@ -341,8 +362,9 @@ impl Denoiser {
 
         let mut slot = 0;
         let mut styled = |tape: &Tape, s: &Style, y: &Var| -> Var {
-            let scale1 = tape.reshape(&tape.slice(&style, 1, slot * 2 * d, d), &[rows, 1, d]);
-            let shift = tape.reshape(&tape.slice(&style, 1, slot * 2 * d + d, d), &[rows, 1, d]);
+            let (part, at) = (&style[slot / prep.per_part], (slot % prep.per_part) * 2 * d);
+            let scale1 = tape.reshape(&tape.slice(part, 1, at, d), &[rows, 1, d]);
+            let shift = tape.reshape(&tape.slice(part, 1, at + d, d), &[rows, 1, d]);
             slot += 1;
             self.lin(tape, v, &s.out, &tape.scale_shift_silu(&self.norm(tape, v, &s.norm, y), &scale1, &shift))
         };
