@@ -1,5 +1,6 @@
 //! The denoiser at the device's size limits: `paper` runs within WebGPU's default limits (its
-//! forward pass, loss and gradients on the GPU equal the CPU's).
+//! forward pass, loss and gradients on the GPU equal the CPU's), and batch sizes are planned
+//! against the device before any op runs.
 
 use duet_tests::{assert_close, cpu, gpu, random};
 use engine::gpu::WEBGPU_MAX_BINDING_BYTES;
@@ -73,4 +74,24 @@ fn the_fused_stylization_weight_stays_within_webgpu_binding_limits() {
             assert_eq!(total.div_ceil(per), parts, "{name} {arch}: {per} of {total} sub-layers per part");
         }
     }
+}
+
+#[test]
+fn batches_are_planned_against_the_device() {
+    let (g, c) = (gpu(), cpu());
+    let m = Denoiser::build(&g, &Config::named("tiny").unwrap(), Arch::Twin);
+    let most = m.max_batch(&g, 60, 20);
+    // tiny's widest frame tensor is the 263 motion features: 128 MiB holds ~127 k rows of 61 x 2.
+    assert!((1000..1100).contains(&most), "tiny at 60 frames: {most} interactions fit");
+    m.check_batch(&g, most, 60, 20, "--count").unwrap();
+    let err = m.check_batch(&g, most + 1, 60, 20, "--count").unwrap_err().to_string();
+    assert!(err.contains("frame activations") && err.contains(&format!("--count {most} or less")), "{err}");
+    // The CPU has no binding limit.
+    Denoiser::build(&c, &Config::named("tiny").unwrap(), Arch::Twin).check_batch(&c, most + 1, 60, 20, "--count").unwrap();
+    // When not even one interaction fits, the error names the frames or the text instead.
+    let err = m.check_batch(&g, 1, 1 << 20, 20, "--batch").unwrap_err().to_string();
+    assert!(err.contains("--frames") && !err.contains("--batch"), "{err}");
+    let err = m.check_batch(&g, 1, 60, 1 << 20, "--batch").unwrap_err().to_string();
+    assert!(err.contains("text of at most"), "{err}");
+    assert_eq!(m.max_batch(&g, 60, 1 << 20), 0);
 }

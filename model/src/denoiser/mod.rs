@@ -12,6 +12,7 @@
 
 mod config;
 mod params;
+mod plan;
 
 pub use config::{Arch, Config, MOTION_DIM, STATE_DIM, TEXT_IN};
 pub use params::{Init, Params, SplitMix};
