@@ -1,12 +1,14 @@
 //! `bench kernels`: GFLOP/s of each GPU matmul variant and of the CPU path (gemm on all cores)
 //! at square and model shapes, attention and layer-norm throughput, and the per-dispatch
 //! overhead. Every GPU/CPU ratio comes from the same run: each figure is the median of
-//! interleaved rounds, so a load spike hits all backends alike.
+//! interleaved rounds, so a load spike hits all backends alike; each measurement starts with the
+//! other backend idle (the CPU team's workers spin for a while after each op, on the cores
+//! that lavapipe's threads need).
 
 use engine::ops::matmul::{register_tile_rows, Matmul};
 use engine::{Device, MatmulVariant};
 use serde_json::json;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -42,6 +44,9 @@ fn variant_name(v: MatmulVariant, m: usize, n: usize) -> String {
 
 /// Seconds a timed batch of repetitions should last, so timer and submit noise stay small.
 const TARGET_S: f64 = 0.03;
+
+/// A pause longer than the CPU team's spin after an op (5 ms), so that its workers sleep.
+const IDLE: Duration = Duration::from_millis(20);
 
 pub fn run(args: &Args) -> Result<(), engine::Error> {
     let gpu = Device::gpu()?;
@@ -123,7 +128,7 @@ pub fn run(args: &Args) -> Result<(), engine::Error> {
 
     attention(&gpu, &cpu, rounds, args.json);
     layer_norm(&gpu, &cpu, rounds, args.json);
-    dispatch_overhead(&gpu, rounds, args.json);
+    dispatch_overhead(&gpu, &cpu, rounds, args.json);
 
     let load1 = loadavg();
     if args.json {
@@ -196,10 +201,12 @@ fn layer_norm(gpu: &Device, cpu: &Device, rounds: usize, json: bool) {
     }
 }
 
-/// 1000 dependent element-wise ops on a 64-element tensor in one pass, then one wait, against a
+/// Dependent element-wise ops on a 64-element tensor in one pass, then one wait, against a
 /// single such op: the difference per dispatch is what recording and launching one costs.
-fn dispatch_overhead(gpu: &Device, rounds: usize, json: bool) {
-    const N: usize = 1000;
+/// Measured twice, in alternating rounds: 1000 ops with the CPU team asleep (after a pause), and
+/// 100 ops started right after a CPU matmul, so that they run while the team's workers still
+/// spin (as each GPU figure of the interleaved rounds once began right after a CPU one).
+fn dispatch_overhead(gpu: &Device, cpu: &Device, rounds: usize, json: bool) {
     let x = gpu.tensor(&[64], &random(64, 31));
     let chain = |count: usize| {
         let mut y = x.clone();
@@ -208,18 +215,31 @@ fn dispatch_overhead(gpu: &Device, rounds: usize, json: bool) {
         }
         gpu.sync();
     };
-    chain(N);
-    let (mut one, mut many) = (Vec::new(), Vec::new());
+    let (a, b) = (cpu.tensor(&[256, 256], &random(256 * 256, 32)), cpu.tensor(&[256, 256], &random(256 * 256, 33)));
+    let cpu_op = || drop(cpu.matmul(&a, &b, Matmul::default()));
+    chain(1000);
+    let cases: [(&str, usize, &dyn Fn()); 2] = [("CPU team asleep", 1000, &|| std::thread::sleep(IDLE)), ("right after a CPU op", 100, &cpu_op)];
+    let mut samples = vec![[Vec::new(), Vec::new()]; cases.len()];
     for _ in 0..rounds {
-        one.push(seconds(|| chain(1)));
-        many.push(seconds(|| chain(N)));
+        for ((_, n, before), s) in cases.iter().zip(&mut samples) {
+            for (i, count) in [1, *n].into_iter().enumerate() {
+                before();
+                s[i].push(seconds(|| chain(count)));
+            }
+        }
     }
-    let (one, many) = (median(&mut one), median(&mut many));
-    let per = (many - one) / (N - 1) as f64;
-    if json {
-        emit(json!({"op": "dispatch", "count": N, "backend": "gpu", "us_per_dispatch": r2(per * 1e6), "ms_total": r3(many * 1e3), "ms_single": r3(one * 1e3)}));
-    } else {
-        println!("\ndispatch overhead: {N} affine ops on 64 elements in one pass + sync {:.1} ms, one op + sync {:.2} ms -> {:.1} µs per dispatch", many * 1e3, one * 1e3, per * 1e6);
+    let load = loadavg();
+    if !json {
+        println!("\ndispatch overhead: N dependent affine ops on 64 elements in one pass + sync, against one op + sync (load average {load:.2}; other processes on these cores raise it several times)");
+    }
+    for ((label, n, _), [one, many]) in cases.iter().zip(&mut samples) {
+        let (one, many) = (median(one), median(many));
+        let per = (many - one) / (n - 1) as f64;
+        if json {
+            emit(json!({"op": "dispatch", "count": n, "backend": "gpu", "when": label, "us_per_dispatch": r2(per * 1e6), "ms_total": r3(many * 1e3), "ms_single": r3(one * 1e3), "loadavg": load}));
+        } else {
+            println!("  {label:<22} N = {n:<5} {:>7.2} ms vs {:>5.2} ms -> {:>5.1} µs per dispatch", many * 1e3, one * 1e3, per * 1e6);
+        }
     }
 }
 
@@ -260,10 +280,12 @@ impl<'a> Timer<'a> {
     }
 }
 
-/// Runs every timer once per round, in turn, and returns each one's median.
+/// Runs every timer once per round, in turn, each after a pause that lets the other backend go
+/// idle, and returns each one's median.
 fn interleave(timers: &mut [Timer], rounds: usize) -> Vec<f64> {
     for _ in 0..rounds {
         for t in timers.iter_mut() {
+            std::thread::sleep(IDLE);
             t.measure();
         }
     }
