@@ -257,7 +257,11 @@ pub fn run(args: QualityArgs) -> Result<()> {
         })
         .collect();
     let diff = Diffusion::new(&dev);
-    let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch: args.batch };
+    let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
+    let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
+    model.check_batch(&dev, 1, longest, text_len, "--batch")?;
+    let batch = args.batch.min(model.max_batch(&dev, longest, text_len));
+    let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch };
     let out: Vec<Generated> = sample::generate(&model, &diff, &norm, &wanted, &opts)?;
     let generated: Vec<(usize, One)> = chosen.iter().zip(&out).map(|(&i, g)| (test[i].class_id, measure(&g.features, &g.state))).collect();
 

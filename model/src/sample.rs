@@ -19,7 +19,7 @@ use crate::motion::features::{self, FeatureFrame};
 use crate::motion::normalize::Norm;
 use crate::motion::npy::{self, Array};
 use crate::motion::skeleton::{Pose, NUM_JOINTS};
-use crate::motion::{bvh, render, synth};
+use crate::motion::{bounds, bvh, render, synth};
 use crate::text::{SentenceFeatures, TextEncoder};
 use crate::train::{self, text_batch};
 
@@ -131,7 +131,14 @@ pub fn run(args: SampleArgs) -> Result<()> {
     let texts: Vec<&SentenceFeatures> = feats.iter().collect();
     let items: Vec<Wanted> = (0..args.count).map(|_| Wanted { texts: texts.clone(), frames: args.frames }).collect();
     let diff = Diffusion::new(&dev);
-    let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch: args.count };
+    // As many interactions per sampler run as the device's binding limit allows; the results
+    // do not depend on the split.
+    let text_len = enc.lengths.iter().copied().max().unwrap_or(0);
+    let fits = model.max_batch(&dev, args.frames, text_len);
+    if fits == 0 {
+        model.check_batch(&dev, 1, args.frames, text_len, "--count")?;
+    }
+    let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch: args.count.min(fits.max(1)) };
 
     let start = Instant::now();
     let out = generate(&model, &diff, &norm, &items, &opts)?;
@@ -225,6 +232,8 @@ fn write_sample(dir: &Path, g: &Generated, k: usize, captions: &[String; 2], act
     let feats: Vec<f32> = g.features.iter().flatten().flatten().copied().collect();
     let states: Vec<f32> = g.state.iter().flatten().copied().collect();
     let raw = g.raw_joints();
+    // A diverged model can write motion far outside any plausible range: refuse it here.
+    bounds::check_joints(&raw, &format!("generated interaction {k}")).context("the checkpoint is probably broken")?;
     // joints.npy and the BVH files hold the rigid fit; the decoded positions stay beside them.
     let persons: Vec<Vec<Pose>> = raw.iter().map(|p| bvh::rigid_fit(p)).collect();
     let flat = |clips: &[Vec<Pose>]| -> Vec<f32> { clips.iter().flat_map(|p| p.iter().flat_map(|pose| pose.iter().flat_map(|v| [v.x as f32, v.y as f32, v.z as f32]))).collect() };

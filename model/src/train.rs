@@ -487,6 +487,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let text_model = args.text_model.clone().unwrap_or_else(default_text_model);
     let (set, val, norm) = load_data(&args.data, arch, &cfg, &args.labels, &text_model)?;
     let model = Denoiser::new(&dev, &cfg, arch, args.seed);
+    // A batch too large for the device is refused here, before any step runs.
+    let frames = set.items.iter().chain(&val.items).map(|i| i.frames).max().unwrap_or(1);
+    let text_len = set.sentences.iter().map(|s| s.len).max().unwrap_or(0);
+    model.check_batch(&dev, args.batch, frames, text_len, "--batch")?;
     let mut tr = Trainer::new(model, args.seed);
     tr.weights = LossWeights { state: args.state_weight, velocity: args.velocity_weight };
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;

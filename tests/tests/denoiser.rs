@@ -369,11 +369,20 @@ fn train_then_sample_end_to_end() {
 
     let out = root.join("sample");
     model::sample::run(sample_args(&run, &out)).unwrap();
-    for f in ["joints.npy", "features.npy", "state.npy", "person1.bvh", "person2.bvh", "preview.gif"] {
+    for f in ["joints.npy", "joints_raw.npy", "features.npy", "state.npy", "person1.bvh", "person2.bvh", "preview.gif"] {
         assert!(out.join(f).is_file(), "sample did not write {f}");
     }
     let joints = model::motion::npy::read(&out.join("joints.npy")).unwrap();
     assert_eq!(joints.shape, vec![2, 13, 22, 3]);
+    // joints.npy and the BVH files hold the same skeleton, frame by frame within 1 mm.
+    for p in 0..2 {
+        let (bvh, _) = model::motion::bvh::read_person(&out.join(format!("person{}.bvh", p + 1))).unwrap();
+        let worst = bvh.iter().flatten().enumerate().map(|(i, v)| {
+            let w = &joints.data[(p * 13 * 22 + i) * 3..(p * 13 * 22 + i) * 3 + 3];
+            (*v - glam::DVec3::new(w[0] as f64, w[1] as f64, w[2] as f64)).length()
+        }).fold(0.0, f64::max);
+        assert!(worst < 1e-3, "person {p}: person{}.bvh is {worst} m from joints.npy", p + 1);
+    }
     // Bad flags get clear errors.
     let err = |a: model::sample::SampleArgs| model::sample::run(a).unwrap_err().to_string();
     assert!(err(model::sample::SampleArgs { frames: 500, ..sample_args(&run, &out) }).contains("--frames"));

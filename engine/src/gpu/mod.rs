@@ -22,6 +22,8 @@ const PARAM_SLOTS: usize = 4096;
 pub const WG: u32 = 64;
 /// WebGPU's default `maxStorageBuffersPerShaderStage`, the most any kernel may bind.
 pub const WEBGPU_STORAGE_BUFFERS_PER_STAGE: u32 = 8;
+/// WebGPU's default `maxStorageBufferBindingSize`: the largest tensor a browser can bind.
+pub const WEBGPU_MAX_BINDING_BYTES: u64 = 128 << 20;
 
 /// What the matmul dispatcher picks: lavapipe wants register blocking, real GPUs shared memory.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -40,6 +42,7 @@ pub struct Gpu {
     pool: Arc<Mutex<Pool>>,
     kernels: Mutex<HashMap<&'static str, Arc<Kernel>>>,
     bind_groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
+    /// Locked before `pool` where both are held (`submit`, `stats`), never after it.
     rec: Mutex<Recorder>,
     params: wgpu::Buffer,
     /// A 16-byte buffer bound where a kernel's optional input is absent.
@@ -166,9 +169,9 @@ impl Gpu {
     }
 
     pub fn stats(&self) -> GpuStats {
-        let p = self.pool.lock().unwrap();
-        let mut s = p.stats;
+        // The recorder before the pool, as in `submit`: one lock order everywhere.
         let r = self.rec.lock().unwrap();
+        let mut s = self.pool.lock().unwrap().stats;
         s.dispatches += r.dispatches as u64;
         s
     }
@@ -281,11 +284,13 @@ impl Gpu {
         k
     }
 
-    /// Records one dispatch of `def` with `params` (at most 64 words) and `buffers` bound in order
-    /// at bindings 1.. . Nothing runs until [`Gpu::flush`] or a read.
-    pub(crate) fn dispatch(&self, def: &'static KernelDef, params: &[u32], buffers: &[&GpuBuf], groups: [u32; 3]) {
+    /// Records one dispatch of `def` with its parameter struct `params` (at most 256 bytes) and
+    /// `buffers` bound in order at bindings 1.. . Nothing runs until [`Gpu::flush`] or a read.
+    pub(crate) fn dispatch<P: bytemuck::Pod>(&self, def: &'static KernelDef, params: &P, buffers: &[&GpuBuf], groups: [u32; 3]) {
         assert_eq!(buffers.len(), def.buffers.len(), "kernel {} takes {} buffers", def.name, def.buffers.len());
-        assert!(params.len() * 4 <= PARAM_SLOT, "kernel {}: too many parameters", def.name);
+        let params = bytemuck::bytes_of(params);
+        assert_eq!(params.len(), def.params, "kernel {}: parameters of {} bytes for a struct of {}", def.name, params.len(), def.params);
+        assert!(params.len() <= PARAM_SLOT, "kernel {}: too many parameters", def.name);
         if groups.contains(&0) {
             return;
         }
@@ -297,7 +302,7 @@ impl Gpu {
             let mut rec = self.rec.lock().unwrap();
             let slot = rec.dispatches as u32;
             let mut words = [0u8; PARAM_SLOT];
-            words[..params.len() * 4].copy_from_slice(bytemuck::cast_slice(params));
+            words[..params.len()].copy_from_slice(params);
             rec.params.extend_from_slice(&words);
             rec.cmds.push(Cmd::Dispatch { kernel, bind_group, slot, groups });
             rec.dispatches += 1;
@@ -432,6 +437,17 @@ impl Gpu {
         self.flush();
         self.device.poll(wgpu::PollType::wait_indefinitely()).expect("GPU device lost");
     }
+}
+
+/// Workgroups [x, y, z], each at most 65535 (WebGPU's default per axis), covering a flat list of
+/// `n` workgroups; kernels decode x + X (y + Y z) and skip the spare ones at the end.
+pub fn fold_groups(n: usize) -> [u32; 3] {
+    const MAX: usize = 65535;
+    let x = n.min(MAX);
+    let y = n.div_ceil(x.max(1)).min(MAX);
+    let z = n.div_ceil((x * y).max(1));
+    assert!(z <= MAX, "{n} workgroups are more than one dispatch can hold");
+    [x as u32, y as u32, z as u32]
 }
 
 /// Workgroup counts covering `n` items with `per_group` items each; past 65535 groups the count

@@ -5,8 +5,28 @@ use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::tensor::IdData;
 use crate::{Device, Ids, Tensor};
 
-const RAND_U32: KernelDef = KernelDef { name: "rand_u32", files: &["rng.wgsl"], entry: "rand_u32", buffers: &[Access::ReadWrite] };
-const RANDN: KernelDef = KernelDef { name: "randn", files: &["rng.wgsl"], entry: "randn", buffers: &[Access::Read, Access::ReadWrite] };
+/// rng.wgsl's `Params`: counters 0..n of one stream under a 64-bit seed.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RngParams {
+    n: u32,
+    stream: u32,
+    seed_lo: u32,
+    seed_hi: u32,
+}
+
+/// rng.wgsl's `Rows`: counters 0..n cut into rows of `per_row`, each row with its own seed.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RowsParams {
+    n: u32,
+    stream: u32,
+    per_row: u32,
+    _pad: u32,
+}
+
+const RAND_U32: KernelDef = KernelDef { name: "rand_u32", files: &["rng.wgsl"], entry: "rand_u32", buffers: &[Access::ReadWrite], params: size_of::<RngParams>() };
+const RANDN: KernelDef = KernelDef { name: "randn", files: &["rng.wgsl"], entry: "randn", buffers: &[Access::Read, Access::ReadWrite], params: size_of::<RowsParams>() };
 pub(crate) const KERNELS: &[&KernelDef] = &[&RAND_U32, &RANDN];
 
 /// pcg4d of Jarzynski & Olano (2020), the same arithmetic as rng.wgsl.
@@ -117,7 +137,7 @@ impl Device {
             }
             Device::Gpu(g) => {
                 if n > 0 {
-                    g.dispatch(&RANDN, &[u(n), stream, u(per_row), 0], &[seeds.buf(), out.buf()], groups_for(n, WG));
+                    g.dispatch(&RANDN, &RowsParams { n: u(n), stream, per_row: u(per_row), _pad: 0 }, &[seeds.buf(), out.buf()], groups_for(n, WG));
                 }
             }
         }
@@ -135,8 +155,8 @@ impl Device {
             }
             Device::Gpu(g) => {
                 let buf = g.alloc(16 * n as u64, &|| format!("{n} random words"));
-                let (lo, hi) = seed_words(seed);
-                g.dispatch(&RAND_U32, &[u(n), stream, lo, hi], &[&buf], groups_for(n, WG));
+                let (seed_lo, seed_hi) = seed_words(seed);
+                g.dispatch(&RAND_U32, &RngParams { n: u(n), stream, seed_lo, seed_hi }, &[&buf], groups_for(n, WG));
                 Ids::from_data(4 * n, IdData::Gpu(buf, g.clone()))
             }
         }
