@@ -213,7 +213,23 @@ fn pick<T: Clone>(by_class: &BTreeMap<usize, Vec<T>>, count: usize) -> Vec<T> {
     out
 }
 
+/// The figures of one interaction given by its (raw) features and initial states.
+pub fn measure_one(feats: &[Vec<FeatureFrame>; 2], state: &[[f32; STATE_DIM]; 2]) -> Figures {
+    average(&[measure(feats, state)])
+}
+
 pub fn run(args: QualityArgs) -> Result<()> {
+    let report = report(&args)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_table(&report);
+    }
+    Ok(())
+}
+
+/// Generates the test items and measures them beside the test split.
+pub fn report(args: &QualityArgs) -> Result<Report> {
     let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
     let sampler = match args.sampler.as_str() {
         "ddpm" => Sampler::Ddpm,
@@ -278,7 +294,7 @@ pub fn run(args: QualityArgs) -> Result<()> {
     }
     let worst_distance_gap = classes.iter().map(|r| (r.generated.start_distance - r.data.start_distance).abs()).fold(0.0, f64::max);
     let mean_facing_gap = classes.iter().map(|r| (r.generated.facing_deg - r.data.facing_deg).abs()).sum::<f64>() / classes.len().max(1) as f64;
-    let report = Report {
+    Ok(Report {
         checkpoint: args.checkpoint.display().to_string(),
         sampler: match sampler {
             Sampler::Ddpm => "ddpm".into(),
@@ -288,13 +304,7 @@ pub fn run(args: QualityArgs) -> Result<()> {
         classes,
         worst_distance_gap,
         mean_facing_gap,
-    };
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        print_table(&report);
-    }
-    Ok(())
+    })
 }
 
 fn print_table(r: &Report) {
