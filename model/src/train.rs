@@ -37,7 +37,7 @@ pub fn check_format(meta: &Metadata, name: &str) -> Result<()> {
 }
 
 /// The defaults of `--state-weight` and `--velocity-weight` (README: "Departures from the paper").
-pub const DEFAULT_WEIGHTS: LossWeights = LossWeights { state: 1.0, velocity: 1.0 };
+pub const DEFAULT_WEIGHTS: LossWeights = LossWeights { state: 1.0, velocity: 10.0 };
 
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {
