@@ -98,6 +98,18 @@ pub struct TrainArgs {
     pub init: Option<PathBuf>,
 }
 
+impl TrainArgs {
+    /// The flags' defaults for a run on `data` into `out` (as `engine-cli train --data --out`).
+    pub fn with_defaults(data: &Path, out: &Path) -> TrainArgs {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: TrainArgs,
+        }
+        <Cli as clap::Parser>::parse_from([std::ffi::OsStr::new("train"), "--data".as_ref(), data.as_os_str(), "--out".as_ref(), out.as_os_str()]).args
+    }
+}
+
 /// `roles.json`: which slot is the actor, per sample, for the data set with this hash.
 #[derive(Serialize, Deserialize, Debug)]
 pub struct RoleFile {

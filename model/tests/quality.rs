@@ -64,27 +64,7 @@ fn quality_runs_on_a_trained_model_and_reports_every_class_it_sampled() {
     let data = root.join("data");
     synth::write_dataset(&data, &synth::SynthConfig { counts: [6, 1, 30], seed: 4 }, false).unwrap();
     let run = root.join("run");
-    model::train::run(model::train::TrainArgs {
-        data: data.clone(),
-        arch: "twin".into(),
-        config: "tiny".into(),
-        out: run.clone(),
-        steps: 2,
-        batch: 2,
-        lr: 2e-4,
-        labels: "oracle".into(),
-        cond_drop: 0.0,
-        state_weight: 1.0,
-        velocity_weight: 1.0,
-        resume: false,
-        backend: "cpu".into(),
-        seed: 0,
-        val_every: 0,
-        ckpt_every: 2,
-        text_model: None,
-        init: None,
-    })
-    .unwrap();
+    model::train::run(model::train::TrainArgs { config: "tiny".into(), steps: 2, batch: 2, val_every: 0, ckpt_every: 2, ..model::train::TrainArgs::with_defaults(&data, &run) }).unwrap();
     let args = QualityArgs { checkpoint: run, data, samples: 8, sampler: "ddim".into(), steps: 4, guidance: None, seed: 0, batch: 3, backend: "cpu".into(), json: true, text_model: None };
     let r = model::quality::report(&args).unwrap();
     assert_eq!(r.overall.generated.count, 8);

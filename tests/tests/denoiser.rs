@@ -308,26 +308,7 @@ fn tiny_training_drops_the_loss() {
 }
 
 fn train_args(data: &std::path::Path, out: &std::path::Path, steps: u64) -> model::train::TrainArgs {
-    model::train::TrainArgs {
-        data: data.to_path_buf(),
-        arch: "twin".into(),
-        config: "tiny".into(),
-        out: out.to_path_buf(),
-        steps,
-        batch: 2,
-        lr: 2e-4,
-        labels: "oracle".into(),
-        cond_drop: 0.2,
-        state_weight: 1.0,
-        velocity_weight: 1.0,
-        resume: false,
-        backend: "cpu".into(),
-        seed: 0,
-        val_every: 3,
-        ckpt_every: 4,
-        text_model: None,
-        init: None,
-    }
+    model::train::TrainArgs { config: "tiny".into(), steps, batch: 2, cond_drop: 0.2, val_every: 3, ckpt_every: 4, ..model::train::TrainArgs::with_defaults(data, out) }
 }
 
 fn sample_args(ckpt: &std::path::Path, out: &std::path::Path) -> model::sample::SampleArgs {

@@ -104,26 +104,7 @@ fn train_refuses_a_batch_the_gpu_cannot_hold_before_any_step() {
     let data = root.join("data");
     model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [4, 1, 0], seed: 2 }, false).unwrap();
     let out = root.join("run");
-    let args = model::train::TrainArgs {
-        data: data.clone(),
-        arch: "twin".into(),
-        config: "tiny".into(),
-        out: out.clone(),
-        steps: 1,
-        batch: 100_000,
-        lr: 2e-4,
-        labels: "oracle".into(),
-        cond_drop: 0.0,
-        state_weight: 1.0,
-        velocity_weight: 1.0,
-        resume: false,
-        backend: "gpu".into(),
-        seed: 0,
-        val_every: 0,
-        ckpt_every: 1,
-        text_model: None,
-        init: None,
-    };
+    let args = model::train::TrainArgs { config: "tiny".into(), steps: 1, batch: 100_000, backend: "gpu".into(), val_every: 0, ..model::train::TrainArgs::with_defaults(&data, &out) };
     let err = model::train::run(args).unwrap_err().to_string();
     assert!(err.contains("--batch") && err.contains("or less"), "{err}");
     assert!(!out.join("train-log.jsonl").exists(), "a step ran before the batch was refused");
