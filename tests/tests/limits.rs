@@ -7,7 +7,7 @@ use engine::ops::matmul::Matmul;
 use engine::MatmulVariant;
 
 #[test]
-fn oversized_tensor_is_an_error() {
+fn oversized_tensor_is_an_error_gpu() {
     let g = gpu();
     let msg = g.check_tensor_size(&[40, 1024, 1024]).expect_err("a 160 MiB tensor must be refused").to_string();
     assert!(msg.contains("storage binding limit") && msg.contains("[40, 1024, 1024]"), "unclear message: {msg}");
@@ -22,7 +22,7 @@ fn oversized_tensor_is_an_error() {
 /// Batch 70000 of tiny products is 70000 output tiles along the batch, and 1.1 M rows are
 /// 68750 tiles of 16 rows: both more than one dispatch axis holds.
 #[test]
-fn matmuls_above_65535_tiles_match_the_cpu() {
+fn matmuls_above_65535_tiles_match_the_cpu_on_gpu() {
     let (g, c) = (gpu(), cpu());
     let gp = g.as_gpu().unwrap();
     let default = gp.matmul_variant();
@@ -51,7 +51,7 @@ fn matmuls_above_65535_tiles_match_the_cpu() {
 /// `stats()` and `submit()` both hold the recorder and the pool: with the two taken in opposite
 /// orders, threads reading the counters while others submit could deadlock.
 #[test]
-fn stats_while_other_threads_submit_finishes() {
+fn stats_while_other_threads_submit_finishes_gpu() {
     use std::sync::atomic::{AtomicUsize, Ordering};
     use std::sync::Arc;
     let g = gpu();

@@ -46,7 +46,7 @@ fn paper_pass(dev: &Device) -> (Vec<f32>, Vec<f32>, f32, Vec<(String, Vec<f32>)>
 }
 
 #[test]
-fn paper_forward_loss_and_gradients_on_the_gpu_match_the_cpu() {
+fn paper_forward_loss_and_gradients_match_the_cpu_on_gpu() {
     // The CPU pass first, dropped before the GPU's is built (each holds ~1 GB).
     let (cm, cs, cl, cg) = paper_pass(&cpu());
     let (gm, gs, gl, gg) = paper_pass(&gpu());
@@ -77,7 +77,7 @@ fn the_fused_stylization_weight_stays_within_webgpu_binding_limits() {
 }
 
 #[test]
-fn batches_are_planned_against_the_device() {
+fn batches_are_planned_against_the_device_gpu() {
     let (g, c) = (gpu(), cpu());
     let m = Denoiser::build(&g, &Config::named("tiny").unwrap(), Arch::Twin);
     let most = m.max_batch(&g, 60, 20);
@@ -97,7 +97,7 @@ fn batches_are_planned_against_the_device() {
 }
 
 #[test]
-fn train_refuses_a_batch_the_gpu_cannot_hold_before_any_step() {
+fn train_refuses_a_batch_the_gpu_cannot_hold_before_any_step_gpu() {
     gpu();
     let root = std::env::temp_dir().join(format!("duet-sizes-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
