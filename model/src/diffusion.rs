@@ -5,8 +5,7 @@
 //! optional classifier-free guidance. The sampler's state stays on the device: noise comes from
 //! the device RNG inside `ddpm_step`, nothing is read back until the end.
 
-use crate::denoiser::{Denoiser, Masks, Prepared, Target, TextBatch, TextContext, MOTION_DIM, STATE_DIM};
-use crate::denoiser::SplitMix;
+use crate::denoiser::{Denoiser, Masks, Prepared, SplitMix, Target, TextBatch, TextContext, MOTION_DIM, STATE_DIM};
 use engine::ops::ddpm::Schedule;
 use engine::ops::rng::row_seeds;
 use engine::{Device, Tape, Tensor, Var};

@@ -260,18 +260,13 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
         data.push((e.class_id, measure(&a.features, &a.state)));
     }
 
-    let sentences: Vec<&str> = chosen.iter().flat_map(|&i| test[i].slot_sentences()).collect();
+    // The texts each item was trained with: per slot, or the actor's sentence for `single`.
+    let per = model.arch.texts_per_pair();
+    let sentences: Vec<&str> = chosen.iter().flat_map(|&i| if model.arch == Arch::Single { vec![test[i].sentence_actor.as_str()] } else { test[i].slot_sentences().to_vec() }).collect();
     let encoder = TextEncoder::load(&args.text_model.clone().unwrap_or_else(train::default_text_model), &Device::cpu())?;
     let feats = encoder.cached_features(&text::cache_file(&args.data), &sentences)?.features;
     let max = model.cfg.max_frames;
-    let wanted: Vec<Wanted> = chosen
-        .iter()
-        .enumerate()
-        .map(|(k, &i)| {
-            let texts = if model.arch == Arch::Single { vec![&feats[2 * k]] } else { vec![&feats[2 * k], &feats[2 * k + 1]] };
-            Wanted { texts, frames: test[i].frames.min(max) }
-        })
-        .collect();
+    let wanted: Vec<Wanted> = chosen.iter().enumerate().map(|(k, &i)| Wanted { texts: feats[per * k..per * (k + 1)].iter().collect(), frames: test[i].frames.min(max) }).collect();
     let diff = Diffusion::new(&dev);
     let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
     let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
