@@ -31,7 +31,8 @@ pub struct QualityArgs {
     /// The data set whose test split is generated and measured.
     #[arg(long)]
     pub data: PathBuf,
-    /// Test items to generate (spread over the classes; at most the split's size).
+    /// Test items to generate, spread over the classes; beyond the split's size the items
+    /// repeat, each time with fresh noise.
     #[arg(long, default_value_t = 100)]
     pub samples: usize,
     /// ddim (default) or ddpm.
@@ -186,27 +187,44 @@ pub struct Report {
     pub sampler: String,
     pub overall: ClassRow,
     pub classes: Vec<ClassRow>,
-    /// Largest per-class gap of the mean frame-0 distance (m), and the mean per-class gap of
-    /// the mean facing angle (degrees), generated vs data.
+    /// Generated vs the test split: the largest per-class gap of the mean frame-0 distance (m)
+    /// and the mean per-class gap of the mean facing angle (degrees).
+    pub placement: PlacementGaps,
+    /// The same gaps scored by real motion: as many train-split items per class as were
+    /// generated, against the same test split. With a few test items per class the class means
+    /// are noisy, and this is the gap a generator that matched the data exactly would show.
+    pub placement_of_real_motion: PlacementGaps,
+}
+
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct PlacementGaps {
     pub worst_distance_gap: f64,
     pub mean_facing_gap: f64,
 }
 
-/// `count` test items spread over the classes: round robin over the classes in manifest order.
-fn pick<T: Clone>(by_class: &BTreeMap<usize, Vec<T>>, count: usize) -> Vec<T> {
-    let mut out = Vec::new();
-    let mut round = 0;
-    while out.len() < count {
-        let before = out.len();
-        for items in by_class.values() {
-            if let Some(x) = items.get(round) {
-                if out.len() < count {
-                    out.push(x.clone());
-                }
-            }
+impl PlacementGaps {
+    /// The gaps of each class's figures (`pairs` of candidate, reference) against the reference.
+    fn of<'a>(pairs: impl Iterator<Item = (&'a Figures, &'a Figures)>) -> PlacementGaps {
+        let (mut worst, mut facing, mut n) = (0.0f64, 0.0, 0usize);
+        for (c, r) in pairs {
+            worst = worst.max((c.start_distance - r.start_distance).abs());
+            facing += (c.facing_deg - r.facing_deg).abs();
+            n += 1;
         }
-        if out.len() == before {
-            break;
+        PlacementGaps { worst_distance_gap: worst, mean_facing_gap: facing / n.max(1) as f64 }
+    }
+}
+
+/// `count` items spread over the classes: round robin over the classes in manifest order, a
+/// class's items repeating once all of them are taken.
+fn pick<T: Clone>(by_class: &BTreeMap<usize, Vec<T>>, count: usize) -> Vec<T> {
+    let mut out = Vec::with_capacity(count);
+    let mut round = 0;
+    while out.len() < count && by_class.values().any(|v| !v.is_empty()) {
+        for items in by_class.values().filter(|v| !v.is_empty()) {
+            if out.len() < count {
+                out.push(items[round % items.len()].clone());
+            }
         }
         round += 1;
     }
@@ -287,8 +305,20 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
             classes.push(ClassRow { class: manifest.classes[c].name.clone(), generated: g, data: of(&data, Some(c)) });
         }
     }
-    let worst_distance_gap = classes.iter().map(|r| (r.generated.start_distance - r.data.start_distance).abs()).fold(0.0, f64::max);
-    let mean_facing_gap = classes.iter().map(|r| (r.generated.facing_deg - r.data.facing_deg).abs()).sum::<f64>() / classes.len().max(1) as f64;
+
+    // Real motion as the candidate: per class, as many train items as were generated.
+    let mut real_figures = Vec::with_capacity(classes.len());
+    for (&c, row) in by_class.keys().zip(&classes) {
+        let train_items = manifest.samples.iter().filter(|e| e.split == "train" && e.class_id == c).take(row.generated.count);
+        let mut items = Vec::new();
+        for e in train_items {
+            let a = SampleArrays::read(&args.data.join(&e.path), Some(e.frames))?;
+            items.push(measure(&a.features, &a.state));
+        }
+        real_figures.push(average(&items));
+    }
+    let placement = PlacementGaps::of(classes.iter().map(|r| (&r.generated, &r.data)));
+    let placement_of_real_motion = PlacementGaps::of(real_figures.iter().zip(&classes).filter(|(f, _)| f.count > 0).map(|(f, r)| (f, &r.data)));
     Ok(Report {
         checkpoint: args.checkpoint.display().to_string(),
         sampler: match sampler {
@@ -297,8 +327,8 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
         },
         overall: ClassRow { class: "all".into(), generated: of(&generated, None), data: of(&data, None) },
         classes,
-        worst_distance_gap,
-        mean_facing_gap,
+        placement,
+        placement_of_real_motion,
     })
 }
 
@@ -324,7 +354,32 @@ fn print_table(r: &Report) {
         g.joint_accel / d.joint_accel.max(1e-12),
         g.joint_speed / d.joint_speed.max(1e-12),
         g.bone_spread_max,
-        r.worst_distance_gap,
-        r.mean_facing_gap
+        r.placement.worst_distance_gap,
+        r.placement.mean_facing_gap
     );
+    println!(
+        "real motion (train items, as many per class) against the same test split: frame-0 distance gap at most {:.2} m, facing gap {:.1} deg on average",
+        r.placement_of_real_motion.worst_distance_gap, r.placement_of_real_motion.mean_facing_gap
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pick_goes_round_the_classes_and_repeats_their_items() {
+        let by_class: BTreeMap<usize, Vec<&str>> = [(0, vec!["a0", "a1"]), (1, vec!["b0"]), (2, vec![])].into_iter().collect();
+        assert_eq!(pick(&by_class, 2), ["a0", "b0"]);
+        assert_eq!(pick(&by_class, 5), ["a0", "b0", "a1", "b0", "a0"]);
+        assert!(pick(&BTreeMap::<usize, Vec<&str>>::new(), 3).is_empty());
+    }
+
+    #[test]
+    fn placement_gaps_are_the_worst_distance_and_the_mean_facing_gap() {
+        let f = |d: f64, a: f64| Figures { start_distance: d, facing_deg: a, ..Figures::default() };
+        let (c, r) = ([f(1.0, 10.0), f(2.5, 0.0)], [f(1.5, 4.0), f(2.4, 2.0)]);
+        let g = PlacementGaps::of(c.iter().zip(&r));
+        assert!((g.worst_distance_gap - 0.5).abs() < 1e-12 && (g.mean_facing_gap - 4.0).abs() < 1e-12, "{g:?}");
+    }
 }

@@ -65,7 +65,7 @@ fn quality_runs_on_a_trained_model_and_reports_every_class_it_sampled() {
     synth::write_dataset(&data, &synth::SynthConfig { counts: [6, 1, 30], seed: 4 }, false).unwrap();
     let run = root.join("run");
     model::train::run(model::train::TrainArgs { config: "tiny".into(), steps: 2, batch: 2, val_every: 0, ckpt_every: 2, ..model::train::TrainArgs::with_defaults(&data, &run) }).unwrap();
-    let args = QualityArgs { checkpoint: run, data, samples: 8, sampler: "ddim".into(), steps: 4, guidance: None, seed: 0, batch: 3, backend: "cpu".into(), json: true, text_model: None };
+    let args = QualityArgs { checkpoint: run.clone(), data: data.clone(), samples: 8, sampler: "ddim".into(), steps: 4, guidance: None, seed: 0, batch: 3, backend: "cpu".into(), json: true, text_model: None };
     let r = model::quality::report(&args).unwrap();
     assert_eq!(r.overall.generated.count, 8);
     assert_eq!(r.overall.data.count, 30, "the data's figures cover the whole test split");
@@ -75,5 +75,14 @@ fn quality_runs_on_a_trained_model_and_reports_every_class_it_sampled() {
     assert!(r.overall.data.bone_spread_max < 1e-4 && r.overall.data.joint_accel > 0.1);
     // An untrained model's motion is nothing like the data.
     assert!(r.overall.generated.bone_spread_mean > 10.0 * r.overall.data.bone_spread_mean);
+    // Real motion (the train split's items of the class) scores a placement gap of its own.
+    let real = r.placement_of_real_motion;
+    assert!(real.worst_distance_gap > 0.0 && real.worst_distance_gap < 3.0 && real.mean_facing_gap.is_finite(), "{real:?}");
+
+    // More samples than test items: the items repeat, each class as often as the round robin says.
+    let more = model::quality::report(&QualityArgs { samples: 70, ..args }).unwrap();
+    assert_eq!(more.overall.generated.count, 70);
+    let counts: Vec<usize> = more.classes.iter().map(|c| c.generated.count).collect();
+    assert!(counts.iter().max().unwrap() - counts.iter().min().unwrap() <= 1, "{counts:?}");
     let _ = std::fs::remove_dir_all(&root);
 }
