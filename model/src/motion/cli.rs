@@ -1,4 +1,4 @@
-//! The motion-data subcommands of `engine-cli`: `data synth|ntu|normalize`, `render`, `bvh`.
+//! The motion-data subcommands of `engine-cli`: `data synth|ntu|normalize|probe`, `render`, `bvh`.
 
 use std::path::{Path, PathBuf};
 
@@ -9,7 +9,7 @@ use super::dataset::{self, SampleArrays, SampleMeta};
 use super::features::{self, FeatureFrame, FEATURE_DIM, STATE_DIM};
 use super::skeleton::{Pose, NUM_JOINTS};
 use super::synth::SynthConfig;
-use super::{bounds, bvh, normalize, npy, ntu, render, synth};
+use super::{bounds, bvh, normalize, npy, ntu, probe, render, synth};
 
 #[derive(Subcommand)]
 pub enum DataCommand {
@@ -44,6 +44,16 @@ pub enum DataCommand {
         /// Data set folder (holding manifest.json).
         #[arg(long)]
         data: PathBuf,
+    },
+    /// How separable the classes are by a linear probe (ridge regression on each sample's
+    /// feature means and spreads over time): trained on train, strength chosen on val, scored on test.
+    Probe {
+        /// Data set folder (holding manifest.json).
+        #[arg(long)]
+        data: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -112,6 +122,14 @@ pub fn run_data(cmd: DataCommand) -> Result<()> {
             let m = dataset::read_manifest(&data)?;
             let n = normalize::write(&data, &m)?;
             println!("{}: mean/std over {} train samples ({} frames)", data.join("norm.json").display(), n.train_samples, n.train_frames);
+        }
+        DataCommand::Probe { data, json } => {
+            let r = probe::run(&data)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                probe::print(&r);
+            }
         }
     }
     Ok(())

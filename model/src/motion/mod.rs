@@ -11,6 +11,7 @@ mod font;
 pub mod normalize;
 pub mod npy;
 pub mod ntu;
+pub mod probe;
 pub mod render;
 pub mod skeleton;
 pub mod synth;
