@@ -13,7 +13,7 @@ CLI=target/release/engine-cli
 [ -x "$CLI" ] || cargo build --release -q -p model --bin engine-cli
 
 # Data (and the run trained on it) from an older duet's format are made again.
-if [ -f data/demo/manifest.json ] && ! grep -q '"duet-interactions/2"' data/demo/manifest.json; then
+if [ -f data/demo/manifest.json ] && ! grep -q '"duet-interactions/3"' data/demo/manifest.json; then
   echo "demo: data/demo is in an older format; making it again (and training runs/demo again)"
   rm -rf data/demo runs/demo
 fi

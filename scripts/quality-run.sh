@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 STEPS=${DUET_QUALITY_STEPS:-10000}
 CLI=target/release/engine-cli
 [ -x "$CLI" ] || cargo build --release -q -p model --bin engine-cli
-if [ -f data/demo/manifest.json ] && ! grep -q '"duet-interactions/2"' data/demo/manifest.json; then
+if [ -f data/demo/manifest.json ] && ! grep -q '"duet-interactions/3"' data/demo/manifest.json; then
   rm -rf data/demo runs/demo
 fi
 [ -f data/demo/manifest.json ] || "$CLI" data synth --out data/demo --train 1000 --val 100 --test 100 --seed 1

@@ -6,7 +6,8 @@ use std::path::PathBuf;
 
 use model::motion::classes::{CLASSES, NUM_CLASSES};
 use model::motion::dataset::{self, SampleArrays};
-use model::motion::skeleton::{bone_lengths, JOINT_NAMES, L_WRIST, NUM_JOINTS, R_WRIST};
+use glam::DVec3;
+use model::motion::skeleton::{bone_lengths, JOINT_NAMES, L_WRIST, NUM_JOINTS, PARENTS, R_WRIST};
 use model::motion::synth::{self, SynthConfig};
 use model::motion::{features, normalize};
 
@@ -94,7 +95,7 @@ fn manifest_and_norm_describe_the_data() {
 
 #[test]
 fn motion_is_physically_plausible() {
-    for index in 0..2 * NUM_CLASSES {
+    for index in 0..8 * NUM_CLASSES {
         let s = synth::make_sample(21, 0, index).unwrap();
         let name = format!("{} ({})", s.entry.id, s.entry.class_name);
         let a = &s.arrays;
@@ -123,8 +124,10 @@ fn motion_is_physically_plausible() {
 fn receivers_of_push_punch_and_kick_move_after_contact_not_before() {
     for class in ["punch/slap", "kick", "push"] {
         let id = CLASSES.iter().position(|c| c.name == class).unwrap();
-        for k in 0..4 {
-            let s = synth::make_sample(33, 0, id + k * NUM_CLASSES).unwrap();
+        // Hesitant performances stop short and report no contact; take the first twelve that land.
+        let landed: Vec<_> = (0..60).map(|k| synth::make_sample(33, 0, id + k * NUM_CLASSES).unwrap()).filter(|s| s.contact.is_some()).take(12).collect();
+        assert_eq!(landed.len(), 12, "{class}: fewer than 12 of 60 performances land");
+        for s in landed {
             let actor = s.entry.actor_slot.expect("asymmetric") as usize;
             let (aj, rj) = (&s.arrays.joints[actor], &s.arrays.joints[1 - actor]);
             let c = s.contact.expect("contact frame");
@@ -134,10 +137,16 @@ fn receivers_of_push_punch_and_kick_move_after_contact_not_before() {
             let after = (c..rj.len()).map(moved).fold(0.0, f64::max);
             assert!(before < 0.01, "{class}: receiver's root moved {before} m before contact");
             assert!(after > 0.1, "{class}: receiver's root moved only {after} m after contact");
-            // At contact the actor's hand or foot is at the receiver's body.
+            // At contact the actor's hand or foot is at the receiver's body: within 12 cm of one
+            // of its bones (a kick may land mid-thigh, far from any joint).
             let ends = [L_WRIST, R_WRIST, 7, 8];
-            let gap = ends.iter().flat_map(|&e| rj[c].iter().map(move |r| (aj[c][e] - *r).length())).fold(f64::INFINITY, f64::min);
-            assert!(gap < 0.15, "{class}: actor's nearest hand/foot is {gap} m from the receiver at contact");
+            let to_bone = |p: DVec3, j: usize| {
+                let (a, b) = (rj[c][PARENTS[j]], rj[c][j]);
+                let t = ((p - a).dot(b - a) / (b - a).length_squared().max(1e-12)).clamp(0.0, 1.0);
+                (p - (a + (b - a) * t)).length()
+            };
+            let gap = ends.iter().flat_map(|&e| (1..NUM_JOINTS).map(move |j| to_bone(aj[c][e], j))).fold(f64::INFINITY, f64::min);
+            assert!(gap < 0.12, "{class}: actor's nearest hand/foot is {gap} m from the receiver's bones at contact");
             // And the receiver's pose starts changing at the contact, not earlier.
             let pose_change = |f: usize| (0..NUM_JOINTS).map(|j| ((rj[f][j] - rj[f][0]) - (rj[c - 3][j] - rj[c - 3][0])).length()).fold(0.0, f64::max);
             assert!(pose_change(c) < 0.08, "{class}: receiver pose changed before contact");
@@ -156,14 +165,17 @@ fn stored_arrays_decode_to_the_stored_joints() {
 }
 
 #[test]
-fn a_data_set_of_the_format_with_the_quaternion_heading_is_refused() {
+fn data_sets_of_older_formats_are_refused() {
     let d = temp_dir("synth-old");
     let m = synth::write_dataset(&d, &SynthConfig { counts: [2, 1, 1], seed: 3 }, false).unwrap();
     assert_eq!(m.format, dataset::FORMAT);
-    let text = std::fs::read_to_string(d.join("manifest.json")).unwrap().replace(dataset::FORMAT, "duet-interactions/1");
-    std::fs::write(d.join("manifest.json"), text).unwrap();
-    let e = dataset::read_manifest(&d).unwrap_err().to_string();
-    assert!(e.contains("manifest.json") && e.contains("duet-interactions/1") && e.contains("data synth"), "{e}");
+    let manifest = std::fs::read_to_string(d.join("manifest.json")).unwrap();
+    for old in ["duet-interactions/1", "duet-interactions/2"] {
+        std::fs::write(d.join("manifest.json"), manifest.replace(dataset::FORMAT, old)).unwrap();
+        let e = dataset::read_manifest(&d).unwrap_err().to_string();
+        assert!(e.contains("manifest.json") && e.contains(old) && e.contains("data synth"), "{e}");
+    }
+    std::fs::write(d.join("manifest.json"), manifest).unwrap();
     // The state of every sample holds a unit (cos, sin) heading.
     for s in &m.samples {
         let a = SampleArrays::read(&d.join(&s.path), Some(s.frames)).unwrap();

@@ -25,8 +25,9 @@ use super::synth::Rng;
 
 pub const SPLITS: [&str; 3] = ["train", "val", "test"];
 
-/// 2 since the state stores the heading as (cos, sin) instead of a quaternion's (w, y).
-pub const FORMAT: &str = "duet-interactions/2";
+/// 2 since the state stores the heading as (cos, sin) instead of a quaternion's (w, y); 3 since
+/// the synthetic generator varies how each action is performed.
+pub const FORMAT: &str = "duet-interactions/3";
 
 /// `manifest.json`: everything a training loader needs to enumerate and label the samples.
 ///
@@ -277,6 +278,9 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     let m: Manifest = serde_json::from_str(&text).with_context(|| format!("{}: not a valid manifest", path.display()))?;
     if m.format == "duet-interactions/1" {
         bail!("{}: written by an older duet (format duet-interactions/1 stores the heading as a quaternion's (w, y), {FORMAT} as (cos, sin)): make the data set again with `engine-cli data synth` or `data ntu`", path.display());
+    }
+    if m.format == "duet-interactions/2" {
+        bail!("{}: written by an older duet (format duet-interactions/2 comes from the earlier, far more regular synthetic generator): make the data set again with `engine-cli data synth` or `data ntu`", path.display());
     }
     if m.format != FORMAT {
         bail!("{}: format is '{}', expected '{FORMAT}'", path.display(), m.format);

@@ -28,13 +28,13 @@ impl Style {
     pub fn performer(seed: u64, id: usize) -> Self {
         let mut r = Rng::derive(seed, 1, id as u64);
         Self {
-            scale: r.range(0.9, 1.1),
-            arm_ratio: r.range(0.95, 1.05),
-            speed: r.range(0.85, 1.15),
-            arm_swing: r.range(0.5, 1.2),
-            posture: r.range(-0.04, 0.12),
-            sway: r.range(0.01, 0.035),
-            left_handed: r.chance(0.2),
+            scale: r.range(0.87, 1.12),
+            arm_ratio: r.range(0.94, 1.06),
+            speed: r.range(0.8, 1.2),
+            arm_swing: r.range(0.4, 1.3),
+            posture: r.range(-0.06, 0.15),
+            sway: r.range(0.01, 0.045),
+            left_handed: r.chance(0.3),
         }
     }
 }
@@ -92,6 +92,10 @@ pub struct Person {
     pub body: Body,
     pub style: Style,
     pub specs: Vec<PoseSpec>,
+    /// How strongly this performance's expressive changes ([`Person::adjust`]) are made.
+    pub vigour: f64,
+    /// How far this performance's reaches go towards their targets (1: all the way).
+    pub reach_weight: f64,
 }
 
 impl Person {
@@ -102,7 +106,8 @@ impl Person {
             arm.spread = 0.12;
             arm.bend = 0.2;
         }
-        // Each channel sways as a sum of two slow sines with random phases.
+        // Each channel sways as a sum of two slow sines with random phases, some days more.
+        let sway = style.sway * rng.range(0.5, 2.5);
         let mut waves = [[0.0f64; 4]; 7];
         for w in waves.iter_mut() {
             *w = [rng.range(0.15, 0.6), rng.range(0.0, 6.3), rng.range(0.4, 1.1), rng.range(0.0, 6.3)];
@@ -112,7 +117,7 @@ impl Person {
                 let t = f as f64 / FPS;
                 let s = |k: usize| {
                     let w = waves[k];
-                    style.sway * ((w[0] * std::f64::consts::TAU * t + w[1]).sin() + 0.5 * (w[2] * std::f64::consts::TAU * t + w[3]).sin())
+                    sway * ((w[0] * std::f64::consts::TAU * t + w[1]).sin() + 0.5 * (w[2] * std::f64::consts::TAU * t + w[3]).sin())
                 };
                 let mut p = base;
                 p.lean += s(0);
@@ -125,7 +130,7 @@ impl Person {
                 p
             })
             .collect();
-        Self { body: Body::new(style.scale, style.arm_ratio), style: style.clone(), specs }
+        Self { body: Body::new(style.scale, style.arm_ratio), style: style.clone(), specs, vigour: 1.0, reach_weight: 1.0 }
     }
 
     pub fn len(&self) -> usize {
@@ -199,7 +204,7 @@ impl Person {
     /// reach already set so that successive reaches chain smoothly.
     pub fn reach(&mut self, arm: usize, env: Env, target: impl Fn(usize) -> DVec3) {
         for f in 0..self.len() {
-            let w = env.at(f);
+            let w = env.at(f) * self.reach_weight;
             if w > 0.0 {
                 blend(&mut self.specs[f].arms[arm], w, target(f));
             }
@@ -209,15 +214,24 @@ impl Person {
     /// The same as [`Person::reach`] for the ankle of `leg`.
     pub fn step_to(&mut self, leg: usize, env: Env, target: impl Fn(usize) -> DVec3) {
         for f in 0..self.len() {
-            let w = env.at(f);
+            let w = env.at(f) * self.reach_weight;
             if w > 0.0 {
                 blend(&mut self.specs[f].legs[leg], w, target(f));
             }
         }
     }
 
-    /// Applies `change(spec, weight)` with the weight of `env` on every frame where it is > 0.
+    /// Applies `change(spec, weight)` with the weight of `env` times the performance's vigour on
+    /// every frame where it is > 0: a gesture made more or less strongly.
     pub fn adjust(&mut self, env: Env, change: impl Fn(&mut PoseSpec, f64)) {
+        let vigour = self.vigour;
+        self.pose(env, |s, w| change(s, w * vigour));
+    }
+
+    /// The same as [`Person::adjust`] at full weight, for changes that must happen in full
+    /// whatever the performance's vigour (a fall, a hunched receiver, the lean that carries a
+    /// blow to its target).
+    pub fn pose(&mut self, env: Env, change: impl Fn(&mut PoseSpec, f64)) {
         for (f, s) in self.specs.iter_mut().enumerate() {
             let w = env.at(f);
             if w > 0.0 {
