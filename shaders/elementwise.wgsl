@@ -79,7 +79,9 @@ fn binary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
         case 0u: { bout[i] = a + b; }
         case 1u: { bout[i] = a - b; }
         case 2u: { bout[i] = a * b; }
-        default: { bout[i] = b; }
+        case 3u: { bout[i] = b; }
+        case 4u: { bout[i] = min(a, b); }
+        default: { bout[i] = select(0.0, 1.0, a <= b); }
     }
 }
 

@@ -226,6 +226,18 @@ impl Tape {
         })
     }
 
+    /// min(a, b) element-wise for a and b of one shape; the gradient goes to the input the
+    /// minimum took (to `a` on ties), so a loss min(L1, L2) trains only the better branch.
+    pub fn min(&self, a: &Var, b: &Var) -> Var {
+        assert_eq!(a.shape(), b.shape(), "min: {:?} vs {:?}", a.shape(), b.shape());
+        let took_a = self.dev.less_eq(&a.value, &b.value);
+        self.push(self.dev.min(&a.value, &b.value), &[a, b], move |d, g, _| {
+            let ga = d.mul(g, &took_a);
+            let gb = d.sub(g, &ga);
+            vec![Some(ga), Some(gb)]
+        })
+    }
+
     /// a * x + b.
     pub fn affine(&self, x: &Var, a: f32, b: f32) -> Var {
         self.push(self.dev.affine(&x.value, a, b), &[x], move |d, g, _| vec![Some(d.scale(g, a))])

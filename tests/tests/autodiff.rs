@@ -130,6 +130,7 @@ fn elementwise_gradients(dev: &Device) {
     grad_check(dev, "sub broadcast", &[(&[5], 1.0), (&[3, 5], 1.0)], &|t, x| t.sub(&x[0], &x[1]));
     grad_check(dev, "mul broadcast", &[(&[4, 3, 5], 1.0), (&[4, 3, 1], 1.0)], &|t, x| t.mul(&x[0], &x[1]));
     grad_check(dev, "mul same", &[(&[33], 1.0), (&[33], 1.0)], &|t, x| t.mul(&x[0], &x[1]));
+    grad_check(dev, "min", &[(&[4, 33], 1.0), (&[4, 33], 1.0)], &|t, x| t.min(&x[0], &x[1]));
     grad_check(dev, "affine", &[(&[7, 3], 1.0)], &|t, x| t.affine(&x[0], -2.5, 1.0));
     grad_check(dev, "gelu", &[(&[65], 3.0)], &|t, x| t.gelu(&x[0]));
     grad_check(dev, "silu", &[(&[65], 4.0)], &|t, x| t.silu(&x[0]));
@@ -166,6 +167,21 @@ fn data_movement_gradients(dev: &Device) {
     grad_check(dev, "gather_rows", &[(&[6, 5], 1.0)], &|t, x| t.gather_rows(&x[0], &t.device().ids(&[0, 5, 2, 2, 4, 0, 0])));
 }
 test_device!(data_movement_gradients, data_movement_gradients_cpu, data_movement_gradients_gpu);
+
+/// min's value is the smaller input and its gradient goes to that input alone (to the first on
+/// a tie), as the PIT loss min(L1, L2) needs.
+fn min_routes_the_gradient_to_the_smaller_input(dev: &Device) {
+    let tape = Tape::new(dev);
+    let a = tape.param(&dev.tensor(&[5], &[1.0, 5.0, -2.0, 3.0, 0.5]));
+    let b = tape.param(&dev.tensor(&[5], &[2.0, 4.0, -3.0, 3.0, 0.5]));
+    let y = tape.min(&a, &b);
+    assert_eq!(y.value().to_vec(), vec![1.0, 4.0, -3.0, 3.0, 0.5]);
+    let w = tape.constant(&dev.tensor(&[5], &[1.0, 2.0, 3.0, 4.0, 5.0]));
+    let grads = tape.backward(&tape.sum_all(&tape.mul(&y, &w)));
+    assert_eq!(grads.get(&a).unwrap().to_vec(), vec![1.0, 0.0, 0.0, 4.0, 5.0]);
+    assert_eq!(grads.get(&b).unwrap().to_vec(), vec![0.0, 2.0, 3.0, 0.0, 0.0]);
+}
+test_device!(min_routes_the_gradient_to_the_smaller_input, min_routes_the_gradient_to_the_smaller_input_cpu, min_routes_the_gradient_to_the_smaller_input_gpu);
 
 fn a_variable_used_twice_accumulates_both_paths(c: &Device) {
     // y = x * x + 3 x: dy/dx = 2x + 3.

@@ -1,4 +1,4 @@
-//! Element-wise ops: fill, affine, GELU (exact erf), SiLU, and add/sub/mul with broadcasting.
+//! Element-wise ops: fill, affine, GELU (exact erf), SiLU, and add/sub/mul/min with broadcasting.
 
 use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
@@ -66,6 +66,9 @@ pub enum BinaryOp {
     Mul = 2,
     /// b broadcast to the output shape (a only gives the shape).
     Expand = 3,
+    Min = 4,
+    /// 1 where a <= b, else 0: which input a min took.
+    LessEq = 5,
 }
 
 /// Sets every element of `t` to `value` (on the GPU, ordered with the recorded work).
@@ -184,10 +187,20 @@ impl Device {
         self.binary(a, b, BinaryOp::Mul)
     }
 
+    /// min(a, b) element-wise.
+    pub fn min(&self, a: &Tensor, b: &Tensor) -> Tensor {
+        self.binary(a, b, BinaryOp::Min)
+    }
+
+    /// 1 where a <= b, else 0: the elements where min(a, b) took a.
+    pub fn less_eq(&self, a: &Tensor, b: &Tensor) -> Tensor {
+        self.binary(a, b, BinaryOp::LessEq)
+    }
+
     /// `a op b` with numpy broadcasting: shapes align on the right and any size-1 axis
     /// stretches (e.g. a per-sequence [2B, 1, D] scale over [2B, F+1, D]).
     pub fn binary(&self, a: &Tensor, b: &Tensor, op: BinaryOp) -> Tensor {
-        let _t = crate::trace::op(["add", "sub", "mul", "expand"][op as usize]);
+        let _t = crate::trace::op(["add", "sub", "mul", "expand", "min", "less_eq"][op as usize]);
         let mut plan = Broadcast::new(a.shape(), b.shape());
         if op == BinaryOp::Expand {
             // `a` only gives the shape (its data may be smaller): never index it.
@@ -264,6 +277,8 @@ vectorised! {
                 BinaryOp::Sub => binary_run(row, a, sa, b, sb, |p, q| p - q),
                 BinaryOp::Mul => binary_run(row, a, sa, b, sb, |p, q| p * q),
                 BinaryOp::Expand => binary_run(row, a, sa, b, sb, |_, q| q),
+                BinaryOp::Min => binary_run(row, a, sa, b, sb, |p, q| p.min(q)),
+                BinaryOp::LessEq => binary_run(row, a, sa, b, sb, |p, q| (p <= q) as u8 as f32),
             }
         }
     }
