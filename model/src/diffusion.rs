@@ -104,6 +104,40 @@ pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &P
     tape.add(&loss, &tape.weighted_mse(&change(&pm), &change(&want_m), &tape.constant(&wv)))
 }
 
+/// The terms of [`loss`] per interaction: a [B] variable whose sum is [`loss`] of the same
+/// batch, t and noise. Role labelling compares and picks assignments with it.
+#[allow(clippy::too_many_arguments)]
+pub fn interaction_losses(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &Prepared, x0: &Clean, t: &[u32], noise: &(Tensor, Tensor), masks: &Masks, text: &TextContext, weights: LossWeights) -> Var {
+    let dev = tape.device();
+    let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
+    let b = b2 / 2;
+    let ts = dev.ids(&t.iter().chain(t).copied().collect::<Vec<_>>());
+    let xt_m = dev.q_sample(&x0.motion, &noise.0, &ts, &diff.table);
+    let xt_s = dev.q_sample(&x0.state, &noise.1, &ts, &diff.table);
+    let time = tape.constant(&model.time_features(dev, t));
+    let (pm, ps) = model.forward(tape, v, prep, &tape.constant(&xt_m), &tape.constant(&xt_s), &time, masks, text);
+    let (want_m, want_s) = match model.cfg.target {
+        Target::Eps => (&noise.0, &noise.1),
+        Target::X0 => (&x0.motion, &x0.state),
+    };
+    let (wm, ws, wv) = loss_weights(dev, &x0.lengths, f, weights);
+    // Σ w·(pred − want)² over everything but the sequence axis: [2B].
+    let per_sequence = |pred: &Var, want: &Var, w: &Tensor| {
+        let d = tape.sub(pred, want);
+        let n = pred.shape()[1];
+        let weighted = tape.mul(&tape.mul(&d, &d), &tape.constant(&w.reshape(&[b2, n, 1])));
+        tape.reshape(&tape.sum(&tape.sum(&weighted, 2), 1), &[b2])
+    };
+    let want_m = tape.constant(want_m);
+    let mut seq = tape.add(&per_sequence(&pm, &want_m, &wm), &per_sequence(&tape.reshape(&ps, &[b2, 1, STATE_DIM]), &tape.constant(&want_s.reshape(&[b2, 1, STATE_DIM])), &ws));
+    if weights.velocity != 0.0 && model.cfg.target == Target::X0 && f >= 2 {
+        let change = |x: &Var| tape.sub(&tape.slice(x, 1, 1, f - 1), &tape.slice(x, 1, 0, f - 1));
+        seq = tape.add(&seq, &per_sequence(&change(&pm), &change(&want_m), &wv));
+    }
+    // Person 1's sequences come first, then person 2's.
+    tape.add(&tape.slice(&seq, 0, 0, b), &tape.slice(&seq, 0, b, b))
+}
+
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Sampler {
     /// All T ancestral steps.

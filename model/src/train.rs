@@ -4,7 +4,7 @@
 //! of (seed, step), so `--resume` continues exactly: the checkpoint holds the parameters, the
 //! AdamW moments and the step.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -114,7 +114,7 @@ impl TrainArgs {
 #[derive(Serialize, Deserialize, Debug)]
 pub struct RoleFile {
     pub dataset: String,
-    pub samples: HashMap<String, RoleLabel>,
+    pub samples: BTreeMap<String, RoleLabel>,
 }
 
 #[derive(Serialize, Deserialize, Debug, Clone, Copy)]
@@ -153,6 +153,9 @@ pub fn default_text_model() -> PathBuf {
 fn slot_sentences(manifest: &Manifest, labels: &str) -> Result<HashMap<String, [String; 2]>> {
     let entries = manifest.samples.iter();
     if labels == "oracle" {
+        if let Some(e) = manifest.samples.iter().find(|e| !e.symmetric && e.actor_slot.is_none()) {
+            bail!("--labels oracle: the data set ({}) does not say which person is the actor (sample {}, class {}); make role labels with `engine-cli label --data DIR --out roles.json` and pass --labels roles.json", manifest.source, e.id, e.class_name);
+        }
         return Ok(entries.map(|e| (e.id.clone(), e.slot_sentences().map(str::to_string))).collect());
     }
     let path = Path::new(labels);
@@ -191,7 +194,7 @@ fn slot_sentences(manifest: &Manifest, labels: &str) -> Result<HashMap<String, [
 
 /// Reads one split, normalised, with each item's sentences resolved through `sentence_ids`.
 #[allow(clippy::too_many_arguments)]
-fn load_split(dir: &Path, manifest: &Manifest, norm: &Norm, split: &str, arch: Arch, max_frames: usize, texts: &HashMap<String, [String; 2]>, sentence_ids: &mut HashMap<String, usize>, limit: usize) -> Result<Vec<Item>> {
+pub(crate) fn load_split(dir: &Path, manifest: &Manifest, norm: &Norm, split: &str, arch: Arch, max_frames: usize, texts: &HashMap<String, [String; 2]>, sentence_ids: &mut HashMap<String, usize>, limit: usize) -> Result<Vec<Item>> {
     let mut items = Vec::new();
     for e in manifest.samples.iter().filter(|e| e.split == split).take(limit) {
         let a = SampleArrays::read(&dir.join(&e.path), Some(e.frames)).with_context(|| format!("sample {}", e.id))?;
@@ -224,12 +227,26 @@ fn load_split(dir: &Path, manifest: &Manifest, norm: &Norm, split: &str, arch: A
 /// A batch of items on the device, the texts of the dropped conditions replaced by empty ones.
 pub fn make_batch(dev: &Device, set: &TrainSet, idx: &[usize], drop: &[bool]) -> (Clean, TextBatch) {
     let b = idx.len();
-    let f = idx.iter().map(|&i| set.items[i].frames).max().unwrap_or(1);
+    let clean = clean_batch(dev, &set.items, idx);
+    // Texts in sequence order: text k of every interaction, k = 0 (person 1) then 1.
+    let per = set.items[idx[0]].texts.len();
+    let texts: Vec<Option<&SentenceFeatures>> = (0..per)
+        .flat_map(|k| idx.iter().enumerate().map(move |(j, &i)| (k, j, i)))
+        .map(|(k, j, i)| (!drop[k * b + j]).then(|| &set.sentences[set.items[i].texts[k]]))
+        .collect();
+    (clean, text_batch(dev, &texts))
+}
+
+/// The motion and states of items `idx` on the device: person 1 of every interaction, then
+/// person 2, padded to the longest.
+pub fn clean_batch(dev: &Device, items: &[Item], idx: &[usize]) -> Clean {
+    let b = idx.len();
+    let f = idx.iter().map(|&i| items[i].frames).max().unwrap_or(1);
     let mut motion = vec![0f32; 2 * b * f * MOTION_DIM];
     let mut state = vec![0f32; 2 * b * STATE_DIM];
     let mut lengths = vec![0usize; 2 * b];
     for (j, &i) in idx.iter().enumerate() {
-        let it = &set.items[i];
+        let it = &items[i];
         for p in 0..2 {
             let s = p * b + j;
             let src = &it.motion[p * it.frames * MOTION_DIM..(p + 1) * it.frames * MOTION_DIM];
@@ -238,15 +255,7 @@ pub fn make_batch(dev: &Device, set: &TrainSet, idx: &[usize], drop: &[bool]) ->
             lengths[s] = it.frames;
         }
     }
-    // Texts in sequence order: text k of every interaction, k = 0 (person 1) then 1.
-    let per = set.items[idx[0]].texts.len();
-    let texts: Vec<Option<&SentenceFeatures>> = (0..per)
-        .flat_map(|k| idx.iter().enumerate().map(move |(j, &i)| (k, j, i)))
-        .map(|(k, j, i)| (!drop[k * b + j]).then(|| &set.sentences[set.items[i].texts[k]]))
-        .collect();
-    let text = text_batch(dev, &texts);
-    let clean = Clean { motion: dev.tensor(&[2 * b, f, MOTION_DIM], &motion), state: dev.tensor(&[2 * b, STATE_DIM], &state), lengths };
-    (clean, text)
+    Clean { motion: dev.tensor(&[2 * b, f, MOTION_DIM], &motion), state: dev.tensor(&[2 * b, STATE_DIM], &state), lengths }
 }
 
 /// Pads token features into [S, L, 384]; None is the all-masked text (length 0).

@@ -16,6 +16,8 @@ enum Cli {
     Bvh(motion::BvhArgs),
     /// Train the denoiser (DDPM) on a data set.
     Train(model::train::TrainArgs),
+    /// Role pseudo-labels (which person is the actor) by Permutation Invariant Training.
+    Label(model::label::LabelArgs),
     /// Generate interactions from a trained checkpoint.
     Sample(model::sample::SampleArgs),
     /// Measure generated motion against the test split (acceleration, bones, placement, ...).
@@ -28,6 +30,7 @@ fn main() -> ExitCode {
         Cli::Render(args) => motion::run_render(args),
         Cli::Bvh(args) => motion::run_bvh(args),
         Cli::Train(args) => model::train::run(args),
+        Cli::Label(args) => model::label::run(args),
         Cli::Sample(args) => model::sample::run(args),
         Cli::Quality(args) => model::quality::run(args),
     };

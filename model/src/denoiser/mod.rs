@@ -262,12 +262,18 @@ impl Denoiser {
     /// projected, joins the timestep embedding; each block's text keys/values are computed here
     /// once.
     pub fn encode_text(&self, tape: &Tape, v: &[Var], text: &TextBatch) -> TextContext {
+        self.encode_tokens(tape, v, &tape.constant(&text.tokens), &text.lengths)
+    }
+
+    /// [`Denoiser::encode_text`] of token features given as a tape variable [S, L, 384] (learned
+    /// condition vectors in place of sentences, for role labelling), `lengths` valid per text.
+    pub fn encode_tokens(&self, tape: &Tape, v: &[Var], tokens: &Var, lengths: &[usize]) -> TextContext {
         let dev = tape.device();
-        let s = text.lengths.len();
-        assert_eq!(text.tokens.shape()[0], s, "text tokens {:?} for {s} lengths", text.tokens.shape());
-        let l = text.tokens.shape()[1];
-        let valid = dev.ids(&text.lengths.iter().map(|&n| n as u32).collect::<Vec<_>>());
-        let mut x = self.lin(tape, v, &self.text_in, &tape.constant(&text.tokens));
+        let s = lengths.len();
+        assert_eq!(tokens.shape()[0], s, "text tokens {:?} for {s} lengths", tokens.shape());
+        let l = tokens.shape()[1];
+        let valid = dev.ids(&lengths.iter().map(|&n| n as u32).collect::<Vec<_>>());
+        let mut x = self.lin(tape, v, &self.text_in, tokens);
         for tl in &self.text_layers {
             let (q, k, val) = (self.lin(tape, v, &tl.q, &x), self.lin(tape, v, &tl.k, &x), self.lin(tape, v, &tl.v, &x));
             let a = tape.attention(&q, &k, &val, &valid, self.cfg.text_heads);
@@ -278,7 +284,7 @@ impl Denoiser {
         let xf = self.norm(tape, v, &self.text_norm, &x);
         // Masked mean over the valid tokens (an empty text pools to zero).
         let mut w = vec![0f32; s * l];
-        for (i, &n) in text.lengths.iter().enumerate() {
+        for (i, &n) in lengths.iter().enumerate() {
             w[i * l..i * l + n.min(l)].fill(1.0 / n.max(1) as f32);
         }
         let w = tape.constant(&dev.tensor(&[s, l, 1], &w));
