@@ -22,7 +22,7 @@ use engine::{Backend, Device, Tape, Tensor, Var};
 use serde::Serialize;
 
 use crate::denoiser::{Arch, Config, Denoiser, SplitMix, TEXT_IN};
-use crate::diffusion::{self, Diffusion, STEPS};
+use crate::diffusion::{self, Diffusion, LossWeights, STEPS};
 use crate::motion::dataset::{self, Manifest};
 use crate::motion::normalize;
 use crate::train::{self, Item, RoleFile, RoleLabel, DEFAULT_WEIGHTS};
@@ -43,7 +43,8 @@ pub struct LabelArgs {
     /// tiny, small or paper.
     #[arg(long, default_value = "small")]
     pub config: String,
-    #[arg(long, default_value_t = 3000)]
+    /// Training steps (the default fits the default set's labelling in 30 minutes on 2 cores).
+    #[arg(long, default_value_t = 3300)]
     pub steps: u64,
     /// Interactions per step (each runs under both assignments).
     #[arg(long, default_value_t = 16)]
@@ -53,10 +54,11 @@ pub struct LabelArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Draws of (t, noise) per pair when labelling, with t spread evenly over --t-range.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 6)]
     pub noise_draws: usize,
-    /// The diffusion steps labelling draws t from, LO,HI (of 0..1000).
-    #[arg(long, default_value = "100,700")]
+    /// The diffusion steps labelling draws t from, LO,HI (of 0..1000): the middle of the
+    /// schedule tells the roles apart best (README, "Role labels").
+    #[arg(long, default_value = "200,650")]
     pub t_range: String,
     /// gpu or cpu (on machines without a GPU the cpu backend is the faster one).
     #[arg(long, default_value = "cpu")]
@@ -65,6 +67,18 @@ pub struct LabelArgs {
     #[arg(long)]
     pub resume: bool,
 }
+
+/// The loss weights of labelling: the motion and its frame-to-frame change, not the initial
+/// state. The state holds each person's position and heading in the data's arbitrary world
+/// frame, and a condition vector that learns "the person facing this way" splits every pair
+/// consistently without saying who acts: with the state in the loss, labels agreed with the
+/// true roles in 58% of pairs (README, "Role labels").
+pub const LABEL_WEIGHTS: LossWeights = LossWeights { state: 0.0, velocity: DEFAULT_WEIGHTS.velocity };
+
+/// The condition vectors are stored divided by this and multiplied back when used, so that
+/// Adam (whose step is the same for any gradient scale) moves them this many times faster than
+/// the network's weights.
+pub const CONDITION_SCALE: f32 = 10.0;
 
 /// The labelling model: a twin denoiser and its condition vectors.
 pub struct Labeller {
@@ -102,7 +116,7 @@ impl Labeller {
         // Every vector its own draw: equal w1 and w2 would never separate, the twin being
         // exactly swap-equivariant.
         let mut r = SplitMix::derive(seed, 40, 0);
-        let values: Vec<f32> = (0..count * TEXT_IN).map(|_| r.normal() as f32).collect();
+        let values: Vec<f32> = (0..count * TEXT_IN).map(|_| (r.normal() / CONDITION_SCALE as f64) as f32).collect();
         let conditions = dev.tensor(&[count, 1, TEXT_IN], &values);
         let mut params = model.params.tensors.clone();
         params.push(conditions.clone());
@@ -137,12 +151,13 @@ impl Labeller {
         let v = self.model.params.bind(tape);
         let conditions = tape.param(&self.conditions);
         let ids = dev.ids(&self.text_ids(&twice[..b].iter().map(|&i| classes[i]).collect::<Vec<_>>()));
-        let tokens = tape.reshape(&tape.gather_rows(&tape.reshape(&conditions, &[self.conditions.shape()[0], TEXT_IN]), &ids), &[4 * b, 1, TEXT_IN]);
+        let rows = tape.gather_rows(&tape.reshape(&conditions, &[self.conditions.shape()[0], TEXT_IN]), &ids);
+        let tokens = tape.reshape(&tape.affine(&rows, CONDITION_SCALE, 0.0), &[4 * b, 1, TEXT_IN]);
         let prep = self.model.prepare(tape, &v);
         let ctx = self.model.encode_tokens(tape, &v, &tokens, &vec![1; 4 * b]);
         let masks = self.model.masks(dev, &clean.lengths, f);
         let t2: Vec<u32> = t.iter().chain(t).copied().collect();
-        let all = diffusion::interaction_losses(&self.model, &self.diff, tape, &v, &prep, &clean, &t2, &noise, &masks, &ctx, DEFAULT_WEIGHTS);
+        let all = diffusion::interaction_losses(&self.model, &self.diff, tape, &v, &prep, &clean, &t2, &noise, &masks, &ctx, LABEL_WEIGHTS);
         // The weights normalise by the 2B interactions of the doubled batch: scale back to B.
         let all = tape.affine(&all, 2.0, 0.0);
         (tape.slice(&all, 0, 0, b), tape.slice(&all, 0, b, b), v, conditions)

@@ -119,3 +119,35 @@ fn oracle_labels_are_refused_without_true_actor_slots() {
     assert_eq!(dataset::read_manifest(&d).unwrap().samples.len(), 26);
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn pit_labels_agree_with_the_true_actors_where_the_roles_are_clear() {
+    // Blows and shoves: the actor strikes, the receiver reels after the contact. Actor slots
+    // are drawn 50/50, so a labeller that learned nothing scores about half.
+    let root = temp_dir("easy");
+    let data = root.join("data");
+    let mut m = synth::write_dataset(&data, &SynthConfig { counts: [26 * 14, 0, 0], seed: 7 }, false).unwrap();
+    let clear = ["punch/slap", "kick", "push", "knock over", "hit with something", "step on foot"];
+    m.samples.retain(|e| clear.contains(&e.class_name.as_str()));
+    let slots: Vec<u8> = m.samples.iter().map(|e| e.actor_slot.unwrap()).collect();
+    let first = slots.iter().filter(|&&s| s == 0).count();
+    assert!(first * 3 > slots.len() && first * 3 < 2 * slots.len(), "actor slots {first} of {} in slot 1", slots.len());
+    std::fs::write(data.join("manifest.json"), serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    let out = root.join("roles.json");
+    let outcome = label::label(&LabelArgs { steps: EASY_STEPS, batch: 8, noise_draws: 4, annotated: 3, ..args(&data, &out, 3) }).unwrap();
+    let (mut right, mut n) = (0.0, 0usize);
+    for c in &outcome.classes {
+        if c.pairs > 0 {
+            right += c.agreement.unwrap() * c.pairs as f64;
+            n += c.pairs;
+        }
+    }
+    let agreement = right / n as f64;
+    assert_eq!(n, m.samples.len());
+    eprintln!("easy set: PIT labels agree with the true actors in {:.1}% of {n} pairs", 100.0 * agreement);
+    assert!(agreement > 0.9, "PIT labels agree with the true actors in {:.1}% of {n} pairs", 100.0 * agreement);
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// Labelling model steps of the easy-set test (tiny config, batch 8).
+const EASY_STEPS: u64 = 800;
