@@ -75,13 +75,11 @@ pub fn training_noise(dev: &Device, shape_motion: &[usize], seed: u64, stream: u
     (dev.randn(shape_motion, seed, stream.wrapping_mul(2)), dev.randn(&[shape_motion[0], STATE_DIM], seed, stream.wrapping_mul(2).wrapping_add(1)))
 }
 
-/// Eq. 4: noise the clean batch at `t[b]` (shared by both persons of interaction b) with
-/// `noise` and return the masked MSE of the network's prediction of its target (the noise, or
-/// x_0), as a [1] variable.
+/// The network's prediction on the clean batch noised at `t[b]` (shared by both persons of
+/// interaction b) with `noise`, and what it should predict (the noise, or x_0): motion, state.
 #[allow(clippy::too_many_arguments)]
-pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &Prepared, x0: &Clean, t: &[u32], noise: &(Tensor, Tensor), masks: &Masks, text: &TextContext, weights: LossWeights) -> Var {
+fn predict<'a>(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &Prepared, x0: &'a Clean, t: &[u32], noise: &'a (Tensor, Tensor), masks: &Masks, text: &TextContext) -> (Var, Var, &'a Tensor, &'a Tensor) {
     let dev = tape.device();
-    let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
     let ts = dev.ids(&t.iter().chain(t).copied().collect::<Vec<_>>());
     let xt_m = dev.q_sample(&x0.motion, &noise.0, &ts, &diff.table);
     let xt_s = dev.q_sample(&x0.state, &noise.1, &ts, &diff.table);
@@ -91,6 +89,17 @@ pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &P
         Target::Eps => (&noise.0, &noise.1),
         Target::X0 => (&x0.motion, &x0.state),
     };
+    (pm, ps, want_m, want_s)
+}
+
+/// Eq. 4: noise the clean batch at `t[b]` (shared by both persons of interaction b) with
+/// `noise` and return the masked MSE of the network's prediction of its target (the noise, or
+/// x_0), as a [1] variable.
+#[allow(clippy::too_many_arguments)]
+pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &Prepared, x0: &Clean, t: &[u32], noise: &(Tensor, Tensor), masks: &Masks, text: &TextContext, weights: LossWeights) -> Var {
+    let dev = tape.device();
+    let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
+    let (pm, ps, want_m, want_s) = predict(model, diff, tape, v, prep, x0, t, noise, masks, text);
     let (wm, ws, wv) = loss_weights(dev, &x0.lengths, f, weights);
     let want_m = tape.constant(want_m);
     let lm = tape.weighted_mse(&pm, &want_m, &tape.constant(&wm));
@@ -111,15 +120,7 @@ pub fn interaction_losses(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[
     let dev = tape.device();
     let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
     let b = b2 / 2;
-    let ts = dev.ids(&t.iter().chain(t).copied().collect::<Vec<_>>());
-    let xt_m = dev.q_sample(&x0.motion, &noise.0, &ts, &diff.table);
-    let xt_s = dev.q_sample(&x0.state, &noise.1, &ts, &diff.table);
-    let time = tape.constant(&model.time_features(dev, t));
-    let (pm, ps) = model.forward(tape, v, prep, &tape.constant(&xt_m), &tape.constant(&xt_s), &time, masks, text);
-    let (want_m, want_s) = match model.cfg.target {
-        Target::Eps => (&noise.0, &noise.1),
-        Target::X0 => (&x0.motion, &x0.state),
-    };
+    let (pm, ps, want_m, want_s) = predict(model, diff, tape, v, prep, x0, t, noise, masks, text);
     let (wm, ws, wv) = loss_weights(dev, &x0.lengths, f, weights);
     // Σ w·(pred − want)² over everything but the sequence axis: [2B].
     let per_sequence = |pred: &Var, want: &Var, w: &Tensor| {

@@ -176,13 +176,7 @@ impl Labeller {
         let d = train::draw(self.seed, self.step, items.len(), batch, 2, 0.0);
         let tape = Tape::new(&dev);
         let (loss, v) = self.pit_loss(&tape, items, classes, &d.idx, &d.t, self.step as u32);
-        let grads = tape.backward(&loss);
-        let g: Vec<Option<Tensor>> = v.iter().map(|x| grads.get(x).cloned()).collect();
-        self.adam.update(&dev, &g, lr);
-        let value = loss.value().to_scalar();
-        if !value.is_finite() {
-            bail!("the loss became {value} at step {}; stopping without saving", self.step + 1);
-        }
+        let value = train::apply_step(&dev, &mut self.adam, &tape, &loss, &v, lr, self.step)?;
         self.step += 1;
         Ok(value)
     }

@@ -307,6 +307,21 @@ pub fn draw(seed: u64, step: u64, n: usize, batch: usize, texts: usize, cond_dro
     StepDraw { idx, t, drop }
 }
 
+/// Backpropagates `loss` to `vars` and updates them with `adam`; returns the loss of step
+/// `step`, or an error when it is not finite.
+pub fn apply_step(dev: &Device, adam: &mut AdamW, tape: &Tape, loss: &engine::Var, vars: &[engine::Var], lr: f32, step: u64) -> Result<f32> {
+    let grads = tape.backward(loss);
+    let g: Vec<Option<Tensor>> = vars.iter().map(|x| grads.get(x).cloned()).collect();
+    adam.update(dev, &g, lr);
+    // Read only now, so that the GPU runs the whole step without waiting in the middle; a bad
+    // step has then touched the parameters, but they are never saved.
+    let value = loss.value().to_scalar();
+    if !value.is_finite() {
+        bail!("the loss became {value} at step {}; stopping without saving", step + 1);
+    }
+    Ok(value)
+}
+
 /// The model, its optimizer and the diffusion table, ready to step.
 pub struct Trainer {
     pub model: Denoiser,
@@ -334,15 +349,7 @@ impl Trainer {
         let (clean, text) = make_batch(&dev, set, &d.idx, &d.drop);
         let tape = Tape::new(&dev);
         let (loss, v) = self.loss(&tape, &clean, &text, &d.t, self.step as u32);
-        let grads = tape.backward(&loss);
-        let g: Vec<Option<Tensor>> = v.iter().map(|x| grads.get(x).cloned()).collect();
-        self.adam.update(&dev, &g, lr);
-        // Read only now, so that the GPU runs the whole step without waiting in the middle; a
-        // bad step has then touched the parameters, but they are never saved.
-        let value = loss.value().to_scalar();
-        if !value.is_finite() {
-            bail!("the loss became {value} at step {}; stopping without saving", self.step + 1);
-        }
+        let value = apply_step(&dev, &mut self.adam, &tape, &loss, &v, lr, self.step)?;
         self.step += 1;
         Ok(value)
     }
