@@ -6,6 +6,7 @@
 
 pub mod checkpoint;
 mod cpu;
+pub use cpu::cpu_model_name;
 pub mod gpu;
 pub mod ops;
 pub mod optim;

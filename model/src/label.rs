@@ -150,7 +150,7 @@ impl Labeller {
         let noise = (halves(&nm), halves(&ns));
         let v = self.model.params.bind(tape);
         let conditions = tape.param(&self.conditions);
-        let ids = dev.ids(&self.text_ids(&twice[..b].iter().map(|&i| classes[i]).collect::<Vec<_>>()));
+        let ids = dev.ids(&self.text_ids(&idx.iter().map(|&i| classes[i]).collect::<Vec<_>>()));
         let rows = tape.gather_rows(&tape.reshape(&conditions, &[self.conditions.shape()[0], TEXT_IN]), &ids);
         let tokens = tape.reshape(&tape.affine(&rows, CONDITION_SCALE, 0.0), &[4 * b, 1, TEXT_IN]);
         let prep = self.model.prepare(tape, &v);
@@ -362,7 +362,7 @@ pub fn run(args: LabelArgs) -> Result<()> {
         println!("agreement of single draws by t: {}", list.join(", "));
     }
     // The CPU's name (as lscpu gives it) with the time: the budget is per machine.
-    println!("wrote {} ({} pairs) in {:.0} s, {}", args.out.display(), out.roles.samples.len(), started.elapsed().as_secs_f64(), Device::cpu().describe());
+    println!("wrote {} ({} pairs) in {:.0} s, {}", args.out.display(), out.roles.samples.len(), started.elapsed().as_secs_f64(), engine::cpu_model_name());
     Ok(())
 }
 
@@ -392,7 +392,8 @@ pub fn label(args: &LabelArgs) -> Result<Outcome> {
     let dev = Device::open(backend)?;
     let mut lab = Labeller::new(&dev, &cfg, symmetric, args.seed);
     let frames = items.iter().map(|i| i.frames).max().unwrap_or(1);
-    lab.model.check_batch(&dev, 2 * args.batch, frames, 1, "--batch")?;
+    // Training runs 2·batch interactions (both assignments), labelling chunks of 2·batch pairs: 4·batch.
+    lab.model.check_batch(&dev, 4 * args.batch, frames, 1, "--batch")?;
     let run = run_folder(&args.out);
     let has_ckpt = run.join(checkpoint::LATEST).is_file();
     if has_ckpt && !args.resume {
@@ -461,7 +462,8 @@ pub fn label(args: &LabelArgs) -> Result<Outcome> {
                 let (_, la, lb) = a.per_draw[m];
                 right += (actor_of(i, (lb < la) as u8) == manifest.samples[i].actor_slot.unwrap()) as usize;
             }
-            by_t.push((assessed.values().next().map_or(0, |a| a.per_draw[m].0), right as f64 / assessed.len().max(1) as f64));
+            let t = assessed.values().next().map_or(0, |a| a.per_draw[m].0);
+            by_t.push((t, right as f64 / assessed.len().max(1) as f64));
         }
     }
     Ok(Outcome { roles: RoleFile { dataset: manifest.hash.clone(), samples }, classes: classes_out, by_t })

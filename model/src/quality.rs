@@ -298,24 +298,22 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
         let items: Vec<One> = set.iter().filter(|(c, _)| class.is_none_or(|k| *c == k)).map(|(_, o)| *o).collect();
         average(&items)
     };
+    // Per class generated, beside the test split and beside real motion: as many train items of
+    // the class as were generated.
     let mut classes = Vec::new();
+    let mut real_figures = Vec::new();
     for &c in by_class.keys() {
         let g = of(&generated, Some(c));
-        if g.count > 0 {
-            classes.push(ClassRow { class: manifest.classes[c].name.clone(), generated: g, data: of(&data, Some(c)) });
+        if g.count == 0 {
+            continue;
         }
-    }
-
-    // Real motion as the candidate: per class, as many train items as were generated.
-    let mut real_figures = Vec::with_capacity(classes.len());
-    for (&c, row) in by_class.keys().zip(&classes) {
-        let train_items = manifest.samples.iter().filter(|e| e.split == "train" && e.class_id == c).take(row.generated.count);
         let mut items = Vec::new();
-        for e in train_items {
+        for e in manifest.samples.iter().filter(|e| e.split == "train" && e.class_id == c).take(g.count) {
             let a = SampleArrays::read(&args.data.join(&e.path), Some(e.frames))?;
             items.push(measure(&a.features, &a.state));
         }
         real_figures.push(average(&items));
+        classes.push(ClassRow { class: manifest.classes[c].name.clone(), generated: g, data: of(&data, Some(c)) });
     }
     let placement = PlacementGaps::of(classes.iter().map(|r| (&r.generated, &r.data)));
     let placement_of_real_motion = PlacementGaps::of(real_figures.iter().zip(&classes).filter(|(f, _)| f.count > 0).map(|(f, r)| (f, &r.data)));

@@ -40,12 +40,16 @@ impl Cpu {
     }
 
     pub fn describe(&self) -> String {
-        let model = std::fs::read_to_string("/proc/cpuinfo")
-            .ok()
-            .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
-            .unwrap_or_else(|| std::env::consts::ARCH.to_string());
-        format!("CPU: {model} ({} threads)", self.threads)
+        format!("CPU: {} ({} threads)", cpu_model_name(), self.threads)
     }
+}
+
+/// The CPU's model name as lscpu prints it (from /proc/cpuinfo), else the architecture.
+pub fn cpu_model_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
 }
 
 /// Below this many output values an op runs on the calling thread alone.
