@@ -291,6 +291,15 @@ impl Tape {
         })
     }
 
+    /// Softmax cross-entropy of logits [N, C] against N class ids: the per-row losses [N], see
+    /// [`Device::cross_entropy`]. The backward reuses the forward's probabilities. A mean or a
+    /// masked weighted sum is formed from it with `mul` by constant weights and `sum_all`.
+    pub fn cross_entropy(&self, logits: &Var, labels: &Ids) -> Var {
+        let (loss, probs) = self.dev.cross_entropy(&logits.value, labels);
+        let labels = labels.clone();
+        self.push(loss, &[logits], move |d, g, _| vec![Some(d.cross_entropy_backward(&probs, &labels, g))])
+    }
+
     /// Sum over `ax` (kept with size 1).
     pub fn sum(&self, x: &Var, ax: isize) -> Var {
         let shape = x.shape().to_vec();

@@ -13,6 +13,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("ddpm.wgsl", include_str!("../../../shaders/ddpm.wgsl")),
     ("adam.wgsl", include_str!("../../../shaders/adam.wgsl")),
     ("modulate.wgsl", include_str!("../../../shaders/modulate.wgsl")),
+    ("softmax.wgsl", include_str!("../../../shaders/softmax.wgsl")),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -54,7 +55,7 @@ impl KernelDef {
 /// All kernels of the engine, for validation and warm-up.
 pub fn all_kernels() -> Vec<&'static KernelDef> {
     use crate::ops::*;
-    [matmul::KERNELS, attention::KERNELS, layernorm::KERNELS, elementwise::KERNELS, reduce::KERNELS, copy::KERNELS, rng::KERNELS, ddpm::KERNELS, adam::KERNELS, modulate::KERNELS]
+    [matmul::KERNELS, attention::KERNELS, layernorm::KERNELS, elementwise::KERNELS, reduce::KERNELS, copy::KERNELS, rng::KERNELS, ddpm::KERNELS, adam::KERNELS, modulate::KERNELS, softmax::KERNELS]
         .concat()
 }
 

@@ -11,6 +11,7 @@ pub mod matmul;
 pub mod modulate;
 pub mod reduce;
 pub mod rng;
+pub mod softmax;
 
 /// usize parameter as a uniform word (shapes are checked to fit when tensors are made).
 pub(crate) fn u(x: usize) -> u32 {
