@@ -284,6 +284,29 @@ pub fn softmax(x: &[f32], width: usize) -> Vec<f64> {
     out
 }
 
+/// Softmax cross-entropy of logits [rows, width] against one label per row: (loss per row,
+/// probabilities), loss = ln Σ_j e^{x_j} - x_label summed from the row max in f64.
+pub fn cross_entropy(x: &[f32], width: usize, labels: &[u32]) -> (Vec<f64>, Vec<f64>) {
+    let probs = softmax(x, width);
+    let loss = x
+        .chunks(width.max(1))
+        .zip(labels)
+        .map(|(row, &l)| {
+            let m = row.iter().fold(f64::MIN, |a, &b| a.max(b as f64));
+            let lse = m + row.iter().map(|&v| (v as f64 - m).exp()).sum::<f64>().ln();
+            lse - row[l as usize] as f64
+        })
+        .collect();
+    (loss, probs)
+}
+
+/// The gradient of [`cross_entropy`]'s loss for the loss gradient `g` [rows]:
+/// g_r · (softmax(x_r)_c - [c == label_r]).
+pub fn cross_entropy_backward(x: &[f32], width: usize, labels: &[u32], g: &[f32]) -> Vec<f64> {
+    let probs = softmax(x, width);
+    (0..probs.len()).map(|i| g[i / width] as f64 * (probs[i] - if i % width == labels[i / width] as usize { 1.0 } else { 0.0 })).collect()
+}
+
 // ---- attention -----------------------------------------------------------------------------------
 
 /// Sizes of an attention call: q [b, lq, heads·dh], k and v [b, lk, heads·dh].

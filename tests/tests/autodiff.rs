@@ -160,6 +160,20 @@ fn attention_gradients(dev: &Device) {
 }
 test_device!(attention_gradients, attention_gradients_cpu, attention_gradients_gpu);
 
+fn cross_entropy_gradients(dev: &Device) {
+    grad_check(dev, "cross_entropy", &[(&[6, 5], 3.0)], &|t, x| t.cross_entropy(&x[0], &t.device().ids(&[0, 4, 2, 2, 1, 3])));
+    grad_check(dev, "cross_entropy 26 classes", &[(&[3, 26], 4.0)], &|t, x| t.cross_entropy(&x[0], &t.device().ids(&[25, 0, 13])));
+    grad_check(dev, "cross_entropy one class", &[(&[4, 1], 3.0)], &|t, x| t.cross_entropy(&x[0], &t.device().ids(&[0; 4])));
+    // Through a linear layer into a masked mean, as a classifier's loss is formed.
+    grad_check(dev, "linear + cross_entropy masked mean", &[(&[5, 4], 1.0), (&[4, 7], 1.0)], &|t, x| {
+        let logits = t.linear(&x[0], &x[1], None);
+        let losses = t.cross_entropy(&logits, &t.device().ids(&[6, 0, 3, 3, 1]));
+        let w = t.constant(&t.device().tensor(&[5], &[0.25, 0.25, 0.0, 0.25, 0.25]));
+        t.sum_all(&t.mul(&losses, &w))
+    });
+}
+test_device!(cross_entropy_gradients, cross_entropy_gradients_cpu, cross_entropy_gradients_gpu);
+
 fn data_movement_gradients(dev: &Device) {
     grad_check(dev, "slice", &[(&[3, 7, 2], 1.0)], &|t, x| t.slice(&x[0], 1, 2, 4));
     grad_check(dev, "concat", &[(&[3, 2, 2], 1.0), (&[3, 5, 2], 1.0)], &|t, x| t.concat(&[&x[0], &x[1]], 1));

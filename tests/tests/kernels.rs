@@ -176,6 +176,121 @@ fn layer_norm(dev: &Device) {
 }
 test_device!(layer_norm, layer_norm_cpu, layer_norm_gpu);
 
+/// Cross-entropy forward (loss and probabilities), its backward and `softmax_rows` against the
+/// oracle over random logits, for C from 1 to 64 (the rows' labels cover every class); the GPU's
+/// also against the CPU's.
+fn cross_entropy(dev: &Device) {
+    for classes in [1usize, 2, 7, 26, 33, 64] {
+        let rows = 70;
+        let labels: Vec<u32> = (0..rows).map(|r| ((r * 7 + 3) % classes) as u32).collect();
+        let run = |d: &Device, x: &[Tensor]| {
+            let (loss, probs) = d.cross_entropy(&x[0], &d.ids(&labels));
+            let dx = d.cross_entropy_backward(&probs, &d.ids(&labels), &x[1]);
+            vec![loss, probs, dx, d.softmax_rows(&x[0])]
+        };
+        let name = format!("cross_entropy [{rows}, {classes}]");
+        check(dev, &name, &[(&[rows, classes], 6.0), (&[rows], 1.0)], run, |x| {
+            let (loss, probs) = oracle::cross_entropy(&x[0], classes, &labels);
+            let dx = oracle::cross_entropy_backward(&x[0], classes, &labels, &x[1]);
+            vec![loss, probs.clone(), dx, probs]
+        });
+        if dev.is_gpu() {
+            let x = [random(rows * classes, 1000, 6.0), random(rows, 1001, 1.0)];
+            let on = |d: &Device| run(d, &[d.tensor(&[rows, classes], &x[0]), d.tensor(&[rows], &x[1])]);
+            for (i, (g, c)) in on(dev).iter().zip(on(&cpu())).enumerate() {
+                assert_close(&format!("{name} output {i}: GPU vs CPU"), &g.to_vec(), &c.to_vec(), 1e-6, 1e-4);
+            }
+        }
+    }
+}
+test_device!(cross_entropy, cross_entropy_cpu, cross_entropy_gpu);
+
+/// Checks each value on its own: |got - want| <= 1e-6 + 1e-5 |want| (hand-made cases whose
+/// values span many scales, where a per-tensor bound would hide a small wrong loss).
+fn assert_each(name: &str, got: &[f32], want: &[f64]) {
+    assert_eq!(got.len(), want.len(), "{name}: {} values vs {} expected", got.len(), want.len());
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        assert!((g as f64 - w).abs() <= 1e-6 + 1e-5 * w.abs(), "{name}: value {i} is {g}, want {w}");
+    }
+}
+
+/// Hand-computed values, logits of ±80 (whose naive e^x overflows f32) and a single class.
+fn cross_entropy_known_values_and_large_logits(dev: &Device) {
+    let name = |what: &str| format!("{} cross_entropy {what}", dev.describe());
+    // Logits [0, ln 3]: probabilities [1/4, 3/4]; label 1: loss ln 4 - ln 3 = ln(4/3) and
+    // gradient [1/4, -1/4]; label 0: loss ln 4 and gradient [-3/4, 3/4] (times g).
+    let l3 = 3f32.ln();
+    let x = dev.tensor(&[2, 2], &[0.0, l3, 0.0, l3]);
+    let labels = dev.ids(&[1, 0]);
+    let (loss, probs) = dev.cross_entropy(&x, &labels);
+    assert_each(&name("ln(4/3), ln 4"), &loss.to_vec(), &[(4.0f64 / 3.0).ln(), 4f64.ln()]);
+    assert_each(&name("probabilities [1/4, 3/4]"), &probs.to_vec(), &[0.25, 0.75, 0.25, 0.75]);
+    let dx = dev.cross_entropy_backward(&probs, &labels, &dev.tensor(&[2], &[1.0, 2.0]));
+    assert_each(&name("gradient"), &dx.to_vec(), &[0.25, -0.25, -1.5, 1.5]);
+
+    // Large logits: the loss is exact to f32 rounding however far apart the logits are.
+    let rows: &[([f32; 3], u32)] = &[
+        ([80.0, -80.0, 0.0], 0),  // loss ≈ e^-80
+        ([80.0, -80.0, 0.0], 1),  // 160
+        ([-80.0, 80.0, 0.0], 2),  // 80
+        ([80.0, 80.0, 80.0], 2),  // ln 3
+        ([-80.0, -80.0, -80.0], 1), // ln 3
+        ([88.0, 87.0, -88.0], 1), // 1 + ln(1 + e^-1)
+        ([-1e4, 0.0, 1e4], 2),    // 0
+    ];
+    let xs: Vec<f32> = rows.iter().flat_map(|(r, _)| *r).collect();
+    let ls: Vec<u32> = rows.iter().map(|(_, l)| *l).collect();
+    let (loss, probs) = dev.cross_entropy(&dev.tensor(&[rows.len(), 3], &xs), &dev.ids(&ls));
+    let (want_loss, want_probs) = oracle::cross_entropy(&xs, 3, &ls);
+    let (loss, probs) = (loss.to_vec(), probs.to_vec());
+    assert!(loss.iter().chain(&probs).all(|v| v.is_finite()), "{}: {loss:?} {probs:?}", name("large logits"));
+    assert_each(&name("large-logit losses"), &loss, &want_loss);
+    assert_each(&name("large-logit probabilities"), &probs, &want_probs);
+    assert_each(&name("ln 3 by hand"), &loss[3..5], &[3f64.ln(), 3f64.ln()]);
+    assert_each(&name("160 by hand"), &loss[1..2], &[160.0]);
+
+    // One class: probability 1, loss 0, no gradient, whatever the logit.
+    let x = dev.tensor(&[4, 1], &[-80.0, 0.0, 3.5, 80.0]);
+    let labels = dev.ids(&[0; 4]);
+    let (loss, probs) = dev.cross_entropy(&x, &labels);
+    assert_eq!(loss.to_vec(), vec![0.0; 4], "{}", name("C=1 loss"));
+    assert_eq!(probs.to_vec(), vec![1.0; 4], "{}", name("C=1 probabilities"));
+    let dx = dev.cross_entropy_backward(&probs, &labels, &dev.tensor(&[4], &[1.0, -2.0, 3.0, 0.5]));
+    assert_eq!(dx.to_vec(), vec![0.0; 4], "{}", name("C=1 gradient"));
+    assert_eq!(dev.softmax_rows(&x).to_vec(), vec![1.0; 4], "{}", name("C=1 softmax_rows"));
+
+    // No rows.
+    let (loss, probs) = dev.cross_entropy(&dev.tensor(&[0, 5], &[]), &dev.ids(&[]));
+    assert!(loss.to_vec().is_empty() && probs.shape() == [0, 5]);
+}
+test_device!(cross_entropy_known_values_and_large_logits, cross_entropy_known_values_and_large_logits_cpu, cross_entropy_known_values_and_large_logits_gpu);
+
+/// A label past the classes: the CPU refuses it before computing; the GPU (whose ids cannot be
+/// read inside an op) poisons that row's loss and gradient with NaN and leaves the others.
+#[test]
+#[should_panic(expected = "cross_entropy: label 3 at row 1 is not below the 3 classes")]
+fn cross_entropy_rejects_a_label_past_the_classes_cpu() {
+    let d = cpu();
+    d.cross_entropy(&d.tensor(&[2, 3], &[0.0; 6]), &d.ids(&[0, 3]));
+}
+
+#[test]
+#[should_panic(expected = "cross_entropy_backward: label 5 at row 0 is not below the 3 classes")]
+fn cross_entropy_backward_rejects_a_label_past_the_classes_cpu() {
+    let d = cpu();
+    d.cross_entropy_backward(&d.tensor(&[1, 3], &[0.2, 0.3, 0.5]), &d.ids(&[5]), &d.tensor(&[1], &[1.0]));
+}
+
+#[test]
+fn cross_entropy_poisons_a_label_past_the_classes_gpu() {
+    let d = gpu();
+    let (loss, probs) = d.cross_entropy(&d.tensor(&[2, 3], &[0.0; 6]), &d.ids(&[0, 3]));
+    let loss = loss.to_vec();
+    assert!((loss[0] - 3f32.ln()).abs() < 1e-6 && loss[1].is_nan(), "GPU loss {loss:?}");
+    let dx = d.cross_entropy_backward(&probs, &d.ids(&[0, 3]), &d.tensor(&[2], &[1.0, 1.0])).to_vec();
+    assert!(dx[..3].iter().all(|v| v.is_finite()) && dx[3..].iter().all(|v| v.is_nan()), "GPU gradient {dx:?}");
+}
+
 fn slice_concat_gather(dev: &Device) {
     for &n in SIZES {
         let s: &[usize] = &[3, n, 4];
