@@ -228,15 +228,20 @@ fn cross_entropy_known_values_and_large_logits(dev: &Device) {
     let dx = dev.cross_entropy_backward(&probs, &labels, &dev.tensor(&[2], &[1.0, 2.0]));
     assert_each(&name("gradient"), &dx.to_vec(), &[0.25, -0.25, -1.5, 1.5]);
 
-    // Large logits: the loss is exact to f32 rounding however far apart the logits are.
+    // Large logits: the loss is exact to f32 rounding however far apart the logits are. (An
+    // f32 e^x overflows from x ≈ 88.7 and underflows to zero below about -103: the last four
+    // rows break a softmax taken without the row max.)
     let rows: &[([f32; 3], u32)] = &[
-        ([80.0, -80.0, 0.0], 0),  // loss ≈ e^-80
-        ([80.0, -80.0, 0.0], 1),  // 160
-        ([-80.0, 80.0, 0.0], 2),  // 80
-        ([80.0, 80.0, 80.0], 2),  // ln 3
-        ([-80.0, -80.0, -80.0], 1), // ln 3
-        ([88.0, 87.0, -88.0], 1), // 1 + ln(1 + e^-1)
-        ([-1e4, 0.0, 1e4], 2),    // 0
+        ([80.0, -80.0, 0.0], 0),      // loss ≈ e^-80
+        ([80.0, -80.0, 0.0], 1),      // 160
+        ([-80.0, 80.0, 0.0], 2),      // 80
+        ([80.0, 80.0, 80.0], 2),      // ln 3
+        ([-80.0, -80.0, -80.0], 1),   // ln 3
+        ([88.0, 87.0, -88.0], 1),     // 1 + ln(1 + e^-1)
+        ([100.0, 90.0, 0.0], 1),      // 10 + ln(1 + e^-10)
+        ([-120.0, -120.0, -121.0], 2), // 1 + ln(2 + e^-1)
+        ([-1e4, 0.0, 1e4], 2),        // 0
+        ([-1e4, 0.0, 1e4], 0),        // 2e4
     ];
     let xs: Vec<f32> = rows.iter().flat_map(|(r, _)| *r).collect();
     let ls: Vec<u32> = rows.iter().map(|(_, l)| *l).collect();
