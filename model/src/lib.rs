@@ -1,6 +1,7 @@
 //! duet's models and motion data.
 pub mod denoiser;
 pub mod diffusion;
+pub mod eval;
 pub mod label;
 pub mod motion;
 pub mod quality;

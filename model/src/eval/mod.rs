@@ -1,0 +1,2 @@
+//! Evaluation: evaluator networks and the paper's metrics.
+pub mod metrics;
