@@ -124,6 +124,13 @@ impl Labeller {
         Labeller { diff: Diffusion::new(dev), model, conditions, vectors, symmetric, adam, seed, step: 0 }
     }
 
+    /// The trained tensors by checkpoint name: the denoiser's, then the condition vectors.
+    fn named(&self) -> Vec<(String, Tensor)> {
+        let mut named = self.model.params.named();
+        named.push(("conditions".to_string(), self.conditions.clone()));
+        named
+    }
+
     /// The condition ids of the texts of `classes` under each assignment, in text order
     /// (person 1 of every interaction, then person 2): assignment A for all, then B for all.
     fn text_ids(&self, classes: &[usize]) -> Vec<u32> {
@@ -283,14 +290,6 @@ pub fn run_folder(out: &Path) -> PathBuf {
 }
 
 fn save(lab: &Labeller, run: &Path, norm: &normalize::Norm, args: &LabelArgs) -> Result<PathBuf> {
-    let mut named = lab.model.params.named();
-    named.push(("conditions".to_string(), lab.conditions.clone()));
-    let model: Vec<(String, &Tensor)> = named.iter().map(|(n, t)| (n.clone(), t)).collect();
-    let mut moments = Vec::new();
-    for (i, (n, _)) in named.iter().enumerate() {
-        moments.push((format!("adam.m.{n}"), &lab.adam.m[i]));
-        moments.push((format!("adam.v.{n}"), &lab.adam.v[i]));
-    }
     let mut meta = train::model_metadata(&lab.model, norm, 0.0, lab.step)?;
     meta.insert("purpose".into(), "role labelling (PIT); not a generator".into());
     meta.insert("vectors".into(), serde_json::to_string(&lab.vectors)?);
@@ -300,7 +299,7 @@ fn save(lab: &Labeller, run: &Path, norm: &normalize::Norm, args: &LabelArgs) ->
         ("batch".to_string(), args.batch.to_string()),
         ("lr".to_string(), args.lr.to_string()),
     ]);
-    Ok(checkpoint::save_checkpoint(run, lab.step, &model, &meta, &moments, &train_meta)?.dir)
+    train::save_with_moments(run, lab.step, &lab.named(), &lab.adam, &meta, &train_meta)
 }
 
 fn restore(lab: &mut Labeller, run: &Path) -> Result<PathBuf> {
@@ -312,19 +311,8 @@ fn restore(lab: &mut Labeller, run: &Path) -> Result<PathBuf> {
     if cfg != lab.model.cfg {
         bail!("--resume: {} is a {} labelling model, but --config {} was given", paths.model.display(), cfg.name, lab.model.cfg.name);
     }
-    let mut named = lab.model.params.named();
-    named.push(("conditions".to_string(), lab.conditions.clone()));
-    mf.load_into(&dev, &named, false)?;
-    let tf = checkpoint::read_safetensors(&paths.train)?;
-    let mut moments = Vec::new();
-    for (i, (n, _)) in named.iter().enumerate() {
-        moments.push((format!("adam.m.{n}"), lab.adam.m[i].clone()));
-        moments.push((format!("adam.v.{n}"), lab.adam.v[i].clone()));
-    }
-    tf.load_into(&dev, &moments, false)?;
-    let step = tf.metadata.get("step").ok_or_else(|| anyhow!("{}: metadata has no 'step'", paths.train.display()))?;
-    lab.step = step.parse().with_context(|| format!("{}: bad step", paths.train.display()))?;
-    lab.adam.step = lab.step;
+    let named = lab.named();
+    lab.step = train::load_with_moments(&dev, &paths, &mf, &named, &mut lab.adam)?.0;
     Ok(paths.dir)
 }
 

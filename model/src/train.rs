@@ -397,13 +397,6 @@ pub fn model_metadata(model: &Denoiser, norm: &Norm, cond_drop: f32, step: u64) 
 }
 
 fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathBuf> {
-    let named = tr.model.params.named();
-    let model: Vec<(String, &Tensor)> = named.iter().map(|(n, t)| (n.clone(), t)).collect();
-    let mut train: Vec<(String, &Tensor)> = Vec::new();
-    for (i, (n, _)) in named.iter().enumerate() {
-        train.push((format!("adam.m.{n}"), &tr.adam.m[i]));
-        train.push((format!("adam.v.{n}"), &tr.adam.v[i]));
-    }
     let train_meta = Metadata::from([
         ("step".to_string(), tr.step.to_string()),
         ("seed".to_string(), tr.seed.to_string()),
@@ -414,8 +407,37 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
         ("velocity_weight".to_string(), args.velocity_weight.to_string()),
         ("data".to_string(), args.data.display().to_string()),
     ]);
-    let paths = checkpoint::save_checkpoint(run, tr.step, &model, &model_metadata(&tr.model, norm, args.cond_drop, tr.step)?, &train, &train_meta)?;
-    Ok(paths.dir)
+    save_with_moments(run, tr.step, &tr.model.params.named(), &tr.adam, &model_metadata(&tr.model, norm, args.cond_drop, tr.step)?, &train_meta)
+}
+
+/// Saves parameters `named` (model.safetensors) and their AdamW moments (train.safetensors,
+/// `adam.m.NAME` / `adam.v.NAME`) as checkpoint `step` of the run folder `run`.
+pub fn save_with_moments(run: &Path, step: u64, named: &[(String, Tensor)], adam: &AdamW, model_meta: &Metadata, train_meta: &Metadata) -> Result<PathBuf> {
+    let model: Vec<(String, &Tensor)> = named.iter().map(|(n, t)| (n.clone(), t)).collect();
+    let mut moments: Vec<(String, &Tensor)> = Vec::new();
+    for (i, (n, _)) in named.iter().enumerate() {
+        moments.push((format!("adam.m.{n}"), &adam.m[i]));
+        moments.push((format!("adam.v.{n}"), &adam.v[i]));
+    }
+    Ok(checkpoint::save_checkpoint(run, step, &model, model_meta, &moments, train_meta)?.dir)
+}
+
+/// Loads what [`save_with_moments`] wrote: the parameters from `model` (already read, so that
+/// the caller could check its metadata), the moments from `paths.train`; sets the optimizer's
+/// step and returns it with the training metadata.
+pub fn load_with_moments(dev: &Device, paths: &checkpoint::CheckpointPaths, model: &checkpoint::TensorFile, named: &[(String, Tensor)], adam: &mut AdamW) -> Result<(u64, Metadata)> {
+    model.load_into(dev, named, false)?;
+    let tf = checkpoint::read_safetensors(&paths.train)?;
+    let mut moments = Vec::new();
+    for (i, (n, _)) in named.iter().enumerate() {
+        moments.push((format!("adam.m.{n}"), adam.m[i].clone()));
+        moments.push((format!("adam.v.{n}"), adam.v[i].clone()));
+    }
+    tf.load_into(dev, &moments, false)?;
+    let step = tf.metadata.get("step").ok_or_else(|| anyhow!("{}: metadata has no 'step'", paths.train.display()))?;
+    let step: u64 = step.parse().with_context(|| format!("{}: bad step", paths.train.display()))?;
+    adam.step = step;
+    Ok((step, tf.metadata))
 }
 
 /// Copies the tensors of `path`'s checkpoint into `model` by name; returns how many.
@@ -449,19 +471,10 @@ fn restore(tr: &mut Trainer, run: &Path) -> Result<(PathBuf, Metadata)> {
     if cfg != tr.model.cfg || arch != tr.model.arch {
         bail!("--resume: {} is a {} {} model predicting {:?}, but --arch {} --config {} (predicting {:?}) was given", paths.model.display(), arch, cfg.name, cfg.target, tr.model.arch, tr.model.cfg.name, tr.model.cfg.target);
     }
-    mf.load_into(&dev, &tr.model.params.named(), false)?;
-    let tf = checkpoint::read_safetensors(&paths.train)?;
-    let mut moments = Vec::new();
-    for (i, n) in tr.model.params.names.iter().enumerate() {
-        moments.push((format!("adam.m.{n}"), tr.adam.m[i].clone()));
-        moments.push((format!("adam.v.{n}"), tr.adam.v[i].clone()));
-    }
-    tf.load_into(&dev, &moments, false)?;
-    let meta = |k: &str| tf.metadata.get(k).ok_or_else(|| anyhow!("{}: metadata has no '{k}'", paths.train.display()));
-    tr.step = meta("step")?.parse().with_context(|| format!("{}: bad step", paths.train.display()))?;
-    tr.seed = meta("seed")?.parse().with_context(|| format!("{}: bad seed", paths.train.display()))?;
-    tr.adam.step = tr.step;
-    Ok((paths.dir, tf.metadata))
+    let (step, meta) = load_with_moments(&dev, &paths, &mf, &tr.model.params.named(), &mut tr.adam)?;
+    tr.step = step;
+    tr.seed = meta.get("seed").ok_or_else(|| anyhow!("{}: metadata has no 'seed'", paths.train.display()))?.parse().with_context(|| format!("{}: bad seed", paths.train.display()))?;
+    Ok((paths.dir, meta))
 }
 
 /// Loads the data set as the run wants it: train and (up to 64) validation items with texts.
