@@ -165,6 +165,24 @@ pub fn state_yaw(state: &[f32; STATE_DIM]) -> f64 {
     (state[3] as f64).atan2(state[2] as f64)
 }
 
+/// The root's ground position (x, 0, z) and heading yaw at each of the F input frames that F
+/// feature frames describe, integrated from the initial state.
+pub fn root_track(features: &[FeatureFrame], state: &[f32; STATE_DIM]) -> Vec<(DVec3, f64)> {
+    let mut yaw = state_yaw(state);
+    let mut root = DVec3::new(state[0] as f64, 0.0, state[1] as f64);
+    let mut out = Vec::with_capacity(features.len());
+    for t in 0..features.len() {
+        if t > 0 {
+            // r[t] = r[t-1] * Ry(-2 * step): the heading turns by -2 * f[0] per frame.
+            let prev = &features[t - 1];
+            yaw -= 2.0 * prev[0] as f64;
+            root += yaw_quat(yaw) * DVec3::new(prev[1] as f64, 0.0, prev[2] as f64);
+        }
+        out.push((root, yaw));
+    }
+    out
+}
+
 /// Reconstructs the F + 1 input frames from F feature frames and the initial state: yaw and root
 /// velocity are integrated, root-relative positions added, and the last frame follows from the
 /// last frame's local velocities. An empty feature list gives no frames.
@@ -173,24 +191,12 @@ pub fn decode(features: &[FeatureFrame], state: &[f32; STATE_DIM]) -> Vec<Pose> 
     if n == 0 {
         return Vec::new();
     }
-    let mut yaw = state_yaw(state);
-    let mut root_x = state[0] as f64;
-    let mut root_z = state[1] as f64;
     let mut out = Vec::with_capacity(n + 1);
-    let mut heading = yaw_quat(yaw);
-    for (t, f) in features.iter().enumerate() {
-        if t > 0 {
-            // r[t] = r[t-1] * Ry(-2 * step): the heading turns by -2 * f[0] per frame.
-            yaw -= 2.0 * features[t - 1][0] as f64;
-            heading = yaw_quat(yaw);
-            let v = DVec3::new(features[t - 1][1] as f64, 0.0, features[t - 1][2] as f64);
-            let d = heading * v;
-            root_x += d.x;
-            root_z += d.z;
-        }
+    let mut heading = yaw_quat(state_yaw(state));
+    for (f, (root_xz, yaw)) in features.iter().zip(root_track(features, state)) {
+        heading = yaw_quat(yaw);
         let mut pose = [DVec3::ZERO; NUM_JOINTS];
-        pose[0] = DVec3::new(root_x, f[3] as f64, root_z);
-        let root_xz = DVec3::new(root_x, 0.0, root_z);
+        pose[0] = DVec3::new(root_xz.x, f[3] as f64, root_xz.z);
         for (j, p) in pose.iter_mut().enumerate().skip(1) {
             let o = 4 + 3 * (j - 1);
             let q = DVec3::new(f[o] as f64, f[o + 1] as f64, f[o + 2] as f64);
