@@ -172,6 +172,7 @@ pub struct Options {
 }
 
 /// One generated interaction, denormalised: per person its feature frames and initial state.
+#[derive(Clone)]
 pub struct Generated {
     pub features: [Vec<FeatureFrame>; 2],
     pub state: [[f32; STATE_DIM]; 2],

@@ -22,6 +22,10 @@ enum Cli {
     Sample(model::sample::SampleArgs),
     /// Measure generated motion against the test split (acceleration, bones, placement, ...).
     Quality(model::quality::QualityArgs),
+    /// Train an evaluator (recognition, consistency or role) on a data set's training split.
+    TrainEvaluator(model::eval::train::TrainEvaluatorArgs),
+    /// The paper's metrics (Accuracy, FID, Diversity, MC, role accuracy) with 95% intervals.
+    Eval(model::eval::run::EvalArgs),
 }
 
 fn main() -> ExitCode {
@@ -33,6 +37,8 @@ fn main() -> ExitCode {
         Cli::Label(args) => model::label::run(args),
         Cli::Sample(args) => model::sample::run(args),
         Cli::Quality(args) => model::quality::run(args),
+        Cli::TrainEvaluator(args) => model::eval::train::run(args),
+        Cli::Eval(args) => model::eval::run::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

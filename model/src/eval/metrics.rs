@@ -172,7 +172,7 @@ pub fn accuracy(predicted: &[usize], wanted: &[usize]) -> f64 {
 }
 
 /// A mean and the half-width of its 95% confidence interval.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct Interval {
     pub mean: f64,
     pub half_width: f64,

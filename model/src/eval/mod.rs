@@ -1,2 +1,5 @@
 //! Evaluation: evaluator networks and the paper's metrics.
+pub mod evaluator;
 pub mod metrics;
+pub mod run;
+pub mod train;

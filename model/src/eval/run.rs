@@ -1,0 +1,342 @@
+//! `engine-cli eval`: the paper's metrics for one or more generators against the test split.
+//!
+//! Each run splits the test split into two disjoint random halves A and B. The generators
+//! produce one interaction per item of A, with its texts (by role) and its length. Then:
+//! - Accuracy: the share the recognition evaluator assigns to the item's class;
+//! - FID: between the recognition features of the set and of B (for the ground-truth row,
+//!   A itself), in the standard form;
+//! - Diversity: the mean distance between two random subsets of min(300, |A|) of the set's
+//!   features;
+//! - MC (MutualConsistency): the share of pairs the consistency evaluator calls true;
+//! - Role accuracy: the share of asymmetric pairs whose actor, by the role evaluator, is the
+//!   person given the active sentence (ground truth: the data's actor).
+//!
+//! Every figure is the mean over `--runs` runs ± 1.96·σ/√runs (σ the standard deviation over
+//! runs, as MotionDiffuse's evaluation reports it).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::Args;
+use engine::{checkpoint, Backend, Device};
+use serde::Serialize;
+
+use super::evaluator::{argmax, softmax, Evaluator, Kind};
+use super::metrics::{self, Interval};
+use super::train::{load_examples, Example};
+use crate::denoiser::{Arch, SplitMix};
+use crate::diffusion::{Diffusion, Sampler, STEPS};
+use crate::motion::dataset::{self, Manifest};
+use crate::motion::normalize::Norm;
+use crate::sample::{self, Generated, Options, Wanted};
+use crate::text::{self, TextEncoder};
+use crate::train::{self, RoleFile};
+
+#[derive(Args, Clone, Debug)]
+pub struct EvalArgs {
+    /// The data set whose test split is generated and scored.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// A generator (run folder, ckpt folder or model.safetensors); repeat for several rows.
+    #[arg(long, required = true)]
+    pub checkpoint: Vec<PathBuf>,
+    /// Folder of the evaluators (each in its own subfolder, from `engine-cli train-evaluator`):
+    /// recognition and consistency are needed, role gives the role-accuracy column.
+    #[arg(long)]
+    pub evaluators: PathBuf,
+    /// Repetitions with different seeds and halves.
+    #[arg(long, default_value_t = 4)]
+    pub runs: usize,
+    /// Items generated per run (at most half the test split, the default).
+    #[arg(long)]
+    pub samples: Option<usize>,
+    /// ddim (default) or ddpm (the paper's 1000 steps).
+    #[arg(long, default_value = "ddim")]
+    pub sampler: String,
+    /// DDIM steps.
+    #[arg(long, default_value_t = 50)]
+    pub steps: usize,
+    /// Classifier-free guidance scale (a checkpoint trained with --cond-drop > 0).
+    #[arg(long)]
+    pub guidance: Option<f32>,
+    /// Actor slots of the test pairs (a roles.json) where the data set does not give them.
+    #[arg(long)]
+    pub labels: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Interactions per sampler run.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// gpu or cpu.
+    #[arg(long, default_value = "cpu")]
+    pub backend: String,
+    /// Also write the table (Markdown) and the figures (JSON) to FILE.md and FILE.json.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Folder of the MiniLM text encoder.
+    #[arg(long)]
+    pub text_model: Option<PathBuf>,
+}
+
+/// The figures of one run for one row.
+#[derive(Clone, Copy, Debug, Serialize, Default)]
+pub struct RunFigures {
+    pub accuracy: f64,
+    pub fid: f64,
+    pub diversity: f64,
+    pub mc: f64,
+    pub role_accuracy: Option<f64>,
+}
+
+/// One row of the table: every run's figures and their intervals.
+#[derive(Debug, Serialize)]
+pub struct Row {
+    pub name: String,
+    pub runs: Vec<RunFigures>,
+    pub accuracy: Interval,
+    pub fid: Interval,
+    pub diversity: Interval,
+    pub mc: Interval,
+    pub role_accuracy: Option<Interval>,
+}
+
+impl Row {
+    fn of(name: String, runs: Vec<RunFigures>) -> Row {
+        let ci = |f: &dyn Fn(&RunFigures) -> f64| metrics::confidence_interval(&runs.iter().map(f).collect::<Vec<_>>());
+        let role: Option<Vec<f64>> = runs.iter().map(|r| r.role_accuracy).collect();
+        Row { name, accuracy: ci(&|r| r.accuracy), fid: ci(&|r| r.fid), diversity: ci(&|r| r.diversity), mc: ci(&|r| r.mc), role_accuracy: role.map(|v| metrics::confidence_interval(&v)), runs }
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct Report {
+    pub data: String,
+    pub sampler: String,
+    pub guidance: Option<f32>,
+    pub runs: usize,
+    /// Interactions per set (half the test split, or --samples).
+    pub set_size: usize,
+    /// The subset size of Diversity.
+    pub diversity_subset: usize,
+    pub rows: Vec<Row>,
+    pub seconds: f64,
+    pub cpu: String,
+}
+
+/// The evaluators of a folder, by kind.
+pub struct Evaluators {
+    pub recognition: Evaluator,
+    pub consistency: Evaluator,
+    pub role: Option<Evaluator>,
+    pub norm: Norm,
+}
+
+impl Evaluators {
+    /// Loads every evaluator under `dir` (one per subfolder) trained on data set `dataset`.
+    pub fn load(dev: &Device, dir: &Path, dataset: &str) -> Result<Evaluators> {
+        let entries = std::fs::read_dir(dir).with_context(|| format!("--evaluators: cannot read {}", dir.display()))?;
+        let mut found: HashMap<Kind, (Evaluator, Norm, PathBuf)> = HashMap::new();
+        let mut subdirs: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join(checkpoint::LATEST).is_file()).collect();
+        subdirs.sort();
+        for path in subdirs {
+            let (ev, norm, _) = Evaluator::load(dev, &path, dataset).with_context(|| format!("--evaluators {}", dir.display()))?;
+            if let Some((_, _, other)) = found.get(&ev.kind) {
+                bail!("--evaluators {}: two {} evaluators ({} and {}); keep one", dir.display(), ev.kind.name(), other.display(), path.display());
+            }
+            found.insert(ev.kind, (ev, norm, path));
+        }
+        let mut take = |k: Kind| found.remove(&k).map(|(e, n, _)| (e, n));
+        let missing = |k: Kind| anyhow!("--evaluators {}: no {} evaluator (train one with `engine-cli train-evaluator --kind {} --data DIR --out {}/{}`)", dir.display(), k.name(), k.name(), dir.display(), k.name());
+        let (recognition, norm) = take(Kind::Recognition).ok_or_else(|| missing(Kind::Recognition))?;
+        let (consistency, _) = take(Kind::Consistency).ok_or_else(|| missing(Kind::Consistency))?;
+        let role = take(Kind::Role).map(|(e, _)| e);
+        Ok(Evaluators { recognition, consistency, role, norm })
+    }
+
+    /// The figures of `pairs` (interaction k meant as class `classes[k]`, with the actor in slot
+    /// `actors[k]` for asymmetric classes) against the reference features `reference`.
+    pub fn score(&self, pairs: &[&Generated], classes: &[usize], actors: &[Option<u8>], reference: &[Vec<f32>], seed: u64) -> (RunFigures, Vec<Vec<f32>>) {
+        let (logits, feats) = self.recognition.infer(pairs, &self.norm, 32);
+        let predicted: Vec<usize> = logits.iter().map(|l| argmax(l)).collect();
+        let accuracy = metrics::accuracy(&predicted, classes);
+        let fid = metrics::fid_of(&feats, reference);
+        let (diversity, _) = metrics::diversity(&feats, DIVERSITY_SET, seed);
+        let true_prob: Vec<f64> = self.consistency.infer(pairs, &self.norm, 32).0.iter().map(|l| softmax(l)[1]).collect();
+        let mc = true_prob.iter().filter(|&&p| p > 0.5).count() as f64 / pairs.len().max(1) as f64;
+        let role_accuracy = self.role.as_ref().and_then(|role| {
+            let asym: Vec<usize> = (0..pairs.len()).filter(|&k| actors[k].is_some()).collect();
+            if asym.is_empty() {
+                return None;
+            }
+            let chosen: Vec<&Generated> = asym.iter().map(|&k| pairs[k]).collect();
+            let said = role.infer(&chosen, &self.norm, 32).0;
+            Some(asym.iter().zip(&said).filter(|(&k, l)| Some(argmax(l) as u8) == actors[k]).count() as f64 / asym.len() as f64)
+        });
+        (RunFigures { accuracy, fid, diversity, mc, role_accuracy }, feats)
+    }
+}
+
+/// Diversity's subset size S_d.
+pub const DIVERSITY_SET: usize = 300;
+
+/// The actor slot of each test example: the data's, else the labels file's, else none.
+fn actor_slots(manifest: &Manifest, examples: &[Example], labels: Option<&Path>) -> Result<Vec<Option<u8>>> {
+    let roles: Option<RoleFile> = match labels {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("--labels: cannot read {}", p.display()))?;
+            let r: RoleFile = serde_json::from_str(&text).with_context(|| format!("--labels {}: not a roles.json file", p.display()))?;
+            if r.dataset != manifest.hash {
+                bail!("--labels {}: labels are for data set {}, but the data has hash {}", p.display(), r.dataset, manifest.hash);
+            }
+            Some(r)
+        }
+        None => None,
+    };
+    let test: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
+    Ok(examples
+        .iter()
+        .zip(test)
+        .map(|(ex, e)| if ex.symmetric { None } else { ex.actor_slot.or_else(|| roles.as_ref().and_then(|r| r.samples.get(&e.id)).map(|l| l.actor_slot)) })
+        .collect())
+}
+
+fn parse_sampler(name: &str, steps: usize) -> Result<Sampler> {
+    match name {
+        "ddpm" => Ok(Sampler::Ddpm),
+        "ddim" if (1..=STEPS).contains(&steps) => Ok(Sampler::Ddim { steps }),
+        "ddim" => bail!("--steps {steps} must be between 1 and {STEPS}"),
+        s => bail!("unknown --sampler '{s}': use ddim or ddpm"),
+    }
+}
+
+/// The two disjoint halves of `n` items for run `run` (the first holds `size` of them).
+fn halves(n: usize, size: usize, seed: u64, run: usize) -> (Vec<usize>, Vec<usize>) {
+    let mut perm: Vec<usize> = (0..n).collect();
+    SplitMix::derive(seed, 80, run as u64).shuffle(&mut perm);
+    let b = perm.split_off(n / 2);
+    perm.truncate(size);
+    (perm, b)
+}
+
+pub fn report(args: &EvalArgs) -> Result<Report> {
+    let started = Instant::now();
+    let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
+    let sampler = parse_sampler(&args.sampler, args.steps)?;
+    if args.runs == 0 || args.batch == 0 {
+        bail!("--runs and --batch must be at least 1");
+    }
+    let manifest = dataset::read_manifest(&args.data)?;
+    let test = load_examples(&args.data, &manifest, "test")?;
+    if test.len() < 4 {
+        bail!("{}: the test split has {} samples; the metrics need at least 4", args.data.display(), test.len());
+    }
+    let half = test.len() / 2;
+    let size = args.samples.unwrap_or(half);
+    if size == 0 || size > half {
+        bail!("--samples {size} must be between 1 and half the test split ({half})");
+    }
+    let actors = actor_slots(&manifest, &test, args.labels.as_deref())?;
+    let dev = Device::open(backend)?;
+    let evals = Evaluators::load(&dev, &args.evaluators, &manifest.hash)?;
+    let models = args.checkpoint.iter().map(|p| sample::load_model(&dev, p).with_context(|| format!("--checkpoint {}", p.display()))).collect::<Result<Vec<_>>>()?;
+    let encoder = TextEncoder::load(&args.text_model.clone().unwrap_or_else(train::default_text_model), &Device::cpu())?;
+    let diff = Diffusion::new(&dev);
+    let test_entries: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
+    let classes: Vec<usize> = test.iter().map(|e| e.class).collect();
+
+    let mut gt_runs = Vec::new();
+    let mut gen_runs: Vec<Vec<RunFigures>> = vec![Vec::new(); models.len()];
+    for run in 0..args.runs {
+        let seed = args.seed.wrapping_add(run as u64);
+        let (a, b) = halves(test.len(), size, args.seed, run);
+        let pairs_of = |idx: &[usize]| -> Vec<&Generated> { idx.iter().map(|&i| &test[i].pair).collect() };
+        let reference = evals.recognition.infer(&pairs_of(&b), &evals.norm, 32).1;
+        let a_classes: Vec<usize> = a.iter().map(|&i| classes[i]).collect();
+        let a_actors: Vec<Option<u8>> = a.iter().map(|&i| actors[i]).collect();
+        let (gt, _) = evals.score(&pairs_of(&a), &a_classes, &a_actors, &reference, seed);
+        gt_runs.push(gt);
+        for (m, (model, norm, _)) in models.iter().enumerate() {
+            // Each item's texts by role: the actor's sentence to the slot the item's actor is
+            // in (slot 1 where unknown); `single` gets the actor's sentence alone.
+            let sentences: Vec<&str> = a
+                .iter()
+                .flat_map(|&i| {
+                    let e = test_entries[i];
+                    let (act, rec) = (e.sentence_actor.as_str(), e.sentence_receiver.as_str());
+                    match (model.arch, actors[i]) {
+                        (Arch::Single, _) => vec![act],
+                        (_, Some(1)) => vec![rec, act],
+                        _ => vec![act, rec],
+                    }
+                })
+                .collect();
+            let feats = encoder.cached_features(&text::cache_file(&args.data), &sentences)?.features;
+            let per = model.arch.texts_per_pair();
+            let wanted: Vec<Wanted> = a.iter().enumerate().map(|(k, &i)| Wanted { texts: feats[per * k..per * (k + 1)].iter().collect(), frames: test[i].pair.features[0].len().min(model.cfg.max_frames) }).collect();
+            let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
+            let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
+            model.check_batch(&dev, 1, longest, text_len, "--batch")?;
+            let opts = Options { seed, sampler, guidance: args.guidance, batch: args.batch.min(model.max_batch(&dev, longest, text_len)) };
+            let generated = sample::generate(model, &diff, norm, &wanted, &opts)?;
+            let refs: Vec<&Generated> = generated.iter().collect();
+            gen_runs[m].push(evals.score(&refs, &a_classes, &a_actors, &reference, seed).0);
+        }
+        let per_run = started.elapsed().as_secs_f64() / (run + 1) as f64;
+        eprintln!("eval: run {}/{} done, {:.0} s elapsed, ETA {:.0} s", run + 1, args.runs, started.elapsed().as_secs_f64(), per_run * (args.runs - run - 1) as f64);
+    }
+    let mut rows = vec![Row::of("ground truth".into(), gt_runs)];
+    for ((model, _, _), (runs, path)) in models.iter().zip(gen_runs.into_iter().zip(&args.checkpoint)) {
+        rows.push(Row::of(format!("{} ({})", model.arch, path.display()), runs));
+    }
+    Ok(Report {
+        data: args.data.display().to_string(),
+        sampler: match sampler {
+            Sampler::Ddpm => "ddpm 1000".into(),
+            Sampler::Ddim { steps } => format!("ddim {steps}"),
+        },
+        guidance: args.guidance,
+        runs: args.runs,
+        set_size: size,
+        diversity_subset: DIVERSITY_SET.min(size),
+        rows,
+        seconds: started.elapsed().as_secs_f64(),
+        cpu: engine::cpu_model_name(),
+    })
+}
+
+/// The report as a Markdown table.
+pub fn markdown(r: &Report) -> String {
+    let pct = |i: &Interval| format!("{:.1} ± {:.1}", 100.0 * i.mean, 100.0 * i.half_width);
+    let num = |i: &Interval| format!("{:.3} ± {:.3}", i.mean, i.half_width);
+    let mut s = String::from("| | Accuracy (%) | FID | Diversity | MC (%) | Role accuracy (%) |\n|---|---|---|---|---|---|\n");
+    for row in &r.rows {
+        let role = row.role_accuracy.as_ref().map_or("-".to_string(), pct);
+        s += &format!("| {} | {} | {} | {} | {} | {} |\n", row.name, pct(&row.accuracy), num(&row.fid), num(&row.diversity), pct(&row.mc), role);
+    }
+    s += &format!(
+        "\n{} runs of {} interactions each ({}{}); ± is 1.96·σ/√runs over the runs; Diversity over subsets of {}; {:.0} s on {}.\n",
+        r.runs,
+        r.set_size,
+        r.sampler,
+        r.guidance.map_or(String::new(), |g| format!(", guidance {g}")),
+        r.diversity_subset,
+        r.seconds,
+        r.cpu
+    );
+    s
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    let r = report(&args)?;
+    let table = markdown(&r);
+    print!("{table}");
+    if let Some(out) = &args.out {
+        let (md, json) = (out.with_extension("md"), out.with_extension("json"));
+        checkpoint::write_atomic(&md, table.as_bytes()).with_context(|| format!("cannot write {}", md.display()))?;
+        checkpoint::write_atomic(&json, serde_json::to_string_pretty(&r)?.as_bytes()).with_context(|| format!("cannot write {}", json.display()))?;
+        println!("wrote {} and {}", md.display(), json.display());
+    }
+    Ok(())
+}

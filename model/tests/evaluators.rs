@@ -1,0 +1,175 @@
+//! The evaluators: the placement they see, the mismatched pairs the consistency evaluator learns
+//! to reject, a short training on a tiny synthetic set (all three beat chance by a wide margin,
+//! time-shifted and re-placed partners rejected), checkpoints tied to their data set, and
+//! `engine-cli eval` end to end.
+
+use std::path::{Path, PathBuf};
+
+use glam::{DQuat, DVec3};
+use model::eval::evaluator::{partner_view, state_at, EvalConfig, Evaluator, Kind};
+use model::eval::run::{self, EvalArgs};
+use model::eval::train::{self as etrain, TrainEvaluatorArgs};
+use model::motion::features::{decode, root_track, state_yaw};
+use model::motion::synth::{self, SynthConfig};
+use model::motion::{dataset, normalize};
+use model::sample::Generated;
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("duet-evaluators-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// A synthetic interaction of class `class` (a train sample of generator seed `seed`).
+fn pair(class: usize, seed: u64) -> Generated {
+    let s = synth::make_sample(seed, 0, class).unwrap();
+    Generated { features: s.arrays.features, state: s.arrays.state }
+}
+
+fn close(a: &[f32], b: &[f32], tol: f32) -> bool {
+    a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol)
+}
+
+#[test]
+fn each_person_sees_the_other_in_its_own_heading_frame_wherever_the_pair_stands() {
+    // Standing still: person 1 at the origin facing +z, person 2 two metres ahead facing back.
+    let still = vec![[0f32; 263]; 5];
+    let p = Generated { features: [still.clone(), still], state: [state_at(DVec3::ZERO, 0.0), state_at(DVec3::new(0.0, 0.0, 2.0), std::f64::consts::PI)] };
+    let rel = partner_view(&p);
+    for person in 0..2 {
+        for frame in &rel[person] {
+            assert!(close(&frame[..4], &[0.0, 2.0, -1.0, 0.0], 1e-5), "person {person} sees {frame:?}, want the other 2 m ahead, facing back");
+        }
+    }
+    // A real pair moved and turned as a whole: the same placement, frame by frame.
+    let p = pair(8, 3);
+    let (turn, shift) = (0.7, DVec3::new(3.0, 0.0, -1.5));
+    let moved = Generated {
+        features: p.features.clone(),
+        state: std::array::from_fn(|k| {
+            let s = p.state[k];
+            state_at(DQuat::from_rotation_y(turn) * DVec3::new(s[0] as f64, 0.0, s[1] as f64) + shift, state_yaw(&s) + turn)
+        }),
+    };
+    let (a, b) = (partner_view(&p), partner_view(&moved));
+    for person in 0..2 {
+        assert!(a[person].iter().zip(&b[person]).all(|(x, y)| close(x, y, 1e-3)), "person {person}: placement changed when the pair moved as a whole");
+    }
+    assert!(a[0].iter().any(|x| x[0].abs() + x[1].abs() > 0.3), "the synthetic pair stands apart");
+}
+
+#[test]
+fn mismatched_pairs_change_only_what_they_say() {
+    let p = pair(4, 7);
+    let f = p.features[0].len();
+    // Shifted: person 2 starts where and how it was 15 frames in; person 1 is unchanged.
+    let s = etrain::time_shifted(&p, 15).unwrap();
+    assert_eq!(s.features[0].len(), f - 15);
+    let (was, now) = (decode(&p.features[1], &p.state[1]), decode(&s.features[1], &s.state[1]));
+    for j in 0..22 {
+        assert!((was[15][j] - now[0][j]).length() < 1e-3, "joint {j}: the shifted partner moved in the world");
+    }
+    assert_eq!(s.state[0], p.state[0]);
+    assert!(etrain::time_shifted(&p, (f - 5) as isize).is_none(), "a shift leaving too few frames is refused");
+    // A partner from another pair of the class stands as it stood to its own partner.
+    let other = pair(4, 11);
+    let m = etrain::partner_from(&p, &other);
+    assert!(close(&partner_view(&m)[0][0], &partner_view(&other)[0][0], 1e-4), "the borrowed partner's placement");
+    assert_eq!(m.features[0][..], p.features[0][..m.features[0].len()]);
+    // Moved by 1 m along x and turned by 90 degrees: person 2's track moves and turns.
+    let r = etrain::replaced(&p, (1.0, 0.0), std::f64::consts::FRAC_PI_2);
+    let (t0, t1) = (root_track(&p.features[1], &p.state[1]), root_track(&r.features[1], &r.state[1]));
+    assert!(((t1[0].0 - t0[0].0) - DVec3::X).length() < 1e-5 && (t1[5].1 - t0[5].1 - std::f64::consts::FRAC_PI_2).abs() < 1e-5);
+    let w = etrain::placement_swapped(&p);
+    assert_eq!((w.state, &w.features[0]), ([p.state[1], p.state[0]], &p.features[0]));
+}
+
+/// A tiny synthetic data set with its normalisation.
+fn tiny_set(dir: &Path, per_class: [usize; 3]) -> dataset::Manifest {
+    synth::write_dataset(dir, &SynthConfig { counts: per_class.map(|n| 26 * n), seed: 5 }, false).unwrap()
+}
+
+fn train_args(data: &Path, out: &Path, kind: &str, steps: u64) -> TrainEvaluatorArgs {
+    TrainEvaluatorArgs { data: data.into(), kind: kind.into(), out: out.into(), config: "tiny".into(), steps, batch: 16, lr: 3e-3, seed: 1, resume: false, backend: "cpu".into() }
+}
+
+#[test]
+fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partners() {
+    let d = temp_dir("train");
+    let data = d.join("data");
+    let m = tiny_set(&data, [10, 3, 2]);
+    let norm = normalize::read(&data).unwrap();
+    let val = etrain::load_examples(&data, &m, "val").unwrap();
+    let evals = d.join("evals");
+    for (kind, steps) in [("recognition", 400), ("consistency", 1200), ("role", 200)] {
+        etrain::run(train_args(&data, &evals.join(kind), kind, steps)).unwrap();
+    }
+    let load = |k: &str| Evaluator::load(&engine::Device::cpu(), &evals.join(k), &m.hash).unwrap().0;
+    let v = etrain::validate(&load("recognition"), &norm, &val, 1);
+    assert!(v.accuracy > 0.3, "recognition: {:.1}% on {} val pairs, chance is 3.8%", 100.0 * v.accuracy, v.items);
+    let v = etrain::validate(&load("role"), &norm, &val, 1);
+    assert!(v.accuracy > 0.8, "role: {:.1}% on {} val pairs, chance is 50%", 100.0 * v.accuracy, v.items);
+    let consistency = load("consistency");
+    let v = etrain::validate(&consistency, &norm, &val, 1);
+    assert!(v.accuracy > 0.65 && v.true_accepted.unwrap() > 0.6, "consistency: {v:?}");
+    // Each val pair against itself with the partner 2 s late, and moved 1 m and turned 90
+    // degrees: the mismatched one must look less true, pair by pair.
+    let long: Vec<&Generated> = val.iter().map(|e| &e.pair).filter(|p| p.features[0].len() >= 60).collect();
+    let shifted: Vec<Generated> = long.iter().map(|p| etrain::time_shifted(p, 40).unwrap()).collect();
+    let moved: Vec<Generated> = long.iter().map(|p| etrain::replaced(p, (1.0, 0.0), std::f64::consts::FRAC_PI_2)).collect();
+    let p_true = etrain::true_probability(&consistency, &norm, &long);
+    for (what, pairs) in [("shifted in time", &shifted), ("moved and turned", &moved)] {
+        let p = etrain::true_probability(&consistency, &norm, &pairs.iter().collect::<Vec<_>>());
+        let lower = p.iter().zip(&p_true).filter(|(m, t)| m < t).count() as f64 / p.len() as f64;
+        println!("partners {what}: judged less true than the real partner in {:.0}% of {} pairs", 100.0 * lower, p.len());
+        assert!(lower > if what == "shifted in time" { 0.65 } else { 0.85 }, "partners {what}: judged less true than the real partner in only {:.0}% of {} pairs ({v:?})", 100.0 * lower, p.len());
+    }
+
+    // An evaluator of another data set is refused, by name.
+    let err = Evaluator::load(&engine::Device::cpu(), &evals.join("role"), "another-hash").err().unwrap();
+    assert!(format!("{err:#}").contains("trained on data set"), "{err:#}");
+    // A finished run resumes to nothing; a second run into the same folder is refused.
+    let again = etrain::run(train_args(&data, &evals.join("role"), "role", 200)).err().unwrap();
+    assert!(format!("{again:#}").contains("--resume"), "{again:#}");
+    etrain::run(TrainEvaluatorArgs { resume: true, ..train_args(&data, &evals.join("role"), "role", 200) }).unwrap();
+
+    // `eval` end to end with an untrained generator: the ground-truth row scores well, the
+    // generated row (noise shaped by a random network) far worse.
+    let gen = d.join("gen");
+    let mut t = model::train::TrainArgs::with_defaults(&data, &gen);
+    (t.config, t.steps, t.batch, t.val_every) = ("tiny".into(), 1, 2, 0);
+    model::train::run(t).unwrap();
+    let args = EvalArgs {
+        data: data.clone(),
+        checkpoint: vec![gen],
+        evaluators: evals.clone(),
+        runs: 2,
+        samples: Some(20),
+        sampler: "ddim".into(),
+        steps: 5,
+        guidance: None,
+        labels: None,
+        seed: 0,
+        batch: 8,
+        backend: "cpu".into(),
+        out: Some(d.join("table")),
+        text_model: None,
+    };
+    let r = run::report(&args).unwrap();
+    print!("{}", run::markdown(&r));
+    let (gt, g) = (&r.rows[0], &r.rows[1]);
+    assert_eq!((r.rows.len(), r.set_size, gt.runs.len()), (2, 20, 2));
+    assert!(gt.accuracy.mean > 0.3 && gt.mc.mean > 0.6 && gt.role_accuracy.as_ref().unwrap().mean > 0.8, "ground truth: {gt:?}");
+    assert!(g.fid.mean > 5.0 * gt.fid.mean && g.mc.mean < gt.mc.mean, "an untrained generator must score worse: {g:?} vs {gt:?}");
+    run::run(args).unwrap();
+    let md = std::fs::read_to_string(d.join("table.md")).unwrap();
+    assert!(md.contains("| ground truth |") && md.contains("| twin ("), "{md}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn evaluator_configs_and_kinds_are_named() {
+    assert!(EvalConfig::named("huge").is_err());
+    assert_eq!("consistency".parse::<Kind>().unwrap(), Kind::Consistency);
+    assert!("other".parse::<Kind>().is_err());
+}
