@@ -618,6 +618,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     bar.finish();
     match last {
+        Some(d) if tr.step == start_step => println!("nothing to do: the run is already at step {}, checkpoint {}", tr.step, d.display()),
         Some(d) => println!("done: {} steps, checkpoint {}", tr.step, d.display()),
         None => println!("nothing to do: the run is already at step {}", tr.step),
     }

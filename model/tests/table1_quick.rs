@@ -1,0 +1,31 @@
+//! `scripts/table1.sh --quick`: the whole reproduction (labels, three variants, three
+//! evaluators, eval) on a tiny set, and its resumption (a second run trains nothing again).
+
+use std::process::Command;
+
+#[test]
+fn table1_quick_makes_the_table_and_resumes_without_training_again() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let out = std::env::temp_dir().join(format!("duet-table1-quick-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let run = || {
+        let o = Command::new("bash").arg(root.join("scripts/table1.sh")).arg("--quick").arg("--out").arg(&out).env("DUET_CLI", env!("CARGO_BIN_EXE_engine-cli")).output().unwrap();
+        let log = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(o.status.success(), "table1.sh --quick failed:\n{log}");
+        log
+    };
+    run();
+    let table = std::fs::read_to_string(out.join("table1.md")).unwrap();
+    for row in ["| ground truth |", "| single (", "| twin-no-cross (", "| twin ("] {
+        let line = table.lines().find(|l| l.starts_with(row)).unwrap_or_else(|| panic!("no row {row} in\n{table}"));
+        // Five figures, each "mean ± half-width".
+        assert_eq!(line.matches('±').count(), 5, "{line}");
+    }
+    let times = std::fs::read_to_string(out.join("times.txt")).unwrap();
+    for part in ["data:", "label:", "train single:", "train twin:", "evaluator consistency:", "eval:"] {
+        assert!(times.contains(part), "times.txt lacks '{part}':\n{times}");
+    }
+    let again = run();
+    assert_eq!(again.matches("nothing to do").count(), 6, "every variant and evaluator should be finished already:\n{again}");
+    let _ = std::fs::remove_dir_all(&out);
+}

@@ -1,0 +1,79 @@
+#!/usr/bin/env bash
+# The paper's Table 1 on the default synthetic set, in one command: role pseudo-labels by PIT
+# (`engine-cli label`), the three variants (single, twin-no-cross, twin) trained with them for the
+# same steps, the three evaluators, and `engine-cli eval` of everything. Resumable: run it again
+# after an interruption and every part continues where it stopped (finished parts are skipped).
+#   scripts/table1.sh            the full run (sizes below; about 3 hours on a 2-core Xeon)
+#   scripts/table1.sh --quick    the same with the tiny config on a tiny set, in a few minutes
+#   --out DIR                    where everything goes (default runs/table1 or runs/table1-quick)
+# The table is written to DIR/table1.md (and .json); DIR/times.txt holds each part's time.
+# DUET_CLI names the engine-cli binary to use (default target/release/engine-cli, built if missing).
+# Run scripts/setup.sh first.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+QUICK=0
+OUT=""
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --quick) QUICK=1 ;;
+    --out) OUT="$2"; shift ;;
+    *) echo "table1: unknown argument '$1' (use --quick and --out DIR)" >&2; exit 2 ;;
+  esac
+  shift
+done
+CLI=${DUET_CLI:-target/release/engine-cli}
+[ -x "$CLI" ] || cargo build --release -q -p model --bin engine-cli
+
+if [ "$QUICK" = 1 ]; then
+  OUT=${OUT:-runs/table1-quick}
+  DATA="$OUT/data"; SYNTH=(--train 208 --val 52 --test 104 --seed 3)
+  CONFIG=tiny; LABEL_STEPS=200; STEPS=200; BATCH=8; EVAL_CONFIG=tiny; EVAL_STEPS=200
+  RUNS=2; SAMPLES=26; DDIM=10
+else
+  OUT=${OUT:-runs/table1}
+  DATA=data/synth; SYNTH=(--train 4000 --val 600 --test 600 --seed 1)
+  CONFIG=small; LABEL_STEPS=3300; STEPS=3000; BATCH=32; EVAL_CONFIG=small; EVAL_STEPS=3000
+  RUNS=4; SAMPLES=150; DDIM=50
+fi
+mkdir -p "$OUT"
+TIMES="$OUT/times.txt"
+CPU=$(lscpu | sed -n 's/^Model name:[[:space:]]*//p' | head -1)
+echo "table1: $CPU, $(nproc) cores; data $DATA (${SYNTH[*]}), config $CONFIG, label $LABEL_STEPS steps," \
+  "variants $STEPS steps at batch $BATCH, evaluators $EVAL_CONFIG $EVAL_STEPS steps, eval $RUNS runs x $SAMPLES items, DDIM $DDIM" | tee -a "$TIMES"
+
+# Runs `$2...` as part `$1`, recording its time.
+part() {
+  local name=$1; shift
+  local t0=$SECONDS
+  echo "table1: $name"
+  "$@"
+  echo "$name: $((SECONDS - t0)) s" | tee -a "$TIMES"
+}
+# --resume where a run folder already has a checkpoint; nothing where it is finished is handled
+# by the commands themselves (a finished run resumes to nothing).
+resume_flag() { [ -f "$1/latest" ] && echo --resume || true; }
+
+if [ -f "$DATA/manifest.json" ] && ! grep -q '"duet-interactions/3"' "$DATA/manifest.json"; then
+  echo "table1: $DATA is in an older format; making it again (and everything trained on it)"
+  rm -rf "$DATA" "$OUT"/{roles.json,roles-run,single,twin-no-cross,twin,evals,table1.md,table1.json}
+  mkdir -p "$OUT"
+fi
+[ -f "$DATA/manifest.json" ] || part "data" "$CLI" data synth --out "$DATA" "${SYNTH[@]}"
+
+[ -f "$OUT/roles.json" ] || part "label" "$CLI" label --data "$DATA" --out "$OUT/roles.json" --config "$CONFIG" \
+  --steps "$LABEL_STEPS" $(resume_flag "$OUT/roles-run")
+
+for arch in single twin-no-cross twin; do
+  part "train $arch" "$CLI" train --data "$DATA" --arch "$arch" --config "$CONFIG" --labels "$OUT/roles.json" \
+    --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/$arch" $(resume_flag "$OUT/$arch")
+done
+
+for kind in recognition consistency role; do
+  part "evaluator $kind" "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config "$EVAL_CONFIG" \
+    --steps "$EVAL_STEPS" --out "$OUT/evals/$kind" $(resume_flag "$OUT/evals/$kind")
+done
+
+part "eval" "$CLI" eval --data "$DATA" --evaluators "$OUT/evals" --runs "$RUNS" --samples "$SAMPLES" \
+  --sampler ddim --steps "$DDIM" --checkpoint "$OUT/single" --checkpoint "$OUT/twin-no-cross" \
+  --checkpoint "$OUT/twin" --out "$OUT/table1"
+echo "table1: done; the table is $OUT/table1.md, the times $TIMES"
