@@ -36,8 +36,8 @@ fn each_person_sees_the_other_in_its_own_heading_frame_wherever_the_pair_stands(
     let still = vec![[0f32; 263]; 5];
     let p = Generated { features: [still.clone(), still], state: [state_at(DVec3::ZERO, 0.0), state_at(DVec3::new(0.0, 0.0, 2.0), std::f64::consts::PI)] };
     let rel = partner_view(&p);
-    for person in 0..2 {
-        for frame in &rel[person] {
+    for (person, frames) in rel.iter().enumerate() {
+        for frame in frames {
             assert!(close(&frame[..4], &[0.0, 2.0, -1.0, 0.0], 1e-5), "person {person} sees {frame:?}, want the other 2 m ahead, facing back");
         }
     }

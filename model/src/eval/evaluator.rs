@@ -32,7 +32,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::denoiser::{Init, Params, MOTION_DIM, STATE_DIM};
 use crate::motion::classes::NUM_CLASSES;
-use crate::motion::features::{self, FeatureFrame};
+use crate::motion::features;
 use crate::motion::normalize::Norm;
 use crate::motion::skeleton::{HEAD, L_FOOT, L_WRIST, R_FOOT, R_WRIST};
 use crate::sample::Generated;
@@ -258,15 +258,14 @@ impl Evaluator {
             if cls == 1 {
                 kind_ids[j * n] = 2;
             }
-            for p in 0..2 {
-                for t in 0..f {
+            for (p, (frames, seen)) in pair.features.iter().zip(&partner).enumerate() {
+                for (t, (feats, seen)) in frames.iter().zip(seen).take(f).enumerate() {
                     let at = j * n + cls + p * f + t;
                     let row = &mut tokens[at * INPUT_DIM..(at + 1) * INPUT_DIM];
-                    let feats: &FeatureFrame = &pair.features[p][t];
                     for (k, o) in row[..MOTION_DIM].iter_mut().enumerate() {
                         *o = (feats[k] - norm.feature_mean[k]) / norm.feature_std[k];
                     }
-                    row[MOTION_DIM..].copy_from_slice(&partner[p][t]);
+                    row[MOTION_DIM..].copy_from_slice(seen);
                     pos_ids[at] = t as u32;
                     kind_ids[at] = p as u32;
                 }

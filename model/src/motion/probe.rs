@@ -268,7 +268,7 @@ pub fn run(data: &Path) -> Result<ProbeReport> {
         }
     }
     let mut confusions: Vec<(String, String, usize)> = mistakes.into_iter().map(|((t, p), n)| (m.classes[t].name.clone(), m.classes[p].name.clone(), n)).collect();
-    confusions.sort_by(|a, b| b.2.cmp(&a.2));
+    confusions.sort_by_key(|c| std::cmp::Reverse(c.2));
     confusions.truncate(10);
     Ok(ProbeReport {
         confusions,
@@ -311,6 +311,6 @@ mod tests {
         let mut b = vec![0.0, -4.0];
         cholesky_solve(&a, 2, &mut b, 1);
         assert!((b[0] - 1.0).abs() < 1e-12 && (b[1] + 2.0).abs() < 1e-12, "{b:?}");
-        assert!(cholesky(&mut vec![1.0, 2.0, 2.0, 1.0], 2).is_err());
+        assert!(cholesky(&mut [1.0, 2.0, 2.0, 1.0], 2).is_err());
     }
 }
