@@ -37,7 +37,7 @@ else
 fi
 mkdir -p "$OUT"
 TIMES="$OUT/times.txt"
-CPU=$(lscpu | sed -n 's/^Model name:[[:space:]]*//p' | head -1)
+CPU=$( (lscpu 2>/dev/null || true) | sed -n "s/^Model name:[[:space:]]*//p" | head -1)
 echo "table1: $CPU, $(nproc) cores; data $DATA (${SYNTH[*]}), config $CONFIG, label $LABEL_STEPS steps," \
   "variants $STEPS steps at batch $BATCH, evaluators $EVAL_CONFIG $EVAL_STEPS steps, eval $RUNS runs x $SAMPLES items, DDIM $DDIM" | tee -a "$TIMES"
 
