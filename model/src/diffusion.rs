@@ -147,6 +147,18 @@ pub enum Sampler {
     Ddim { steps: usize },
 }
 
+impl Sampler {
+    /// The sampler of the `--sampler NAME --steps K` flags of `quality` and `eval` (K: DDIM's).
+    pub fn from_flags(name: &str, steps: usize) -> anyhow::Result<Sampler> {
+        match name {
+            "ddpm" => Ok(Sampler::Ddpm),
+            "ddim" if (1..=STEPS).contains(&steps) => Ok(Sampler::Ddim { steps }),
+            "ddim" => anyhow::bail!("--steps {steps} must be between 1 and {STEPS}"),
+            s => anyhow::bail!("unknown --sampler '{s}': use ddim or ddpm"),
+        }
+    }
+}
+
 /// What to sample: one interaction per entry of `lengths`, each of its own number of frames
 /// (padded to the longest, and masked).
 pub struct Request<'a> {

@@ -14,7 +14,7 @@ use glam::DVec3;
 use serde::Serialize;
 
 use crate::denoiser::Arch;
-use crate::diffusion::{Diffusion, Sampler, STEPS};
+use crate::diffusion::{Diffusion, Sampler};
 use crate::motion::dataset::{self, SampleArrays};
 use crate::motion::features::{self, FeatureFrame, STATE_DIM};
 use crate::motion::skeleton::{bone_lengths, Pose, FOOT_LEFT, FOOT_RIGHT, NUM_JOINTS};
@@ -249,12 +249,7 @@ pub fn run(args: QualityArgs) -> Result<()> {
 /// Generates the test items and measures them beside the test split.
 pub fn report(args: &QualityArgs) -> Result<Report> {
     let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
-    let sampler = match args.sampler.as_str() {
-        "ddpm" => Sampler::Ddpm,
-        "ddim" if (1..=STEPS).contains(&args.steps) => Sampler::Ddim { steps: args.steps },
-        "ddim" => bail!("--steps {} must be between 1 and {STEPS}", args.steps),
-        s => bail!("unknown --sampler '{s}': use ddim or ddpm"),
-    };
+    let sampler = Sampler::from_flags(&args.sampler, args.steps)?;
     if args.samples == 0 || args.batch == 0 {
         bail!("--samples and --batch must be at least 1");
     }

@@ -149,6 +149,16 @@ pub fn default_text_model() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(text::MODEL_DIR)
 }
 
+/// A roles.json (`--labels PATH`) checked to belong to the data set of `manifest`.
+pub fn read_roles(path: &Path, manifest: &Manifest) -> Result<RoleFile> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("--labels: cannot read {}", path.display()))?;
+    let roles: RoleFile = serde_json::from_str(&text).with_context(|| format!("--labels {}: not a roles.json file", path.display()))?;
+    if roles.dataset != manifest.hash {
+        bail!("--labels {}: labels are for data set {}, but the data has hash {}", path.display(), roles.dataset, manifest.hash);
+    }
+    Ok(roles)
+}
+
 /// The sentence of each slot: from the true actor slots, or a role file checked against the data.
 fn slot_sentences(manifest: &Manifest, labels: &str) -> Result<HashMap<String, [String; 2]>> {
     let entries = manifest.samples.iter();
@@ -159,11 +169,7 @@ fn slot_sentences(manifest: &Manifest, labels: &str) -> Result<HashMap<String, [
         return Ok(entries.map(|e| (e.id.clone(), e.slot_sentences().map(str::to_string))).collect());
     }
     let path = Path::new(labels);
-    let text = std::fs::read_to_string(path).with_context(|| format!("--labels: cannot read {} (give `oracle` or a roles.json file)", path.display()))?;
-    let roles: RoleFile = serde_json::from_str(&text).with_context(|| format!("--labels {}: not a roles.json file", path.display()))?;
-    if roles.dataset != manifest.hash {
-        bail!("--labels {}: labels are for data set {}, but the data has hash {}", path.display(), roles.dataset, manifest.hash);
-    }
+    let roles = read_roles(path, manifest)?;
     let known: HashMap<&str, &SampleEntry> = manifest.samples.iter().map(|e| (e.id.as_str(), e)).collect();
     if let Some(id) = roles.samples.keys().find(|id| !known.contains_key(id.as_str())) {
         bail!("--labels {}: sample {id} is not in the data set", path.display());
@@ -477,6 +483,24 @@ fn restore(tr: &mut Trainer, run: &Path) -> Result<(PathBuf, Metadata)> {
     Ok((paths.dir, meta))
 }
 
+/// A flag that Ctrl-C sets, so that a training loop can save a checkpoint before it stops.
+pub fn stop_on_ctrl_c() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    // A second Ctrl-C (or a handler that cannot be installed) falls back to the default.
+    if let Err(e) = ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)) {
+        eprintln!("warning: Ctrl-C will not save a checkpoint ({e})");
+    }
+    stop
+}
+
+/// The run folder's train-log.jsonl, opened for appending, and its path.
+pub fn open_log(run: &Path) -> Result<(std::fs::File, PathBuf)> {
+    let path = run.join("train-log.jsonl");
+    let file = std::fs::OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+    Ok((file, path))
+}
+
 /// Loads the data set as the run wants it: train and (up to 64) validation items with texts.
 pub fn load_data(data: &Path, arch: Arch, cfg: &Config, labels: &str, text_model: &Path) -> Result<(TrainSet, TrainSet, Norm)> {
     let manifest = dataset::read_manifest(data)?;
@@ -563,16 +587,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
         dev.describe()
     );
 
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        // A second Ctrl-C (or a handler that cannot be installed) falls back to the default.
-        if let Err(e) = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst)) {
-            eprintln!("warning: Ctrl-C will not save a checkpoint ({e})");
-        }
-    }
-    let log_path = args.out.join("train-log.jsonl");
-    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
+    let stop = stop_on_ctrl_c();
+    let (mut log, log_path) = open_log(&args.out)?;
     let bar = indicatif::ProgressBar::new(args.steps);
     bar.set_style(
         indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} {msg}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),

@@ -15,12 +15,12 @@ mod params;
 mod plan;
 
 pub use config::{Arch, Config, Target, MOTION_DIM, STATE_DIM, TEXT_IN};
-pub use params::{Init, Params, SplitMix};
+pub use params::{Init, Linear, Norm, Params, SplitMix};
 
 use anyhow::{bail, Result};
 use engine::gpu::WEBGPU_MAX_BINDING_BYTES;
 use engine::{Device, Ids, Tape, Tensor, Var};
-use params::{Linear, Norm, P};
+use params::P;
 
 const LN_EPS: f32 = 1e-5;
 

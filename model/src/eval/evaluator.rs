@@ -30,7 +30,7 @@ use engine::{Device, Ids, Tape, Tensor, Var};
 use glam::{DQuat, DVec3};
 use serde::{Deserialize, Serialize};
 
-use crate::denoiser::{Init, Params, MOTION_DIM, STATE_DIM};
+use crate::denoiser::{Init, Linear, Norm as LayerNorm, Params, MOTION_DIM, STATE_DIM};
 use crate::motion::classes::NUM_CLASSES;
 use crate::motion::features;
 use crate::motion::normalize::Norm;
@@ -111,25 +111,13 @@ impl EvalConfig {
     }
 }
 
-#[derive(Clone, Copy)]
-struct Linear {
-    w: usize,
-    b: usize,
-}
-
-#[derive(Clone, Copy)]
-struct Norm2 {
-    g: usize,
-    b: usize,
-}
-
 struct Layer {
-    norm1: Norm2,
+    norm1: LayerNorm,
     q: Linear,
     k: Linear,
     v: Linear,
     out: Linear,
-    norm2: Norm2,
+    norm2: LayerNorm,
     ff1: Linear,
     ff2: Linear,
 }
@@ -143,7 +131,7 @@ pub struct Evaluator {
     pos: usize,
     token_kind: usize,
     layers: Vec<Layer>,
-    final_norm: Norm2,
+    final_norm: LayerNorm,
     head: Linear,
 }
 
@@ -204,14 +192,8 @@ impl Evaluator {
     pub fn build(dev: &Device, kind: Kind, cfg: &EvalConfig) -> Evaluator {
         let mut p = Params::new();
         let d = cfg.d;
-        let linear = |p: &mut Params, name: &str, i: usize, o: usize| {
-            let l = p.linear(dev, name, i, o);
-            Linear { w: l.w, b: l.b }
-        };
-        let norm = |p: &mut Params, name: &str| {
-            let n = p.norm(dev, name, d);
-            Norm2 { g: n.g, b: n.b }
-        };
+        let linear = |p: &mut Params, name: &str, i: usize, o: usize| p.linear(dev, name, i, o);
+        let norm = |p: &mut Params, name: &str| p.norm(dev, name, d);
         let input = linear(&mut p, "input", INPUT_DIM, d);
         // Small positional and kind tables: standard-normal rows would drown the features.
         let pos = p.add(dev, "pos".into(), &[cfg.max_frames, d], Init::Uniform { fan_in: 16 * d });
@@ -292,7 +274,7 @@ impl Evaluator {
         tape.linear(x, &v[l.w], Some(&v[l.b]))
     }
 
-    fn norm(&self, tape: &Tape, v: &[Var], n: Norm2, x: &Var) -> Var {
+    fn norm(&self, tape: &Tape, v: &[Var], n: LayerNorm, x: &Var) -> Var {
         tape.layer_norm(x, Some((&v[n.g], &v[n.b])), LN_EPS)
     }
 

@@ -23,11 +23,11 @@ use clap::Args;
 use engine::{checkpoint, Backend, Device};
 use serde::Serialize;
 
-use super::evaluator::{argmax, softmax, Evaluator, Kind};
+use super::evaluator::{argmax, Evaluator, Kind};
 use super::metrics::{self, Interval};
-use super::train::{load_examples, Example};
+use super::train::{load_examples, true_probability, Example};
 use crate::denoiser::{Arch, SplitMix};
-use crate::diffusion::{Diffusion, Sampler, STEPS};
+use crate::diffusion::{Diffusion, Sampler};
 use crate::motion::dataset::{self, Manifest};
 use crate::motion::normalize::Norm;
 use crate::sample::{self, Generated, Options, Wanted};
@@ -163,7 +163,7 @@ impl Evaluators {
         let accuracy = metrics::accuracy(&predicted, classes);
         let fid = metrics::fid_of(&feats, reference);
         let (diversity, _) = metrics::diversity(&feats, DIVERSITY_SET, seed);
-        let true_prob: Vec<f64> = self.consistency.infer(pairs, &self.norm, 32).0.iter().map(|l| softmax(l)[1]).collect();
+        let true_prob = true_probability(&self.consistency, &self.norm, pairs);
         let mc = true_prob.iter().filter(|&&p| p > 0.5).count() as f64 / pairs.len().max(1) as f64;
         let role_accuracy = self.role.as_ref().and_then(|role| {
             let asym: Vec<usize> = (0..pairs.len()).filter(|&k| actors[k].is_some()).collect();
@@ -183,32 +183,13 @@ pub const DIVERSITY_SET: usize = 300;
 
 /// The actor slot of each test example: the data's, else the labels file's, else none.
 fn actor_slots(manifest: &Manifest, examples: &[Example], labels: Option<&Path>) -> Result<Vec<Option<u8>>> {
-    let roles: Option<RoleFile> = match labels {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("--labels: cannot read {}", p.display()))?;
-            let r: RoleFile = serde_json::from_str(&text).with_context(|| format!("--labels {}: not a roles.json file", p.display()))?;
-            if r.dataset != manifest.hash {
-                bail!("--labels {}: labels are for data set {}, but the data has hash {}", p.display(), r.dataset, manifest.hash);
-            }
-            Some(r)
-        }
-        None => None,
-    };
+    let roles: Option<RoleFile> = labels.map(|p| train::read_roles(p, manifest)).transpose()?;
     let test: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
     Ok(examples
         .iter()
         .zip(test)
         .map(|(ex, e)| if ex.symmetric { None } else { ex.actor_slot.or_else(|| roles.as_ref().and_then(|r| r.samples.get(&e.id)).map(|l| l.actor_slot)) })
         .collect())
-}
-
-fn parse_sampler(name: &str, steps: usize) -> Result<Sampler> {
-    match name {
-        "ddpm" => Ok(Sampler::Ddpm),
-        "ddim" if (1..=STEPS).contains(&steps) => Ok(Sampler::Ddim { steps }),
-        "ddim" => bail!("--steps {steps} must be between 1 and {STEPS}"),
-        s => bail!("unknown --sampler '{s}': use ddim or ddpm"),
-    }
 }
 
 /// The two disjoint halves of `n` items for run `run` (the first holds `size` of them).
@@ -223,7 +204,7 @@ fn halves(n: usize, size: usize, seed: u64, run: usize) -> (Vec<usize>, Vec<usiz
 pub fn report(args: &EvalArgs) -> Result<Report> {
     let started = Instant::now();
     let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
-    let sampler = parse_sampler(&args.sampler, args.steps)?;
+    let sampler = Sampler::from_flags(&args.sampler, args.steps)?;
     if args.runs == 0 || args.batch == 0 {
         bail!("--runs and --batch must be at least 1");
     }

@@ -9,8 +9,7 @@
 //! starting mid-motion gives nothing away.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -416,15 +415,8 @@ pub fn run(args: TrainEvaluatorArgs) -> Result<()> {
     println!("training a {} evaluator ({}, {:.3} M parameters) on {} train pairs ({} val), batch {}, on {}", kind.name(), cfg.name, tr.ev.params.count() as f64 / 1e6, usable_train.len(), usable(kind, &val_set).len(), args.batch, dev.describe());
     let schedule = LrSchedule { base: args.lr, warmup: (args.steps / 20).max(1), cosine_total: Some(args.steps), min_lr: args.lr / 10.0 };
 
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        if let Err(e) = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst)) {
-            eprintln!("warning: Ctrl-C will not save a checkpoint ({e})");
-        }
-    }
-    let log_path = args.out.join("train-log.jsonl");
-    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
+    let stop = train::stop_on_ctrl_c();
+    let (mut log, log_path) = train::open_log(&args.out)?;
     let bar = indicatif::ProgressBar::new(args.steps);
     bar.set_style(indicatif::ProgressStyle::with_template("train-evaluator {bar:30} {pos}/{len} {msg}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
     bar.set_position(tr.step);
