@@ -20,6 +20,11 @@ fi
 if [ ! -f data/demo/manifest.json ]; then
   "$CLI" data synth --out data/demo --train 1000 --val 100 --test 100 --seed 1
 fi
+# Statistics from before the pair frame are computed again; a run trained with them starts over.
+if ! grep -q '"pair_frame": true' data/demo/norm.json; then
+  "$CLI" data normalize --data data/demo
+  rm -rf runs/demo
+fi
 resume=()
 [ -f runs/demo/latest ] && resume=(--resume)
 "$CLI" train --data data/demo --config small --out runs/demo --steps "$STEPS" --batch 16 \

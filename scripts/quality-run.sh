@@ -14,6 +14,11 @@ if [ -f data/demo/manifest.json ] && ! grep -q '"duet-interactions/3"' data/demo
 fi
 [ -f data/demo/manifest.json ] || "$CLI" data synth --out data/demo --train 1000 --val 100 --test 100 --seed 1
 RUN=runs/quality-$STEPS
+# Statistics from before the pair frame are computed again; a run trained with them starts over.
+if ! grep -q '"pair_frame": true' data/demo/norm.json; then
+  "$CLI" data normalize --data data/demo
+  rm -rf "$RUN"
+fi
 resume=()
 [ -f "$RUN/latest" ] && resume=(--resume)
 "$CLI" train --data data/demo --config small --out "$RUN" --steps "$STEPS" --batch 16 --backend cpu \

@@ -59,6 +59,12 @@ if [ -f "$DATA/manifest.json" ] && ! grep -q '"duet-interactions/3"' "$DATA/mani
   mkdir -p "$OUT"
 fi
 [ -f "$DATA/manifest.json" ] || part "data" "$CLI" data synth --out "$DATA" "${SYNTH[@]}"
+# Statistics from before the pair frame are computed again and the generators trained with them
+# start over (labels and evaluators do not read the state statistics).
+if ! grep -q '"pair_frame": true' "$DATA/norm.json"; then
+  "$CLI" data normalize --data "$DATA"
+  rm -rf "$OUT"/{single,twin-no-cross,twin,table1.md,table1.json}
+fi
 
 [ -f "$OUT/roles.json" ] || part "label" "$CLI" label --data "$DATA" --out "$OUT/roles.json" --config "$CONFIG" \
   --steps "$LABEL_STEPS" $(resume_flag "$OUT/roles-run")

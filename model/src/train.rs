@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
 use crate::diffusion::{self, Clean, Diffusion, LossWeights, STEPS};
 use crate::motion::dataset::{self, Manifest, SampleArrays, SampleEntry};
+use crate::motion::features::pair_frame;
 use crate::motion::normalize::{self, Norm};
 use crate::text::{self, SentenceFeatures, TextEncoder};
 
@@ -214,7 +215,9 @@ pub(crate) fn load_split(dir: &Path, manifest: &Manifest, norm: &Norm, split: &s
             for fr in &a.features[p][..f] {
                 motion.extend(fr.iter().enumerate().map(|(k, &x)| (x - norm.feature_mean[k]) / norm.feature_std[k]));
             }
-            state.extend(a.state[p].iter().enumerate().map(|(k, &x)| (x - norm.state_mean[k]) / norm.state_std[k]));
+        }
+        for st in pair_frame(&a.state) {
+            state.extend(st.iter().enumerate().map(|(k, &x)| (x - norm.state_mean[k]) / norm.state_std[k]));
         }
         let pair = &texts[&e.id];
         let wanted: Vec<&str> = if arch == Arch::Single { vec![e.sentence_actor.as_str()] } else { vec![&pair[0], &pair[1]] };
@@ -468,7 +471,7 @@ pub fn init_from(model: &Denoiser, path: &Path) -> Result<usize> {
 
 /// Restores parameters, moments and step from the run's latest checkpoint; returns its folder
 /// and training metadata.
-fn restore(tr: &mut Trainer, run: &Path) -> Result<(PathBuf, Metadata)> {
+fn restore(tr: &mut Trainer, run: &Path, norm: &Norm) -> Result<(PathBuf, Metadata)> {
     let paths = checkpoint::resolve_checkpoint(run)?;
     let dev = tr.model.device().clone();
     let mf = checkpoint::read_safetensors(&paths.model)?;
@@ -476,6 +479,11 @@ fn restore(tr: &mut Trainer, run: &Path) -> Result<(PathBuf, Metadata)> {
     let (cfg, arch) = Denoiser::check_meta(&mf.metadata).with_context(|| paths.model.display().to_string())?;
     if cfg != tr.model.cfg || arch != tr.model.arch {
         bail!("--resume: {} is a {} {} model predicting {:?}, but --arch {} --config {} (predicting {:?}) was given", paths.model.display(), arch, cfg.name, cfg.target, tr.model.arch, tr.model.cfg.name, tr.model.cfg.target);
+    }
+    // Training on with other statistics would feed the weights differently scaled data.
+    let was: Option<Norm> = mf.metadata.get("norm").and_then(|s| serde_json::from_str(s).ok());
+    if was.as_ref() != Some(norm) {
+        bail!("--resume: {} was trained with other normalisation statistics than the data set's norm.json (another data set, or states in the world frame from before the pair frame); start a new run", paths.model.display());
     }
     let (step, meta) = load_with_moments(&dev, &paths, &mf, &tr.model.params.named(), &mut tr.adam)?;
     tr.step = step;
@@ -565,7 +573,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         println!("initialised {n} of {} tensors from {}", tr.model.params.names.len(), init.display());
     }
     if args.resume {
-        let (dir, meta) = restore(&mut tr, &args.out)?;
+        let (dir, meta) = restore(&mut tr, &args.out, &norm)?;
         println!("resumed from {} at step {}", dir.display(), tr.step);
         // The run stays exact only with the settings it was started with.
         for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone()), ("state-weight", args.state_weight.to_string()), ("velocity-weight", args.velocity_weight.to_string())] {

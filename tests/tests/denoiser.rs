@@ -347,6 +347,15 @@ fn train_then_sample_end_to_end() {
     model::train::run(model::train::TrainArgs { resume: true, ..train_args(&data, &again, 6) }).unwrap();
     assert_eq!(log(&again), first, "the resumed run's loss curve differs");
     assert!(model::train::run(train_args(&data, &run, 8)).unwrap_err().to_string().contains("--resume"));
+    // A run does not go on with other normalisation statistics (here: a norm.json changed since).
+    let norm_path = data.join("norm.json");
+    let kept = std::fs::read_to_string(&norm_path).unwrap();
+    let mut changed = model::motion::normalize::read(&data).unwrap();
+    changed.state_std[0] *= 2.0;
+    std::fs::write(&norm_path, serde_json::to_string(&changed).unwrap()).unwrap();
+    let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, ..train_args(&data, &again, 8) }).unwrap_err());
+    assert!(err.contains("other normalisation statistics"), "{err}");
+    std::fs::write(&norm_path, kept).unwrap();
 
     let out = root.join("sample");
     model::sample::run(sample_args(&run, &out)).unwrap();

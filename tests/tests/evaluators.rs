@@ -21,6 +21,7 @@ fn pairs() -> (Vec<Generated>, Norm) {
         feature_std: (0..263).map(|i| 0.5 + (i % 5) as f32 * 0.1).collect(),
         state_mean: vec![0.0; 4],
         state_std: vec![1.0; 4],
+        pair_frame: true,
         std_floor: 0.01,
         train_samples: 1,
         train_frames: 1,

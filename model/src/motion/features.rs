@@ -165,6 +165,27 @@ pub fn state_yaw(state: &[f32; STATE_DIM]) -> f64 {
     (state[3] as f64).atan2(state[2] as f64)
 }
 
+/// The two initial states in the pair's own frame: the midpoint of the two roots at the origin
+/// and the line from person 1 to person 2 along +x (when the two roots coincide, person 1's
+/// heading along +x). The model learns placement in this frame rather than in the data's world
+/// frame, where each person's position also carries where the pair happened to stand: there,
+/// generated pairs stood 0.25 m too close (README, "Motion quality"). Features do not depend on
+/// the frame, so this moves the whole pair rigidly.
+pub fn pair_frame(states: &[[f32; STATE_DIM]; 2]) -> [[f32; STATE_DIM]; 2] {
+    let root = |s: &[f32; STATE_DIM]| (s[0] as f64, s[1] as f64);
+    let ((x1, z1), (x2, z2)) = (root(&states[0]), root(&states[1]));
+    let (mx, mz, ux, uz) = (0.5 * (x1 + x2), 0.5 * (z1 + z2), x2 - x1, z2 - z1);
+    let axis_yaw = if ux.hypot(uz) > 1e-6 { ux.atan2(uz) } else { state_yaw(&states[0]) };
+    // Turning by `turn` takes a direction of yaw φ to yaw φ + turn; +x has yaw π/2.
+    let turn = std::f64::consts::FRAC_PI_2 - axis_yaw;
+    let (c, s) = (turn.cos(), turn.sin());
+    states.map(|st| {
+        let (x, z) = (st[0] as f64 - mx, st[1] as f64 - mz);
+        let yaw = state_yaw(&st) + turn;
+        [(x * c + z * s) as f32, (z * c - x * s) as f32, yaw.cos() as f32, yaw.sin() as f32]
+    })
+}
+
 /// The root's ground position (x, 0, z) and heading yaw at each of the F input frames that F
 /// feature frames describe, integrated from the initial state.
 pub fn root_track(features: &[FeatureFrame], state: &[f32; STATE_DIM]) -> Vec<(DVec3, f64)> {

@@ -3,7 +3,8 @@
 //!
 //! `norm.json` fields: `feature_mean`, `feature_std` (263 each, over every feature frame of both
 //! persons of every train sample), `state_mean`, `state_std` (4 each, over both persons' initial
-//! states), `std_floor` (std values below it are raised to it so that near-constant dimensions
+//! states in the pair's own frame, [`pair_frame`]), `pair_frame` (true: the state statistics are
+//! of that frame; files without it predate it and are refused), `std_floor` (std values below it are raised to it so that near-constant dimensions
 //! such as a rarely used contact flag do not blow up), `train_samples`, `train_frames` and
 //! `dataset_hash` (the manifest's hash, to detect stale statistics).
 
@@ -13,7 +14,7 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use super::dataset::{self, Manifest, SampleArrays};
-use super::features::{FEATURE_DIM, STATE_DIM};
+use super::features::{pair_frame, FEATURE_DIM, STATE_DIM};
 
 pub const STD_FLOOR: f32 = 0.01;
 
@@ -23,6 +24,10 @@ pub struct Norm {
     pub feature_std: Vec<f32>,
     pub state_mean: Vec<f32>,
     pub state_std: Vec<f32>,
+    /// The state statistics are of states in the pair frame; false in checkpoints trained before
+    /// it, whose states are in the data's world frame.
+    #[serde(default)]
+    pub pair_frame: bool,
     pub std_floor: f32,
     pub train_samples: usize,
     pub train_frames: usize,
@@ -70,8 +75,8 @@ pub fn compute(dir: &Path, manifest: &Manifest) -> Result<Norm> {
             .with_context(|| format!("sample {}", e.id))?;
         for p in 0..2 {
             s.features[p].iter().for_each(|f| feats.add(f));
-            states.add(&s.state[p]);
         }
+        pair_frame(&s.state).iter().for_each(|st| states.add(st));
         samples += 1;
     }
     if samples == 0 {
@@ -84,6 +89,7 @@ pub fn compute(dir: &Path, manifest: &Manifest) -> Result<Norm> {
         feature_std,
         state_mean,
         state_std,
+        pair_frame: true,
         std_floor: STD_FLOOR,
         train_samples: samples,
         train_frames: feats.n as usize / 2,
@@ -108,6 +114,9 @@ pub fn read(dir: &Path) -> Result<Norm> {
         || n.state_std.len() != STATE_DIM
     {
         bail!("{}: expected {FEATURE_DIM} feature and {STATE_DIM} state values per statistic", path.display());
+    }
+    if !n.pair_frame {
+        bail!("{}: computed by an older duet, before the states were put in the pair frame; run `engine-cli data normalize --data {}`", path.display(), dir.display());
     }
     Ok(n)
 }
