@@ -161,9 +161,20 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
     assert_eq!((r.rows.len(), r.set_size, gt.runs.len()), (2, 20, 2));
     assert!(gt.accuracy.mean > 0.3 && gt.mc.mean > 0.6 && gt.role_accuracy.as_ref().unwrap().mean > 0.8, "ground truth: {gt:?}");
     assert!(g.fid.mean > 5.0 * gt.fid.mean && g.mc.mean < gt.mc.mean, "an untrained generator must score worse: {g:?} vs {gt:?}");
+    // Per class, pooled over the runs: every item counted once, and with equal run sizes the
+    // pooled Accuracy is the mean over the runs.
+    for row in [gt, g] {
+        assert_eq!(row.classes.iter().map(|c| c.items).sum::<usize>(), 2 * 20);
+        let pooled: f64 = row.classes.iter().filter_map(|c| c.accuracy.map(|a| a * c.items as f64)).sum::<f64>() / 40.0;
+        assert!((pooled - row.accuracy.mean).abs() < 1e-9, "{}: pooled {pooled} vs mean {}", row.name, row.accuracy.mean);
+        let role: Vec<_> = row.classes.iter().filter(|c| c.role_items > 0).collect();
+        assert!(!role.is_empty() && role.iter().all(|c| c.role_accuracy.is_some()));
+    }
+    let symmetric_with_roles = gt.classes.iter().zip(model::motion::classes::CLASSES.iter()).filter(|(c, info)| info.symmetric && c.role_items > 0).count();
+    assert_eq!(symmetric_with_roles, 0, "symmetric classes carry no role figures");
     run::run(args).unwrap();
     let md = std::fs::read_to_string(d.join("table.md")).unwrap();
-    assert!(md.contains("| ground truth |") && md.contains("| twin ("), "{md}");
+    assert!(md.contains("| ground truth |") && md.contains("| twin (") && md.contains("| punch/slap |"), "{md}");
     let _ = std::fs::remove_dir_all(&d);
 }
 

@@ -12,7 +12,8 @@
 //!   person given the active sentence (ground truth: the data's actor).
 //!
 //! Every figure is the mean over `--runs` runs ± 1.96·σ/√runs (σ the standard deviation over
-//! runs, as MotionDiffuse's evaluation reports it).
+//! runs, as MotionDiffuse's evaluation reports it). Accuracy and role accuracy are also given per
+//! class, pooled over the runs.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -28,6 +29,7 @@ use super::metrics::{self, Interval};
 use super::train::{load_examples, true_probability, Example};
 use crate::denoiser::{Arch, SplitMix};
 use crate::diffusion::{Diffusion, Sampler};
+use crate::motion::classes::{CLASSES, NUM_CLASSES};
 use crate::motion::dataset::{self, Manifest};
 use crate::motion::normalize::Norm;
 use crate::sample::{self, Generated, Options, Wanted};
@@ -81,12 +83,33 @@ pub struct EvalArgs {
 }
 
 /// The figures of one run for one row.
-#[derive(Clone, Copy, Debug, Serialize, Default)]
+#[derive(Clone, Debug, Serialize, Default)]
 pub struct RunFigures {
     pub accuracy: f64,
     pub fid: f64,
     pub diversity: f64,
     pub mc: f64,
+    pub role_accuracy: Option<f64>,
+    /// Per class: items, recognised as the class, asymmetric items judged, actor found.
+    #[serde(skip)]
+    pub counts: Vec<ClassCounts>,
+}
+
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ClassCounts {
+    pub items: usize,
+    pub recognised: usize,
+    pub role_items: usize,
+    pub role_found: usize,
+}
+
+/// One class's Accuracy and role accuracy over all runs of a row (None: no items).
+#[derive(Debug, Serialize)]
+pub struct ClassFigures {
+    pub class: String,
+    pub items: usize,
+    pub accuracy: Option<f64>,
+    pub role_items: usize,
     pub role_accuracy: Option<f64>,
 }
 
@@ -100,13 +123,24 @@ pub struct Row {
     pub diversity: Interval,
     pub mc: Interval,
     pub role_accuracy: Option<Interval>,
+    pub classes: Vec<ClassFigures>,
 }
 
 impl Row {
     fn of(name: String, runs: Vec<RunFigures>) -> Row {
         let ci = |f: &dyn Fn(&RunFigures) -> f64| metrics::confidence_interval(&runs.iter().map(f).collect::<Vec<_>>());
         let role: Option<Vec<f64>> = runs.iter().map(|r| r.role_accuracy).collect();
-        Row { name, accuracy: ci(&|r| r.accuracy), fid: ci(&|r| r.fid), diversity: ci(&|r| r.diversity), mc: ci(&|r| r.mc), role_accuracy: role.map(|v| metrics::confidence_interval(&v)), runs }
+        let share = |part: usize, all: usize| (all > 0).then(|| part as f64 / all as f64);
+        let classes = CLASSES
+            .iter()
+            .enumerate()
+            .map(|(c, info)| {
+                let sum = |f: fn(&ClassCounts) -> usize| runs.iter().map(|r| f(&r.counts[c])).sum::<usize>();
+                let (items, role_items) = (sum(|k| k.items), sum(|k| k.role_items));
+                ClassFigures { class: info.name.to_string(), items, accuracy: share(sum(|k| k.recognised), items), role_items, role_accuracy: share(sum(|k| k.role_found), role_items) }
+            })
+            .collect();
+        Row { name, accuracy: ci(&|r| r.accuracy), fid: ci(&|r| r.fid), diversity: ci(&|r| r.diversity), mc: ci(&|r| r.mc), role_accuracy: role.map(|v| metrics::confidence_interval(&v)), classes, runs }
     }
 }
 
@@ -165,6 +199,11 @@ impl Evaluators {
         let (diversity, _) = metrics::diversity(&feats, DIVERSITY_SET, seed);
         let true_prob = true_probability(&self.consistency, &self.norm, pairs);
         let mc = true_prob.iter().filter(|&&p| p > 0.5).count() as f64 / pairs.len().max(1) as f64;
+        let mut counts = vec![ClassCounts::default(); NUM_CLASSES];
+        for (&c, &p) in classes.iter().zip(&predicted) {
+            counts[c].items += 1;
+            counts[c].recognised += (p == c) as usize;
+        }
         let role_accuracy = self.role.as_ref().and_then(|role| {
             let asym: Vec<usize> = (0..pairs.len()).filter(|&k| actors[k].is_some()).collect();
             if asym.is_empty() {
@@ -172,9 +211,14 @@ impl Evaluators {
             }
             let chosen: Vec<&Generated> = asym.iter().map(|&k| pairs[k]).collect();
             let said = role.infer(&chosen, &self.norm, 32).0;
-            Some(asym.iter().zip(&said).filter(|(&k, l)| Some(argmax(l) as u8) == actors[k]).count() as f64 / asym.len() as f64)
+            let found: Vec<bool> = asym.iter().zip(&said).map(|(&k, l)| Some(argmax(l) as u8) == actors[k]).collect();
+            for (&k, &f) in asym.iter().zip(&found) {
+                counts[classes[k]].role_items += 1;
+                counts[classes[k]].role_found += f as usize;
+            }
+            Some(found.iter().filter(|&&f| f).count() as f64 / asym.len() as f64)
         });
-        (RunFigures { accuracy, fid, diversity, mc, role_accuracy }, feats)
+        (RunFigures { accuracy, fid, diversity, mc, role_accuracy, counts }, feats)
     }
 }
 
@@ -306,6 +350,25 @@ pub fn markdown(r: &Report) -> String {
         r.seconds,
         r.cpu
     );
+    // Per class, pooled over the runs: Accuracy, and role accuracy where the class has roles.
+    s += "\n| class |";
+    for row in &r.rows {
+        s += &format!(" {} |", row.name);
+    }
+    s += &format!("\n|---|{}\n", "---|".repeat(r.rows.len()));
+    let share = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}", 100.0 * v));
+    for c in 0..NUM_CLASSES {
+        s += &format!("| {} |", CLASSES[c].name);
+        for row in &r.rows {
+            let k = &row.classes[c];
+            s += &match k.role_accuracy {
+                Some(role) => format!(" {} (role {:.0}) |", share(k.accuracy), 100.0 * role),
+                None => format!(" {} |", share(k.accuracy)),
+            };
+        }
+        s += "\n";
+    }
+    s += "\nPer class: Accuracy (%) over all runs, and role accuracy (%) for classes with an actor.\n";
     s
 }
 
