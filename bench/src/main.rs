@@ -8,6 +8,19 @@ mod train;
 mod train_step;
 
 use clap::{Parser, Subcommand};
+use engine::Backend;
+
+/// The names `--backend` accepts here: one backend, or both in turn.
+const BACKENDS: [&str; 3] = ["both", "gpu", "cpu"];
+
+/// The backends a `--backend` name (one of [`BACKENDS`]) stands for.
+fn backends(name: &str) -> Vec<Backend> {
+    match name {
+        "both" => vec![Backend::Gpu, Backend::Cpu],
+        "gpu" => vec![Backend::Gpu],
+        _ => vec![Backend::Cpu],
+    }
+}
 
 #[derive(Parser)]
 #[command(name = "bench", about = "duet benchmarks")]

@@ -2,17 +2,17 @@
 //! seconds per run, ms per step, dispatches per step and the achieved GFLOP/s, measured on a
 //! prefix of the run (`--measure` steps after one warm-up step) and extrapolated to `--steps`.
 
-use engine::{Backend, Device};
+use engine::Device;
 use model::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, TEXT_IN};
 use model::diffusion::{self, Diffusion, Request, Sampler, STEPS};
 use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// tiny, small or paper.
-    #[arg(long, default_value = "small")]
+    /// Model size.
+    #[arg(long, default_value = "small", value_parser = model::denoiser::Config::NAMES)]
     config: String,
-    #[arg(long, default_value = "twin")]
+    #[arg(long, default_value = "twin", value_parser = model::denoiser::Arch::NAMES)]
     arch: String,
     /// Interactions sampled as one batch.
     #[arg(long, default_value_t = 1)]
@@ -28,8 +28,7 @@ pub struct Args {
     /// Steps actually timed (0: all of them).
     #[arg(long, default_value_t = 20)]
     measure: usize,
-    /// gpu, cpu, or both.
-    #[arg(long, default_value = "both")]
+    #[arg(long, default_value = "both", value_parser = crate::BACKENDS)]
     backend: String,
 }
 
@@ -58,10 +57,7 @@ pub fn forward_flops(cfg: &Config, arch: Arch, b: usize, f: usize, l: usize) -> 
 pub fn run(args: &Args) -> Result<(), String> {
     let cfg = Config::named(&args.config).map_err(|e| e.to_string())?;
     let arch = args.arch.parse::<Arch>().map_err(|e| e.to_string())?;
-    let backends: Vec<Backend> = match args.backend.as_str() {
-        "both" => vec![Backend::Gpu, Backend::Cpu],
-        b => vec![b.parse::<Backend>().map_err(|e| e.to_string())?],
-    };
+    let backends = crate::backends(&args.backend);
     let sampler = if args.steps >= STEPS { Sampler::Ddpm } else { Sampler::Ddim { steps: args.steps } };
     let total = diffusion::timesteps(sampler).len();
     let measure = if args.measure == 0 { total } else { args.measure.min(total) };

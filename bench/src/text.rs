@@ -1,7 +1,7 @@
 //! `bench text`: sentences per second of the MiniLM text encoder on both backends, for a batch
 //! of short action descriptions.
 
-use engine::{Backend, Device};
+use engine::Device;
 use model::text::{TextEncoder, MODEL_DIR};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -18,8 +18,7 @@ pub struct Args {
     /// Timed batches per backend (after one untimed warm-up).
     #[arg(long, default_value_t = 5)]
     reps: usize,
-    /// gpu, cpu, or both.
-    #[arg(long, default_value = "both")]
+    #[arg(long, default_value = "both", value_parser = crate::BACKENDS)]
     backend: String,
 }
 
@@ -54,10 +53,7 @@ fn bench(args: &Args) -> Result<(), Box<dyn std::error::Error>> {
             .map(PathBuf::from)
             .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(MODEL_DIR))
     });
-    let backends = match args.backend.as_str() {
-        "both" => vec![Backend::Gpu, Backend::Cpu],
-        one => vec![one.parse::<Backend>()?],
-    };
+    let backends = crate::backends(&args.backend);
     if args.batch == 0 || args.reps == 0 {
         return Err("--batch and --reps must be at least 1".into());
     }

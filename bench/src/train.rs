@@ -2,7 +2,7 @@
 //! backward, AdamW) on the GPU and the CPU, with the PyTorch peer's workload: B interactions
 //! (2B person sequences) of 60 valid frames and 20 text tokens each.
 
-use engine::{Backend, Device, Tape, Tensor};
+use engine::{Device, Tape, Tensor};
 use model::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
 use model::diffusion::{self, Clean};
 use model::train::Trainer;
@@ -10,11 +10,11 @@ use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// tiny, small or paper.
-    #[arg(long, default_value = "small")]
+    /// Model size.
+    #[arg(long, default_value = "small", value_parser = model::denoiser::Config::NAMES)]
     pub(crate) config: String,
-    /// twin, twin-no-cross or single.
-    #[arg(long, default_value = "twin")]
+    /// The denoiser: the twin, the twin without motion cross-attention, or one transformer over both persons.
+    #[arg(long, default_value = "twin", value_parser = model::denoiser::Arch::NAMES)]
     pub(crate) arch: String,
     /// Interactions per step.
     #[arg(long, default_value_t = 32)]
@@ -26,8 +26,7 @@ pub struct Args {
     /// Timed steps per backend (after one warm-up step); the median is reported.
     #[arg(long, default_value_t = 5)]
     pub(crate) steps: usize,
-    /// gpu, cpu, or both.
-    #[arg(long, default_value = "both")]
+    #[arg(long, default_value = "both", value_parser = crate::BACKENDS)]
     pub(crate) backend: String,
 }
 
@@ -57,10 +56,7 @@ fn step(tr: &mut Trainer, clean: &Clean, text: &TextBatch, t: &[u32], k: u32) ->
 pub fn run(args: &Args, profile: bool) -> Result<(), String> {
     let cfg = Config::named(&args.config).map_err(|e| e.to_string())?;
     let arch = args.arch.parse::<Arch>().map_err(|e| e.to_string())?;
-    let backends: Vec<Backend> = match args.backend.as_str() {
-        "both" => vec![Backend::Gpu, Backend::Cpu],
-        b => vec![b.parse::<Backend>().map_err(|e| e.to_string())?],
-    };
+    let backends = crate::backends(&args.backend);
     let (b, f, l) = (args.batch, args.frames, args.tokens);
     let texts = b * arch.texts_per_pair();
     println!("denoiser training step: {arch} {} ({:.2} M parameters), {b} interactions x {f} frames, {l} text tokens", cfg.name, Denoiser::build(&Device::cpu(), &cfg, arch).params.count() as f64 / 1e6);

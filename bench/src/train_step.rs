@@ -111,10 +111,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 pub fn run(args: &Args) -> Result<(), engine::Error> {
     let cfg = model::denoiser::Config::named(&args.model.config).map_err(|e| engine::Error::Invalid(e.to_string()))?;
     let a = Shape { sequences: 2 * args.model.batch, tokens: args.model.frames + 1, width: cfg.d, heads: cfg.heads, ff: cfg.ff, steps: args.model.steps.max(3) };
-    let devices = match args.model.backend.as_str() {
-        "both" => vec![Device::gpu()?, Device::cpu()],
-        b => vec![Device::open(b.parse::<engine::Backend>()?)?],
-    };
+    let devices = crate::backends(&args.model.backend).into_iter().map(Device::open).collect::<Result<Vec<_>, _>>()?;
     println!(
         "transformer block training step ({} shapes): {} sequences x {} tokens, D {}, {} heads, FF {}",
         cfg.name, a.sequences, a.tokens, a.width, a.heads, a.ff

@@ -50,6 +50,11 @@ pub enum Backend {
     Cpu,
 }
 
+impl Backend {
+    /// The names `--backend` accepts.
+    pub const NAMES: [&'static str; 2] = ["gpu", "cpu"];
+}
+
 impl std::str::FromStr for Backend {
     type Err = Error;
     fn from_str(s: &str) -> Result<Backend, Error> {

@@ -148,6 +148,9 @@ pub enum Sampler {
 }
 
 impl Sampler {
+    /// The names `--sampler` accepts.
+    pub const NAMES: [&'static str; 2] = ["ddim", "ddpm"];
+
     /// The sampler of the `--sampler NAME --steps K` flags of `quality` and `eval` (K: DDIM's).
     pub fn from_flags(name: &str, steps: usize) -> anyhow::Result<Sampler> {
         match name {

@@ -40,8 +40,8 @@ pub struct LabelArgs {
     /// (roles.json -> roles-run/).
     #[arg(long)]
     pub out: PathBuf,
-    /// tiny, small or paper.
-    #[arg(long, default_value = "small")]
+    /// Model size.
+    #[arg(long, default_value = "small", value_parser = crate::denoiser::Config::NAMES)]
     pub config: String,
     /// Training steps (the default fits the default set's labelling in 30 minutes on 2 cores).
     #[arg(long, default_value_t = 3300)]
@@ -60,8 +60,8 @@ pub struct LabelArgs {
     /// schedule tells the roles apart best (README, "Role labels").
     #[arg(long, default_value = "200,650")]
     pub t_range: String,
-    /// gpu or cpu (on machines without a GPU the cpu backend is the faster one).
-    #[arg(long, default_value = "cpu")]
+    /// Where the model runs (on machines without a GPU the cpu backend is the faster one).
+    #[arg(long, default_value = "cpu", value_parser = engine::Backend::NAMES)]
     pub backend: String,
     /// Continue the labelling model in the run folder from its latest checkpoint.
     #[arg(long)]

@@ -35,8 +35,8 @@ pub struct QualityArgs {
     /// repeat, each time with fresh noise.
     #[arg(long, default_value_t = 100)]
     pub samples: usize,
-    /// ddim (default) or ddpm.
-    #[arg(long, default_value = "ddim")]
+    /// DDIM (deterministic, --steps) or DDPM (all 1000 steps).
+    #[arg(long, default_value = "ddim", value_parser = crate::diffusion::Sampler::NAMES)]
     pub sampler: String,
     /// DDIM steps.
     #[arg(long, default_value_t = 50)]
@@ -49,8 +49,8 @@ pub struct QualityArgs {
     /// Interactions per sampler run.
     #[arg(long, default_value_t = 16)]
     pub batch: usize,
-    /// gpu or cpu.
-    #[arg(long, default_value = "cpu")]
+    /// Where the models run.
+    #[arg(long, default_value = "cpu", value_parser = engine::Backend::NAMES)]
     pub backend: String,
     /// Print JSON instead of a table.
     #[arg(long)]

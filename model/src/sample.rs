@@ -45,8 +45,8 @@ pub struct SampleArgs {
     pub count: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// ddpm (all 1000 steps) or ddim.
-    #[arg(long, default_value = "ddpm")]
+    /// DDPM (all 1000 steps) or DDIM (deterministic, --steps).
+    #[arg(long, default_value = "ddpm", value_parser = crate::diffusion::Sampler::NAMES)]
     pub sampler: String,
     /// Denoising steps: 1000 for ddpm; any count up to 1000 for ddim (default 50).
     #[arg(long)]
@@ -57,8 +57,8 @@ pub struct SampleArgs {
     /// Output folder (one sample-NNN folder per interaction when --count > 1).
     #[arg(long)]
     pub out: PathBuf,
-    /// gpu or cpu.
-    #[arg(long, default_value = "cpu")]
+    /// Where the models run.
+    #[arg(long, default_value = "cpu", value_parser = engine::Backend::NAMES)]
     pub backend: String,
     /// Folder of the MiniLM text encoder.
     #[arg(long)]

@@ -45,11 +45,11 @@ pub struct TrainArgs {
     /// Data set folder (manifest.json, norm.json, samples).
     #[arg(long)]
     pub data: PathBuf,
-    /// twin, twin-no-cross or single.
-    #[arg(long, default_value = "twin")]
+    /// The denoiser: the twin, the twin without motion cross-attention, or one transformer over both persons.
+    #[arg(long, default_value = "twin", value_parser = crate::denoiser::Arch::NAMES)]
     pub arch: String,
-    /// tiny, small or paper.
-    #[arg(long, default_value = "small")]
+    /// Model size.
+    #[arg(long, default_value = "small", value_parser = crate::denoiser::Config::NAMES)]
     pub config: String,
     /// Run folder for checkpoints (runs/NAME).
     #[arg(long)]
@@ -78,8 +78,8 @@ pub struct TrainArgs {
     /// Continue the run in --out from its latest checkpoint.
     #[arg(long)]
     pub resume: bool,
-    /// gpu or cpu (on machines without a GPU the cpu backend is the faster one).
-    #[arg(long, default_value = "cpu")]
+    /// Where the model runs (on machines without a GPU the cpu backend is the faster one).
+    #[arg(long, default_value = "cpu", value_parser = engine::Backend::NAMES)]
     pub backend: String,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

@@ -95,3 +95,32 @@ fn synth_render_and_bvh_from_the_command_line() {
     assert!(!ok && out.contains("--train"), "{out}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn flags_with_fixed_choices_list_them_in_help_and_refuse_others() {
+    let choices: &[(&str, &str, &str)] = &[
+        ("train", "--arch", "twin, twin-no-cross, single"),
+        ("train", "--config", "tiny, small, paper"),
+        ("train", "--backend", "gpu, cpu"),
+        ("label", "--config", "tiny, small, paper"),
+        ("label", "--backend", "gpu, cpu"),
+        ("sample", "--sampler", "ddim, ddpm"),
+        ("sample", "--backend", "gpu, cpu"),
+        ("quality", "--sampler", "ddim, ddpm"),
+        ("quality", "--backend", "gpu, cpu"),
+        ("train-evaluator", "--kind", "recognition, consistency, role"),
+        ("train-evaluator", "--config", "tiny, small"),
+        ("train-evaluator", "--backend", "gpu, cpu"),
+        ("eval", "--sampler", "ddim, ddpm"),
+        ("eval", "--backend", "gpu, cpu"),
+    ];
+    for (cmd, flag, values) in choices {
+        let (ok, help) = cli(&[cmd, "--help"]);
+        assert!(ok, "{cmd} --help failed: {help}");
+        // The flag's own entry, up to the next flag.
+        let entry = help.split(&format!("\n      {flag} <")).nth(1).and_then(|s| s.split("\n      --").next()).unwrap_or_else(|| panic!("{cmd} --help has no {flag}"));
+        assert!(entry.contains(&format!("[possible values: {values}]")), "{cmd} {flag}: {entry}");
+        let (ok, err) = cli(&[cmd, flag, "nonsense"]);
+        assert!(!ok && err.contains("invalid value 'nonsense'") && err.contains(values), "{cmd} {flag} nonsense: {err}");
+    }
+}

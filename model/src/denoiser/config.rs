@@ -42,6 +42,9 @@ pub enum Target {
 }
 
 impl Config {
+    /// The names `--config` accepts.
+    pub const NAMES: [&'static str; 3] = ["tiny", "small", "paper"];
+
     pub fn named(name: &str) -> Result<Config> {
         // (D, blocks, heads, FF, text D, text layers, text heads, text FF)
         let (d, blocks, heads, ff, text_d, text_layers, text_heads, text_ff) = match name {
@@ -71,6 +74,9 @@ pub enum Arch {
 }
 
 impl Arch {
+    /// The names `--arch` accepts.
+    pub const NAMES: [&'static str; 3] = ["twin", "twin-no-cross", "single"];
+
     pub fn name(self) -> &'static str {
         match self {
             Arch::Twin => "twin",

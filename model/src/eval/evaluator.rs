@@ -59,6 +59,9 @@ pub enum Kind {
 }
 
 impl Kind {
+    /// The names `--kind` accepts.
+    pub const NAMES: [&'static str; 3] = ["recognition", "consistency", "role"];
+
     pub const ALL: [Kind; 3] = [Kind::Recognition, Kind::Consistency, Kind::Role];
 
     pub fn name(self) -> &'static str {
@@ -101,6 +104,9 @@ pub struct EvalConfig {
 }
 
 impl EvalConfig {
+    /// The names an evaluator's `--config` accepts.
+    pub const NAMES: [&'static str; 2] = ["tiny", "small"];
+
     pub fn named(name: &str) -> Result<EvalConfig> {
         let (d, layers, heads, ff) = match name {
             "small" => (64, 3, 4, 128),

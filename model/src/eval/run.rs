@@ -54,8 +54,8 @@ pub struct EvalArgs {
     /// Items generated per run (at most half the test split, the default).
     #[arg(long)]
     pub samples: Option<usize>,
-    /// ddim (default) or ddpm (the paper's 1000 steps).
-    #[arg(long, default_value = "ddim")]
+    /// DDIM (deterministic, --steps) or DDPM (the paper's 1000 steps).
+    #[arg(long, default_value = "ddim", value_parser = crate::diffusion::Sampler::NAMES)]
     pub sampler: String,
     /// DDIM steps.
     #[arg(long, default_value_t = 50)]
@@ -71,8 +71,8 @@ pub struct EvalArgs {
     /// Interactions per sampler run.
     #[arg(long, default_value_t = 16)]
     pub batch: usize,
-    /// gpu or cpu.
-    #[arg(long, default_value = "cpu")]
+    /// Where the models run.
+    #[arg(long, default_value = "cpu", value_parser = engine::Backend::NAMES)]
     pub backend: String,
     /// Also write the table (Markdown) and the figures (JSON) to FILE.md and FILE.json.
     #[arg(long)]

@@ -33,14 +33,14 @@ pub struct TrainEvaluatorArgs {
     /// Data set folder (manifest.json, norm.json, samples).
     #[arg(long)]
     pub data: PathBuf,
-    /// recognition, consistency or role.
-    #[arg(long)]
+    /// Which evaluator.
+    #[arg(long, value_parser = crate::eval::evaluator::Kind::NAMES)]
     pub kind: String,
     /// The evaluator's folder (evals/NAME): checkpoints and the training log.
     #[arg(long)]
     pub out: PathBuf,
-    /// tiny or small.
-    #[arg(long, default_value = "small")]
+    /// Evaluator size.
+    #[arg(long, default_value = "small", value_parser = crate::eval::evaluator::EvalConfig::NAMES)]
     pub config: String,
     #[arg(long, default_value_t = 3000)]
     pub steps: u64,
@@ -54,8 +54,8 @@ pub struct TrainEvaluatorArgs {
     /// Continue the run in --out from its latest checkpoint.
     #[arg(long)]
     pub resume: bool,
-    /// gpu or cpu.
-    #[arg(long, default_value = "cpu")]
+    /// Where the models run.
+    #[arg(long, default_value = "cpu", value_parser = engine::Backend::NAMES)]
     pub backend: String,
 }
 
