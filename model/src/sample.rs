@@ -31,12 +31,15 @@ pub struct SampleArgs {
     /// One text for both persons (symmetric actions, and the `single` architecture).
     #[arg(long)]
     pub text: Option<String>,
-    /// The actor's text (person 1); needs --receiver.
+    /// The actor's text (person --actor-person); needs --receiver.
     #[arg(long)]
     pub actor: Option<String>,
-    /// The receiver's text (person 2); needs --actor.
+    /// The receiver's text (the other person); needs --actor.
     #[arg(long)]
     pub receiver: Option<String>,
+    /// Which person acts, 1 or 2 (default 1); with --actor and --receiver only.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub actor_person: Option<u8>,
     /// Feature frames per person (at 20 fps).
     #[arg(long, default_value_t = 60)]
     pub frames: usize,
@@ -81,9 +84,13 @@ pub fn load_model(dev: &Device, path: &Path) -> Result<(Denoiser, Norm, f32)> {
 
 /// The texts of each person from the flags.
 fn texts(args: &SampleArgs, arch: Arch) -> Result<[String; 2]> {
+    if args.actor_person.is_some() && args.actor.is_none() {
+        bail!("--actor-person names who says the --actor text: give --actor and --receiver with it");
+    }
     let pair = match (&args.text, &args.actor, &args.receiver) {
         (Some(t), None, None) => [t.clone(), t.clone()],
         (None, Some(a), Some(r)) if arch == Arch::Single => bail!("the checkpoint is a `single` model, which has no role control: give one --text instead of --actor '{a}' --receiver '{r}'"),
+        (None, Some(a), Some(r)) if args.actor_person == Some(2) => [r.clone(), a.clone()],
         (None, Some(a), Some(r)) => [a.clone(), r.clone()],
         (None, Some(_), None) | (None, None, Some(_)) => bail!("--actor and --receiver go together"),
         (None, None, None) => bail!("give --text, or --actor and --receiver"),
@@ -146,8 +153,7 @@ pub fn run(args: SampleArgs) -> Result<()> {
     println!("sampled {} interaction(s) of {} frames with {} steps in {:.1} s on {}", args.count, args.frames, total, start.elapsed().as_secs_f64(), dev.describe());
     for (k, g) in out.iter().enumerate() {
         let dir = if args.count == 1 { args.out.clone() } else { args.out.join(format!("sample-{k:03}")) };
-        // Person 1 is the actor when roles were given.
-        let actor = args.actor.is_some().then_some(0);
+        let actor = args.actor.is_some().then(|| args.actor_person.unwrap_or(1) - 1);
         write_sample(&dir, g, k, &pair, actor)?;
         println!("wrote {}", dir.display());
     }

@@ -317,6 +317,7 @@ fn sample_args(ckpt: &std::path::Path, out: &std::path::Path) -> model::sample::
         text: None,
         actor: Some("a person pushes the other person".into()),
         receiver: Some("a person is pushed by the other person".into()),
+        actor_person: None,
         frames: 12,
         count: 1,
         seed: 0,
@@ -373,8 +374,17 @@ fn train_then_sample_end_to_end() {
         }).fold(0.0, f64::max);
         assert!(worst < 1e-3, "person {p}: person{}.bvh is {worst} m from joints.npy", p + 1);
     }
+    // meta.json names the actor; --actor-person 2 gives person 2 the active sentence.
+    let meta = |dir: &std::path::Path| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).unwrap()).unwrap() };
+    let m = meta(&out);
+    assert_eq!((m["actor_slot"].as_u64(), m["sentences"][0].as_str()), (Some(0), Some("a person pushes the other person")), "{m}");
+    let swapped = root.join("swapped");
+    model::sample::run(model::sample::SampleArgs { actor_person: Some(2), ..sample_args(&run, &swapped) }).unwrap();
+    let m = meta(&swapped);
+    assert_eq!((m["actor_slot"].as_u64(), m["sentences"][1].as_str()), (Some(1), Some("a person pushes the other person")), "{m}");
     // Bad flags get clear errors.
     let err = |a: model::sample::SampleArgs| model::sample::run(a).unwrap_err().to_string();
+    assert!(err(model::sample::SampleArgs { actor: None, receiver: None, text: Some("two people shake hands".into()), actor_person: Some(2), ..sample_args(&run, &out) }).contains("--actor-person"));
     assert!(err(model::sample::SampleArgs { frames: 500, ..sample_args(&run, &out) }).contains("--frames"));
     assert!(err(model::sample::SampleArgs { actor: None, receiver: None, text: Some(" ".into()), ..sample_args(&run, &out) }).contains("empty"));
     assert!(err(model::sample::SampleArgs { sampler: "ddpm".into(), ..sample_args(&run, &out) }).contains("ddim"));
