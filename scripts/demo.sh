@@ -3,11 +3,11 @@
 # small twin denoiser for a short while, then generate "A pushes B" (person 1 pushes, person 2 is
 # pushed) with DDIM. Outputs land in runs/demo/sample: joints.npy, features.npy, state.npy,
 # person1.bvh, person2.bvh and preview.gif. Run scripts/setup.sh first.
-#   DUET_DEMO_STEPS   training steps (default 1500, ~6 minutes on 2 cores: humanoid but rough; a real model wants tens of thousands)
+#   DUET_DEMO_STEPS   training steps (default 3000, ~17 minutes on 2 cores: the push lands; a real model wants tens of thousands)
 #   DUET_BACKEND      cpu (default: the fast one on machines without a GPU) or gpu
 set -euo pipefail
 cd "$(dirname "$0")/.."
-STEPS=${DUET_DEMO_STEPS:-1500}
+STEPS=${DUET_DEMO_STEPS:-3000}
 BACKEND=${DUET_BACKEND:-cpu}
 CLI=target/release/engine-cli
 [ -x "$CLI" ] || cargo build --release -q -p model --bin engine-cli
