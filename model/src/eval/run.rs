@@ -357,8 +357,8 @@ pub fn markdown(r: &Report) -> String {
     }
     s += &format!("\n|---|{}\n", "---|".repeat(r.rows.len()));
     let share = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}", 100.0 * v));
-    for c in 0..NUM_CLASSES {
-        s += &format!("| {} |", CLASSES[c].name);
+    for (c, info) in CLASSES.iter().enumerate() {
+        s += &format!("| {} |", info.name);
         for row in &r.rows {
             let k = &row.classes[c];
             s += &match k.role_accuracy {
