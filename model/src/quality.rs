@@ -7,9 +7,9 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use anyhow::{anyhow, bail, Result};
+use anyhow::{bail, Result};
 use clap::Args;
-use engine::{Backend, Device};
+use engine::Device;
 use glam::DVec3;
 use serde::Serialize;
 
@@ -19,9 +19,8 @@ use crate::motion::dataset::{self, SampleArrays};
 use crate::motion::features::{self, FeatureFrame, STATE_DIM};
 use crate::motion::skeleton::{bone_lengths, Pose, FOOT_LEFT, FOOT_RIGHT, NUM_JOINTS};
 use crate::motion::{bvh, synth};
-use crate::sample::{self, Generated, Options, Wanted};
-use crate::text::{self, TextEncoder};
-use crate::train;
+use crate::sample::{self, Generated, GenerationArgs, Options, Wanted};
+use crate::text;
 
 #[derive(Args, Clone, Debug)]
 pub struct QualityArgs {
@@ -35,29 +34,11 @@ pub struct QualityArgs {
     /// repeat, each time with fresh noise.
     #[arg(long, default_value_t = 100)]
     pub samples: usize,
-    /// DDIM (deterministic, --steps) or DDPM (all 1000 steps).
-    #[arg(long, default_value = "ddim", value_parser = crate::diffusion::Sampler::NAMES)]
-    pub sampler: String,
-    /// DDIM steps.
-    #[arg(long, default_value_t = 50)]
-    pub steps: usize,
-    /// Classifier-free guidance scale (a checkpoint trained with --cond-drop > 0).
-    #[arg(long)]
-    pub guidance: Option<f32>,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Interactions per sampler run.
-    #[arg(long, default_value_t = 16)]
-    pub batch: usize,
-    /// Where the models run.
-    #[arg(long, default_value = "cpu", value_parser = engine::Backend::NAMES)]
-    pub backend: String,
+    #[command(flatten)]
+    pub sampling: GenerationArgs,
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// Folder of the MiniLM text encoder.
-    #[arg(long)]
-    pub text_model: Option<PathBuf>,
 }
 
 /// The figures of a set of interactions, each interaction weighing the same.
@@ -248,9 +229,8 @@ pub fn run(args: QualityArgs) -> Result<()> {
 
 /// Generates the test items and measures them beside the test split.
 pub fn report(args: &QualityArgs) -> Result<Report> {
-    let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
-    let sampler = Sampler::from_flags(&args.sampler, args.steps)?;
-    if args.samples == 0 || args.batch == 0 {
+    let (backend, sampler) = args.sampling.resolve()?;
+    if args.samples == 0 {
         bail!("--samples and --batch must be at least 1");
     }
     let dev = Device::open(backend)?;
@@ -276,7 +256,7 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
     // The texts each item was trained with: per slot, or the actor's sentence for `single`.
     let per = model.arch.texts_per_pair();
     let sentences: Vec<&str> = chosen.iter().flat_map(|&i| if model.arch == Arch::Single { vec![test[i].sentence_actor.as_str()] } else { test[i].slot_sentences().to_vec() }).collect();
-    let encoder = TextEncoder::load(&args.text_model.clone().unwrap_or_else(train::default_text_model), &Device::cpu())?;
+    let encoder = args.sampling.text_encoder()?;
     let feats = encoder.cached_features(&text::cache_file(&args.data), &sentences)?.features;
     let max = model.cfg.max_frames;
     let wanted: Vec<Wanted> = chosen.iter().enumerate().map(|(k, &i)| Wanted { texts: feats[per * k..per * (k + 1)].iter().collect(), frames: test[i].frames.min(max) }).collect();
@@ -284,8 +264,8 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
     let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
     let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
     model.check_batch(&dev, 1, longest, text_len, "--batch")?;
-    let batch = args.batch.min(model.max_batch(&dev, longest, text_len));
-    let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch };
+    let batch = args.sampling.batch.min(model.max_batch(&dev, longest, text_len));
+    let opts = Options { seed: args.sampling.seed, sampler, guidance: args.sampling.guidance, batch };
     let out: Vec<Generated> = sample::generate(&model, &diff, &norm, &wanted, &opts)?;
     let generated: Vec<(usize, One)> = chosen.iter().zip(&out).map(|(&i, g)| (test[i].class_id, measure(&g.features, &g.state))).collect();
 

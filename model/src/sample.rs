@@ -167,6 +167,52 @@ pub struct Wanted<'a> {
     pub frames: usize,
 }
 
+/// The sampling flags of the commands that generate test items (`quality`, `eval`).
+#[derive(Args, Clone, Debug)]
+pub struct GenerationArgs {
+    /// DDIM (deterministic, --steps) or DDPM (all 1000 steps, the paper's setting).
+    #[arg(long, default_value = "ddim", value_parser = crate::diffusion::Sampler::NAMES)]
+    pub sampler: String,
+    /// DDIM steps.
+    #[arg(long, default_value_t = 50)]
+    pub steps: usize,
+    /// Classifier-free guidance scale (a checkpoint trained with --cond-drop > 0).
+    #[arg(long)]
+    pub guidance: Option<f32>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Interactions per sampler run.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Where the models run.
+    #[arg(long, default_value = "cpu", value_parser = engine::Backend::NAMES)]
+    pub backend: String,
+    /// Folder of the MiniLM text encoder.
+    #[arg(long)]
+    pub text_model: Option<PathBuf>,
+}
+
+impl GenerationArgs {
+    /// DDIM with `steps` steps and `batch` interactions per run, on the CPU, seed 0, no guidance.
+    pub fn ddim(steps: usize, batch: usize) -> GenerationArgs {
+        GenerationArgs { sampler: "ddim".into(), steps, guidance: None, seed: 0, batch, backend: "cpu".into(), text_model: None }
+    }
+
+    /// The backend and the sampler the flags name.
+    pub fn resolve(&self) -> Result<(Backend, Sampler)> {
+        if self.batch == 0 {
+            bail!("--batch must be at least 1");
+        }
+        let backend: Backend = self.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
+        Ok((backend, Sampler::from_flags(&self.sampler, self.steps)?))
+    }
+
+    /// The text encoder of --text-model (or the default one), on the CPU.
+    pub fn text_encoder(&self) -> Result<TextEncoder> {
+        Ok(TextEncoder::load(&self.text_model.clone().unwrap_or_else(train::default_text_model), &Device::cpu())?)
+    }
+}
+
 /// How to sample.
 pub struct Options {
     pub seed: u64,

@@ -145,15 +145,9 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
         evaluators: evals.clone(),
         runs: 2,
         samples: Some(20),
-        sampler: "ddim".into(),
-        steps: 5,
-        guidance: None,
+        sampling: model::sample::GenerationArgs::ddim(5, 8),
         labels: None,
-        seed: 0,
-        batch: 8,
-        backend: "cpu".into(),
         out: Some(d.join("table")),
-        text_model: None,
     };
     let r = run::report(&args).unwrap();
     print!("{}", run::markdown(&r));

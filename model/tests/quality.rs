@@ -6,6 +6,7 @@ use model::motion::features::{decode, encode};
 use model::motion::skeleton::Pose;
 use model::motion::synth;
 use model::quality::{measure_one, QualityArgs};
+use model::sample::GenerationArgs;
 
 fn encoded(joints: &[Vec<Pose>; 2]) -> ([Vec<[f32; 263]>; 2], [[f32; 4]; 2]) {
     let (a, b) = (encode(&joints[0]).unwrap(), encode(&joints[1]).unwrap());
@@ -65,7 +66,7 @@ fn quality_runs_on_a_trained_model_and_reports_every_class_it_sampled() {
     synth::write_dataset(&data, &synth::SynthConfig { counts: [6, 1, 30], seed: 4 }, false).unwrap();
     let run = root.join("run");
     model::train::run(model::train::TrainArgs { config: "tiny".into(), steps: 2, batch: 2, val_every: 0, ckpt_every: 2, ..model::train::TrainArgs::with_defaults(&data, &run) }).unwrap();
-    let args = QualityArgs { checkpoint: run.clone(), data: data.clone(), samples: 8, sampler: "ddim".into(), steps: 4, guidance: None, seed: 0, batch: 3, backend: "cpu".into(), json: true, text_model: None };
+    let args = QualityArgs { checkpoint: run.clone(), data: data.clone(), samples: 8, sampling: GenerationArgs::ddim(4, 3), json: true };
     let r = model::quality::report(&args).unwrap();
     assert_eq!(r.overall.generated.count, 8);
     assert_eq!(r.overall.data.count, 30, "the data's figures cover the whole test split");

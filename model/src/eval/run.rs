@@ -21,7 +21,7 @@ use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
-use engine::{checkpoint, Backend, Device};
+use engine::{checkpoint, Device};
 use serde::Serialize;
 
 use super::evaluator::{argmax, Evaluator, Kind};
@@ -32,8 +32,8 @@ use crate::diffusion::{Diffusion, Sampler};
 use crate::motion::classes::{CLASSES, NUM_CLASSES};
 use crate::motion::dataset::{self, Manifest};
 use crate::motion::normalize::Norm;
-use crate::sample::{self, Generated, Options, Wanted};
-use crate::text::{self, TextEncoder};
+use crate::sample::{self, Generated, GenerationArgs, Options, Wanted};
+use crate::text;
 use crate::train::{self, RoleFile};
 
 #[derive(Args, Clone, Debug)]
@@ -54,32 +54,14 @@ pub struct EvalArgs {
     /// Items generated per run (at most half the test split, the default).
     #[arg(long)]
     pub samples: Option<usize>,
-    /// DDIM (deterministic, --steps) or DDPM (the paper's 1000 steps).
-    #[arg(long, default_value = "ddim", value_parser = crate::diffusion::Sampler::NAMES)]
-    pub sampler: String,
-    /// DDIM steps.
-    #[arg(long, default_value_t = 50)]
-    pub steps: usize,
-    /// Classifier-free guidance scale (a checkpoint trained with --cond-drop > 0).
-    #[arg(long)]
-    pub guidance: Option<f32>,
+    #[command(flatten)]
+    pub sampling: GenerationArgs,
     /// Actor slots of the test pairs (a roles.json) where the data set does not give them.
     #[arg(long)]
     pub labels: Option<PathBuf>,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Interactions per sampler run.
-    #[arg(long, default_value_t = 16)]
-    pub batch: usize,
-    /// Where the models run.
-    #[arg(long, default_value = "cpu", value_parser = engine::Backend::NAMES)]
-    pub backend: String,
     /// Also write the table (Markdown) and the figures (JSON) to FILE.md and FILE.json.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Folder of the MiniLM text encoder.
-    #[arg(long)]
-    pub text_model: Option<PathBuf>,
 }
 
 /// The figures of one run for one row.
@@ -247,10 +229,9 @@ fn halves(n: usize, size: usize, seed: u64, run: usize) -> (Vec<usize>, Vec<usiz
 
 pub fn report(args: &EvalArgs) -> Result<Report> {
     let started = Instant::now();
-    let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
-    let sampler = Sampler::from_flags(&args.sampler, args.steps)?;
-    if args.runs == 0 || args.batch == 0 {
-        bail!("--runs and --batch must be at least 1");
+    let (backend, sampler) = args.sampling.resolve()?;
+    if args.runs == 0 {
+        bail!("--runs must be at least 1");
     }
     let manifest = dataset::read_manifest(&args.data)?;
     let test = load_examples(&args.data, &manifest, "test")?;
@@ -266,7 +247,7 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
     let dev = Device::open(backend)?;
     let evals = Evaluators::load(&dev, &args.evaluators, &manifest.hash)?;
     let models = args.checkpoint.iter().map(|p| sample::load_model(&dev, p).with_context(|| format!("--checkpoint {}", p.display()))).collect::<Result<Vec<_>>>()?;
-    let encoder = TextEncoder::load(&args.text_model.clone().unwrap_or_else(train::default_text_model), &Device::cpu())?;
+    let encoder = args.sampling.text_encoder()?;
     let diff = Diffusion::new(&dev);
     let test_entries: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
     let classes: Vec<usize> = test.iter().map(|e| e.class).collect();
@@ -274,8 +255,8 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
     let mut gt_runs = Vec::new();
     let mut gen_runs: Vec<Vec<RunFigures>> = vec![Vec::new(); models.len()];
     for run in 0..args.runs {
-        let seed = args.seed.wrapping_add(run as u64);
-        let (a, b) = halves(test.len(), size, args.seed, run);
+        let seed = args.sampling.seed.wrapping_add(run as u64);
+        let (a, b) = halves(test.len(), size, args.sampling.seed, run);
         let pairs_of = |idx: &[usize]| -> Vec<&Generated> { idx.iter().map(|&i| &test[i].pair).collect() };
         let reference = evals.recognition.infer(&pairs_of(&b), &evals.norm, 32).1;
         let a_classes: Vec<usize> = a.iter().map(|&i| classes[i]).collect();
@@ -303,7 +284,7 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
             let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
             let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
             model.check_batch(&dev, 1, longest, text_len, "--batch")?;
-            let opts = Options { seed, sampler, guidance: args.guidance, batch: args.batch.min(model.max_batch(&dev, longest, text_len)) };
+            let opts = Options { seed, sampler, guidance: args.sampling.guidance, batch: args.sampling.batch.min(model.max_batch(&dev, longest, text_len)) };
             let generated = sample::generate(model, &diff, norm, &wanted, &opts)?;
             let refs: Vec<&Generated> = generated.iter().collect();
             gen_runs[m].push(evals.score(&refs, &a_classes, &a_actors, &reference, seed).0);
@@ -321,7 +302,7 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
             Sampler::Ddpm => "ddpm 1000".into(),
             Sampler::Ddim { steps } => format!("ddim {steps}"),
         },
-        guidance: args.guidance,
+        guidance: args.sampling.guidance,
         runs: args.runs,
         set_size: size,
         diversity_subset: DIVERSITY_SET.min(size),
