@@ -12,6 +12,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -395,6 +396,7 @@ pub fn label(args: &LabelArgs) -> Result<Outcome> {
         let dir = restore(&mut lab, &run)?;
         println!("resumed from {} at step {}", dir.display(), lab.step);
     }
+    let stop = train::stop_on_ctrl_c();
     println!("labelling model: twin {} with {} condition vectors, {} train pairs, batch {} (x2 assignments), on {}", cfg.name, lab.conditions.shape()[0], items.len(), args.batch, dev.describe());
     let bar = indicatif::ProgressBar::new(args.steps);
     bar.set_style(indicatif::ProgressStyle::with_template("label {bar:30} {pos}/{len} {msg}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
@@ -411,8 +413,13 @@ pub fn label(args: &LabelArgs) -> Result<Outcome> {
         if bar.is_hidden() && (lab.step.is_multiple_of((args.steps / 20).max(1)) || lab.step == args.steps) {
             println!("step {}/{}: loss {:.4}, {rate:.2} steps/s, ETA {:.0} s", lab.step, args.steps, avg.unwrap(), (args.steps - lab.step) as f64 / rate.max(1e-9));
         }
-        if lab.step.is_multiple_of(ckpt_every) || lab.step == args.steps {
-            save(&lab, &run, &norm, args)?;
+        let interrupted = stop.load(Ordering::SeqCst);
+        if lab.step.is_multiple_of(ckpt_every) || lab.step == args.steps || interrupted {
+            let dir = save(&lab, &run, &norm, args)?;
+            if interrupted {
+                bar.abandon();
+                bail!("interrupted: saved {} at step {}; continue with --resume (no labels written)", dir.display(), lab.step);
+            }
         }
     }
     bar.finish();

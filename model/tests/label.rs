@@ -151,3 +151,36 @@ fn pit_labels_agree_with_the_true_actors_where_the_roles_are_clear() {
 
 /// Labelling model steps of the easy-set test (tiny config, batch 8).
 const EASY_STEPS: u64 = 800;
+
+#[test]
+fn ctrl_c_saves_a_checkpoint_and_writes_no_labels() {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let root = temp_dir("ctrl-c");
+    let data = root.join("data");
+    synth::write_dataset(&data, &SynthConfig { counts: [52, 0, 0], seed: 4 }, false).unwrap();
+    let out = root.join("roles.json");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_engine-cli"))
+        .args(["label", "--data", data.to_str().unwrap(), "--annotated", "1", "--out", out.to_str().unwrap(), "--config", "tiny", "--steps", "1000000", "--batch", "4"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The handler is in place once the model line is printed; then interrupt as a Ctrl-C would.
+    let stdout = BufReader::new(child.stdout.take().unwrap());
+    let mut seen = String::new();
+    for line in stdout.lines() {
+        let line = line.unwrap();
+        seen += &line;
+        if line.starts_with("labelling model:") {
+            assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
+            break;
+        }
+    }
+    let result = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&result.stderr);
+    assert!(!result.status.success() && err.contains("interrupted: saved") && err.contains("--resume"), "stdout {seen}\nstderr {err}");
+    assert!(label::run_folder(&out).join("latest").is_file(), "no checkpoint after Ctrl-C");
+    assert!(!out.exists(), "an interrupted run must not write labels");
+    let _ = std::fs::remove_dir_all(&root);
+}
