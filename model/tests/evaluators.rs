@@ -161,6 +161,8 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
         assert_eq!(row.classes.iter().map(|c| c.items).sum::<usize>(), 2 * 20);
         let pooled: f64 = row.classes.iter().filter_map(|c| c.accuracy.map(|a| a * c.items as f64)).sum::<f64>() / 40.0;
         assert!((pooled - row.accuracy.mean).abs() < 1e-9, "{}: pooled {pooled} vs mean {}", row.name, row.accuracy.mean);
+        let pooled_mc: f64 = row.classes.iter().filter_map(|c| c.mc.map(|m| m * c.items as f64)).sum::<f64>() / 40.0;
+        assert!((pooled_mc - row.mc.mean).abs() < 1e-9, "{}: pooled MC {pooled_mc} vs mean {}", row.name, row.mc.mean);
         let role: Vec<_> = row.classes.iter().filter(|c| c.role_items > 0).collect();
         assert!(!role.is_empty() && role.iter().all(|c| c.role_accuracy.is_some()));
     }

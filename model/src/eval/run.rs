@@ -12,7 +12,7 @@
 //!   person given the active sentence (ground truth: the data's actor).
 //!
 //! Every figure is the mean over `--runs` runs ± 1.96·σ/√runs (σ the standard deviation over
-//! runs, as MotionDiffuse's evaluation reports it). Accuracy and role accuracy are also given per
+//! runs, as MotionDiffuse's evaluation reports it). Accuracy, MC and role accuracy are also given per
 //! class, pooled over the runs.
 
 use std::collections::HashMap;
@@ -72,7 +72,8 @@ pub struct RunFigures {
     pub diversity: f64,
     pub mc: f64,
     pub role_accuracy: Option<f64>,
-    /// Per class: items, recognised as the class, asymmetric items judged, actor found.
+    /// Per class: items, recognised as the class, judged true pairs, asymmetric items judged,
+    /// actor found.
     #[serde(skip)]
     pub counts: Vec<ClassCounts>,
 }
@@ -81,16 +82,18 @@ pub struct RunFigures {
 pub struct ClassCounts {
     pub items: usize,
     pub recognised: usize,
+    pub consistent: usize,
     pub role_items: usize,
     pub role_found: usize,
 }
 
-/// One class's Accuracy and role accuracy over all runs of a row (None: no items).
+/// One class's Accuracy, MC and role accuracy over all runs of a row (None: no items).
 #[derive(Debug, Serialize)]
 pub struct ClassFigures {
     pub class: String,
     pub items: usize,
     pub accuracy: Option<f64>,
+    pub mc: Option<f64>,
     pub role_items: usize,
     pub role_accuracy: Option<f64>,
 }
@@ -119,7 +122,7 @@ impl Row {
             .map(|(c, info)| {
                 let sum = |f: fn(&ClassCounts) -> usize| runs.iter().map(|r| f(&r.counts[c])).sum::<usize>();
                 let (items, role_items) = (sum(|k| k.items), sum(|k| k.role_items));
-                ClassFigures { class: info.name.to_string(), items, accuracy: share(sum(|k| k.recognised), items), role_items, role_accuracy: share(sum(|k| k.role_found), role_items) }
+                ClassFigures { class: info.name.to_string(), items, accuracy: share(sum(|k| k.recognised), items), mc: share(sum(|k| k.consistent), items), role_items, role_accuracy: share(sum(|k| k.role_found), role_items) }
             })
             .collect();
         Row { name, accuracy: ci(&|r| r.accuracy), fid: ci(&|r| r.fid), diversity: ci(&|r| r.diversity), mc: ci(&|r| r.mc), role_accuracy: role.map(|v| metrics::confidence_interval(&v)), classes, runs }
@@ -182,9 +185,10 @@ impl Evaluators {
         let true_prob = true_probability(&self.consistency, &self.norm, pairs);
         let mc = true_prob.iter().filter(|&&p| p > 0.5).count() as f64 / pairs.len().max(1) as f64;
         let mut counts = vec![ClassCounts::default(); NUM_CLASSES];
-        for (&c, &p) in classes.iter().zip(&predicted) {
+        for ((&c, &p), &t) in classes.iter().zip(&predicted).zip(&true_prob) {
             counts[c].items += 1;
             counts[c].recognised += (p == c) as usize;
+            counts[c].consistent += (t > 0.5) as usize;
         }
         let role_accuracy = self.role.as_ref().and_then(|role| {
             let asym: Vec<usize> = (0..pairs.len()).filter(|&k| actors[k].is_some()).collect();
@@ -331,7 +335,7 @@ pub fn markdown(r: &Report) -> String {
         r.seconds,
         r.cpu
     );
-    // Per class, pooled over the runs: Accuracy, and role accuracy where the class has roles.
+    // Per class, pooled over the runs: Accuracy, MC, and role accuracy where the class has roles.
     s += "\n| class |";
     for row in &r.rows {
         s += &format!(" {} |", row.name);
@@ -343,13 +347,13 @@ pub fn markdown(r: &Report) -> String {
         for row in &r.rows {
             let k = &row.classes[c];
             s += &match k.role_accuracy {
-                Some(role) => format!(" {} (role {:.0}) |", share(k.accuracy), 100.0 * role),
-                None => format!(" {} |", share(k.accuracy)),
+                Some(role) => format!(" {} / {} / {:.0} |", share(k.accuracy), share(k.mc), 100.0 * role),
+                None => format!(" {} / {} |", share(k.accuracy), share(k.mc)),
             };
         }
         s += "\n";
     }
-    s += "\nPer class: Accuracy (%) over all runs, and role accuracy (%) for classes with an actor.\n";
+    s += "\nPer class, over all runs: Accuracy / MC / role accuracy (%; role accuracy for classes with an actor).\n";
     s
 }
 
