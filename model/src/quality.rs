@@ -231,7 +231,7 @@ pub fn run(args: QualityArgs) -> Result<()> {
 pub fn report(args: &QualityArgs) -> Result<Report> {
     let (backend, sampler) = args.sampling.resolve()?;
     if args.samples == 0 {
-        bail!("--samples and --batch must be at least 1");
+        bail!("--samples must be at least 1");
     }
     let dev = Device::open(backend)?;
     let (model, norm, _) = sample::load_model(&dev, &args.checkpoint)?;
