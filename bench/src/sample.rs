@@ -81,7 +81,7 @@ pub fn run(args: &Args) -> Result<(), String> {
         let diff = Diffusion::new(&dev);
         let run = |steps: usize| {
             let lengths = vec![f; b];
-            let req = Request { lengths: &lengths, seed: 1, first: 0, sampler, text: &text, guidance: None, stop_after: Some(steps) };
+            let req = Request { lengths: &lengths, seed: 1, first: 0, sampler, text: &text, guidance: None, stop_after: Some(steps), given: None };
             let (m, _) = diffusion::sample(&model, &diff, &req, |_, _| {});
             let _ = m.to_vec();
         };

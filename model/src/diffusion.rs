@@ -178,6 +178,62 @@ pub struct Request<'a> {
     pub guidance: Option<(f32, &'a TextBatch)>,
     /// Stop after this many steps (tests and benchmarks time or compare a prefix).
     pub stop_after: Option<usize>,
+    /// Persons held fixed (reaction generation), or none.
+    pub given: Option<&'a Inpaint>,
+}
+
+/// Persons held fixed while the others are generated (`sample --given`): the inpainting form of
+/// DDPM sampling. After every step the held rows of x_t are replaced by their forward-diffused
+/// value q(x_t | x_0) with fresh noise, and at the end by x_0 itself; only the motion is held, the
+/// initial states of both persons are generated (the placement of the given person in the pair's
+/// frame is the model's to choose; `sample` moves the result back to the given clip's own).
+pub struct Inpaint {
+    /// Normalised x_0 [2B, F, 263] of the held rows (anything elsewhere).
+    pub motion: Tensor,
+    /// [2B, F, 1]: 1 on the valid frames of the held rows, 0 elsewhere.
+    pub held: Tensor,
+    /// 1 − held.
+    pub free: Tensor,
+    /// Passes per step (RePaint's resampling): after each but the last, the step's result is
+    /// noised back to the step's t and the step is taken again, so the generated person can
+    /// follow the held one. 1: plain inpainting.
+    pub passes: usize,
+}
+
+/// The most `Inpaint::passes` the noise streams leave room for.
+pub const MAX_PASSES: usize = 16;
+
+impl Inpaint {
+    /// Rows `held_rows` of the [2B, F, 263] normalised motion `motion` held over their first
+    /// `lengths[row]` frames.
+    pub fn new(dev: &Device, motion: Tensor, held_rows: &[bool], lengths: &[usize], passes: usize) -> Inpaint {
+        let f = motion.shape()[1];
+        assert!(held_rows.len() == motion.shape()[0] && lengths.len() == held_rows.len(), "Inpaint: one flag and one length per sequence");
+        assert!((1..=MAX_PASSES).contains(&passes), "Inpaint: passes must be 1..={MAX_PASSES}");
+        let held: Vec<f32> = held_rows.iter().zip(lengths).flat_map(|(&h, &l)| (0..f).map(move |j| (h && j < l) as u32 as f32)).collect();
+        let free: Vec<f32> = held.iter().map(|h| 1.0 - h).collect();
+        Inpaint { motion, held: dev.tensor(&[held_rows.len(), f, 1], &held), free: dev.tensor(&[held_rows.len(), f, 1], &free), passes }
+    }
+
+    /// `x` with the held rows replaced by q(x_t | x_0) at `ab` = ᾱ_t (x_0 itself at ᾱ = 1): an
+    /// exact select, x·free + target·held.
+    fn hold(&self, dev: &Device, x: &Tensor, ab: f64, seeds: &engine::Ids, stream: u32) -> Tensor {
+        let target = if ab >= 1.0 {
+            self.motion.clone()
+        } else {
+            let noise = dev.randn_rows(self.motion.shape(), seeds, stream);
+            dev.add(&dev.scale(&self.motion, ab.sqrt() as f32), &dev.scale(&noise, (1.0 - ab).sqrt() as f32))
+        };
+        dev.add(&dev.mul(x, &self.free), &dev.mul(&target, &self.held))
+    }
+}
+
+/// Noise streams of the inpainting passes, after those of plain sampling (0 .. 2 + 2T): for
+/// step t and pass r, `k` = 0, 1 the DDPM noise of motion and state (pass 0 uses plain
+/// sampling's own, so one pass with nothing held is plain sampling), 2 the held rows' q noise,
+/// 3, 4 the noise that takes motion and state back to t; 5 (at the first t) the held rows' x_T.
+fn pass_stream(t: usize, pass: usize, k: u32) -> u32 {
+    (2 + 2 * STEPS + 8 * (t * MAX_PASSES + pass)) as u32 + k
 }
 
 impl Request<'_> {
@@ -239,44 +295,63 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
         }
     };
     let seeds: Vec<u64> = (0..2).flat_map(|p| (0..count as u64).map(move |k| noise_seed(req.seed, req.first + k, p))).collect();
-    run_sampler(dev, diff, &seeds, frames, req.sampler, model.cfg.target, req.stop_after, denoise, progress)
+    run_sampler(dev, diff, &seeds, frames, req.sampler, model.cfg.target, req.stop_after, req.given, denoise, progress)
 }
 
 /// The sampling loop around any predictor `predict(x_motion, x_state, t)` of `target` for one
 /// sequence per noise seed (see [`noise_seed`]): x_T from the device RNG (streams 0 and 1), then
-/// DDPM steps (noise streams 2 + 2t and 3 + 2t) or DDIM steps. Frame j of a sequence draws the
-/// same noise whatever the padding, the batch size or the other sequences.
+/// DDPM steps (noise streams 2 + 2t and 3 + 2t) or DDIM steps, holding the rows of `given` fixed.
+/// Frame j of a sequence draws the same noise whatever the padding, the batch size or the other
+/// sequences.
 #[allow(clippy::too_many_arguments)]
-pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize, sampler: Sampler, target: Target, stop_after: Option<usize>, predict: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
+pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize, sampler: Sampler, target: Target, stop_after: Option<usize>, given: Option<&Inpaint>, predict: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
     let seqs = seeds.len();
     let seeds = row_seeds(dev, seeds);
     let mut xm = dev.randn_rows(&[seqs, frames, MOTION_DIM], &seeds, 0);
     let mut xs = dev.randn_rows(&[seqs, STATE_DIM], &seeds, 1);
     let ts = timesteps(sampler);
     let run = stop_after.unwrap_or(ts.len()).min(ts.len());
+    let abar = |t: Option<usize>| t.map_or(1.0, |t| diff.schedule.alphas_cumprod[t]);
     // a x + b y for two tensors of one shape.
     let mix = |x: &Tensor, a: f32, y: &Tensor, b: f32| dev.add(&dev.scale(x, a), &dev.scale(y, b));
+    if let Some(g) = given {
+        xm = g.hold(dev, &xm, abar(ts.first().copied()), &seeds, pass_stream(ts[0], 0, 5));
+    }
+    let passes = given.map_or(1, |g| g.passes);
     for (i, &t) in ts.iter().take(run).enumerate() {
-        let (pm, ps) = predict(&xm, &xs, t);
-        match sampler {
-            Sampler::Ddpm => {
-                // The DDPM kernel takes the noise: from x_0, eps = (x_t - sqrt(abar) x_0) / sqrt(1 - abar).
-                let (em, es) = match target {
-                    Target::Eps => (pm, ps),
-                    Target::X0 => {
-                        let ab = diff.schedule.alphas_cumprod[t];
-                        let (a, b) = ((1.0 / (1.0 - ab).sqrt()) as f32, (-(ab / (1.0 - ab)).sqrt()) as f32);
-                        (mix(&xm, a, &pm, b), mix(&xs, a, &ps, b))
-                    }
-                };
-                let stream = 2 + 2 * t as u32;
-                xm = dev.ddpm_step(&xm, &em, &diff.table, t, &seeds, stream);
-                xs = dev.ddpm_step(&xs, &es, &diff.table, t, &seeds, stream + 1);
+        let prev = ts.get(i + 1).copied();
+        for pass in 0..passes {
+            let (pm, ps) = predict(&xm, &xs, t);
+            match sampler {
+                Sampler::Ddpm => {
+                    // The DDPM kernel takes the noise: from x_0, eps = (x_t - sqrt(abar) x_0) / sqrt(1 - abar).
+                    let (em, es) = match target {
+                        Target::Eps => (pm, ps),
+                        Target::X0 => {
+                            let ab = diff.schedule.alphas_cumprod[t];
+                            let (a, b) = ((1.0 / (1.0 - ab).sqrt()) as f32, (-(ab / (1.0 - ab)).sqrt()) as f32);
+                            (mix(&xm, a, &pm, b), mix(&xs, a, &ps, b))
+                        }
+                    };
+                    let (sm, ss) = if pass == 0 { (2 + 2 * t as u32, 3 + 2 * t as u32) } else { (pass_stream(t, pass, 0), pass_stream(t, pass, 1)) };
+                    xm = dev.ddpm_step(&xm, &em, &diff.table, t, &seeds, sm);
+                    xs = dev.ddpm_step(&xs, &es, &diff.table, t, &seeds, ss);
+                }
+                Sampler::Ddim { .. } => {
+                    let (a, b) = ddim_coefficients(&diff.schedule, t, prev, target);
+                    xm = mix(&xm, a, &pm, b);
+                    xs = mix(&xs, a, &ps, b);
+                }
             }
-            Sampler::Ddim { .. } => {
-                let (a, b) = ddim_coefficients(&diff.schedule, t, ts.get(i + 1).copied(), target);
-                xm = mix(&xm, a, &pm, b);
-                xs = mix(&xs, a, &ps, b);
+            let Some(g) = given else { continue };
+            // The step reached `prev` (None: x_0, after t = 0 or DDIM's last step).
+            xm = g.hold(dev, &xm, abar(prev), &seeds, pass_stream(t, pass, 2));
+            if pass + 1 < passes {
+                // Back to t: x_t = sqrt(abar_t / abar_prev) x_prev + sqrt(1 - abar_t / abar_prev) noise.
+                let ratio = abar(Some(t)) / abar(prev);
+                let (a, b) = (ratio.sqrt() as f32, (1.0 - ratio).sqrt() as f32);
+                xm = mix(&xm, a, &dev.randn_rows(xm.shape(), &seeds, pass_stream(t, pass, 3)), b);
+                xs = mix(&xs, a, &dev.randn_rows(xs.shape(), &seeds, pass_stream(t, pass, 4)), b);
             }
         }
         // Several steps per submit: the GPU runs them while the next ones are recorded.

@@ -259,13 +259,13 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
     let encoder = args.sampling.text_encoder()?;
     let feats = encoder.cached_features(&text::cache_file(&args.data), &sentences)?.features;
     let max = model.cfg.max_frames;
-    let wanted: Vec<Wanted> = chosen.iter().enumerate().map(|(k, &i)| Wanted { texts: feats[per * k..per * (k + 1)].iter().collect(), frames: test[i].frames.min(max) }).collect();
+    let wanted: Vec<Wanted> = chosen.iter().enumerate().map(|(k, &i)| Wanted { texts: feats[per * k..per * (k + 1)].iter().collect(), frames: test[i].frames.min(max), given: None }).collect();
     let diff = Diffusion::new(&dev);
     let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
     let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
     model.check_batch(&dev, 1, longest, text_len, "--batch")?;
     let batch = args.sampling.batch.min(model.max_batch(&dev, longest, text_len));
-    let opts = Options { seed: args.sampling.seed, sampler, guidance: args.sampling.guidance, batch };
+    let opts = Options { seed: args.sampling.seed, sampler, guidance: args.sampling.guidance, batch, passes: 1 };
     let out: Vec<Generated> = sample::generate(&model, &diff, &norm, &wanted, &opts)?;
     let generated: Vec<(usize, One)> = chosen.iter().zip(&out).map(|(&i, g)| (test[i].class_id, measure(&g.features, &g.state))).collect();
 

@@ -3,6 +3,10 @@
 //! preview captioned with the texts. joints.npy and the BVH files hold the same rigid skeleton
 //! fitted to the decoded positions ([`bvh::rigid_fit`]: constant bone lengths); the decoded
 //! positions themselves are in `joints_raw.npy`.
+//!
+//! With `--given FILE` one person is not generated but taken from a clip (reaction generation):
+//! its motion is held fixed while the other is sampled ([`Inpaint`]), and the pair is placed back
+//! where the clip stands.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -13,7 +17,7 @@ use engine::checkpoint;
 use engine::{Backend, Device};
 
 use crate::denoiser::{Arch, Denoiser, MOTION_DIM, STATE_DIM};
-use crate::diffusion::{self, Diffusion, Request, Sampler, STEPS};
+use crate::diffusion::{self, Diffusion, Inpaint, Request, Sampler, STEPS};
 use crate::motion::dataset::{self, SampleMeta};
 use crate::motion::features::{self, FeatureFrame};
 use crate::motion::normalize::Norm;
@@ -40,9 +44,9 @@ pub struct SampleArgs {
     /// Which person acts, 1 or 2 (default 1); with --actor and --receiver only.
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
     pub actor_person: Option<u8>,
-    /// Feature frames per person (at 20 fps).
-    #[arg(long, default_value_t = 60)]
-    pub frames: usize,
+    /// Feature frames per person (at 20 fps; default 60, or the --given clip's length).
+    #[arg(long)]
+    pub frames: Option<usize>,
     /// Interactions to sample as one batch.
     #[arg(long, default_value_t = 1)]
     pub count: usize,
@@ -66,6 +70,44 @@ pub struct SampleArgs {
     /// Folder of the MiniLM text encoder.
     #[arg(long)]
     pub text_model: Option<PathBuf>,
+    /// Hold this person's motion fixed and generate the other (person 2): a .bvh (duet's or
+    /// CMU's skeleton), a joints or features .npy, or a sample folder. It becomes person 1.
+    #[arg(long)]
+    pub given: Option<PathBuf>,
+    /// The role the --given person plays: it gets that role's text.
+    #[arg(long, default_value = "actor", value_parser = GIVEN_ROLES)]
+    pub given_role: String,
+    /// Which person of a two-person --given file to hold.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub given_person: Option<u8>,
+    /// Passes per denoising step with --given (RePaint's resampling; more follow the given
+    /// person more closely, at that many times the time).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=diffusion::MAX_PASSES as u64))]
+    pub resample: u64,
+}
+
+/// The names `--given-role` accepts.
+pub const GIVEN_ROLES: [&str; 2] = ["actor", "receiver"];
+
+/// The shortest clip `--given` takes, in feature frames (1 s).
+pub const MIN_GIVEN_FRAMES: usize = synth::FPS as usize;
+
+/// The person of a `--given` file: its poses at 20 fps where the clip stands.
+pub fn load_given(path: &Path, person: Option<u8>) -> Result<Vec<Pose>> {
+    let file = path.display();
+    let m = crate::motion::cli::load_motion(path).with_context(|| format!("--given {file}: expected a .bvh, a one-person joints or features .npy, or a sample folder"))?;
+    let mut persons = m.persons;
+    let clip = match (persons.len(), person) {
+        (1, None | Some(1)) => persons.remove(0),
+        (1, Some(p)) => bail!("--given-person {p}: {} holds one person", m.source),
+        (2, Some(p)) => persons.remove(p as usize - 1),
+        (n, _) if n > 2 => bail!("--given {file}: {} holds {n} persons; it must hold one or two", m.source),
+        (n, _) => bail!("--given {file}: {} holds {n} persons; choose one with --given-person 1|2", m.source),
+    };
+    if clip.len() < MIN_GIVEN_FRAMES + 1 {
+        bail!("--given {file}: {} has {} frames at 20 fps ({:.2} s); the given clip must last at least 1 s", m.source, clip.len(), clip.len().saturating_sub(1) as f64 / synth::FPS);
+    }
+    Ok(clip)
 }
 
 /// A checkpoint's model on `dev`, with the normalisation and condition-drop rate it was trained with.
@@ -82,15 +124,28 @@ pub fn load_model(dev: &Device, path: &Path) -> Result<(Denoiser, Norm, f32)> {
     Ok((model, norm, cond_drop))
 }
 
+/// Which person acts (0, 1), when the flags give roles.
+fn actor_slot(args: &SampleArgs) -> Option<u8> {
+    let slot = match (&args.given, args.given_role.as_str()) {
+        (Some(_), "receiver") => 1,
+        (Some(_), _) => 0,
+        (None, _) => args.actor_person.unwrap_or(1) - 1,
+    };
+    args.actor.is_some().then_some(slot)
+}
+
 /// The texts of each person from the flags.
 fn texts(args: &SampleArgs, arch: Arch) -> Result<[String; 2]> {
     if args.actor_person.is_some() && args.actor.is_none() {
         bail!("--actor-person names who says the --actor text: give --actor and --receiver with it");
     }
+    if args.actor_person.is_some() && args.given.is_some() {
+        bail!("--actor-person does not go with --given: the given person is person 1, and --given-role says whether it acts");
+    }
     let pair = match (&args.text, &args.actor, &args.receiver) {
         (Some(t), None, None) => [t.clone(), t.clone()],
         (None, Some(a), Some(r)) if arch == Arch::Single => bail!("the checkpoint is a `single` model, which has no role control: give one --text instead of --actor '{a}' --receiver '{r}'"),
-        (None, Some(a), Some(r)) if args.actor_person == Some(2) => [r.clone(), a.clone()],
+        (None, Some(a), Some(r)) if actor_slot(args) == Some(1) => [r.clone(), a.clone()],
         (None, Some(a), Some(r)) => [a.clone(), r.clone()],
         (None, Some(_), None) | (None, None, Some(_)) => bail!("--actor and --receiver go together"),
         (None, None, None) => bail!("give --text, or --actor and --receiver"),
@@ -116,11 +171,30 @@ pub fn run(args: SampleArgs) -> Result<()> {
     if args.count == 0 {
         bail!("--count must be at least 1");
     }
+    let given = args.given.as_ref().map(|p| load_given(p, args.given_person)).transpose()?;
+    if args.given.is_none() && args.given_person.is_some() {
+        bail!("--given-person chooses a person of the --given file: give --given FILE with it");
+    }
     let dev = Device::open(backend)?;
     let (model, norm, cond_drop) = load_model(&dev, &args.checkpoint)?;
-    if args.frames == 0 || args.frames > model.cfg.max_frames {
-        bail!("--frames {} must be between 1 and the model's maximum of {}", args.frames, model.cfg.max_frames);
+    let max = model.cfg.max_frames;
+    if given.is_some() && model.arch == Arch::Single {
+        bail!("--given: {} is a `single` model, which generates both persons as one sequence and has none to hold fixed; use a twin or twin-no-cross checkpoint", args.checkpoint.display());
     }
+    let frames = match (args.frames, &given) {
+        (Some(f), Some(g)) if f >= g.len() => bail!("--frames {f}: the --given clip has only {} feature frames ({} poses)", g.len() - 1, g.len()),
+        (Some(f), _) => f,
+        (None, Some(g)) if g.len() - 1 > max => {
+            eprintln!("--given {}: {} feature frames, cut to the model's maximum of {max} (use --frames to choose fewer)", args.given.as_ref().unwrap().display(), g.len() - 1);
+            max
+        }
+        (None, Some(g)) => g.len() - 1,
+        (None, None) => 60,
+    };
+    if frames == 0 || frames > max {
+        bail!("--frames {frames} must be between 1 and the model's maximum of {max}");
+    }
+    let held = given.as_ref().map(|g| features::encode(&g[..frames + 1])).transpose().with_context(|| format!("--given {}", args.given.as_ref().unwrap().display()))?;
     if let Some(g) = args.guidance {
         if cond_drop <= 0.0 {
             bail!("--guidance needs a checkpoint trained with --cond-drop > 0; {} was trained with --cond-drop 0", args.checkpoint.display());
@@ -136,35 +210,48 @@ pub fn run(args: SampleArgs) -> Result<()> {
     let enc = encoder.encode(&wanted)?;
     let feats: Vec<SentenceFeatures> = enc.token_rows().into_iter().zip(enc.lengths.iter()).zip(enc.pooled).map(|((tokens, &len), pooled)| SentenceFeatures { tokens, len, pooled }).collect();
     let texts: Vec<&SentenceFeatures> = feats.iter().collect();
-    let items: Vec<Wanted> = (0..args.count).map(|_| Wanted { texts: texts.clone(), frames: args.frames }).collect();
+    let held_person = held.as_ref().map(|h| GivenPerson { slot: 0, features: &h.features, state: h.state });
+    let items: Vec<Wanted> = (0..args.count).map(|_| Wanted { texts: texts.clone(), frames, given: held_person }).collect();
     let diff = Diffusion::new(&dev);
     // As many interactions per sampler run as the device's binding limit allows; the results
     // do not depend on the split.
     let text_len = enc.lengths.iter().copied().max().unwrap_or(0);
-    let fits = model.max_batch(&dev, args.frames, text_len);
+    let fits = model.max_batch(&dev, frames, text_len);
     if fits == 0 {
-        model.check_batch(&dev, 1, args.frames, text_len, "--count")?;
+        model.check_batch(&dev, 1, frames, text_len, "--count")?;
     }
-    let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch: args.count.min(fits.max(1)) };
+    let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch: args.count.min(fits.max(1)), passes: args.resample as usize };
 
     let start = Instant::now();
     let out = generate(&model, &diff, &norm, &items, &opts)?;
     let total = diffusion::timesteps(sampler).len();
-    println!("sampled {} interaction(s) of {} frames with {} steps in {:.1} s on {}", args.count, args.frames, total, start.elapsed().as_secs_f64(), dev.describe());
+    let passes = if given.is_some() && args.resample > 1 { format!(" x {} passes", args.resample) } else { String::new() };
+    println!("sampled {} interaction(s) of {frames} frames with {total} steps{passes} in {:.1} s on {}", args.count, start.elapsed().as_secs_f64(), dev.describe());
     for (k, g) in out.iter().enumerate() {
         let dir = if args.count == 1 { args.out.clone() } else { args.out.join(format!("sample-{k:03}")) };
-        let actor = args.actor.is_some().then(|| args.actor_person.unwrap_or(1) - 1);
-        write_sample(&dir, g, k, &pair, actor)?;
+        write_sample(&dir, g, k, &pair, actor_slot(&args), given.is_some().then_some(0))?;
         println!("wrote {}", dir.display());
     }
     Ok(())
 }
 
 /// One interaction to generate: its texts as the architecture wants them (person 1's, person
-/// 2's; one for `single`) and its feature frames.
+/// 2's; one for `single`), its feature frames, and a person to hold fixed, if any.
 pub struct Wanted<'a> {
     pub texts: Vec<&'a SentenceFeatures>,
     pub frames: usize,
+    pub given: Option<GivenPerson<'a>>,
+}
+
+/// A person whose motion is given (reaction generation): it keeps these features exactly, and
+/// the generated pair is moved rigidly so that it keeps this initial state too.
+#[derive(Clone, Copy)]
+pub struct GivenPerson<'a> {
+    /// 0 (person 1) or 1.
+    pub slot: usize,
+    /// At least the interaction's frames (the first ones are used).
+    pub features: &'a [FeatureFrame],
+    pub state: [f32; STATE_DIM],
 }
 
 /// The sampling flags of the commands that generate test items (`quality`, `eval`).
@@ -221,6 +308,8 @@ pub struct Options {
     pub guidance: Option<f32>,
     /// Interactions per sampler run; the results do not depend on it.
     pub batch: usize,
+    /// Passes per step where a person is given ([`Inpaint::passes`]).
+    pub passes: usize,
 }
 
 /// One generated interaction, denormalised: per person its feature frames and initial state.
@@ -255,7 +344,8 @@ pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted
         let empty = text_batch(dev, &vec![None; per_seq.len()]);
         let lengths: Vec<usize> = chunk.iter().map(|w| w.frames).collect();
         let first = (bi * opts.batch.max(1)) as u64;
-        let req = Request { lengths: &lengths, seed: opts.seed, first, sampler: opts.sampler, text: &text, guidance: opts.guidance.map(|g| (g, &empty)), stop_after: None };
+        let inpaint = held_rows(model, norm, chunk, opts.passes)?;
+        let req = Request { lengths: &lengths, seed: opts.seed, first, sampler: opts.sampler, text: &text, guidance: opts.guidance.map(|g| (g, &empty)), stop_after: None, given: inpaint.as_ref() };
         let (xm, xs) = diffusion::sample(model, diff, &req, |done, _| bar.set_position((bi * steps + done) as u64));
         let (motion, state) = (xm.to_vec(), xs.to_vec());
         let f = req.frames();
@@ -271,15 +361,50 @@ pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted
                 bar.abandon();
                 bail!("interaction {} of the sample contains NaN or infinite values: the checkpoint is probably broken", first as usize + k);
             }
-            out.push(Generated { features: [f1, f2], state: [s1, s2] });
+            let mut g = Generated { features: [f1, f2], state: [s1, s2] };
+            if let Some(held) = &w.given {
+                // The held rows came back as the given features up to the normalisation's
+                // rounding: return the given ones themselves, where the given clip stands.
+                g.features[held.slot] = held.features[..w.frames].to_vec();
+                g.state = features::place_pair(&g.state, held.slot, &held.state);
+            }
+            out.push(g);
         }
     }
     bar.finish_and_clear();
     Ok(out)
 }
 
-/// Writes one generated interaction's files into `dir`.
-fn write_sample(dir: &Path, g: &Generated, k: usize, captions: &[String; 2], actor_slot: Option<u8>) -> Result<()> {
+/// The held rows of a batch where any of its interactions has a given person.
+fn held_rows(model: &Denoiser, norm: &Norm, chunk: &[Wanted], passes: usize) -> Result<Option<Inpaint>> {
+    if chunk.iter().all(|w| w.given.is_none()) {
+        return Ok(None);
+    }
+    if model.arch == Arch::Single {
+        bail!("a `single` model generates both persons as one sequence: it cannot hold one fixed");
+    }
+    let (n, f) = (chunk.len(), chunk.iter().map(|w| w.frames).max().unwrap_or(0));
+    let mut motion = vec![0f32; 2 * n * f * MOTION_DIM];
+    let mut held = vec![false; 2 * n];
+    for (k, w) in chunk.iter().enumerate() {
+        let Some(g) = &w.given else { continue };
+        assert!(g.slot < 2 && g.features.len() >= w.frames, "generate: a given person needs a slot 0 or 1 and {} frames", w.frames);
+        let s = g.slot * n + k;
+        held[s] = true;
+        for (t, frame) in g.features[..w.frames].iter().enumerate() {
+            for (i, v) in frame.iter().enumerate() {
+                motion[(s * f + t) * MOTION_DIM + i] = (v - norm.feature_mean[i]) / norm.feature_std[i];
+            }
+        }
+    }
+    let lengths: Vec<usize> = chunk.iter().chain(chunk).map(|w| w.frames).collect();
+    let dev = model.device();
+    Ok(Some(Inpaint::new(dev, dev.tensor(&[2 * n, f, MOTION_DIM], &motion), &held, &lengths, passes)))
+}
+
+/// Writes one generated interaction's files into `dir`; person `given` (if any) was held fixed
+/// and is drawn muted.
+fn write_sample(dir: &Path, g: &Generated, k: usize, captions: &[String; 2], actor_slot: Option<u8>, given: Option<usize>) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let f = g.features[0].len();
     let feats: Vec<f32> = g.features.iter().flatten().flatten().copied().collect();
@@ -297,6 +422,7 @@ fn write_sample(dir: &Path, g: &Generated, k: usize, captions: &[String; 2], act
     bvh::write_interaction(dir, &persons, synth::FPS)?;
     let meta = SampleMeta { id: format!("sample-{k:03}"), class_name: "generated".into(), sentences: captions.clone(), actor_slot };
     dataset::write_json(&dir.join("meta.json"), &meta)?;
-    let scene = render::Scene { persons, captions: captions.to_vec(), title: format!("generated {k}") };
+    let captions = captions.iter().enumerate().map(|(p, c)| if given == Some(p) { format!("{c} (given)") } else { c.clone() }).collect();
+    let scene = render::Scene { persons, captions, title: format!("generated {k}"), given };
     render::write_gif(&scene, &dir.join("preview.gif"))
 }

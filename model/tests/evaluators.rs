@@ -148,6 +148,8 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
         sampling: model::sample::GenerationArgs::ddim(5, 8),
         labels: None,
         out: Some(d.join("table")),
+        given: None,
+        resample: 1,
     };
     let r = run::report(&args).unwrap();
     print!("{}", run::markdown(&r));
@@ -168,6 +170,16 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
     }
     let symmetric_with_roles = gt.classes.iter().zip(model::motion::classes::CLASSES.iter()).filter(|(c, info)| info.symmetric && c.role_items > 0).count();
     assert_eq!(symmetric_with_roles, 0, "symmetric classes carry no role figures");
+    // Completions (`--given actor`) are scored on the asymmetric items only, ground truth too.
+    let completed = run::report(&EvalArgs { given: Some("actor".into()), samples: Some(8), out: None, ..args.clone() }).unwrap();
+    assert_eq!(completed.given.as_deref(), Some("actor"));
+    for row in &completed.rows {
+        for (c, info) in row.classes.iter().zip(model::motion::classes::CLASSES.iter()) {
+            assert!(c.items == 0 || (!info.symmetric && c.role_items == c.items), "{}: class {} in a completion run: {c:?}", row.name, info.name);
+        }
+        assert_eq!(row.classes.iter().map(|c| c.items).sum::<usize>(), 2 * 8, "{}", row.name);
+    }
+    assert!(completed.rows[1].name.ends_with(", given actor"), "{}", completed.rows[1].name);
     run::run(args).unwrap();
     let md = std::fs::read_to_string(d.join("table.md")).unwrap();
     assert!(md.contains("| ground truth |") && md.contains("| twin (") && md.contains("| punch/slap |"), "{md}");

@@ -120,3 +120,22 @@ fn a_norm_json_from_before_the_pair_frame_is_refused() {
     assert_eq!(normalize::read(&dir).unwrap(), norm);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn placing_a_pair_by_one_person_moves_it_rigidly() {
+    // How a completion goes back to where the given clip stands: person k lands exactly on the
+    // target, and the pair keeps its shape (the same pair frame).
+    for class in [0, 7, 12] {
+        let st = synth::make_sample(6, 0, class).unwrap().arrays.state;
+        for (k, target) in [(0, [2.5f32, -1.0, 0.6, -0.8]), (1, [-0.3, 4.0, -1.0, 0.0])] {
+            let placed = model::motion::features::place_pair(&st, k, &target);
+            assert_eq!(placed[k], target);
+            for (a, b) in pair_frame(&st).iter().flatten().zip(pair_frame(&placed).iter().flatten()) {
+                assert!((a - b).abs() < 1e-5, "class {class}, person {k}: pair frame {:?} became {:?}", pair_frame(&st), pair_frame(&placed));
+            }
+        }
+        // Placing a person where it already stands changes nothing.
+        let same = model::motion::features::place_pair(&st, 1, &st[1]);
+        assert!(same.iter().flatten().zip(st.iter().flatten()).all(|(a, b)| (a - b).abs() < 1e-5), "{same:?} vs {st:?}");
+    }
+}

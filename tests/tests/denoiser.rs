@@ -210,7 +210,7 @@ fn sample_steps(dev: &Device, sampler: Sampler, steps: usize, guidance: bool) ->
     let text = x.text(dev);
     let empty = TextBatch { tokens: dev.zeros(&[4, 1, TEXT_IN]), lengths: vec![0; 4] };
     let diff = Diffusion::new(dev);
-    let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler, text: &text, guidance: guidance.then_some((2.5, &empty)), stop_after: Some(steps) };
+    let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler, text: &text, guidance: guidance.then_some((2.5, &empty)), stop_after: Some(steps), given: None };
     let (xm, xs) = diffusion::sample(&m, &diff, &req, |_, _| {});
     (xm.to_vec(), xs.to_vec())
 }
@@ -318,7 +318,7 @@ fn sample_args(ckpt: &std::path::Path, out: &std::path::Path) -> model::sample::
         actor: Some("a person pushes the other person".into()),
         receiver: Some("a person is pushed by the other person".into()),
         actor_person: None,
-        frames: 12,
+        frames: Some(12),
         count: 1,
         seed: 0,
         sampler: "ddim".into(),
@@ -327,6 +327,10 @@ fn sample_args(ckpt: &std::path::Path, out: &std::path::Path) -> model::sample::
         out: out.to_path_buf(),
         backend: "cpu".into(),
         text_model: None,
+        given: None,
+        given_role: "actor".into(),
+        given_person: None,
+        resample: 1,
     }
 }
 
@@ -385,9 +389,38 @@ fn train_then_sample_end_to_end() {
     // Bad flags get clear errors.
     let err = |a: model::sample::SampleArgs| model::sample::run(a).unwrap_err().to_string();
     assert!(err(model::sample::SampleArgs { actor: None, receiver: None, text: Some("two people shake hands".into()), actor_person: Some(2), ..sample_args(&run, &out) }).contains("--actor-person"));
-    assert!(err(model::sample::SampleArgs { frames: 500, ..sample_args(&run, &out) }).contains("--frames"));
+    assert!(err(model::sample::SampleArgs { frames: Some(500), ..sample_args(&run, &out) }).contains("--frames"));
     assert!(err(model::sample::SampleArgs { actor: None, receiver: None, text: Some(" ".into()), ..sample_args(&run, &out) }).contains("empty"));
     assert!(err(model::sample::SampleArgs { sampler: "ddpm".into(), ..sample_args(&run, &out) }).contains("ddim"));
+
+    // Reaction generation: a CMU clip from Debian's assimp-testmodels held fixed as person 1.
+    let clip = std::path::Path::new("/usr/share/assimp/models/BVH/01_01.bvh");
+    assert!(clip.is_file(), "{} is missing: run scripts/setup.sh (it installs Debian's assimp-testmodels)", clip.display());
+    let given = |dir: &str| model::sample::SampleArgs { given: Some(clip.to_path_buf()), ..sample_args(&run, &root.join(dir)) };
+    model::sample::run(given("given")).unwrap();
+    let want = model::motion::features::encode(&model::motion::bvh::load(clip, 20.0).unwrap()[..13]).unwrap();
+    let npy = |f: &str| model::motion::npy::read(&root.join("given").join(f)).unwrap();
+    let (feats, state, raw) = (npy("features.npy"), npy("state.npy"), npy("joints_raw.npy"));
+    assert_eq!(feats.data[..12 * MOTION_DIM], want.features.concat()[..], "the given person's features are the clip's own");
+    assert_eq!(state.data[..STATE_DIM], want.state[..], "the given person stands where the clip does");
+    let decoded: Vec<f32> = model::motion::features::decode(&want.features, &want.state).iter().flatten().flat_map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
+    assert_close("the given person's joints", &raw.data[..decoded.len()], &decoded, 1e-5, 1e-5);
+    assert!(root.join("given/preview.gif").is_file() && root.join("given/person2.bvh").is_file());
+    assert_eq!(meta(&root.join("given"))["actor_slot"].as_u64(), Some(0));
+    model::sample::run(model::sample::SampleArgs { given_role: "receiver".into(), ..given("given-receiver") }).unwrap();
+    let m = meta(&root.join("given-receiver"));
+    assert_eq!((m["actor_slot"].as_u64(), m["sentences"][0].as_str()), (Some(1), Some("a person is pushed by the other person")), "{m}");
+    let short = root.join("short.npy");
+    let poses: Vec<f32> = model::motion::bvh::load(clip, 20.0).unwrap()[..15].iter().flatten().flat_map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
+    model::motion::npy::write(&short, &model::motion::npy::Array::new(vec![15, 22, 3], poses).unwrap()).unwrap();
+    let e = err(model::sample::SampleArgs { given: Some(short.clone()), ..given("x") });
+    assert!(e.contains("short.npy") && e.contains("at least 1 s"), "{e}");
+    let e = err(model::sample::SampleArgs { given: Some(out.join("joints.npy")), ..given("x") });
+    assert!(e.contains("--given-person"), "{e}");
+    let e = err(model::sample::SampleArgs { given: Some(data.join("manifest.json")), ..given("x") });
+    assert!(e.contains("manifest.json") && e.contains("expected a .bvh"), "{e}");
+    assert!(err(model::sample::SampleArgs { frames: Some(5000), ..given("x") }).contains("--frames"));
+
     let minilm = model::train::default_text_model().join("model.safetensors");
     // Another model's file is refused (here for its I64 tensor, before the metadata check).
     let e = err(sample_args(&minilm, &out));
@@ -405,6 +438,9 @@ fn train_then_sample_end_to_end() {
     let s_out = root.join("single-sample");
     model::sample::run(model::sample::SampleArgs { actor: None, receiver: None, text: Some("two people shake hands".into()), guidance: None, count: 2, ..sample_args(&single, &s_out) }).unwrap();
     assert!(s_out.join("sample-001/preview.gif").is_file());
+    // It has no person to hold fixed.
+    let e = err(model::sample::SampleArgs { checkpoint: single, actor: None, receiver: None, text: Some("two people shake hands".into()), ..given("x") });
+    assert!(e.contains("`single`") && e.contains("--given"), "{e}");
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -463,8 +499,8 @@ fn samplers_recover_the_data_with_an_oracle_denoiser() {
     for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 50 }] {
         for target in [Target::Eps, Target::X0] {
             let (m, s) = match target {
-                Target::Eps => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, eps_oracle, |_, _| {}),
-                Target::X0 => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, x0_oracle, |_, _| {}),
+                Target::Eps => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, None, eps_oracle, |_, _| {}),
+                Target::X0 => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, None, x0_oracle, |_, _| {}),
             };
             assert_close(&format!("{sampler:?} {target:?} motion"), &m.to_vec(), &x0m, 1e-3, 1e-3);
             assert_close(&format!("{sampler:?} {target:?} state"), &s.to_vec(), &x0s, 1e-3, 1e-3);
@@ -483,7 +519,7 @@ fn sampling_reads_nothing_back_and_allocates_nothing_once_warm_on_gpu() {
     let text = x.text(&dev);
     let diff = Diffusion::new(&dev);
     let run = |steps: usize| {
-        let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler: Sampler::Ddpm, text: &text, guidance: None, stop_after: Some(steps) };
+        let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler: Sampler::Ddpm, text: &text, guidance: None, stop_after: Some(steps), given: None };
         diffusion::sample(&m, &diff, &req, |_, _| {}).0.to_vec()
     };
     run(3);

@@ -21,7 +21,7 @@ fn texts(dev: &Device, which: &[usize]) -> TextBatch {
 fn run(dev: &Device, m: &Denoiser, lengths: &[usize], which: &[usize], first: u64, sampler: Sampler, stop: Option<usize>) -> Vec<(Vec<f32>, Vec<f32>)> {
     let diff = Diffusion::new(dev);
     let text = texts(dev, which);
-    let req = Request { lengths, seed: 3, first, sampler, text: &text, guidance: None, stop_after: stop };
+    let req = Request { lengths, seed: 3, first, sampler, text: &text, guidance: None, stop_after: stop, given: None };
     let (xm, xs) = diffusion::sample(m, &diff, &req, |_, _| {});
     let (xm, xs) = (xm.to_vec(), xs.to_vec());
     let (n, f) = (lengths.len(), req.frames());

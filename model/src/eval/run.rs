@@ -11,6 +11,10 @@
 //! - Role accuracy: the share of asymmetric pairs whose actor, by the role evaluator, is the
 //!   person given the active sentence (ground truth: the data's actor).
 //!
+//! With `--given actor|receiver` the generators complete test pairs instead (reaction
+//! generation): the test pair's person of that role is held fixed and the other is generated, on
+//! the asymmetric items only (ground truth and FID reference too).
+//!
 //! Every figure is the mean over `--runs` runs ± 1.96·σ/√runs (σ the standard deviation over
 //! runs, as MotionDiffuse's evaluation reports it). Accuracy, MC and role accuracy are also given per
 //! class, pooled over the runs.
@@ -32,7 +36,7 @@ use crate::diffusion::{Diffusion, Sampler};
 use crate::motion::classes::{CLASSES, NUM_CLASSES};
 use crate::motion::dataset::{self, Manifest};
 use crate::motion::normalize::Norm;
-use crate::sample::{self, Generated, GenerationArgs, Options, Wanted};
+use crate::sample::{self, Generated, GenerationArgs, GivenPerson, Options, Wanted};
 use crate::text;
 use crate::train::{self, RoleFile};
 
@@ -59,6 +63,14 @@ pub struct EvalArgs {
     /// Actor slots of the test pairs (a roles.json) where the data set does not give them.
     #[arg(long)]
     pub labels: Option<PathBuf>,
+    /// Complete the test pairs of the asymmetric classes: hold the person of this role fixed
+    /// and generate the other (`sample --given`); every row, ground truth too, is then over
+    /// those items only.
+    #[arg(long, value_parser = crate::sample::GIVEN_ROLES)]
+    pub given: Option<String>,
+    /// Passes per denoising step with --given (`sample --resample`).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=crate::diffusion::MAX_PASSES as u64))]
+    pub resample: u64,
     /// Also write the table (Markdown) and the figures (JSON) to FILE.md and FILE.json.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -134,6 +146,8 @@ pub struct Report {
     pub data: String,
     pub sampler: String,
     pub guidance: Option<f32>,
+    /// The role held fixed in completions (`--given`), or none.
+    pub given: Option<String>,
     pub runs: usize,
     /// Interactions per set (half the test split, or --samples).
     pub set_size: usize,
@@ -238,7 +252,18 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
         bail!("--runs must be at least 1");
     }
     let manifest = dataset::read_manifest(&args.data)?;
-    let test = load_examples(&args.data, &manifest, "test")?;
+    let mut test = load_examples(&args.data, &manifest, "test")?;
+    let mut actors = actor_slots(&manifest, &test, args.labels.as_deref())?;
+    let mut test_entries: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
+    if args.given.is_some() {
+        // Completions need a role to hold: the asymmetric items with a known actor.
+        let keep: Vec<bool> = actors.iter().map(|a| a.is_some()).collect();
+        let mut k = keep.iter();
+        test.retain(|_| *k.next().unwrap());
+        let mut k = keep.iter();
+        test_entries.retain(|_| *k.next().unwrap());
+        actors.retain(|a| a.is_some());
+    }
     if test.len() < 4 {
         bail!("{}: the test split has {} samples; the metrics need at least 4", args.data.display(), test.len());
     }
@@ -247,13 +272,14 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
     if size == 0 || size > half {
         bail!("--samples {size} must be between 1 and half the test split ({half})");
     }
-    let actors = actor_slots(&manifest, &test, args.labels.as_deref())?;
     let dev = Device::open(backend)?;
     let evals = Evaluators::load(&dev, &args.evaluators, &manifest.hash)?;
     let models = args.checkpoint.iter().map(|p| sample::load_model(&dev, p).with_context(|| format!("--checkpoint {}", p.display()))).collect::<Result<Vec<_>>>()?;
+    if let (Some(_), Some(p)) = (&args.given, models.iter().zip(&args.checkpoint).find(|((m, _, _), _)| m.arch == Arch::Single).map(|(_, p)| p)) {
+        bail!("--given: {} is a `single` model, which has no per-person sequence to hold fixed", p.display());
+    }
     let encoder = args.sampling.text_encoder()?;
     let diff = Diffusion::new(&dev);
-    let test_entries: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
     let classes: Vec<usize> = test.iter().map(|e| e.class).collect();
 
     let mut gt_runs = Vec::new();
@@ -284,11 +310,17 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
                 .collect();
             let feats = encoder.cached_features(&text::cache_file(&args.data), &sentences)?.features;
             let per = model.arch.texts_per_pair();
-            let wanted: Vec<Wanted> = a.iter().enumerate().map(|(k, &i)| Wanted { texts: feats[per * k..per * (k + 1)].iter().collect(), frames: test[i].pair.features[0].len().min(model.cfg.max_frames) }).collect();
+            // The held person of a completion: the actor's slot, or the other one.
+            let given = |i: usize| {
+                let actor = actors[i]? as usize;
+                let slot = if args.given.as_deref() == Some("receiver") { 1 - actor } else { actor };
+                args.given.as_ref().map(|_| GivenPerson { slot, features: &test[i].pair.features[slot], state: test[i].pair.state[slot] })
+            };
+            let wanted: Vec<Wanted> = a.iter().enumerate().map(|(k, &i)| Wanted { texts: feats[per * k..per * (k + 1)].iter().collect(), frames: test[i].pair.features[0].len().min(model.cfg.max_frames), given: given(i) }).collect();
             let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
             let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
             model.check_batch(&dev, 1, longest, text_len, "--batch")?;
-            let opts = Options { seed, sampler, guidance: args.sampling.guidance, batch: args.sampling.batch.min(model.max_batch(&dev, longest, text_len)) };
+            let opts = Options { seed, sampler, guidance: args.sampling.guidance, batch: args.sampling.batch.min(model.max_batch(&dev, longest, text_len)), passes: args.resample as usize };
             let generated = sample::generate(model, &diff, norm, &wanted, &opts)?;
             let refs: Vec<&Generated> = generated.iter().collect();
             gen_runs[m].push(evals.score(&refs, &a_classes, &a_actors, &reference, seed).0);
@@ -298,7 +330,8 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
     }
     let mut rows = vec![Row::of("ground truth".into(), gt_runs)];
     for ((model, _, _), (runs, path)) in models.iter().zip(gen_runs.into_iter().zip(&args.checkpoint)) {
-        rows.push(Row::of(format!("{} ({})", model.arch, path.display()), runs));
+        let held = args.given.as_ref().map_or(String::new(), |g| format!(", given {g}"));
+        rows.push(Row::of(format!("{} ({}){held}", model.arch, path.display()), runs));
     }
     Ok(Report {
         data: args.data.display().to_string(),
@@ -307,6 +340,7 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
             Sampler::Ddim { steps } => format!("ddim {steps}"),
         },
         guidance: args.sampling.guidance,
+        given: args.given.clone(),
         runs: args.runs,
         set_size: size,
         diversity_subset: DIVERSITY_SET.min(size),
@@ -326,9 +360,10 @@ pub fn markdown(r: &Report) -> String {
         s += &format!("| {} | {} | {} | {} | {} | {} |\n", row.name, pct(&row.accuracy), num(&row.fid), num(&row.diversity), pct(&row.mc), role);
     }
     s += &format!(
-        "\n{} runs of {} interactions each ({}{}); ± is 1.96·σ/√runs over the runs; Diversity over subsets of {}; {:.0} s on {}.\n",
+        "\n{} runs of {} {}interactions each ({}{}); ± is 1.96·σ/√runs over the runs; Diversity over subsets of {}; {:.0} s on {}.\n",
         r.runs,
         r.set_size,
+        r.given.as_ref().map_or(String::new(), |g| format!("asymmetric test pairs (generated: each completed from its {g}), ")),
         r.sampler,
         r.guidance.map_or(String::new(), |g| format!(", guidance {g}")),
         r.diversity_subset,

@@ -246,7 +246,7 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
         }
         m.captions[k] = c;
     }
-    let scene = render::Scene { persons: m.persons, captions: m.captions, title: m.title };
+    let scene = render::Scene { persons: m.persons, captions: m.captions, title: m.title, given: None };
     let strip = args.strip.unwrap_or_else(|| args.out.with_extension("png"));
     render::write_gif(&scene, &args.out)?;
     render::write_filmstrip(&scene, &strip)?;

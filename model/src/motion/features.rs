@@ -186,6 +186,23 @@ pub fn pair_frame(states: &[[f32; STATE_DIM]; 2]) -> [[f32; STATE_DIM]; 2] {
     })
 }
 
+/// The pair moved rigidly (turned about the vertical and shifted on the floor) so that person
+/// `k`'s initial state becomes `target`'s position and heading: how a completion generated in
+/// the pair's frame goes back to where the given person's clip stands.
+pub fn place_pair(states: &[[f32; STATE_DIM]; 2], k: usize, target: &[f32; STATE_DIM]) -> [[f32; STATE_DIM]; 2] {
+    let from = states[k];
+    // Turning by `turn` takes yaw φ to φ + turn, and (x, z) to (x c + z s, z c − x s).
+    let turn = state_yaw(target) - state_yaw(&from);
+    let (c, s) = (turn.cos(), turn.sin());
+    let mut out = states.map(|st| {
+        let (x, z) = (st[0] as f64 - from[0] as f64, st[1] as f64 - from[1] as f64);
+        let yaw = state_yaw(&st) + turn;
+        [(x * c + z * s + target[0] as f64) as f32, (z * c - x * s + target[1] as f64) as f32, yaw.cos() as f32, yaw.sin() as f32]
+    });
+    out[k] = *target;
+    out
+}
+
 /// The root's ground position (x, 0, z) and heading yaw at each of the F input frames that F
 /// feature frames describe, integrated from the initial state.
 pub fn root_track(features: &[FeatureFrame], state: &[f32; STATE_DIM]) -> Vec<(DVec3, f64)> {

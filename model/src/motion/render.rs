@@ -18,6 +18,8 @@ const TEXT: u8 = 2;
 const SHADOW: u8 = 3;
 /// Palette entries of person k: main colour at 4 + 2k, its lighter shade (left limbs) at 5 + 2k.
 const PERSON_BASE: u8 = 4;
+/// The same pair for a person held fixed rather than generated ([`Scene::given`]).
+const MUTED_BASE: u8 = 12;
 
 const PALETTE: [[u8; 3]; 16] = [
     [250, 250, 246],
@@ -32,8 +34,8 @@ const PALETTE: [[u8; 3]; 16] = [
     [140, 210, 150],
     [150, 60, 170],
     [205, 150, 220],
-    [0, 0, 0],
-    [0, 0, 0],
+    [120, 120, 126],
+    [168, 168, 172],
     [0, 0, 0],
     [0, 0, 0],
 ];
@@ -56,6 +58,19 @@ pub struct Scene {
     pub captions: Vec<String>,
     /// A line shown under the figures (e.g. the sample id and class).
     pub title: String,
+    /// A person whose motion was given, not generated: drawn in grey.
+    pub given: Option<usize>,
+}
+
+impl Scene {
+    /// Palette entry of person k's main colour (its lighter shade is the next).
+    fn base(&self, k: usize) -> u8 {
+        if self.given == Some(k) {
+            MUTED_BASE
+        } else {
+            PERSON_BASE + 2 * (k % MAX_PERSONS) as u8
+        }
+    }
 }
 
 /// An orthographic 3/4 view fitted to the whole clip.
@@ -248,7 +263,7 @@ fn draw_frame(cv: &mut Canvas, cam: &Camera, scene: &Scene, f: usize) {
     order.sort_by(|&a, &b| depth(a).total_cmp(&depth(b)));
     for k in order {
         let p = &scene.persons[k][f.min(scene.persons[k].len() - 1)];
-        let base = PERSON_BASE + 2 * (k % MAX_PERSONS) as u8;
+        let base = scene.base(k);
         let mut bones: Vec<usize> = (1..NUM_JOINTS).collect();
         bones.sort_by(|&a, &b| {
             let da = cam.view(p[a] + p[PARENTS[a]]).2;
@@ -266,9 +281,10 @@ fn draw_frame(cv: &mut Canvas, cam: &Camera, scene: &Scene, f: usize) {
 fn draw_captions(cv: &mut Canvas, scene: &Scene) -> usize {
     let mut y = 8;
     for (k, cap) in scene.captions.iter().enumerate() {
-        let line = format!("{} ({}): {cap}", k + 1, COLOUR_NAMES[k % MAX_PERSONS]);
+        let colour = if scene.given == Some(k) { "grey" } else { COLOUR_NAMES[k % MAX_PERSONS] };
+        let line = format!("{} ({colour}): {cap}", k + 1);
         let s = fit_scale(&line, cv.w);
-        cv.text(8, y, &line, s, PERSON_BASE + 2 * (k % MAX_PERSONS) as u8);
+        cv.text(8, y, &line, s, scene.base(k));
         y += 10 * s;
     }
     y
