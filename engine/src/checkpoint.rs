@@ -23,12 +23,24 @@ fn file_err(path: &Path, msg: impl std::fmt::Display) -> Error {
     Error::File { path: path.to_path_buf(), msg: msg.to_string() }
 }
 
-/// Writes `tensors` (read back from their device) and `metadata` to `path` atomically.
+/// Writes `tensors` (read back from their device) and `metadata` to `path` atomically, as F32.
 pub fn write_safetensors(path: &Path, tensors: &[(String, &Tensor)], metadata: &Metadata) -> Result<(), Error> {
     let host: Vec<(String, Vec<usize>, Vec<f32>)> = tensors.iter().map(|(n, t)| (n.clone(), t.shape().to_vec(), t.to_vec())).collect();
-    let views = host
+    write_host(path, &host, metadata, false)
+}
+
+/// Writes host tensors and `metadata` to `path` atomically, as F32 or (`f16`) rounded to F16
+/// (half the size; [`read_safetensors`] widens them back).
+pub fn write_host(path: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)], metadata: &Metadata, f16: bool) -> Result<(), Error> {
+    let bytes: Vec<Vec<u8>> = tensors
         .iter()
-        .map(|(n, s, v)| Ok((n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), bytemuck::cast_slice(v)).map_err(|e| file_err(path, format!("tensor {n}: {e}")))?)))
+        .map(|(_, _, v)| if f16 { v.iter().flat_map(|&x| half::f16::from_f32(x).to_le_bytes()).collect() } else { v.iter().flat_map(|x| x.to_le_bytes()).collect() })
+        .collect();
+    let dtype = if f16 { safetensors::Dtype::F16 } else { safetensors::Dtype::F32 };
+    let views = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((n, s, _), b)| Ok((n.clone(), safetensors::tensor::TensorView::new(dtype, s.clone(), b).map_err(|e| file_err(path, format!("tensor {n}: {e}")))?)))
         .collect::<Result<Vec<_>, Error>>()?;
     let bytes = safetensors::serialize(views, Some(metadata.clone())).map_err(|e| file_err(path, e))?;
     write_atomic(path, &bytes)
@@ -43,7 +55,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
     std::fs::rename(&tmp, path).map_err(|e| file_err(path, e))
 }
 
-/// Reads every tensor of a safetensors file; all must be F32.
+/// Reads every tensor of a safetensors file; all must be F32 or F16 (widened to f32).
 pub fn read_safetensors(path: &Path) -> Result<TensorFile, Error> {
     let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| file_err(path, format!("not a valid safetensors file ({e}); it may be truncated")))?;
@@ -52,10 +64,11 @@ pub fn read_safetensors(path: &Path) -> Result<TensorFile, Error> {
     let mut named = st.tensors();
     named.sort_by(|a, b| a.0.cmp(&b.0));
     for (name, view) in named {
-        if view.dtype() != safetensors::Dtype::F32 {
-            return Err(file_err(path, format!("tensor {name} is {:?}, expected F32", view.dtype())));
-        }
-        let values: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let values: Vec<f32> = match view.dtype() {
+            safetensors::Dtype::F32 => view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            safetensors::Dtype::F16 => view.data().chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+            other => return Err(file_err(path, format!("tensor {name} is {other:?}, expected F32 or F16"))),
+        };
         tensors.push((name, view.shape().to_vec(), values));
     }
     Ok(TensorFile { path: path.to_path_buf(), tensors, metadata: meta.metadata().clone().unwrap_or_default() })
@@ -235,6 +248,27 @@ mod tests {
         let paths = resolve_checkpoint(run).unwrap_or_else(|e| panic!("no checkpoint resolves: {e}"));
         read_safetensors(&paths.train).unwrap();
         read_safetensors(&paths.model).unwrap().metadata["tag"].clone()
+    }
+
+    #[test]
+    fn f16_files_read_back_as_the_rounded_values() {
+        let path = std::env::temp_dir().join(format!("duet-f16-{}.safetensors", std::process::id()));
+        let values = vec![0.1f32, -3.14159, 65504.0, 1e-6, 0.0, 2.5e-3];
+        let tensors = vec![("a.weight".to_string(), vec![2, 3], values.clone())];
+        write_host(&path, &tensors, &tagged("half"), true).unwrap();
+        let back = read_safetensors(&path).unwrap();
+        let want: Vec<f32> = values.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect();
+        assert_eq!((back.tensors[0].1.clone(), &back.tensors[0].2), (vec![2, 3], &want));
+        assert!(want.iter().zip(&values).all(|(h, x)| (h - x).abs() <= 1e-3 * x.abs() + 1e-7), "{want:?} vs {values:?}");
+        assert_eq!(back.metadata["tag"], "half");
+        // Two bytes a value against F32's four.
+        let full = path.with_extension("f32");
+        write_host(&full, &tensors, &tagged("half"), false).unwrap();
+        let size = |p: &Path| std::fs::metadata(p).unwrap().len() as i64;
+        // (The two headers differ only in "F16"/"F32" and in the offsets 12/24, of one length.)
+        assert_eq!(size(&full) - size(&path), 2 * values.len() as i64);
+        let _ = std::fs::remove_file(&full);
+        let _ = std::fs::remove_file(&path);
     }
 
     fn leftovers(run: &Path) -> Vec<String> {

@@ -2,6 +2,7 @@
 pub mod denoiser;
 pub mod diffusion;
 pub mod eval;
+pub mod export;
 pub mod label;
 pub mod motion;
 pub mod quality;

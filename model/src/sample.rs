@@ -29,9 +29,10 @@ use crate::train::{self, text_batch};
 
 #[derive(Args, Clone, Debug)]
 pub struct SampleArgs {
-    /// A run folder (its latest checkpoint), a ckpt-STEP folder or a model.safetensors file.
+    /// A run folder (its latest checkpoint), a ckpt-STEP folder or a model.safetensors file
+    /// (default: the shipped default model, weights/default).
     #[arg(long)]
-    pub checkpoint: PathBuf,
+    pub checkpoint: Option<PathBuf>,
     /// One text for both persons (symmetric actions, and the `single` architecture).
     #[arg(long)]
     pub text: Option<String>,
@@ -84,6 +85,16 @@ pub struct SampleArgs {
     /// person more closely, at that many times the time).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=diffusion::MAX_PASSES as u64))]
     pub resample: u64,
+}
+
+/// Where the default model lives, relative to the repository.
+pub const DEFAULT_MODEL_DIR: &str = "weights/default";
+
+/// The default model's file: under the working directory, else beside this build's sources.
+pub fn default_model() -> Result<PathBuf> {
+    let file = Path::new(DEFAULT_MODEL_DIR).join("model.safetensors");
+    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(&file);
+    [file, built].into_iter().find(|p| p.is_file()).ok_or_else(|| anyhow!("no --checkpoint given and no default model in {DEFAULT_MODEL_DIR}/: give --checkpoint RUN (e.g. the demo's runs/demo), or train the default model with scripts/train-default.sh"))
 }
 
 /// The names `--given-role` accepts.
@@ -175,11 +186,15 @@ pub fn run(args: SampleArgs) -> Result<()> {
     if args.given.is_none() && args.given_person.is_some() {
         bail!("--given-person chooses a person of the --given file: give --given FILE with it");
     }
+    let checkpoint = match &args.checkpoint {
+        Some(p) => p.clone(),
+        None => default_model()?,
+    };
     let dev = Device::open(backend)?;
-    let (model, norm, cond_drop) = load_model(&dev, &args.checkpoint)?;
+    let (model, norm, cond_drop) = load_model(&dev, &checkpoint)?;
     let max = model.cfg.max_frames;
     if given.is_some() && model.arch == Arch::Single {
-        bail!("--given: {} is a `single` model, which generates both persons as one sequence and has none to hold fixed; use a twin or twin-no-cross checkpoint", args.checkpoint.display());
+        bail!("--given: {} is a `single` model, which generates both persons as one sequence and has none to hold fixed; use a twin or twin-no-cross checkpoint", checkpoint.display());
     }
     let frames = match (args.frames, &given) {
         (Some(f), Some(g)) if f >= g.len() => bail!("--frames {f}: the --given clip has only {} feature frames ({} poses)", g.len() - 1, g.len()),
@@ -197,7 +212,7 @@ pub fn run(args: SampleArgs) -> Result<()> {
     let held = given.as_ref().map(|g| features::encode(&g[..frames + 1])).transpose().with_context(|| format!("--given {}", args.given.as_ref().unwrap().display()))?;
     if let Some(g) = args.guidance {
         if cond_drop <= 0.0 {
-            bail!("--guidance needs a checkpoint trained with --cond-drop > 0; {} was trained with --cond-drop 0", args.checkpoint.display());
+            bail!("--guidance needs a checkpoint trained with --cond-drop > 0; {} was trained with --cond-drop 0", checkpoint.display());
         }
         if !g.is_finite() {
             bail!("--guidance {g} is not a number");

@@ -141,6 +141,7 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
     model::train::run(t).unwrap();
     let args = EvalArgs {
         data: data.clone(),
+        split: "test".into(),
         checkpoint: vec![gen],
         evaluators: evals.clone(),
         runs: 2,
@@ -170,6 +171,10 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
     }
     let symmetric_with_roles = gt.classes.iter().zip(model::motion::classes::CLASSES.iter()).filter(|(c, info)| info.symmetric && c.role_items > 0).count();
     assert_eq!(symmetric_with_roles, 0, "symmetric classes carry no role figures");
+    // `--split val` scores the validation split (here larger than test: 30 items fit only there).
+    let on_val = run::report(&EvalArgs { split: "val".into(), samples: Some(30), runs: 1, checkpoint: vec![], out: None, ..args.clone() }).unwrap();
+    assert_eq!((on_val.split.as_str(), on_val.set_size), ("val", 30));
+    assert!(run::report(&EvalArgs { samples: Some(30), runs: 1, checkpoint: vec![], out: None, ..args.clone() }).is_err());
     // Completions (`--given actor`) are scored on the asymmetric items only, ground truth too.
     let completed = run::report(&EvalArgs { given: Some("actor".into()), samples: Some(8), out: None, ..args.clone() }).unwrap();
     assert_eq!(completed.given.as_deref(), Some("actor"));

@@ -313,7 +313,7 @@ fn train_args(data: &std::path::Path, out: &std::path::Path, steps: u64) -> mode
 
 fn sample_args(ckpt: &std::path::Path, out: &std::path::Path) -> model::sample::SampleArgs {
     model::sample::SampleArgs {
-        checkpoint: ckpt.to_path_buf(),
+        checkpoint: Some(ckpt.to_path_buf()),
         text: None,
         actor: Some("a person pushes the other person".into()),
         receiver: Some("a person is pushed by the other person".into()),
@@ -378,6 +378,15 @@ fn train_then_sample_end_to_end() {
         }).fold(0.0, f64::max);
         assert!(worst < 1e-3, "person {p}: person{}.bvh is {worst} m from joints.npy", p + 1);
     }
+    // The model file alone as F16 (`export --f16`): half the size, and it samples what the
+    // checkpoint samples up to the rounding.
+    let f16 = root.join("export/model.safetensors");
+    model::export::run(model::export::ExportArgs { checkpoint: run.clone(), out: f16.clone(), f16: true }).unwrap();
+    let size = |p: &std::path::Path| std::fs::metadata(p).unwrap().len() as f64;
+    assert!(size(&f16) < 0.6 * size(&run.join("ckpt-6/model.safetensors")), "the F16 file is not about half the size");
+    model::sample::run(model::sample::SampleArgs { checkpoint: Some(f16), ..sample_args(&run, &root.join("from-f16")) }).unwrap();
+    let (a, b) = (model::motion::npy::read(&out.join("features.npy")).unwrap().data, model::motion::npy::read(&root.join("from-f16/features.npy")).unwrap().data);
+    assert_close("features sampled from the F16 file", &b, &a, 0.02, 0.02);
     // meta.json names the actor; --actor-person 2 gives person 2 the active sentence.
     let meta = |dir: &std::path::Path| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).unwrap()).unwrap() };
     let m = meta(&out);
@@ -439,7 +448,7 @@ fn train_then_sample_end_to_end() {
     model::sample::run(model::sample::SampleArgs { actor: None, receiver: None, text: Some("two people shake hands".into()), guidance: None, count: 2, ..sample_args(&single, &s_out) }).unwrap();
     assert!(s_out.join("sample-001/preview.gif").is_file());
     // It has no person to hold fixed.
-    let e = err(model::sample::SampleArgs { checkpoint: single, actor: None, receiver: None, text: Some("two people shake hands".into()), ..given("x") });
+    let e = err(model::sample::SampleArgs { checkpoint: Some(single), actor: None, receiver: None, text: Some("two people shake hands".into()), ..given("x") });
     assert!(e.contains("`single`") && e.contains("--given"), "{e}");
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -20,6 +20,8 @@ enum Cli {
     Label(model::label::LabelArgs),
     /// Generate interactions from a trained checkpoint.
     Sample(model::sample::SampleArgs),
+    /// Write a checkpoint's model file alone (optionally as F16), for shipping.
+    Export(model::export::ExportArgs),
     /// Measure generated motion against the test split (acceleration, bones, placement, ...).
     Quality(model::quality::QualityArgs),
     /// Train an evaluator (recognition, consistency or role) on a data set's training split.
@@ -36,6 +38,7 @@ fn main() -> ExitCode {
         Cli::Train(args) => model::train::run(args),
         Cli::Label(args) => model::label::run(args),
         Cli::Sample(args) => model::sample::run(args),
+        Cli::Export(args) => model::export::run(args),
         Cli::Quality(args) => model::quality::run(args),
         Cli::TrainEvaluator(args) => model::eval::train::run(args),
         Cli::Eval(args) => model::eval::run::run(args),

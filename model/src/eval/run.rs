@@ -1,4 +1,5 @@
-//! `engine-cli eval`: the paper's metrics for one or more generators against the test split.
+//! `engine-cli eval`: the paper's metrics for one or more generators against the test split
+//! (or, `--split val`, the validation split, to choose among checkpoints).
 //!
 //! Each run splits the test split into two disjoint random halves A and B. The generators
 //! produce one interaction per item of A, with its texts (by role) and its length. Then:
@@ -45,6 +46,9 @@ pub struct EvalArgs {
     /// The data set whose test split is generated and scored.
     #[arg(long)]
     pub data: PathBuf,
+    /// The split scored: `test`, or `val` to choose among checkpoints without looking at test.
+    #[arg(long, default_value = "test", value_parser = ["test", "val"])]
+    pub split: String,
     /// A generator (run folder, ckpt folder or model.safetensors); repeat for several rows.
     #[arg(long, required = true)]
     pub checkpoint: Vec<PathBuf>,
@@ -144,6 +148,8 @@ impl Row {
 #[derive(Debug, Serialize)]
 pub struct Report {
     pub data: String,
+    /// The split scored (test, or val).
+    pub split: String,
     pub sampler: String,
     pub guidance: Option<f32>,
     /// The role held fixed in completions (`--given`), or none.
@@ -225,10 +231,10 @@ impl Evaluators {
 /// Diversity's subset size S_d.
 pub const DIVERSITY_SET: usize = 300;
 
-/// The actor slot of each test example: the data's, else the labels file's, else none.
-fn actor_slots(manifest: &Manifest, examples: &[Example], labels: Option<&Path>) -> Result<Vec<Option<u8>>> {
+/// The actor slot of each example of `split`: the data's, else the labels file's, else none.
+fn actor_slots(manifest: &Manifest, split: &str, examples: &[Example], labels: Option<&Path>) -> Result<Vec<Option<u8>>> {
     let roles: Option<RoleFile> = labels.map(|p| train::read_roles(p, manifest)).transpose()?;
-    let test: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
+    let test: Vec<_> = manifest.samples.iter().filter(|e| e.split == split).collect();
     Ok(examples
         .iter()
         .zip(test)
@@ -252,9 +258,10 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
         bail!("--runs must be at least 1");
     }
     let manifest = dataset::read_manifest(&args.data)?;
-    let mut test = load_examples(&args.data, &manifest, "test")?;
-    let mut actors = actor_slots(&manifest, &test, args.labels.as_deref())?;
-    let mut test_entries: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
+    let split = args.split.as_str();
+    let mut test = load_examples(&args.data, &manifest, split)?;
+    let mut actors = actor_slots(&manifest, split, &test, args.labels.as_deref())?;
+    let mut test_entries: Vec<_> = manifest.samples.iter().filter(|e| e.split == split).collect();
     if args.given.is_some() {
         // Completions need a role to hold: the asymmetric items with a known actor.
         let keep: Vec<bool> = actors.iter().map(|a| a.is_some()).collect();
@@ -265,12 +272,12 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
         actors.retain(|a| a.is_some());
     }
     if test.len() < 4 {
-        bail!("{}: the test split has {} samples; the metrics need at least 4", args.data.display(), test.len());
+        bail!("{}: the {split} split has {} samples; the metrics need at least 4", args.data.display(), test.len());
     }
     let half = test.len() / 2;
     let size = args.samples.unwrap_or(half);
     if size == 0 || size > half {
-        bail!("--samples {size} must be between 1 and half the test split ({half})");
+        bail!("--samples {size} must be between 1 and half the {split} split ({half})");
     }
     let dev = Device::open(backend)?;
     let evals = Evaluators::load(&dev, &args.evaluators, &manifest.hash)?;
@@ -335,6 +342,7 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
     }
     Ok(Report {
         data: args.data.display().to_string(),
+        split: args.split.clone(),
         sampler: match sampler {
             Sampler::Ddpm => "ddpm 1000".into(),
             Sampler::Ddim { steps } => format!("ddim {steps}"),
@@ -360,10 +368,11 @@ pub fn markdown(r: &Report) -> String {
         s += &format!("| {} | {} | {} | {} | {} | {} |\n", row.name, pct(&row.accuracy), num(&row.fid), num(&row.diversity), pct(&row.mc), role);
     }
     s += &format!(
-        "\n{} runs of {} {}interactions each ({}{}); ± is 1.96·σ/√runs over the runs; Diversity over subsets of {}; {:.0} s on {}.\n",
+        "\n{} runs of {} {}interactions each of the {} split ({}{}); ± is 1.96·σ/√runs over the runs; Diversity over subsets of {}; {:.0} s on {}.\n",
         r.runs,
         r.set_size,
-        r.given.as_ref().map_or(String::new(), |g| format!("asymmetric test pairs (generated: each completed from its {g}), ")),
+        r.given.as_ref().map_or(String::new(), |g| format!("asymmetric pairs (generated: each completed from its {g}), ")),
+        r.split,
         r.sampler,
         r.guidance.map_or(String::new(), |g| format!(", guidance {g}")),
         r.diversity_subset,

@@ -1,0 +1,106 @@
+#!/usr/bin/env bash
+# The default model that `engine-cli sample` uses without --checkpoint: the twin, `small`,
+# trained by duet on the default synthetic set with the PIT role labels and --cond-drop 0.1 (so
+# that guidance works), on the CPU backend (the faster one without a GPU). Every EVERY steps the
+# checkpoint is scored on the val split (never test) with DDIM 50; training stops after PATIENCE
+# evaluations in a row that improve neither FID nor MC, or at MAX steps. The chosen checkpoint
+# (the last that improved either) is exported as F16 to weights/default/ with a model card.
+# Several hours on 2 cores: it resumes where it stopped, so run it again after an interruption.
+#   DUET_DEFAULT_OUT   run folder (default runs/default)
+#   DUET_DEFAULT_MAX   most training steps (default 30000)
+# The labels and evaluators are the Table 1 run's (runs/table1), made here the same way where
+# that run has not made them. Run scripts/setup.sh first.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+CLI=${DUET_CLI:-target/release/engine-cli}
+[ -x "$CLI" ] || cargo build --release -q -p model --bin engine-cli
+OUT=${DUET_DEFAULT_OUT:-runs/default}
+MAX=${DUET_DEFAULT_MAX:-30000}
+EVERY=2000; PATIENCE=3; BATCH=32; SAMPLES=150
+DATA=data/synth; SYNTH=(--train 4000 --val 600 --test 600 --seed 1)
+ROLES=runs/table1/roles.json; EVALS=runs/table1/evals
+WEIGHTS=weights/default
+mkdir -p "$OUT/evals"
+CURVE="$OUT/curve.tsv"
+CPU=$( (lscpu 2>/dev/null || true) | sed -n "s/^Model name:[[:space:]]*//p" | head -1)
+resume_flag() { [ -f "$1/latest" ] && echo --resume || true; }
+
+[ -f "$DATA/manifest.json" ] || "$CLI" data synth --out "$DATA" "${SYNTH[@]}"
+grep -q '"pair_frame": true' "$DATA/norm.json" || "$CLI" data normalize --data "$DATA"
+[ -f "$ROLES" ] || "$CLI" label --data "$DATA" --out "$ROLES" --config small --steps 3300 $(resume_flag runs/table1/roles-run)
+for kind in recognition consistency role; do
+  "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config small --steps 3000 --out "$EVALS/$kind" $(resume_flag "$EVALS/$kind")
+done
+
+# One row per evaluation: step, Accuracy, FID, MC, role accuracy (val split, fractions).
+figures() {
+  python3 -c 'import json,sys; r=json.load(open(sys.argv[1]))["rows"][1]; print(sys.argv[2], *("%.4f" % r[k]["mean"] for k in ("accuracy","fid","mc","role_accuracy")), sep="\t")' "$1" "$2"
+}
+[ -f "$CURVE" ] || printf "step\taccuracy\tfid\tmc\trole_accuracy\n" > "$CURVE"
+echo "train-default: $CPU, $(nproc) cores; twin small, batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
+step=$EVERY
+while [ "$step" -le "$MAX" ]; do
+  if ! grep -q "^$step	" "$CURVE"; then
+    t0=$SECONDS
+    "$CLI" train --data "$DATA" --arch twin --config small --labels "$ROLES" --cond-drop 0.1 --steps "$step" \
+      --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/run" $(resume_flag "$OUT/run")
+    echo "train to $step: $((SECONDS - t0)) s" >> "$OUT/times.txt"
+    t0=$SECONDS
+    "$CLI" eval --data "$DATA" --split val --evaluators "$EVALS" --checkpoint "$OUT/run/ckpt-$step" --runs 1 \
+      --samples "$SAMPLES" --sampler ddim --steps 50 --out "$OUT/evals/step-$step" > /dev/null
+    echo "eval at $step: $((SECONDS - t0)) s" >> "$OUT/times.txt"
+    figures "$OUT/evals/step-$step.json" "$step" >> "$CURVE"
+  fi
+  # Stop after PATIENCE evaluations in a row without a new best FID or MC.
+  verdict=$(python3 - "$CURVE" "$PATIENCE" <<'EOF'
+import sys
+rows = [l.split("\t") for l in open(sys.argv[1]).read().split("\n")[1:] if l]
+best_fid, best_mc, chosen, since = float("inf"), -1.0, None, 0
+for r in rows:
+    fid, mc = float(r[2]), float(r[3])
+    if fid < best_fid or mc > best_mc:
+        chosen, since = r[0], 0
+    else:
+        since += 1
+    best_fid, best_mc = min(best_fid, fid), max(best_mc, mc)
+print(chosen, "stop" if since >= int(sys.argv[2]) else "go")
+EOF
+)
+  chosen=${verdict% *}
+  [ "${verdict#* }" = stop ] && { echo "train-default: $PATIENCE evaluations without a gain; stopping at $step"; break; }
+  step=$((step + EVERY))
+done
+column -t "$CURVE"
+
+# The chosen checkpoint as F16, scored again on val beside its F32 self.
+mkdir -p "$WEIGHTS"
+"$CLI" export --checkpoint "$OUT/run/ckpt-$chosen" --out "$WEIGHTS/model.safetensors" --f16
+"$CLI" eval --data "$DATA" --split val --evaluators "$EVALS" --checkpoint "$OUT/run/ckpt-$chosen" \
+  --checkpoint "$WEIGHTS/model.safetensors" --runs 1 --samples "$SAMPLES" --sampler ddim --steps 50 --out "$OUT/final-val"
+last=$(tail -1 "$CURVE" | cut -f1)
+train_s=$(awk '/^train to/ {s += $(NF-1)} END {print s}' "$OUT/times.txt")
+cat > "$WEIGHTS/README.md" <<EOF
+# duet's default model
+
+The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` uses without
+\`--checkpoint\`, stored as F16 (\`engine-cli export --f16\`); the config, the feature statistics
+(norm) and the condition-drop rate are in the safetensors metadata.
+
+- Data: the default synthetic set (\`engine-cli data synth --out data/synth ${SYNTH[*]}\`, 26 classes),
+  role pseudo-labels by PIT (\`engine-cli label\`, 5 annotated pairs per class).
+- Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr 2e-4,
+  --cond-drop 0.1, state weight 1, velocity weight 10; $train_s s of training on $CPU ($(nproc) cores, CPU backend).
+- Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50; the last
+  checkpoint that improved FID or MC before $PATIENCE evaluations without a gain (or $MAX steps).
+
+Val curve (fractions; FID on the recognition evaluator's features):
+
+\`\`\`
+$(column -t "$CURVE")
+\`\`\`
+
+The chosen checkpoint in F32 and as stored (F16), val split:
+
+$(sed -n '1,/^$/p' "$OUT/final-val.md")
+EOF
+echo "train-default: wrote $WEIGHTS/model.safetensors and $WEIGHTS/README.md (checkpoint $chosen)"
