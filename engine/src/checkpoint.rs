@@ -253,7 +253,7 @@ mod tests {
     #[test]
     fn f16_files_read_back_as_the_rounded_values() {
         let path = std::env::temp_dir().join(format!("duet-f16-{}.safetensors", std::process::id()));
-        let values = vec![0.1f32, -3.14159, 65504.0, 1e-6, 0.0, 2.5e-3];
+        let values = vec![0.1f32, -3.25, 65504.0, 1e-6, 0.0, 2.5e-3];
         let tensors = vec![("a.weight".to_string(), vec![2, 3], values.clone())];
         write_host(&path, &tensors, &tagged("half"), true).unwrap();
         let back = read_safetensors(&path).unwrap();
