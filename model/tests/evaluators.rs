@@ -101,7 +101,7 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
     let norm = normalize::read(&data).unwrap();
     let val = etrain::load_examples(&data, &m, "val").unwrap();
     let evals = d.join("evals");
-    for (kind, steps) in [("recognition", 400), ("consistency", 1200), ("role", 200)] {
+    for (kind, steps) in [("recognition", 400), ("consistency", 1600), ("role", 200)] {
         etrain::run(train_args(&data, &evals.join(kind), kind, steps)).unwrap();
     }
     let load = |k: &str| Evaluator::load(&engine::Device::cpu(), &evals.join(k), &m.hash).unwrap().0;
@@ -157,7 +157,9 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
     let (gt, g) = (&r.rows[0], &r.rows[1]);
     assert_eq!((r.rows.len(), r.set_size, gt.runs.len()), (2, 20, 2));
     assert!(gt.accuracy.mean > 0.3 && gt.mc.mean > 0.6 && gt.role_accuracy.as_ref().unwrap().mean > 0.8, "ground truth: {gt:?}");
-    assert!(g.fid.mean > 5.0 * gt.fid.mean && g.mc.mean < gt.mc.mean, "an untrained generator must score worse: {g:?} vs {gt:?}");
+    // (Not MC: the untrained generator's two persons barely move, and two persons standing
+    // still fit each other; no mismatch is made of a pair that close to its truth.)
+    assert!(g.fid.mean > 5.0 * gt.fid.mean && g.accuracy.mean < gt.accuracy.mean && g.diversity.mean < 0.5 * gt.diversity.mean, "an untrained generator must score worse: {g:?} vs {gt:?}");
     // Per class, pooled over the runs: every item counted once, and with equal run sizes the
     // pooled Accuracy is the mean over the runs.
     for row in [gt, g] {
@@ -196,4 +198,31 @@ fn evaluator_configs_and_kinds_are_named() {
     assert!(EvalConfig::named("huge").is_err());
     assert_eq!("consistency".parse::<Kind>().unwrap(), Kind::Consistency);
     assert!("other".parse::<Kind>().is_err());
+}
+
+#[test]
+fn a_mismatch_as_close_as_the_true_partner_is_not_made() {
+    // Two persons who stand still, shifted in time against each other, are the true pair: no
+    // negative is made of them. The same pair moving gives shifted negatives.
+    let walk = model::motion::classes::CLASSES.iter().position(|c| c.name == "walking apart").unwrap();
+    // A long one: shifts of up to 2.5 s leave at least 1 s.
+    let moving = (0..).map(|k| synth::make_sample(3, 0, walk + k * model::motion::classes::NUM_CLASSES).unwrap()).find(|s| s.arrays.features[0].len() >= 72).unwrap();
+    let pair = Generated { features: moving.arrays.features.clone(), state: moving.arrays.state };
+    let mut still = pair.clone();
+    for p in 0..2 {
+        // No yaw, root or joint velocity: the first pose held.
+        let mut frame = pair.features[p][0];
+        frame[0..3].fill(0.0);
+        frame[193..259].fill(0.0);
+        still.features[p] = vec![frame; pair.features[p].len()];
+    }
+    assert_eq!(etrain::partner_gap(&pair, &pair), 0.0);
+    let made = |p: &Generated| {
+        let examples = vec![etrain::Example { pair: p.clone(), class: walk, symmetric: true, actor_slot: None }];
+        let by_class = etrain::by_class(&examples);
+        let mut r = model::denoiser::SplitMix::new(9);
+        (0..40).filter(|_| etrain::mismatch(&examples, &by_class, 0, etrain::Mismatch::TimeShifted, &mut r).is_some()).count()
+    };
+    assert_eq!(made(&still), 0, "persons standing still, shifted in time, made negatives");
+    assert_eq!(made(&pair), 40, "persons walking apart, shifted by 1-2.5 s, did not always make a negative");
 }

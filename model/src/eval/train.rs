@@ -158,14 +158,42 @@ pub fn partner_from(a: &Generated, b: &Generated) -> Generated {
     Generated { features: [a.features[0][..f].to_vec(), b.features[1][..f].to_vec()], state: [a.state[0], state_at(root, yo + turn)] }
 }
 
+/// Person 2's joints as person 1 sees them, frame by frame: relative to person 1's root and
+/// turned into its heading.
+fn partner_joints_seen(pair: &Generated) -> Vec<[DVec3; crate::motion::skeleton::NUM_JOINTS]> {
+    let track = features::root_track(&pair.features[0], &pair.state[0]);
+    let partner = features::decode(&pair.features[1], &pair.state[1]);
+    track.iter().zip(&partner).map(|((root, yaw), pose)| pose.map(|j| DQuat::from_rotation_y(-yaw) * (j - *root))).collect()
+}
+
+/// How far a mismatched partner is from the true one, as person 1 sees them: the mean distance
+/// between their joints over the frames both pairs have (metres). `truth` and `mismatched`
+/// share person 1.
+pub fn partner_gap(truth: &Generated, mismatched: &Generated) -> f64 {
+    let (a, b) = (partner_joints_seen(truth), partner_joints_seen(mismatched));
+    let n = a.len().min(b.len());
+    let total: f64 = a[..n].iter().zip(&b[..n]).map(|(p, q)| p.iter().zip(q).map(|(x, y)| (*x - *y).length()).sum::<f64>()).sum();
+    total / (n * crate::motion::skeleton::NUM_JOINTS).max(1) as f64
+}
+
+/// The least [`partner_gap`] of a mismatch: closer than this, the "mismatched" partner is the
+/// true one within a tenth of a metre per joint (a receiver who stands still, shifted in time;
+/// a same-class partner who did the same; two persons facing each other squarely, their
+/// placements swapped), and calling it false would teach the evaluator to doubt true pairs. Measured on the default set's training split,
+/// the median shift gap is 0.03-0.06 m for point finger, take a photo, shoot with gun, touch
+/// pocket and pat on back, and 0.1-1.2 m elsewhere; same-class partners are 0.16 m apart or more
+/// in 90% of draws.
+pub const MIN_PARTNER_GAP: f64 = 0.1;
+
 /// The mismatch `kind` made from example `i` (with random choices from `r`); None when that
 /// kind does not apply (a pair too short to shift, a symmetric class for a placement swap, a
-/// class with no other sample).
+/// class with no other sample, a partner closer than [`MIN_PARTNER_GAP`] to the true one).
 pub fn mismatch(examples: &[Example], by_class: &[Vec<usize>], i: usize, kind: Mismatch, r: &mut SplitMix) -> Option<Generated> {
     let e = &examples[i];
     // Which person plays "person 2" is drawn, so both slots get mismatched.
     let pair = if r.unit() < 0.5 { swapped(&e.pair) } else { e.pair.clone() };
-    match kind {
+    // The mismatch, and the true pair over the same frames of person 1.
+    let (made, truth) = match kind {
         Mismatch::SameClassPartner => {
             let others = &by_class[e.class];
             if others.len() < 2 {
@@ -176,12 +204,17 @@ pub fn mismatch(examples: &[Example], by_class: &[Vec<usize>], i: usize, kind: M
                 j = others[r.below(others.len())];
             }
             let other = if r.unit() < 0.5 { swapped(&examples[j].pair) } else { examples[j].pair.clone() };
-            Some(partner_from(&pair, &other))
+            let made = partner_from(&pair, &other);
+            let truth = cut(&pair, 0, made.features[0].len());
+            (made, truth)
         }
         Mismatch::TimeShifted => {
             // 1 to 2.5 s: shorter shifts of a steady motion (walking side by side) look true.
             let s = 20 + r.below(31) as isize;
-            time_shifted(&pair, if r.unit() < 0.5 { s } else { -s })
+            let shift = if r.unit() < 0.5 { s } else { -s };
+            let made = time_shifted(&pair, shift)?;
+            let truth = cut(&pair, if shift >= 0 { 0 } else { s as usize }, made.features[0].len());
+            (made, truth)
         }
         Mismatch::Replaced => {
             let (mut offset, mut turn) = ((0.0, 0.0), 0.0);
@@ -194,10 +227,15 @@ pub fn mismatch(examples: &[Example], by_class: &[Vec<usize>], i: usize, kind: M
                 let a = (60.0 + 120.0 * r.unit()).to_radians();
                 turn = if r.unit() < 0.5 { a } else { -a };
             }
-            Some(replaced(&pair, offset, turn))
+            // Moved half a metre or turned 60 degrees at least: never the truth.
+            return Some(replaced(&pair, offset, turn));
         }
-        Mismatch::PlacementSwapped => (!e.symmetric).then(|| placement_swapped(&pair)),
-    }
+        // Two persons facing each other squarely swap into the same pair, turned about: the
+        // gap below leaves those out.
+        Mismatch::PlacementSwapped if !e.symmetric => (placement_swapped(&pair), pair),
+        Mismatch::PlacementSwapped => return None,
+    };
+    (partner_gap(&truth, &made) >= MIN_PARTNER_GAP).then_some(made)
 }
 
 /// A true pair as the consistency evaluator is shown it: slots in random order, and half the
