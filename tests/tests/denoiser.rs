@@ -419,6 +419,14 @@ fn train_then_sample_end_to_end() {
     model::sample::run(model::sample::SampleArgs { given_role: "receiver".into(), ..given("given-receiver") }).unwrap();
     let m = meta(&root.join("given-receiver"));
     assert_eq!((m["actor_slot"].as_u64(), m["sentences"][0].as_str()), (Some(1), Some("a person is pushed by the other person")), "{m}");
+    // One person's features [F, 263] with its state [4] beside them work too.
+    let solo = root.join("solo");
+    std::fs::create_dir_all(&solo).unwrap();
+    model::motion::npy::write(&solo.join("features.npy"), &model::motion::npy::Array::new(vec![40, MOTION_DIM], model::motion::features::encode(&model::motion::bvh::load(clip, 20.0).unwrap()[..41]).unwrap().features.concat()).unwrap()).unwrap();
+    model::motion::npy::write(&solo.join("state.npy"), &model::motion::npy::Array::new(vec![STATE_DIM], want.state.to_vec()).unwrap()).unwrap();
+    model::sample::run(model::sample::SampleArgs { given: Some(solo.join("features.npy")), frames: Some(30), ..given("given-features") }).unwrap();
+    assert_eq!(npy("features.npy").shape, vec![2, 12, MOTION_DIM]);
+    assert_eq!(model::motion::npy::read(&root.join("given-features/features.npy")).unwrap().shape, vec![2, 30, MOTION_DIM]);
     let short = root.join("short.npy");
     let poses: Vec<f32> = model::motion::bvh::load(clip, 20.0).unwrap()[..15].iter().flatten().flat_map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
     model::motion::npy::write(&short, &model::motion::npy::Array::new(vec![15, 22, 3], poses).unwrap()).unwrap();

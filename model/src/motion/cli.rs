@@ -165,11 +165,14 @@ fn joints_from_array(a: &npy::Array, name: &str) -> Result<Vec<Vec<Pose>>> {
 }
 
 /// Decodes features [P, F, 263] with their states [P, 4]; `name` and `state_name` are the files.
+/// One person's may also be [F, 263] with its state [4].
 fn decode_features(feats: &npy::Array, state: &npy::Array, name: &str, state_name: &str) -> Result<Vec<Vec<Pose>>> {
-    let [p, f, d] = feats.shape.as_slice() else {
-        bail!("{name}: features must have shape [P, F, 263], found {:?}", feats.shape);
+    let (p, f, d, s) = match (feats.shape.as_slice(), state.shape.as_slice()) {
+        ([p, f, d], s) => (p, f, d, s.to_vec()),
+        ([f, d], [STATE_DIM]) => (&1, f, d, vec![1, STATE_DIM]),
+        _ => bail!("{name}: features must have shape [P, F, 263] (or [F, 263] with a state of [4]), found {:?} with state {:?} in {state_name}", feats.shape, state.shape),
     };
-    if *d != FEATURE_DIM || state.shape != [*p, STATE_DIM] {
+    if *d != FEATURE_DIM || s != [*p, STATE_DIM] {
         bail!("{name}: features {:?} and state {:?} in {state_name} do not match [P, F, 263] and [P, 4]", feats.shape, state.shape);
     }
     let frames: Vec<Vec<FeatureFrame>> = (0..*p)
