@@ -1,8 +1,8 @@
 //! `engine-cli sample`: generate interactions from a trained checkpoint and write them as the
-//! data set layout (`features.npy`, `state.npy`, `joints.npy`), one BVH per person and a GIF
-//! preview captioned with the texts. joints.npy and the BVH files hold the same rigid skeleton
-//! fitted to the decoded positions ([`bvh::rigid_fit`]: constant bone lengths); the decoded
-//! positions themselves are in `joints_raw.npy`.
+//! data set layout (`features.npy`, `state.npy`, `joints.npy`), one BVH per person, a GIF
+//! preview captioned with the texts and a 6-frame PNG filmstrip of it. joints.npy and the BVH
+//! files hold the same rigid skeleton fitted to the decoded positions ([`bvh::rigid_fit`]:
+//! constant bone lengths); the decoded positions themselves are in `joints_raw.npy`.
 //!
 //! With `--given FILE` one person is not generated but taken from a clip (reaction generation):
 //! its motion is held fixed while the other is sampled ([`Inpaint`]), and the pair is placed back
@@ -439,5 +439,6 @@ fn write_sample(dir: &Path, g: &Generated, k: usize, captions: &[String; 2], act
     dataset::write_json(&dir.join("meta.json"), &meta)?;
     let captions = captions.iter().enumerate().map(|(p, c)| if given == Some(p) { format!("{c} (given)") } else { c.clone() }).collect();
     let scene = render::Scene { persons, captions, title: format!("generated {k}"), given };
-    render::write_gif(&scene, &dir.join("preview.gif"))
+    render::write_gif(&scene, &dir.join("preview.gif"))?;
+    render::write_filmstrip(&scene, &dir.join("preview.png"))
 }

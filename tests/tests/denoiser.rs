@@ -364,7 +364,7 @@ fn train_then_sample_end_to_end() {
 
     let out = root.join("sample");
     model::sample::run(sample_args(&run, &out)).unwrap();
-    for f in ["joints.npy", "joints_raw.npy", "features.npy", "state.npy", "person1.bvh", "person2.bvh", "preview.gif"] {
+    for f in ["joints.npy", "joints_raw.npy", "features.npy", "state.npy", "person1.bvh", "person2.bvh", "preview.gif", "preview.png"] {
         assert!(out.join(f).is_file(), "sample did not write {f}");
     }
     let joints = model::motion::npy::read(&out.join("joints.npy")).unwrap();
