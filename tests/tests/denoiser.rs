@@ -535,18 +535,23 @@ fn sampling_reads_nothing_back_and_allocates_nothing_once_warm_on_gpu() {
     let x = inputs(Arch::Twin, 2, 6, vec![6; 4], 51);
     let text = x.text(&dev);
     let diff = Diffusion::new(&dev);
-    let run = |steps: usize| {
-        let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler: Sampler::Ddpm, text: &text, guidance: None, stop_after: Some(steps), given: None };
-        diffusion::sample(&m, &diff, &req, |_, _| {}).0.to_vec()
-    };
-    run(3);
-    let before = g.stats();
-    run(8);
-    let after = g.stats();
-    assert_eq!(after.buffers_created, before.buffers_created, "sampling allocated new buffers once warm");
-    // One submit per STEPS_PER_SUBMIT steps plus the final read: a read inside the loop would add more.
-    let submits = after.submits - before.submits;
-    assert!(submits <= (8 / diffusion::STEPS_PER_SUBMIT + 1) as u64, "{submits} submits for 8 steps");
+    // And with a person held fixed (reaction generation, two passes a step).
+    let held = diffusion::Inpaint::new(&dev, dev.tensor(&[4, 6, MOTION_DIM], &random(4 * 6 * MOTION_DIM, 52, 1.0)), &[true, false, false, true], &[6; 4], 2);
+    for given in [None, Some(&held)] {
+        let run = |steps: usize| {
+            let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler: Sampler::Ddpm, text: &text, guidance: None, stop_after: Some(steps), given };
+            diffusion::sample(&m, &diff, &req, |_, _| {}).0.to_vec()
+        };
+        run(3);
+        let before = g.stats();
+        run(8);
+        let after = g.stats();
+        let what = if given.is_some() { "inpainting" } else { "sampling" };
+        assert_eq!(after.buffers_created, before.buffers_created, "{what} allocated new buffers once warm");
+        // One submit per STEPS_PER_SUBMIT steps plus the final read: a read inside the loop would add more.
+        let submits = after.submits - before.submits;
+        assert!(submits <= (8 / diffusion::STEPS_PER_SUBMIT + 1) as u64, "{what}: {submits} submits for 8 steps");
+    }
 }
 
 #[test]
