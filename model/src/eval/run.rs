@@ -259,18 +259,11 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
     }
     let manifest = dataset::read_manifest(&args.data)?;
     let split = args.split.as_str();
-    let mut test = load_examples(&args.data, &manifest, split)?;
-    let mut actors = actor_slots(&manifest, split, &test, args.labels.as_deref())?;
-    let mut test_entries: Vec<_> = manifest.samples.iter().filter(|e| e.split == split).collect();
-    if args.given.is_some() {
-        // Completions need a role to hold: the asymmetric items with a known actor.
-        let keep: Vec<bool> = actors.iter().map(|a| a.is_some()).collect();
-        let mut k = keep.iter();
-        test.retain(|_| *k.next().unwrap());
-        let mut k = keep.iter();
-        test_entries.retain(|_| *k.next().unwrap());
-        actors.retain(|a| a.is_some());
-    }
+    let examples = load_examples(&args.data, &manifest, split)?;
+    let slots = actor_slots(&manifest, split, &examples, args.labels.as_deref())?;
+    let entries = manifest.samples.iter().filter(|e| e.split == split);
+    // Completions need a role to hold: the asymmetric items with a known actor.
+    let (test, (test_entries, actors)): (Vec<_>, (Vec<_>, Vec<_>)) = examples.into_iter().zip(entries.zip(slots)).filter(|(_, (_, a))| args.given.is_none() || a.is_some()).unzip();
     if test.len() < 4 {
         bail!("{}: the {split} split has {} samples; the metrics need at least 4", args.data.display(), test.len());
     }
