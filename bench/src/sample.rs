@@ -30,6 +30,13 @@ pub struct Args {
     measure: usize,
     #[arg(long, default_value = "both", value_parser = crate::BACKENDS)]
     backend: String,
+    /// Classifier-free guidance at this scale: both branches run every step, as one batch, and
+    /// the FLOP count (the same formula) counts both.
+    #[arg(long)]
+    guidance: Option<f32>,
+    /// Also list the time per op of the timed steps (CPU backend).
+    #[arg(long)]
+    profile: bool,
 }
 
 /// Multiply-adds ×2 of one denoiser pass: every Linear and both attention products (text
@@ -62,8 +69,10 @@ pub fn run(args: &Args) -> Result<(), String> {
     let total = diffusion::timesteps(sampler).len();
     let measure = if args.measure == 0 { total } else { args.measure.min(total) };
     let (b, f, l) = (args.count, args.frames, args.tokens);
-    let flops = forward_flops(&cfg, arch, b, f, l);
-    println!("sampling: {arch} {}, {b} interaction(s) x {f} frames, {total} steps ({measure} timed), {:.2} GFLOP per step", cfg.name, flops / 1e9);
+    let branches = if args.guidance.is_some() { 2 } else { 1 };
+    let flops = forward_flops(&cfg, arch, branches * b, f, l);
+    let guided = args.guidance.map_or(String::new(), |s| format!(", guidance {s} (both branches counted)"));
+    println!("sampling: {arch} {}, {b} interaction(s) x {f} frames, {total} steps ({measure} timed){guided}, {:.2} GFLOP per step", cfg.name, flops / 1e9);
     let mut results = Vec::new();
     for backend in backends {
         let dev = match Device::open(backend) {
@@ -81,16 +90,29 @@ pub fn run(args: &Args) -> Result<(), String> {
         let diff = Diffusion::new(&dev);
         let run = |steps: usize| {
             let lengths = vec![f; b];
-            let req = Request { lengths: &lengths, seed: 1, first: 0, sampler, text: &text, guidance: None, stop_after: Some(steps), given: None };
+            let req = Request { lengths: &lengths, seed: 1, first: 0, sampler, text: &text, guidance: args.guidance, stop_after: Some(steps), given: None };
             let (m, _) = diffusion::sample(&model, &diff, &req, |_, _| {});
             let _ = m.to_vec();
         };
         // Warm-up: pipelines compile and the buffer pool fills.
         run(1);
         let d0 = dev.as_gpu().map(|g| g.stats().dispatches);
+        if args.profile {
+            engine::trace::start_ops();
+        }
         let start = Instant::now();
         run(measure);
         let secs = start.elapsed().as_secs_f64();
+        if args.profile {
+            let ops = engine::trace::take_ops();
+            println!("      time per op over the {measure} timed steps (wall time of each call):");
+            for o in ops {
+                println!("      {:<24} {:>6} calls {:>9.3} ms/step {:>5.1}%", o.name, o.calls, o.seconds * 1e3 / measure as f64, 100.0 * o.seconds / secs);
+            }
+            engine::trace::start();
+            run(1);
+            profile_matmuls(&dev, &engine::trace::take());
+        }
         let per_step = secs / measure as f64;
         let dispatches = dev.as_gpu().map(|g| (g.stats().dispatches - d0.unwrap()) as f64 / measure as f64);
         println!(
@@ -103,7 +125,7 @@ pub fn run(args: &Args) -> Result<(), String> {
             dev.describe()
         );
         // The matmul bench's figure at this model's main shape, measured here for the ratio.
-        let rows = 2 * b * (f + 1);
+        let rows = 2 * branches * b * (f + 1);
         let a = dev.tensor(&[rows, cfg.d], &vec![0.5; rows * cfg.d]);
         let w = dev.tensor(&[cfg.d, 2 * cfg.ff], &vec![0.25; cfg.d * 2 * cfg.ff]);
         let _ = dev.matmul(&a, &w, Default::default()).to_vec();
@@ -121,4 +143,35 @@ pub fn run(args: &Args) -> Result<(), String> {
         println!("gpu/cpu time ratio {:.2}", g / c);
     }
     Ok(())
+}
+
+/// Each distinct matmul shape of one step (recorded with the text encoding that precedes it),
+/// replayed alone on zeros: how fast the products themselves run at the sampler's shapes.
+fn profile_matmuls(dev: &Device, calls: &[engine::trace::MatmulCall]) {
+    let mut shapes: Vec<(&engine::trace::MatmulCall, usize)> = Vec::new();
+    for c in calls {
+        match shapes.iter_mut().find(|(s, _)| *s == c) {
+            Some((_, n)) => *n += 1,
+            None => shapes.push((c, 1)),
+        }
+    }
+    println!("      matmul shapes of one step with the text encoding (each replayed alone):");
+    for (c, n) in shapes {
+        let (a, b) = (dev.zeros(&c.a), dev.zeros(&c.b));
+        let cols = if c.tb { c.b[c.b.len() - 2] } else { c.b[c.b.len() - 1] };
+        let bias = c.bias.then(|| dev.zeros(&[cols]));
+        let opt = engine::ops::matmul::Matmul { ta: c.ta, tb: c.tb, bias: bias.as_ref() };
+        let _ = dev.matmul(&a, &b, opt).to_vec();
+        let reps = 200;
+        let t0 = Instant::now();
+        for _ in 0..reps {
+            drop(dev.matmul(&a, &b, opt));
+        }
+        dev.sync();
+        let secs = t0.elapsed().as_secs_f64() / reps as f64;
+        let rows: usize = c.a[..c.a.len() - 1].iter().product();
+        let inner = if c.ta { c.a[c.a.len() - 2] } else { c.a[c.a.len() - 1] };
+        let flops = 2.0 * (rows * inner * cols) as f64;
+        println!("      {:>3} x {:?}{} {:?}{}{}: {:>7.1} us, {:>6.1} GFLOP/s", n, c.a, if c.ta { "T" } else { "" }, c.b, if c.tb { "T" } else { "" }, if c.bias { " +bias" } else { "" }, secs * 1e6, flops / secs / 1e9);
+    }
 }

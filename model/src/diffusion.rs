@@ -3,10 +3,10 @@
 //! x_0. The network predicts the noise (eq. 4) or, for configs narrower than the features, x_0
 //! ([`Target`]); the samplers take either. The training loss and the DDPM / DDIM samplers with
 //! optional classifier-free guidance. The sampler's state stays on the device: noise comes from
-//! the device RNG inside `ddpm_step`, nothing is read back until the end.
+//! the device RNG inside `sampler_update`, nothing is read back until the end.
 
 use crate::denoiser::{Denoiser, Masks, Prepared, SplitMix, Target, TextBatch, TextContext, MOTION_DIM, STATE_DIM};
-use engine::ops::ddpm::Schedule;
+use engine::ops::ddpm::{Schedule, Update};
 use engine::ops::rng::row_seeds;
 use engine::{Device, Tape, Tensor, Var};
 
@@ -174,8 +174,9 @@ pub struct Request<'a> {
     pub sampler: Sampler,
     /// Texts as the architecture wants them (2·count, or count for `single`).
     pub text: &'a TextBatch,
-    /// Classifier-free guidance: (scale, the all-masked texts).
-    pub guidance: Option<(f32, &'a TextBatch)>,
+    /// Classifier-free guidance at this scale: the unconditional branch (all texts masked) runs
+    /// beside the conditional one, as one batch.
+    pub guidance: Option<f32>,
     /// Stop after this many steps (tests and benchmarks time or compare a prefix).
     pub stop_after: Option<usize>,
     /// Persons held fixed (reaction generation), or none.
@@ -270,41 +271,64 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
     let v = model.params.bind(&tape);
     let prep = model.prepare(&tape, &v);
     let count = req.lengths.len();
-    assert_eq!(req.text.lengths.len(), count * model.arch.texts_per_pair(), "sample: {} texts for {count} interactions", req.text.lengths.len());
+    let per = model.arch.texts_per_pair();
+    assert_eq!(req.text.lengths.len(), count * per, "sample: {} texts for {count} interactions", req.text.lengths.len());
     let frames = req.frames();
-    let cond = model.encode_text(&tape, &v, req.text);
-    let uncond = req.guidance.map(|(s, t)| (s, model.encode_text(&tape, &v, t)));
-    let seq_lengths: Vec<usize> = req.lengths.iter().chain(req.lengths).copied().collect();
+    // With guidance both branches run as one batch of 2·count interactions laid out per person
+    // (and per text group): [conditional, unconditional], the layout `sampler_update` reads.
+    let branches = if req.guidance.is_some() { 2 } else { 1 };
+    let both;
+    let text = if branches == 2 {
+        both = with_unconditional(dev, req.text, per, count);
+        &both
+    } else {
+        req.text
+    };
+    let text = model.encode_text(&tape, &v, text);
+    let seq_lengths: Vec<usize> = (0..2 * branches).flat_map(|_| req.lengths.iter().copied()).collect();
     let masks = model.masks(dev, &seq_lengths, frames);
+    // Person p's rows of x, once per branch.
+    let duplicate = (branches == 2).then(|| dev.ids(&(0..2 * branches * count).map(|r| ((r / (branches * count)) * count + r % count) as u32).collect::<Vec<_>>()));
+    let branch_rows = |x: &Tensor| match &duplicate {
+        Some(ids) => {
+            let width = x.numel() / x.shape()[0];
+            let mut shape = x.shape().to_vec();
+            shape[0] *= 2;
+            dev.gather_rows(&x.reshape(&[x.shape()[0], width]), ids).reshape(&shape)
+        }
+        None => x.clone(),
+    };
     // The timestep features are sliced from the device table per step (no upload in the loop).
     let sin = tape.constant(model.time_table());
-    let denoise = |xm: &Tensor, xs: &Tensor, t: usize| -> (Tensor, Tensor) {
+    let predict = |xm: &Tensor, xs: &Tensor, t: usize| -> (Tensor, Tensor) {
         let time = tape.slice(&sin, 0, t, 1);
-        let eps = |text: &TextContext| -> (Tensor, Tensor) {
-            let (m, s) = model.forward(&tape, &v, &prep, &tape.constant(xm), &tape.constant(xs), &time, &masks, text);
-            (m.value().clone(), s.value().clone())
-        };
-        let (em, es) = eps(&cond);
-        match &uncond {
-            // p_u + s (p_c - p_u), the same for either target (both are linear in x_t's noise).
-            Some((scale, un)) => {
-                let (um, us) = eps(un);
-                (dev.add(&dev.scale(&em, *scale), &dev.scale(&um, 1.0 - scale)), dev.add(&dev.scale(&es, *scale), &dev.scale(&us, 1.0 - scale)))
-            }
-            None => (em, es),
-        }
+        let (m, s) = model.forward(&tape, &v, &prep, &tape.constant(&branch_rows(xm)), &tape.constant(&branch_rows(xs)), &time, &masks, &text);
+        (m.value().clone(), s.value().clone())
     };
     let seeds: Vec<u64> = (0..2).flat_map(|p| (0..count as u64).map(move |k| noise_seed(req.seed, req.first + k, p))).collect();
-    run_sampler(dev, diff, &seeds, frames, req.sampler, model.cfg.target, req.stop_after, req.given, denoise, progress)
+    run_sampler(dev, diff, &seeds, frames, req.sampler, model.cfg.target, req.guidance, req.stop_after, req.given, predict, progress)
+}
+
+/// `text` ([groups·count] texts, group-major) with an all-masked copy of each group after it:
+/// [groups, 2, count] texts, the unconditional branch of classifier-free guidance. The masked
+/// texts keep the token length so that both branches form one batch; with no valid token their
+/// values never count.
+fn with_unconditional(dev: &Device, text: &TextBatch, groups: usize, count: usize) -> TextBatch {
+    let (l, width) = (text.tokens.shape()[1], text.tokens.shape()[2]);
+    let masked = dev.zeros(&[count, l, width]);
+    let parts: Vec<Tensor> = (0..groups).flat_map(|g| [dev.slice(&text.tokens, 0, g * count, count), masked.clone()]).collect();
+    let lengths = (0..groups).flat_map(|g| text.lengths[g * count..(g + 1) * count].iter().copied().chain(std::iter::repeat_n(0, count))).collect();
+    TextBatch { tokens: dev.concat(&parts.iter().collect::<Vec<_>>(), 0), lengths }
 }
 
 /// The sampling loop around any predictor `predict(x_motion, x_state, t)` of `target` for one
 /// sequence per noise seed (see [`noise_seed`]): x_T from the device RNG (streams 0 and 1), then
 /// DDPM steps (noise streams 2 + 2t and 3 + 2t) or DDIM steps, holding the rows of `given` fixed.
-/// Frame j of a sequence draws the same noise whatever the padding, the batch size or the other
-/// sequences.
+/// With `guidance` the predictor returns both branches, [person, conditional | unconditional,
+/// sequences/2, ..], mixed as p_u + s (p_c - p_u) inside the update. Frame j of a sequence draws
+/// the same noise whatever the padding, the batch size or the other sequences.
 #[allow(clippy::too_many_arguments)]
-pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize, sampler: Sampler, target: Target, stop_after: Option<usize>, given: Option<&Inpaint>, predict: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
+pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize, sampler: Sampler, target: Target, guidance: Option<f32>, stop_after: Option<usize>, given: Option<&Inpaint>, predict: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
     let seqs = seeds.len();
     let seeds = row_seeds(dev, seeds);
     let mut xm = dev.randn_rows(&[seqs, frames, MOTION_DIM], &seeds, 0);
@@ -318,31 +342,18 @@ pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize,
         xm = g.hold(dev, &xm, abar(ts.first().copied()), &seeds, pass_stream(ts[0], 0, 5));
     }
     let passes = given.map_or(1, |g| g.passes);
+    let branches = if guidance.is_some() { 2 } else { 1 };
     for (i, &t) in ts.iter().take(run).enumerate() {
         let prev = ts.get(i + 1).copied();
+        let (a, b, sigma) = step_coefficients(&diff.schedule, sampler, t, prev, target);
+        // p_u + s (p_c - p_u) = s p_c + (1 - s) p_u, the same for either target (both are linear in x_t's noise).
+        let w = guidance.map_or([b, 0.0], |s| [b * s as f64, b * (1.0 - s as f64)]).map(|w| w as f32);
         for pass in 0..passes {
             let (pm, ps) = predict(&xm, &xs, t);
-            match sampler {
-                Sampler::Ddpm => {
-                    // The DDPM kernel takes the noise: from x_0, eps = (x_t - sqrt(abar) x_0) / sqrt(1 - abar).
-                    let (em, es) = match target {
-                        Target::Eps => (pm, ps),
-                        Target::X0 => {
-                            let ab = diff.schedule.alphas_cumprod[t];
-                            let (a, b) = ((1.0 / (1.0 - ab).sqrt()) as f32, (-(ab / (1.0 - ab)).sqrt()) as f32);
-                            (mix(&xm, a, &pm, b), mix(&xs, a, &ps, b))
-                        }
-                    };
-                    let (sm, ss) = if pass == 0 { (2 + 2 * t as u32, 3 + 2 * t as u32) } else { (pass_stream(t, pass, 0), pass_stream(t, pass, 1)) };
-                    xm = dev.ddpm_step(&xm, &em, &diff.table, t, &seeds, sm);
-                    xs = dev.ddpm_step(&xs, &es, &diff.table, t, &seeds, ss);
-                }
-                Sampler::Ddim { .. } => {
-                    let (a, b) = ddim_coefficients(&diff.schedule, t, prev, target);
-                    xm = mix(&xm, a, &pm, b);
-                    xs = mix(&xs, a, &ps, b);
-                }
-            }
+            let (sm, ss) = if pass == 0 { (2 + 2 * t as u32, 3 + 2 * t as u32) } else { (pass_stream(t, pass, 0), pass_stream(t, pass, 1)) };
+            let update = |stream: u32| Update { a: a as f32, w, sigma: sigma as f32, stream };
+            xm = dev.sampler_update(&xm, &pm, branches, 2, update(sm), &seeds);
+            xs = dev.sampler_update(&xs, &ps, branches, 2, update(ss), &seeds);
             let Some(g) = given else { continue };
             // The step reached `prev` (None: x_0, after t = 0 or DDIM's last step).
             xm = g.hold(dev, &xm, abar(prev), &seeds, pass_stream(t, pass, 2));
@@ -363,11 +374,35 @@ pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize,
     (xm, xs)
 }
 
+/// One sampler step from t to `prev` (None: to x_0) as x_prev = a x_t + b p + sigma z, p the
+/// prediction of `target`, z standard normal:
+/// DDPM: x_prev = (x_t - b_t / sqrt(1 - abar_t) eps) / sqrt(a_t) + sigma_t z (sigma_t the fixed
+/// small variance, 0 at t = 0), with eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t) for x0;
+/// DDIM: see [`ddim_coefficients`] (sigma 0).
+pub fn step_coefficients(s: &Schedule, sampler: Sampler, t: usize, prev: Option<usize>, target: Target) -> (f64, f64, f64) {
+    match sampler {
+        Sampler::Ddim { .. } => {
+            let (a, b) = ddim_coefficients(s, t, prev, target);
+            (a, b, 0.0)
+        }
+        Sampler::Ddpm => {
+            let (beta, ab) = (s.betas[t], s.alphas_cumprod[t]);
+            let ab_prev = if t == 0 { 1.0 } else { s.alphas_cumprod[t - 1] };
+            let sigma = (beta * (1.0 - ab_prev) / (1.0 - ab)).sqrt();
+            let (c2, c3) = (beta / (1.0 - ab).sqrt(), 1.0 / (1.0 - beta).sqrt());
+            match target {
+                Target::Eps => (c3, -c3 * c2, sigma),
+                Target::X0 => (c3 * (1.0 - c2 / (1.0 - ab).sqrt()), c3 * c2 * ab.sqrt() / (1.0 - ab).sqrt(), sigma),
+            }
+        }
+    }
+}
+
 /// DDIM (eta = 0) from t to `prev` (None: to x_0) as x_prev = a x_t + b p, p the prediction of
 /// `target`: x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps, where
 /// eps: x0 = (x_t - sqrt(1 - abar_t) eps) / sqrt(abar_t);
 /// x0:  eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t).
-pub fn ddim_coefficients(s: &Schedule, t: usize, prev: Option<usize>, target: Target) -> (f32, f32) {
+pub fn ddim_coefficients(s: &Schedule, t: usize, prev: Option<usize>, target: Target) -> (f64, f64) {
     let ab = s.alphas_cumprod[t];
     let ab_prev = prev.map_or(1.0, |p| s.alphas_cumprod[p]);
     let (a, b) = match target {
@@ -380,5 +415,5 @@ pub fn ddim_coefficients(s: &Schedule, t: usize, prev: Option<usize>, target: Ta
             (a, ab_prev.sqrt() - a * ab.sqrt())
         }
     };
-    (a as f32, b as f32)
+    (a, b)
 }

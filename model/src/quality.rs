@@ -264,7 +264,7 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
     let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
     let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
     model.check_batch(&dev, 1, longest, text_len, "--batch")?;
-    let batch = args.sampling.batch.min(model.max_batch(&dev, longest, text_len));
+    let batch = args.sampling.batch.min(sample::batch_that_fits(&model, &dev, longest, text_len, args.sampling.guidance).max(1));
     let opts = Options { seed: args.sampling.seed, sampler, guidance: args.sampling.guidance, batch, passes: 1 };
     let out: Vec<Generated> = sample::generate(&model, &diff, &norm, &wanted, &opts)?;
     let generated: Vec<(usize, One)> = chosen.iter().zip(&out).map(|(&i, g)| (test[i].class_id, measure(&g.features, &g.state))).collect();

@@ -231,9 +231,9 @@ pub fn run(args: SampleArgs) -> Result<()> {
     // As many interactions per sampler run as the device's binding limit allows; the results
     // do not depend on the split.
     let text_len = enc.lengths.iter().copied().max().unwrap_or(0);
-    let fits = model.max_batch(&dev, frames, text_len);
+    let fits = batch_that_fits(&model, &dev, frames, text_len, args.guidance);
     if fits == 0 {
-        model.check_batch(&dev, 1, frames, text_len, "--count")?;
+        model.check_batch(&dev, branches(args.guidance), frames, text_len, "--count")?;
     }
     let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch: args.count.min(fits.max(1)), passes: args.resample as usize };
 
@@ -341,6 +341,16 @@ impl Generated {
     }
 }
 
+/// Prediction branches per interaction: 2 with classifier-free guidance (run as one batch).
+fn branches(guidance: Option<f32>) -> usize {
+    if guidance.is_some() { 2 } else { 1 }
+}
+
+/// The most interactions one sampler run takes on `dev` (guidance doubles the batch).
+pub fn batch_that_fits(model: &Denoiser, dev: &Device, frames: usize, text_len: usize, guidance: Option<f32>) -> usize {
+    model.max_batch(dev, frames, text_len) / branches(guidance)
+}
+
 /// Samples every wanted interaction (interaction k's noise depends only on (seed, k)), in
 /// batches of `opts.batch`, with a progress bar over all steps.
 pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted], opts: &Options) -> Result<Vec<Generated>> {
@@ -356,11 +366,10 @@ pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted
         // Text k of every interaction, person 1 first.
         let per_seq: Vec<Option<&SentenceFeatures>> = (0..per).flat_map(|k| chunk.iter().map(move |w| Some(w.texts[k]))).collect();
         let text = text_batch(dev, &per_seq);
-        let empty = text_batch(dev, &vec![None; per_seq.len()]);
         let lengths: Vec<usize> = chunk.iter().map(|w| w.frames).collect();
         let first = (bi * opts.batch.max(1)) as u64;
         let inpaint = held_rows(model, norm, chunk, opts.passes)?;
-        let req = Request { lengths: &lengths, seed: opts.seed, first, sampler: opts.sampler, text: &text, guidance: opts.guidance.map(|g| (g, &empty)), stop_after: None, given: inpaint.as_ref() };
+        let req = Request { lengths: &lengths, seed: opts.seed, first, sampler: opts.sampler, text: &text, guidance: opts.guidance, stop_after: None, given: inpaint.as_ref() };
         let (xm, xs) = diffusion::sample(model, diff, &req, |done, _| bar.set_position((bi * steps + done) as u64));
         let (motion, state) = (xm.to_vec(), xs.to_vec());
         let f = req.frames();

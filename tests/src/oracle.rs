@@ -545,6 +545,33 @@ pub fn ddpm_step(x: &[f32], eps: &[f32], t: usize, seeds: &[u64], stream: u32) -
         .collect()
 }
 
+/// eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t): the noise an x_0 prediction implies.
+pub fn eps_from_x0(x: &[f32], x0: &[f32], t: usize) -> Vec<f32> {
+    let ab = schedule(t).1;
+    x.iter().zip(x0).map(|(&x, &p)| ((x as f64 - ab.sqrt() * p as f64) / (1.0 - ab).sqrt()) as f32).collect()
+}
+
+/// x' = a x + w_0 p_0 + w_1 p_1 + sigma z with the predictions laid out [groups, branches,
+/// rows/groups, ..] (x: [rows, ..]) and z as in [`ddpm_step`] (none when sigma = 0).
+#[allow(clippy::too_many_arguments)]
+pub fn sampler_update(x: &[f32], pred: &[f32], branches: usize, groups: usize, a: f64, w: [f64; 2], sigma: f64, seeds: &[u64], stream: u32) -> Vec<f64> {
+    let (per_row, per_group) = (x.len() / seeds.len(), x.len() / groups);
+    (0..x.len())
+        .map(|i| {
+            let (g, j) = (i / per_group, i % per_group);
+            let p = |k: usize| pred[(g * branches + k) * per_group + j] as f64;
+            let mut v = a * x[i] as f64 + w[0] * p(0);
+            if branches == 2 {
+                v += w[1] * p(1);
+            }
+            if sigma != 0.0 {
+                v += sigma * normal((i % per_row) as u32, stream, seeds[i / per_row]);
+            }
+            v
+        })
+        .collect()
+}
+
 /// x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) eps with t = ts[s] for sequence s (leading axis).
 pub fn q_sample(x0: &[f32], eps: &[f32], ts: &[u32]) -> Vec<f64> {
     let per = x0.len() / ts.len().max(1);

@@ -3,7 +3,7 @@
 //! (the zero-initialised outputs included) is set to seeded random values first, so that no
 //! output layer makes a check pass trivially.
 
-use duet_tests::{assert_close, cpu, gpu, random};
+use duet_tests::{assert_close, cpu, gpu, random, test_device};
 use engine::{Device, Tape};
 use model::denoiser::{Arch, Config, Denoiser, Target, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
 use model::diffusion::{self, Clean, Diffusion, LossWeights, Request, Sampler};
@@ -208,9 +208,8 @@ fn sample_steps(dev: &Device, sampler: Sampler, steps: usize, guidance: bool) ->
     let m = tiny(dev, Arch::Twin);
     let x = inputs(Arch::Twin, 2, 6, vec![6; 4], 51);
     let text = x.text(dev);
-    let empty = TextBatch { tokens: dev.zeros(&[4, 1, TEXT_IN]), lengths: vec![0; 4] };
     let diff = Diffusion::new(dev);
-    let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler, text: &text, guidance: guidance.then_some((2.5, &empty)), stop_after: Some(steps), given: None };
+    let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler, text: &text, guidance: guidance.then_some(2.5), stop_after: Some(steps), given: None };
     let (xm, xs) = diffusion::sample(&m, &diff, &req, |_, _| {});
     (xm.to_vec(), xs.to_vec())
 }
@@ -224,6 +223,45 @@ fn ddpm_sampler_matches_the_cpu_on_gpu() {
         assert_close(&format!("{sampler:?} guidance {guidance} state"), &gs, &cs, 1e-6, 1e-4);
     }
 }
+
+fn guidance_as_one_batch_is_the_mix_of_two_passes(dev: &Device) {
+    // `sample` runs both branches as one batch; a predictor that runs the conditional and the
+    // all-masked text apart and mixes them by hand must give the same steps, for every
+    // architecture's text and person layout, unequal lengths included.
+    for arch in ARCHS {
+        let m = tiny(dev, arch);
+        let x = inputs(arch, 2, 6, vec![6, 4, 6, 3], 31);
+        let lengths = [6, 4];
+        let text = x.text(dev);
+        let masked = TextBatch { tokens: dev.zeros(text.tokens.shape()), lengths: vec![0; text.lengths.len()] };
+        let diff = Diffusion::new(dev);
+        let (sampler, scale) = (Sampler::Ddim { steps: 20 }, 2.5f32);
+        let req = Request { lengths: &lengths, seed: 3, first: 0, sampler, text: &text, guidance: Some(scale), stop_after: Some(3), given: None };
+        let (gm, gs) = diffusion::sample(&m, &diff, &req, |_, _| {});
+
+        let tape = Tape::no_grad(dev);
+        let v = m.params.bind(&tape);
+        let prep = m.prepare(&tape, &v);
+        let (cond, uncond) = (m.encode_text(&tape, &v, &text), m.encode_text(&tape, &v, &masked));
+        let masks = m.masks(dev, &[6, 4, 6, 4], 6);
+        let sin = tape.constant(m.time_table());
+        let mixed = |xm: &engine::Tensor, xs: &engine::Tensor, t: usize| {
+            let time = tape.slice(&sin, 0, t, 1);
+            let run = |ctx| m.forward(&tape, &v, &prep, &tape.constant(xm), &tape.constant(xs), &time, &masks, ctx);
+            let ((cm, cs), (um, us)) = (run(&cond), run(&uncond));
+            let mix = |c: &engine::Var, u: &engine::Var| dev.add(&dev.scale(c.value(), scale), &dev.scale(u.value(), 1.0 - scale));
+            (mix(&cm, &um), mix(&cs, &us))
+        };
+        let seeds: Vec<u64> = (0..2).flat_map(|p| (0..2).map(move |k| diffusion::noise_seed(3, k, p))).collect();
+        let (wm, ws) = diffusion::run_sampler(dev, &diff, &seeds, 6, sampler, m.cfg.target, None, Some(3), None, mixed, |_, _| {});
+        assert_close(&format!("{} {arch} guided motion", dev.describe()), &gm.to_vec(), &wm.to_vec(), 1e-5, 1e-4);
+        assert_close(&format!("{} {arch} guided state", dev.describe()), &gs.to_vec(), &ws.to_vec(), 1e-5, 1e-4);
+        // Guidance changes the result (the masked branch is not the conditional one).
+        let plain = Request { guidance: None, ..req };
+        assert!(diffusion::sample(&m, &diff, &plain, |_, _| {}).0.to_vec().iter().zip(gm.to_vec()).any(|(a, b)| (a - b).abs() > 1e-3), "{arch}: guidance had no effect");
+    }
+}
+test_device!(guidance_as_one_batch_is_the_mix_of_two_passes, guidance_as_one_batch_is_the_mix_of_two_passes_cpu, guidance_as_one_batch_is_the_mix_of_two_passes_gpu);
 
 /// A tiny model (predicting `target`) whose every parameter is zero: its network predicts zero.
 fn zero_tiny(dev: &Device, target: Target) -> Denoiser {
@@ -516,8 +554,8 @@ fn samplers_recover_the_data_with_an_oracle_denoiser() {
     for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 50 }] {
         for target in [Target::Eps, Target::X0] {
             let (m, s) = match target {
-                Target::Eps => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, None, eps_oracle, |_, _| {}),
-                Target::X0 => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, None, x0_oracle, |_, _| {}),
+                Target::Eps => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, None, None, eps_oracle, |_, _| {}),
+                Target::X0 => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, None, None, x0_oracle, |_, _| {}),
             };
             assert_close(&format!("{sampler:?} {target:?} motion"), &m.to_vec(), &x0m, 1e-3, 1e-3);
             assert_close(&format!("{sampler:?} {target:?} state"), &s.to_vec(), &x0s, 1e-3, 1e-3);

@@ -2,9 +2,11 @@
 //! definitions (pcg4d bit for bit, Box-Muller and the DDPM formulas in f64).
 
 use duet_tests::*;
-use engine::ops::ddpm::Schedule;
+use engine::ops::ddpm::{Schedule, Update};
 use engine::ops::rng::{normal_at, pcg4d, row_seeds};
 use engine::Device;
+use model::denoiser::Target;
+use model::diffusion::{self, Sampler};
 
 fn rng_u32_stream_is_bit_exact(dev: &Device) {
     for (seed, stream) in [(0u64, 0u32), (42, 7), (u64::MAX - 3, 999)] {
@@ -56,20 +58,48 @@ fn schedule_is_as_written() {
     assert!((t[999 * 8] as f64 - s.alphas_cumprod[999].sqrt()).abs() < 1e-9);
 }
 
-fn ddpm_step_matches_the_oracle(dev: &Device) {
+fn sampler_update_matches_the_oracle(dev: &Device) {
+    // Both persons (groups) of 3 interactions, one or two prediction branches, with and
+    // without noise, one seed per row or one for all.
+    let shape = [6, 61, 263];
+    let n: usize = shape.iter().product();
+    let x = random(n, 1, 3.0);
+    for branches in [1, 2] {
+        let pred = random(branches * n, 2, 1.0);
+        let pshape = [branches * 6, 61, 263];
+        for (sigma, seeds) in [(0.3, &[77u64, 78, 1 << 40, 3, 5, 6][..]), (0.2, &[77][..]), (0.0, &[9][..])] {
+            let up = Update { a: 1.01, w: [-0.5, 0.25], sigma, stream: 17 };
+            let got = dev.sampler_update(&dev.tensor(&shape, &x), &dev.tensor(&pshape, &pred), branches, 2, up, &row_seeds(dev, seeds)).to_vec();
+            let want = oracle::sampler_update(&x, &pred, branches, 2, 1.01, [-0.5, 0.25], sigma as f64, seeds, 17);
+            assert_oracle(&format!("{} sampler_update, {branches} branch(es), sigma {sigma}, {} seeds", dev.describe(), seeds.len()), &got, &want, 1e-6, 1e-4);
+        }
+    }
+}
+test_device!(sampler_update_matches_the_oracle, sampler_update_matches_the_oracle_cpu, sampler_update_matches_the_oracle_gpu);
+
+fn ddpm_steps_are_the_textbook_update(dev: &Device) {
+    // The coefficients the sampler derives, for a noise and for an x_0 prediction, give
+    // DESIGN.md's reverse step x_{t-1} = (x_t - b_t / sqrt(1 - abar_t) eps) / sqrt(a_t) + sigma_t z.
     let s = Schedule::linear(1000, 1e-4, 0.02);
     let shape = [4, 61, 263];
     let n: usize = shape.iter().product();
     let x = random(n, 1, 3.0);
-    let e = random(n, 2, 1.0);
+    let p = random(n, 2, 1.0);
+    let seeds = [77u64, 78, 1 << 40, 3];
     for t in [999usize, 500, 1, 0] {
-        for seeds in [&[77u64][..], &[77, 78, 1 << 40, 3]] {
-            let got = dev.ddpm_step(&dev.tensor(&shape, &x), &dev.tensor(&shape, &e), &dev.schedule_table(&s), t, &row_seeds(dev, seeds), t as u32).to_vec();
-            assert_oracle(&format!("{} ddpm_step t={t}, {} seeds", dev.describe(), seeds.len()), &got, &oracle::ddpm_step(&x, &e, t, seeds, t as u32), 1e-6, 1e-4);
+        for target in [Target::Eps, Target::X0] {
+            let (a, b, sigma) = diffusion::step_coefficients(&s, Sampler::Ddpm, t, t.checked_sub(1), target);
+            let up = Update { a: a as f32, w: [b as f32, 0.0], sigma: sigma as f32, stream: t as u32 };
+            let got = dev.sampler_update(&dev.tensor(&shape, &x), &dev.tensor(&shape, &p), 1, 2, up, &row_seeds(dev, &seeds)).to_vec();
+            let eps = match target {
+                Target::Eps => p.clone(),
+                Target::X0 => oracle::eps_from_x0(&x, &p, t),
+            };
+            assert_oracle(&format!("{} DDPM step t={t}, {target:?}", dev.describe()), &got, &oracle::ddpm_step(&x, &eps, t, &seeds, t as u32), 1e-5, 1e-4);
         }
     }
 }
-test_device!(ddpm_step_matches_the_oracle, ddpm_step_matches_the_oracle_cpu, ddpm_step_matches_the_oracle_gpu);
+test_device!(ddpm_steps_are_the_textbook_update, ddpm_steps_are_the_textbook_update_cpu, ddpm_steps_are_the_textbook_update_gpu);
 
 fn q_sample_uses_each_sequences_t(dev: &Device) {
     let s = Schedule::linear(1000, 1e-4, 0.02);

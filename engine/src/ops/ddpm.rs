@@ -1,19 +1,38 @@
-//! DDPM on the device: the noise schedule table, the reverse update (noise drawn in the kernel)
-//! and the forward noising with one t per sequence.
+//! DDPM on the device: the noise schedule table, the samplers' update (noise drawn in the
+//! kernel) and the forward noising with one t per sequence.
 
 use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::ops::rng::normal_at;
 use crate::{Device, Ids, Tensor};
 
-/// ddpm.wgsl's `Step`: the update at timestep t, its noise from `stream` under per-row seeds.
+/// The coefficients of one sampler update x' = a·x + w[0]·p_0 + w[1]·p_1 + sigma·z (see
+/// [`Device::sampler_update`]); the host derives them per step from the schedule.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Update {
+    pub a: f32,
+    /// Weight of each prediction branch (the second is unused with one branch).
+    pub w: [f32; 2],
+    /// 0: no noise is drawn.
+    pub sigma: f32,
+    /// The noise stream (as [`Device::randn_rows`] takes it).
+    pub stream: u32,
+}
+
+/// ddpm.wgsl's `Update`.
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct StepParams {
+struct UpdateParams {
     n: u32,
-    t: u32,
-    stream: u32,
     per_row: u32,
+    per_group: u32,
+    branches: u32,
+    stream: u32,
+    a: f32,
+    w0: f32,
+    w1: f32,
+    sigma: f32,
+    _pad: [u32; 3],
 }
 
 /// ddpm.wgsl's `QSample`: one timestep per `per_seq` elements.
@@ -24,12 +43,12 @@ struct QSampleParams {
     per_seq: u32,
 }
 
-const DDPM_STEP: KernelDef = KernelDef {
-    name: "ddpm_step",
+const SAMPLER_UPDATE: KernelDef = KernelDef {
+    name: "sampler_update",
     files: &["rng.wgsl", "ddpm.wgsl"],
-    entry: "ddpm_step",
-    buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite],
-    params: size_of::<StepParams>(),
+    entry: "sampler_update",
+    buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    params: size_of::<UpdateParams>(),
 };
 const Q_SAMPLE: KernelDef = KernelDef {
     name: "q_sample",
@@ -38,7 +57,7 @@ const Q_SAMPLE: KernelDef = KernelDef {
     buffers: &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite],
     params: size_of::<QSampleParams>(),
 };
-pub(crate) const KERNELS: &[&KernelDef] = &[&DDPM_STEP, &Q_SAMPLE];
+pub(crate) const KERNELS: &[&KernelDef] = &[&SAMPLER_UPDATE, &Q_SAMPLE];
 
 /// Columns of the schedule table, per timestep.
 pub const COLUMNS: usize = 8;
@@ -71,7 +90,8 @@ impl Schedule {
         self.betas.len()
     }
 
-    /// [T, 8]: sqrt(abar), sqrt(1 - abar), b / sqrt(1 - abar), 1 / sqrt(a), sigma (fixed small), 0, 0, 0.
+    /// [T, 8]: sqrt(abar), sqrt(1 - abar), b / sqrt(1 - abar), 1 / sqrt(a), sigma (fixed small), 0, 0, 0
+    /// (the device reads the first two; the rest are the reverse step's, for the host).
     pub fn table(&self) -> Vec<f32> {
         let mut t = Vec::with_capacity(self.steps() * COLUMNS);
         for (i, (&b, &ab)) in self.betas.iter().zip(&self.alphas_cumprod).enumerate() {
@@ -106,43 +126,59 @@ impl Device {
         self.gather_rows(table, ts)
     }
 
-    /// The schedule as a device tensor [T, 8] for [`Device::ddpm_step`] and [`Device::q_sample`].
+    /// The schedule as a device tensor [T, 8] for [`Device::q_sample`].
     pub fn schedule_table(&self, s: &Schedule) -> Tensor {
         self.tensor(&[s.steps(), COLUMNS], &s.table())
     }
 
-    /// One reverse step at timestep t: x_{t-1} = (x_t - b_t/sqrt(1-abar_t) eps_hat)/sqrt(a_t) + sigma_t z,
-    /// z = 0 at t = 0, z drawn as [`Device::randn_rows`] draws it with the same `seeds` (one per
-    /// row of x's leading axis, or one for all) and `stream`.
-    pub fn ddpm_step(&self, x: &Tensor, eps: &Tensor, table: &Tensor, t: usize, seeds: &Ids, stream: u32) -> Tensor {
-        let _t = crate::trace::op("ddpm_step");
-        assert_eq!(x.shape(), eps.shape(), "ddpm_step: x {:?} and eps {:?} differ", x.shape(), eps.shape());
-        assert!(t < table.shape()[0], "ddpm_step: t = {t} outside the schedule's {} steps", table.shape()[0]);
+    /// One step of a sampler, every element-wise part of it in one pass:
+    /// x' = a·x + w_0·p_0 + w_1·p_1 + sigma·z. The predictions p_k (noise or x_0; with two
+    /// branches the conditional and unconditional ones of classifier-free guidance) come as one
+    /// tensor [groups, branches, rows/groups, ..] — the layout of a forward pass that ran both
+    /// branches as one batch, persons as groups — and x is [rows, ..]. z is drawn only when
+    /// sigma ≠ 0, as [`Device::randn_rows`] draws it with the same `seeds` (one per row of x's
+    /// leading axis, or one for all) and `u.stream`.
+    pub fn sampler_update(&self, x: &Tensor, pred: &Tensor, branches: usize, groups: usize, up: Update, seeds: &Ids) -> Tensor {
+        let _t = crate::trace::op("sampler_update");
         let n = x.numel();
+        assert!(matches!(branches, 1 | 2), "sampler_update: {branches} prediction branches (1 or 2)");
+        assert!(groups >= 1 && x.shape()[0].is_multiple_of(groups), "sampler_update: {groups} groups for x of shape {:?}", x.shape());
+        assert_eq!(pred.numel(), branches * n, "sampler_update: prediction {:?} for {branches} branch(es) of x {:?}", pred.shape(), x.shape());
         let rows = seeds.len() / 2;
-        assert!(rows >= 1 && n.is_multiple_of(rows), "ddpm_step: {rows} seeds for x of shape {:?}", x.shape());
-        let per_row = n / rows;
+        assert!(rows >= 1 && n.is_multiple_of(rows), "sampler_update: {rows} seeds for x of shape {:?}", x.shape());
+        let (per_row, per_group) = (n / rows, n / groups);
         let out = self.empty(x.shape());
         match self {
             Device::Cpu(_) => {
-                let tab = table.cpu();
-                let row = &tab[t * COLUMNS..(t + 1) * COLUMNS];
-                let (xs, es, sd) = (x.cpu(), eps.cpu(), seeds.cpu());
+                let (xs, ps, sd) = (x.cpu(), pred.cpu(), seeds.cpu());
                 let mut o = out.cpu_mut();
-                for i in 0..n {
-                    let mut v = (xs[i] as f64 - row[2] as f64 * es[i] as f64) * row[3] as f64;
-                    if t > 0 {
-                        let r = i / per_row;
-                        let seed = sd[2 * r] as u64 | (sd[2 * r + 1] as u64) << 32;
-                        v += row[4] as f64 * normal_at((i - r * per_row) as u32, stream, seed) as f64;
+                // Chunks of elements, each cut where a noise row or a group ends.
+                // Pieces of `cut` values never straddle a noise row or a group: a common divisor
+                // of both lengths, at most 4096 so that even one interaction splits over cores.
+                let common = gcd(per_row, per_group);
+                let cut = (1..=common.min(4096)).rev().find(|d| common.is_multiple_of(*d)).unwrap_or(1);
+                crate::cpu::par_units(&mut o, cut, |at, chunk| {
+                    let at = at * cut;
+                    for (c, piece) in chunk.chunks_mut(cut).enumerate() {
+                        let i = at + c * cut;
+                        let (r, g) = (i / per_row, i / per_group);
+                        // Element i of branch k: i + (g·(branches - 1) + k)·per_group.
+                        let p0 = i + g * (branches - 1) * per_group;
+                        let p1 = if branches == 2 { p0 + per_group } else { p0 };
+                        let w1 = if branches == 2 { up.w[1] } else { 0.0 };
+                        let x = &xs[i..i + piece.len()];
+                        combine(piece, up.a, x, up.w[0], &ps[p0..p0 + piece.len()], w1, &ps[p1..p1 + piece.len()]);
+                        if up.sigma != 0.0 {
+                            let seed = sd[2 * r] as u64 | (sd[2 * r + 1] as u64) << 32;
+                            add_noise(piece, up.sigma, i - r * per_row, up.stream, seed);
+                        }
                     }
-                    o[i] = v as f32;
-                }
+                });
             }
             Device::Gpu(g) => {
                 if n > 0 {
-                    let w = StepParams { n: u(n), t: u(t), stream, per_row: u(per_row) };
-                    g.dispatch(&DDPM_STEP, &w, &[x.buf(), eps.buf(), table.buf(), seeds.buf(), out.buf()], groups_for(n, WG));
+                    let w = UpdateParams { n: u(n), per_row: u(per_row), per_group: u(per_group), branches: u(branches), stream: up.stream, a: up.a, w0: up.w[0], w1: if branches == 2 { up.w[1] } else { 0.0 }, sigma: up.sigma, _pad: [0; 3] };
+                    g.dispatch(&SAMPLER_UPDATE, &w, &[x.buf(), pred.buf(), seeds.buf(), out.buf()], groups_for(n, WG));
                 }
             }
         }
@@ -179,4 +215,26 @@ impl Device {
         }
         out
     }
+}
+
+crate::cpu::vectorised! {
+    /// out = a·x + w0·p0 + w1·p1.
+    fn combine(out: &mut [f32], a: f32, x: &[f32], w0: f32, p0: &[f32], w1: f32, p1: &[f32]) {
+        for (((o, &x), &p), &q) in out.iter_mut().zip(x).zip(p0).zip(p1) {
+            *o = a * x + w0 * p + w1 * q;
+        }
+    }
+}
+
+crate::cpu::vectorised! {
+    /// out += sigma·z for counters `at..` of [`normal_at`].
+    fn add_noise(out: &mut [f32], sigma: f32, at: usize, stream: u32, seed: u64) {
+        for (i, o) in out.iter_mut().enumerate() {
+            *o += sigma * normal_at((at + i) as u32, stream, seed);
+        }
+    }
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 { a } else { gcd(b, a % b) }
 }

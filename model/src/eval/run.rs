@@ -320,7 +320,7 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
             let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
             let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
             model.check_batch(&dev, 1, longest, text_len, "--batch")?;
-            let opts = Options { seed, sampler, guidance: args.sampling.guidance, batch: args.sampling.batch.min(model.max_batch(&dev, longest, text_len)), passes: args.resample as usize };
+            let opts = Options { seed, sampler, guidance: args.sampling.guidance, batch: args.sampling.batch.min(sample::batch_that_fits(model, &dev, longest, text_len, args.sampling.guidance).max(1)), passes: args.resample as usize };
             let generated = sample::generate(model, &diff, norm, &wanted, &opts)?;
             let refs: Vec<&Generated> = generated.iter().collect();
             gen_runs[m].push(evals.score(&refs, &a_classes, &a_actors, &reference, seed).0);
