@@ -12,6 +12,11 @@ use engine::{Device, Tape, Tensor, Var};
 
 pub const STEPS: usize = 1000;
 
+/// Rows of the stylization product a sampler computes at once (steps × texts), and the most
+/// steps it covers: enough rows for a compute-bound product, little memory.
+const STYLE_ROWS: usize = 128;
+const MAX_STYLE_STEPS: usize = 32;
+
 /// Sampling steps recorded into one GPU submission.
 pub const STEPS_PER_SUBMIT: usize = 4;
 
@@ -298,11 +303,26 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
         }
         None => x.clone(),
     };
-    // The timestep features are sliced from the device table per step (no upload in the loop).
-    let sin = tape.constant(model.time_table());
+    // The stylization inputs of STYLE_ROWS / S steps at a time, in one product (see
+    // `styles_of_steps`); the timestep features of every step gathered once (no upload in the loop).
+    let order = timesteps(req.sampler);
+    let texts = text.emb.shape()[0];
+    let chunk = (STYLE_ROWS / texts).clamp(1, MAX_STYLE_STEPS);
+    let times = tape.constant(&dev.gather_rows(model.time_table(), &dev.ids(&order.iter().map(|&t| t as u32).collect::<Vec<_>>())));
+    let mut position = vec![0; STEPS];
+    for (i, &t) in order.iter().enumerate() {
+        position[t] = i;
+    }
+    let styles: std::cell::RefCell<Option<(usize, Vec<Var>)>> = Default::default();
     let predict = |xm: &Tensor, xs: &Tensor, t: usize| -> (Tensor, Tensor) {
-        let time = tape.slice(&sin, 0, t, 1);
-        let (m, s) = model.forward(&tape, &v, &prep, &tape.constant(&branch_rows(xm)), &tape.constant(&branch_rows(xs)), &time, &masks, &text);
+        let (k, c) = (position[t] / chunk, position[t] % chunk);
+        let mut cached = styles.borrow_mut();
+        if cached.as_ref().is_none_or(|(at, _)| *at != k) {
+            let steps = tape.slice(&times, 0, k * chunk, chunk.min(order.len() - k * chunk));
+            *cached = Some((k, model.styles_of_steps(&tape, &v, &prep, &steps, &text)));
+        }
+        let style = model.step_styles(&tape, &cached.as_ref().unwrap().1, c, texts);
+        let (m, s) = model.forward_styled(&tape, &v, &prep, &tape.constant(&branch_rows(xm)), &tape.constant(&branch_rows(xs)), &style, &masks, &text);
         (m.value().clone(), s.value().clone())
     };
     let seeds: Vec<u64> = (0..2).flat_map(|p| (0..count as u64).map(move |k| noise_seed(req.seed, req.first + k, p))).collect();

@@ -335,12 +335,49 @@ impl Denoiser {
         dev.timestep_embedding(&self.time_table, &dev.ids(&ts))
     }
 
-    /// Predicted noise for motion [2B, F, 263] and state [2B, 4] with the timestep features
-    /// `time` ([rows, D] from [`Denoiser::time_features`], or [1, D] shared by all), the `masks`
-    /// of the batch and the text of [`Denoiser::encode_text`] (2B texts, or B for `single`).
-    /// Returns (motion eps, state eps).
+    /// The network's prediction (noise or x_0, as `cfg.target` says) for motion [2B, F, 263] and
+    /// state [2B, 4] with the timestep features `time` ([rows, D] from
+    /// [`Denoiser::time_features`], or [1, D] shared by all), the `masks` of the batch and the
+    /// text of [`Denoiser::encode_text`] (2B texts, or B for `single`). Returns (motion, state).
     #[allow(clippy::too_many_arguments)]
     pub fn forward(&self, tape: &Tape, v: &[Var], prep: &Prepared, motion: &Var, state: &Var, time: &Var, masks: &Masks, text: &TextContext) -> (Var, Var) {
+        let temb = self.time_embedding(tape, v, time);
+        let style = self.style_products(tape, prep, &tape.add(&text.emb, &temb));
+        self.forward_styled(tape, v, prep, motion, state, &style, masks, text)
+    }
+
+    fn time_embedding(&self, tape: &Tape, v: &[Var], time: &Var) -> Var {
+        self.lin(tape, v, &self.time2, &tape.silu(&self.lin(tape, v, &self.time1, time)))
+    }
+
+    /// Every sub-layer's (1 + scale, shift) from the conditioning embedding (pooled text plus
+    /// timestep embedding), [rows, E]: one product per part, [rows, per_part·2D].
+    fn style_products(&self, tape: &Tape, prep: &Prepared, emb: &Var) -> Vec<Var> {
+        let emb = tape.silu(emb);
+        prep.style.iter().map(|(w, b)| tape.matmul(&emb, w, false, false, Some(b))).collect()
+    }
+
+    /// The stylization inputs of C sampling steps at once, for their timestep features `times`
+    /// [C, D] and the S texts of `text`: per part [C·S, per_part·2D], step c's rows from c·S. They
+    /// depend on the step only through t, so a sampler computes them for a run of steps in one
+    /// product (at one interaction the per-step product is a matrix-vector one, bound by
+    /// reading the weights) and slices each step's rows with [`Denoiser::step_styles`].
+    pub fn styles_of_steps(&self, tape: &Tape, v: &[Var], prep: &Prepared, times: &Var, text: &TextContext) -> Vec<Var> {
+        let (c, s, e) = (times.shape()[0], text.emb.shape()[0], self.cfg.emb());
+        let temb = tape.reshape(&self.time_embedding(tape, v, times), &[c, 1, e]);
+        let emb = tape.add(&tape.reshape(&text.emb, &[1, s, e]), &temb);
+        self.style_products(tape, prep, &tape.reshape(&emb, &[c * s, e]))
+    }
+
+    /// Step `c`'s rows of [`Denoiser::styles_of_steps`] for S texts.
+    pub fn step_styles(&self, tape: &Tape, styles: &[Var], c: usize, s: usize) -> Vec<Var> {
+        styles.iter().map(|p| tape.slice(p, 0, c * s, s)).collect()
+    }
+
+    /// [`Denoiser::forward`] with the stylization inputs given (from [`Denoiser::styles_of_steps`]
+    /// when sampling).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_styled(&self, tape: &Tape, v: &[Var], prep: &Prepared, motion: &Var, state: &Var, style: &[Var], masks: &Masks, text: &TextContext) -> (Var, Var) {
         let (b2, f) = (motion.shape()[0], motion.shape()[1]);
         let b = b2 / 2;
         let d = self.cfg.d;
@@ -348,12 +385,7 @@ impl Denoiser {
         assert!(f <= self.cfg.max_frames, "forward: {f} frames above the model's {}", self.cfg.max_frames);
         let rows = if self.arch == Arch::Single { b } else { b2 };
         assert_eq!(text.emb.shape()[0], rows, "forward: {} texts for {rows} sequences", text.emb.shape()[0]);
-
-        let temb = self.lin(tape, v, &self.time2, &tape.silu(&self.lin(tape, v, &self.time1, time)));
-        let emb = tape.add(&text.emb, &temb);
-        // Every sub-layer's (scale, shift) for this step in one product per part.
-        let emb = tape.silu(&emb);
-        let style: Vec<Var> = prep.style.iter().map(|(w, b)| tape.matmul(&emb, w, false, false, Some(b))).collect();
+        assert!(style.len() == prep.style.len() && style.iter().all(|p| p.shape()[0] == rows), "forward: stylization inputs for {rows} texts expected");
 
         // Tokens: the state token, then the frames with learned positions.
         let hs = tape.reshape(&self.lin(tape, v, &self.state_in, state), &[b2, 1, d]);
