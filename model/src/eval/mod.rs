@@ -1,5 +1,6 @@
 //! Evaluation: evaluator networks and the paper's metrics.
 pub mod evaluator;
 pub mod metrics;
+pub mod role_swap;
 pub mod run;
 pub mod train;
