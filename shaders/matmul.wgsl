@@ -1,4 +1,5 @@
-// C[b] = A[b] · B[b] (+ bias), C row-major [batch, M, N], in two variants chosen by adapter type.
+// C[b] = A[b] · B[b] (+ bias) (+ R[b]), C and the residual R row-major [batch, M, N], in two
+// variants chosen by adapter type.
 //
 // Register-blocked, for CPU adapters (lavapipe runs a workgroup as SIMD lanes on one thread, so
 // workgroup memory and barriers only cost there): `matmul_reg16/8/4`. One invocation accumulates
@@ -14,7 +15,7 @@
 struct Params {
     m: u32, n: u32, k: u32, has_bias: u32,
     // matmul_tiled: element strides of A and B (a batch stride of 0 shares the matrix).
-    a_rs: u32, a_cs: u32, a_bs: u32, _p0: u32,
+    a_rs: u32, a_cs: u32, a_bs: u32, has_residual: u32,
     b_rs: u32, b_cs: u32, b_bs: u32, _p1: u32,
     // matmul_reg: vec4s per row and per batch entry of A^T [K, M padded to whole tiles] and of
     // B [K, N padded to 4] (a batch stride of 0 shares B).
@@ -118,7 +119,8 @@ fn fma_quad(acc: ptr<function, array<vec4<f32>, 32>>, r: u32, av: vec4<f32>, b0:
 }
 
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> c4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> residual4: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read_write> c4: array<vec4<f32>>;
 
 // Writes the tile: as whole vec4s where a row of C holds whole vec4s (N % 4 == 0) and the
 // tile's columns lie inside C, else element by element.
@@ -136,8 +138,14 @@ fn store_tile(acc: ptr<function, array<vec4<f32>, 32>>, rows: u32, wg: vec3<u32>
         var o = ((wg.z * p.m + m0) * p.n + n0) / 4u;
         for (var i = 0u; i < rows; i++) {
             if (i >= rows_here) { break; }
-            c4[o] = (*acc)[2u * i] + b0;
-            c4[o + 1u] = (*acc)[2u * i + 1u] + b1;
+            var r0 = vec4<f32>(0.0);
+            var r1 = vec4<f32>(0.0);
+            if (p.has_residual != 0u) {
+                r0 = residual4[o];
+                r1 = residual4[o + 1u];
+            }
+            c4[o] = (*acc)[2u * i] + b0 + r0;
+            c4[o + 1u] = (*acc)[2u * i + 1u] + b1 + r1;
             o += p.n / 4u;
         }
         return;
@@ -150,6 +158,7 @@ fn store_tile(acc: ptr<function, array<vec4<f32>, 32>>, rows: u32, wg: vec3<u32>
             var v = (*acc)[2u * i + j / 4u][j % 4u];
             if (p.has_bias != 0u) { v += bias4[n / 4u][n % 4u]; }
             let e = (wg.z * p.m + m0 + i) * p.n + n;
+            if (p.has_residual != 0u) { v += residual4[e / 4u][e % 4u]; }
             c4[e / 4u][e % 4u] = v;
         }
     }
@@ -226,12 +235,15 @@ fn matmul_reg4(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c: array<f32>;
+@group(0) @binding(4) var<storage, read> residual: array<f32>;
+@group(0) @binding(5) var<storage, read_write> c: array<f32>;
 
 fn store(bi: u32, m: u32, n: u32, v: f32) {
     var o = v;
+    let e = (bi * p.m + m) * p.n + n;
     if (p.has_bias != 0u) { o += bias[n]; }
-    c[(bi * p.m + m) * p.n + n] = o;
+    if (p.has_residual != 0u) { o += residual[e]; }
+    c[e] = o;
 }
 
 // [k][m] and [k][n]; rows of 65 so that a transposing store (k fastest) spreads over the banks.

@@ -160,7 +160,7 @@ fn profile_matmuls(dev: &Device, calls: &[engine::trace::MatmulCall]) {
         let (a, b) = (dev.zeros(&c.a), dev.zeros(&c.b));
         let cols = if c.tb { c.b[c.b.len() - 2] } else { c.b[c.b.len() - 1] };
         let bias = c.bias.then(|| dev.zeros(&[cols]));
-        let opt = engine::ops::matmul::Matmul { ta: c.ta, tb: c.tb, bias: bias.as_ref() };
+        let opt = engine::ops::matmul::Matmul { ta: c.ta, tb: c.tb, bias: bias.as_ref(), residual: None };
         let _ = dev.matmul(&a, &b, opt).to_vec();
         let reps = 200;
         let t0 = Instant::now();

@@ -141,7 +141,7 @@ pub fn run(args: &Args) -> Result<(), engine::Error> {
             let t0 = Instant::now();
             let mut last = None;
             for (c, (x, y, b)) in calls.iter().zip(&inputs) {
-                last = Some(dev.matmul(x, y, Matmul { ta: c.ta, tb: c.tb, bias: b.as_ref() }));
+                last = Some(dev.matmul(x, y, Matmul { ta: c.ta, tb: c.tb, bias: b.as_ref(), residual: None }));
             }
             if let Some(l) = last {
                 l.to_vec();

@@ -138,19 +138,26 @@ impl Tape {
 
     /// op(a)·op(b) (+ bias), see [`Device::matmul`].
     pub fn matmul(&self, a: &Var, b: &Var, ta: bool, tb: bool, bias: Option<&Var>) -> Var {
-        let out = self.dev.matmul(&a.value, &b.value, Matmul { ta, tb, bias: bias.map(|v| &v.value) });
+        self.matmul_add(a, b, ta, tb, bias, None)
+    }
+
+    /// op(a)·op(b) (+ bias) (+ residual, of the output's shape), in one product.
+    pub fn matmul_add(&self, a: &Var, b: &Var, ta: bool, tb: bool, bias: Option<&Var>, residual: Option<&Var>) -> Var {
+        let out = self.dev.matmul(&a.value, &b.value, Matmul { ta, tb, bias: bias.map(|v| &v.value), residual: residual.map(|v| &v.value) });
         let (av, bv) = (a.value.clone(), b.value.clone());
+        let (has_bias, residual_shape) = (bias.is_some(), residual.map(|r| r.shape().to_vec()));
         let mut inputs = vec![a, b];
         inputs.extend(bias);
+        inputs.extend(residual);
         self.push(out, &inputs, move |d, dc, needs| {
             let shared_b = av.rank() == 3 && bv.rank() == 2;
             let da = needs[0].then(|| {
                 if ta {
                     assert!(!shared_b, "matmul backward: transposed batched A with a shared B is not supported");
                     // dA (stored [K, M]) = op(B) · dCᵀ
-                    d.matmul(&bv, dc, Matmul { ta: tb, tb: true, bias: None })
+                    d.matmul(&bv, dc, Matmul { ta: tb, tb: true, bias: None, residual: None })
                 } else {
-                    d.matmul(dc, &bv, Matmul { ta: false, tb: !tb, bias: None })
+                    d.matmul(dc, &bv, Matmul { ta: false, tb: !tb, bias: None, residual: None })
                 }
             });
             let db = needs[1].then(|| {
@@ -160,15 +167,15 @@ impl Tape {
                     let a2 = av.reshape(&[av.numel() / k, k]);
                     let c2 = dc.reshape(&[dc.numel() / n, n]);
                     if tb {
-                        d.matmul(&c2, &a2, Matmul { ta: true, tb: false, bias: None })
+                        d.matmul(&c2, &a2, Matmul { ta: true, tb: false, bias: None, residual: None })
                     } else {
-                        d.matmul(&a2, &c2, Matmul { ta: true, tb: false, bias: None })
+                        d.matmul(&a2, &c2, Matmul { ta: true, tb: false, bias: None, residual: None })
                     }
                 } else {
                     let g = if tb {
-                        d.matmul(dc, &av, Matmul { ta: true, tb: ta, bias: None })
+                        d.matmul(dc, &av, Matmul { ta: true, tb: ta, bias: None, residual: None })
                     } else {
-                        d.matmul(&av, dc, Matmul { ta: !ta, tb: false, bias: None })
+                        d.matmul(&av, dc, Matmul { ta: !ta, tb: false, bias: None, residual: None })
                     };
                     if shared_b {
                         let s = g.shape().to_vec();
@@ -179,9 +186,12 @@ impl Tape {
                 }
             });
             let mut out = vec![da, db];
-            if needs.len() == 3 {
+            if has_bias {
                 let n = dc.dim(-1);
                 out.push(needs[2].then(|| d.sum(&dc.reshape(&[dc.numel() / n, n]), 0).reshape(&[n])));
+            }
+            if let Some(shape) = &residual_shape {
+                out.push(needs[out.len()].then(|| dc.reshape(shape)));
             }
             out
         })
@@ -195,6 +205,16 @@ impl Tape {
         let mut shape = x.shape().to_vec();
         *shape.last_mut().unwrap() = w.value.dim(-1);
         self.reshape(&y, &shape)
+    }
+
+    /// r + x·W + b (r of the output's shape): a residual connection folded into the product.
+    pub fn linear_add(&self, r: &Var, x: &Var, w: &Var, b: Option<&Var>) -> Var {
+        let inp = x.value.dim(-1);
+        let rows = x.value.numel() / inp;
+        let out = w.value.dim(-1);
+        assert_eq!(r.value.numel(), rows * out, "linear_add: residual {:?} for {rows} rows of {out}", r.shape());
+        let y = self.matmul_add(&self.reshape(x, &[rows, inp]), w, false, false, b, Some(&self.reshape(r, &[rows, out])));
+        self.reshape(&y, r.shape())
     }
 
     pub fn reshape(&self, x: &Var, shape: &[usize]) -> Var {

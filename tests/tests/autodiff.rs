@@ -82,6 +82,8 @@ fn grad_check(dev: &Device, name: &str, inputs: &[(&[usize], f32)], op: &Op) {
 fn matmul_gradients(dev: &Device) {
     grad_check(dev, "linear+bias", &[(&[7, 5], 1.0), (&[5, 33], 1.0), (&[33], 1.0)], &|t, x| t.linear(&x[0], &x[1], Some(&x[2])));
     grad_check(dev, "linear 3d", &[(&[2, 3, 5], 1.0), (&[5, 4], 1.0)], &|t, x| t.linear(&x[0], &x[1], None));
+    grad_check(dev, "residual + linear+bias", &[(&[2, 3, 4], 1.0), (&[2, 3, 5], 1.0), (&[5, 4], 1.0), (&[4], 1.0)], &|t, x| t.linear_add(&x[0], &x[1], &x[2], Some(&x[3])));
+    grad_check(dev, "residual + linear", &[(&[7, 33], 1.0), (&[7, 5], 1.0), (&[5, 33], 1.0)], &|t, x| t.linear_add(&x[0], &x[1], &x[2], None));
     for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
         let a: &[usize] = if ta { &[5, 7] } else { &[7, 5] };
         let b: &[usize] = if tb { &[6, 5] } else { &[5, 6] };

@@ -35,9 +35,11 @@ const SHAPES: &[Shape] = &[
     (2, 5, 0, 6),
 ];
 
-fn run(dev: &Device, a: (&[usize], &[f32]), b: (&[usize], &[f32]), bias: Option<&[f32]>, ta: bool, tb: bool) -> Vec<f32> {
+#[allow(clippy::too_many_arguments)]
+fn run(dev: &Device, a: (&[usize], &[f32]), b: (&[usize], &[f32]), bias: Option<&[f32]>, residual: Option<(&[usize], &[f32])>, ta: bool, tb: bool) -> Vec<f32> {
     let bias = bias.map(|v| dev.tensor(&[v.len()], v));
-    dev.matmul(&dev.tensor(a.0, a.1), &dev.tensor(b.0, b.1), Matmul { ta, tb, bias: bias.as_ref() }).to_vec()
+    let residual = residual.map(|(s, v)| dev.tensor(s, v));
+    dev.matmul(&dev.tensor(a.0, a.1), &dev.tensor(b.0, b.1), Matmul { ta, tb, bias: bias.as_ref(), residual: residual.as_ref() }).to_vec()
 }
 
 /// Storage shapes of A and B for a (batch, M, K, N) product.
@@ -66,14 +68,19 @@ fn products(dev: &Device, label: &str, shape: Shape, seed: u64, plan: Option<Pla
             if let Some(plan) = plan {
                 plan(&sa, &sb, ta, tb);
             }
-            for with_bias in [false, true] {
+            for (with_bias, with_residual) in [(false, false), (true, false), (false, true), (true, true)] {
                 let seed = seed * 64 + cases as u64;
                 let av = random(sa.iter().product(), seed, 1.0);
                 let bv = random(sb.iter().product(), seed + 1, 1.0);
                 let biasv = with_bias.then(|| random(shape.3, seed + 2, 1.0));
-                let got = run(dev, (&sa, &av), (&sb, &bv), biasv.as_deref(), ta, tb);
-                let want = oracle::matmul(&av, &sa, &bv, &sb, ta, tb, biasv.as_deref());
-                let name = format!("{label} A{sa:?}{} · B{sb:?}{}{}", if ta { "ᵀ" } else { "" }, if tb { "ᵀ" } else { "" }, if with_bias { " + bias" } else { "" });
+                let sc: Vec<usize> = if shape.0 > 1 { vec![shape.0, shape.1, shape.3] } else { vec![shape.1, shape.3] };
+                let residualv = with_residual.then(|| random(sc.iter().product(), seed + 3, 1.0));
+                let got = run(dev, (&sa, &av), (&sb, &bv), biasv.as_deref(), residualv.as_deref().map(|r| (&sc[..], r)), ta, tb);
+                let mut want = oracle::matmul(&av, &sa, &bv, &sb, ta, tb, biasv.as_deref());
+                if let Some(r) = &residualv {
+                    want.iter_mut().zip(r).for_each(|(w, &r)| *w += r as f64);
+                }
+                let name = format!("{label} A{sa:?}{} · B{sb:?}{}{}{}", if ta { "ᵀ" } else { "" }, if tb { "ᵀ" } else { "" }, if with_bias { " + bias" } else { "" }, if with_residual { " + residual" } else { "" });
                 assert_oracle(&name, &got, &want, 1e-6, 1e-4);
                 cases += 1;
             }
@@ -123,7 +130,7 @@ fn register_variant_direct_operands_gpu() {
         let sb = vec![k, n];
         let av = random(sa.iter().product(), 7, 1.0);
         let bv = random(sb.iter().product(), 8, 1.0);
-        let got = run(&g, (&sa, &av), (&sb, &bv), None, true, false);
+        let got = run(&g, (&sa, &av), (&sb, &bv), None, None, true, false);
         let want = oracle::matmul(&av, &sa, &bv, &sb, true, false, None);
         assert_oracle(&format!("Register direct A{sa:?}ᵀ · B{sb:?}"), &got, &want, 1e-6, 1e-4);
     }

@@ -1,4 +1,4 @@
-//! Matrix products: C[b] = A[b]·B[b] (+ bias) with optional transposes and batching.
+//! Matrix products: C[b] = A[b]·B[b] (+ bias) (+ residual) with optional transposes and batching.
 //! The CPU side runs the gemm crate on all cores. The GPU side has two variants (see
 //! shaders/matmul.wgsl), picked by adapter type: register-blocked for CPU adapters (lavapipe),
 //! which reads A^T and B as dense vec4 rows and so first copies operands stored otherwise
@@ -51,7 +51,7 @@ struct MatmulParams {
     a_rs: u32,
     a_cs: u32,
     a_bs: u32,
-    _p0: u32,
+    has_residual: u32,
     b_rs: u32,
     b_cs: u32,
     b_bs: u32,
@@ -74,12 +74,13 @@ const REGISTER: [KernelDef; 3] = [
     KernelDef { name: "matmul_reg8", files: &["matmul.wgsl"], entry: "matmul_reg8", buffers: REG_BUFFERS, params: size_of::<MatmulParams>() },
     KernelDef { name: "matmul_reg4", files: &["matmul.wgsl"], entry: "matmul_reg4", buffers: REG_BUFFERS, params: size_of::<MatmulParams>() },
 ];
-const REG_BUFFERS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::ReadWrite];
+/// A, B, bias, residual, C.
+const REG_BUFFERS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite];
 const TILED: KernelDef = KernelDef {
     name: "matmul_tiled",
     files: &["matmul.wgsl"],
     entry: "matmul_tiled",
-    buffers: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    buffers: REG_BUFFERS,
     params: size_of::<MatmulParams>(),
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&PACK, &TRANSPOSE, &REGISTER[0], &REGISTER[1], &REGISTER[2], &TILED];
@@ -102,6 +103,8 @@ pub struct Matmul<'a> {
     pub tb: bool,
     /// Added to every row of C: [N].
     pub bias: Option<&'a Tensor>,
+    /// Added to C, of C's shape: a residual connection in the product's own pass.
+    pub residual: Option<&'a Tensor>,
 }
 
 /// Shapes and element strides of one product.
@@ -150,18 +153,24 @@ impl Device {
         }
         crate::trace::record_matmul(a.shape(), b.shape(), opt.ta, opt.tb, opt.bias.is_some());
         let shape: Vec<usize> = if a.rank() == 3 { vec![g.batch, g.m, g.n] } else { vec![g.m, g.n] };
+        if let Some(r) = opt.residual {
+            assert_eq!(r.numel(), g.batch * g.m * g.n, "matmul residual {:?} for an output {shape:?}", r.shape());
+        }
         let c = self.empty(&shape);
         match self {
-            Device::Cpu(cpu) => matmul_cpu(cpu, &g, &a.cpu(), &b.cpu(), opt.bias.map(|t| t.cpu()).as_deref().map(|v| &v[..]), &mut c.cpu_mut()),
-            Device::Gpu(gpu) => matmul_gpu(gpu, &g, a.buf(), b.buf(), opt.bias.map(|t| t.buf()), c.buf()),
+            Device::Cpu(cpu) => {
+                let (bias, residual) = (opt.bias.map(|t| t.cpu()), opt.residual.map(|t| t.cpu()));
+                matmul_cpu(cpu, &g, &a.cpu(), &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), &mut c.cpu_mut())
+            }
+            Device::Gpu(gpu) => matmul_gpu(gpu, &g, a.buf(), b.buf(), opt.bias.map(|t| t.buf()), opt.residual.map(|t| t.buf()), c.buf()),
         }
         c
     }
 }
 
-fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&GpuBuf>, c: &GpuBuf) {
-    let base = MatmulParams { m: u(g.m), n: u(g.n), k: u(g.k), has_bias: bias.is_some() as u32, batch: u(g.batch), ..Default::default() };
-    let bias = bias.unwrap_or(&gpu.dummy);
+fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&GpuBuf>, residual: Option<&GpuBuf>, c: &GpuBuf) {
+    let base = MatmulParams { m: u(g.m), n: u(g.n), k: u(g.k), has_bias: bias.is_some() as u32, has_residual: residual.is_some() as u32, batch: u(g.batch), ..Default::default() };
+    let (bias, residual) = (bias.unwrap_or(&gpu.dummy), residual.unwrap_or(&gpu.dummy));
     // One workgroup per output tile, the grid folded into at most 65535 per axis.
     let grid = |tiles_n: usize, tiles_m: usize| (u(tiles_n), u(tiles_m), fold_groups(tiles_n * tiles_m * g.batch));
     match gpu.matmul_variant() {
@@ -189,12 +198,12 @@ fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&Gpu
             let kernel = &REGISTER[REG_TILES.iter().position(|&(rows, _)| rows == tm).unwrap()];
             let (tiles_n, tiles_m, groups) = grid(g.n.div_ceil(REG_TN * REG_WG), g.m.div_ceil(tm));
             let p = MatmulParams { lda4: u(lda4), a_bs4: u(a_bs4), ldb4: u(ldb4), b_bs4: u(b_bs4), tiles_n, tiles_m, ..base };
-            gpu.dispatch(kernel, &p, &[at, bq, bias, c], groups);
+            gpu.dispatch(kernel, &p, &[at, bq, bias, residual, c], groups);
         }
         MatmulVariant::Tiled => {
             let (tiles_n, tiles_m, groups) = grid(g.n.div_ceil(TILE), g.m.div_ceil(TILE));
             let p = MatmulParams { a_rs: u(g.a_rs), a_cs: u(g.a_cs), a_bs: u(g.a_bs), b_rs: u(g.b_rs), b_cs: u(g.b_cs), b_bs: u(g.b_bs), tiles_n, tiles_m, ..base };
-            gpu.dispatch(&TILED, &p, &[a, b, bias, c], groups);
+            gpu.dispatch(&TILED, &p, &[a, b, bias, residual, c], groups);
         }
     }
 }
@@ -286,9 +295,15 @@ fn plan_cpu(g: &Geometry, parts: usize) -> CpuPlan {
     CpuPlan { split, parts: len.div_ceil(per), per }
 }
 
-pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
+pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, c: &mut [f32]) {
     let plan = plan_cpu(g, cpu.matmul_parts());
     let per = plan.per;
+    // The bias and the residual go into C first and the product is added to them, in gemm's
+    // own pass over C (split K adds its partial products to C in the same way).
+    let accumulate = bias.is_some() || residual.is_some();
+    if accumulate {
+        crate::cpu::par_units(c, g.n, |r0, rows| fill_rows(rows, bias, residual.map(|r| &r[r0 * g.n..r0 * g.n + rows.len()]), g.n));
+    }
     // Pointers cross threads as addresses; the parts below touch disjoint pieces of C.
     let (pa, pb, pc) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize);
     let none = gemm::Parallelism::None;
@@ -300,18 +315,20 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
                 let mut part = vec![0f32; g.m * g.n];
                 // Safety: the geometry was checked against the tensors' shapes and k0 < k1 <= K,
                 // so every strided access of gemm stays inside a, b and this part's own buffer.
-                unsafe { gemm_view(g, g.m, g.n, k1 - k0, (pa as *const f32).add(k0 * g.a_cs), (pb as *const f32).add(k0 * g.b_rs), part.as_mut_ptr(), none) };
+                unsafe { gemm_view(g, g.m, g.n, k1 - k0, (pa as *const f32).add(k0 * g.a_cs), (pb as *const f32).add(k0 * g.b_rs), part.as_mut_ptr(), false, none) };
                 *parts[t].lock().unwrap() = part;
             });
             let parts: Vec<Vec<f32>> = parts.into_iter().map(|p| p.into_inner().unwrap()).collect();
-            c.copy_from_slice(&parts[0]);
-            for p in &parts[1..] {
+            if !accumulate {
+                c.fill(0.0);
+            }
+            for p in &parts {
                 c.iter_mut().zip(p).for_each(|(c, &x)| *c += x);
             }
         }
         CpuSplit::Batch => crate::cpu::parallel(g.batch, |bi| {
             // Safety: as above, for batch entry bi, which this part alone writes.
-            unsafe { gemm_view(g, g.m, g.n, g.k, (pa as *const f32).add(bi * g.a_bs), (pb as *const f32).add(bi * g.b_bs), (pc as *mut f32).add(bi * g.m * g.n), none) };
+            unsafe { gemm_view(g, g.m, g.n, g.k, (pa as *const f32).add(bi * g.a_bs), (pb as *const f32).add(bi * g.b_bs), (pc as *mut f32).add(bi * g.m * g.n), accumulate, none) };
         }),
         CpuSplit::Rows | CpuSplit::Columns => {
             let len = if plan.split == CpuSplit::Rows { g.m } else { g.n };
@@ -322,30 +339,27 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
                     // Safety: as above, for the rows (or columns) r0..r1 of C, which this part alone writes.
                     unsafe {
                         if plan.split == CpuSplit::Rows {
-                            gemm_view(g, r1 - r0, g.n, g.k, (pa as *const f32).add(a0 + r0 * g.a_rs), (pb as *const f32).add(b0), (pc as *mut f32).add(c0 + r0 * g.n), none);
+                            gemm_view(g, r1 - r0, g.n, g.k, (pa as *const f32).add(a0 + r0 * g.a_rs), (pb as *const f32).add(b0), (pc as *mut f32).add(c0 + r0 * g.n), accumulate, none);
                         } else {
-                            gemm_view(g, g.m, r1 - r0, g.k, (pa as *const f32).add(a0), (pb as *const f32).add(b0 + r0 * g.b_cs), (pc as *mut f32).add(c0 + r0), none);
+                            gemm_view(g, g.m, r1 - r0, g.k, (pa as *const f32).add(a0), (pb as *const f32).add(b0 + r0 * g.b_cs), (pc as *mut f32).add(c0 + r0), accumulate, none);
                         }
                     }
                 });
             }
         }
     }
-    if let Some(bias) = bias {
-        crate::cpu::par_units(c, g.n, |_, rows| add_bias_rows(rows, bias));
-    }
 }
 
-/// C = A·B over an [m, k] piece of A, a [k, n] piece of B and the [m, n] piece of C they
-/// make, with the strides of `g` (C's rows are g.n apart).
+/// C = A·B (C += A·B with `accumulate`) over an [m, k] piece of A, a [k, n] piece of B and the
+/// [m, n] piece of C they make, with the strides of `g` (C's rows are g.n apart).
 ///
 /// Safety: the pointers must start pieces that lie inside their buffers.
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b: *const f32, c: *mut f32, par: gemm::Parallelism) {
+unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b: *const f32, c: *mut f32, accumulate: bool, par: gemm::Parallelism) {
     unsafe {
         gemm::gemm(
             m, n, k,
-            c, 1, g.n as isize, false,
+            c, 1, g.n as isize, accumulate,
             a, g.a_cs as isize, g.a_rs as isize,
             b, g.b_cs as isize, g.b_rs as isize,
             1.0, 1.0, false, false, false, par,
@@ -353,9 +367,13 @@ unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b
     }
 }
 crate::cpu::vectorised! {
-    fn add_bias_rows(rows: &mut [f32], bias: &[f32]) {
-        for row in rows.chunks_mut(bias.len()) {
-            row.iter_mut().zip(bias).for_each(|(c, &b)| *c += b);
+    /// Rows of C set to bias + residual (either may be absent, not both).
+    fn fill_rows(rows: &mut [f32], bias: Option<&[f32]>, residual: Option<&[f32]>, n: usize) {
+        match (bias, residual) {
+            (Some(b), Some(r)) => rows.chunks_mut(n).zip(r.chunks(n)).for_each(|(c, r)| c.iter_mut().zip(b).zip(r).for_each(|((c, &b), &r)| *c = b + r)),
+            (Some(b), None) => rows.chunks_mut(n).for_each(|c| c.copy_from_slice(b)),
+            (None, Some(r)) => rows.copy_from_slice(r),
+            (None, None) => {}
         }
     }
 }

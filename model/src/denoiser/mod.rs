@@ -400,25 +400,27 @@ impl Denoiser {
         let valid = &masks.valid;
 
         let mut slot = 0;
-        let mut styled = |tape: &Tape, s: &Style, y: &Var| -> Var {
+        // h + the stylised sub-layer output y: out(SiLU(LN(y)(1 + scale) + shift)), its residual
+        // added inside the out Linear's product.
+        let mut styled = |tape: &Tape, s: &Style, h: &Var, y: &Var| -> Var {
             let (part, at) = (&style[slot / prep.per_part], (slot % prep.per_part) * 2 * d);
             let scale1 = tape.reshape(&tape.slice(part, 1, at, d), &[rows, 1, d]);
             let shift = tape.reshape(&tape.slice(part, 1, at + d, d), &[rows, 1, d]);
             slot += 1;
-            self.lin(tape, v, &s.out, &tape.scale_shift_silu(&self.norm(tape, v, &s.norm, y), &scale1, &shift))
+            tape.linear_add(h, &tape.scale_shift_silu(&self.norm(tape, v, &s.norm, y), &scale1, &shift), &v[s.out.w], Some(&v[s.out.b]))
         };
         for (i, blk) in self.blocks.iter().enumerate() {
             let heads = self.cfg.heads;
             let a = &blk.self_attn;
             let x = self.norm(tape, v, &a.norm, &h);
             let y = tape.attention(&self.lin(tape, v, &a.q, &x), &self.lin(tape, v, &a.k, &x), &self.lin(tape, v, &a.v, &x), valid, heads);
-            h = tape.add(&h, &styled(tape, &a.style, &y));
+            h = styled(tape, &a.style, &h, &y);
 
             let a = &blk.text_attn;
             let x = self.norm(tape, v, &a.norm, &h);
             let (k, val) = &text.kv[i];
             let y = tape.attention(&self.lin(tape, v, &a.q, &x), k, val, &text.valid, heads);
-            h = tape.add(&h, &styled(tape, &a.style, &y));
+            h = styled(tape, &a.style, &h, &y);
 
             if let Some(a) = &blk.motion_attn {
                 // The other person's rows: swap the two halves of the batch.
@@ -426,11 +428,11 @@ impl Denoiser {
                 let x = self.norm(tape, v, &a.norm, &h);
                 let o = self.norm(tape, v, a.kv_norm.as_ref().unwrap(), &other);
                 let y = tape.attention(&self.lin(tape, v, &a.q, &x), &self.lin(tape, v, &a.k, &o), &self.lin(tape, v, &a.v, &o), masks.other_valid.as_ref().unwrap(), heads);
-                h = tape.add(&h, &styled(tape, &a.style, &y));
+                h = styled(tape, &a.style, &h, &y);
             }
 
             let y = self.lin(tape, v, &blk.ff2, &tape.gelu(&self.lin(tape, v, &blk.ff1, &h)));
-            h = tape.add(&h, &styled(tape, &blk.ff_style, &y));
+            h = styled(tape, &blk.ff_style, &h, &y);
         }
 
         if let Some((_, unpack, _)) = &masks.single {

@@ -92,7 +92,7 @@ pub fn swap_rates(args: &RoleSwapArgs) -> Result<Vec<ClassSwap>> {
     for (k, &c) in classes.iter().enumerate() {
         let (active, passive) = (&feats[2 * k], &feats[2 * k + 1]);
         let mut found = [0usize; 2];
-        for actor in 0..2 {
+        for (actor, found) in found.iter_mut().enumerate() {
             let texts = if actor == 0 { vec![active, passive] } else { vec![passive, active] };
             // Seed s is interaction s of one request: the same noise in both directions.
             let wanted: Vec<Wanted> = (0..args.seeds).map(|_| Wanted { texts: texts.clone(), frames, given: None }).collect();
@@ -100,7 +100,7 @@ pub fn swap_rates(args: &RoleSwapArgs) -> Result<Vec<ClassSwap>> {
             let generated = sample::generate(&model, &diff, &norm, &wanted, &opts)?;
             let refs: Vec<_> = generated.iter().collect();
             let (logits, _) = role.infer(&refs, &eval_norm, 32);
-            found[actor] = logits.iter().filter(|l| argmax(l) == actor).count();
+            *found = logits.iter().filter(|l| argmax(l) == actor).count();
         }
         out.push(ClassSwap { class: CLASSES[c].name.to_string(), seeds: args.seeds as usize, found_as_1: found[0], found_as_2: found[1] });
     }
