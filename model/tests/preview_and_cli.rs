@@ -89,6 +89,10 @@ fn synth_render_and_bvh_from_the_command_line() {
     assert!(!ok && out.contains("missing"), "{out}");
     let (ok, out) = cli(&["render", "--motion", s(&sample), "--out", s(&dir.join("x.gif")), "--caption", "a", "--caption", "b", "--caption", "c"]);
     assert!(!ok && out.contains("--caption"), "{out}");
+    let (ok, out) = cli(&["role-swap", "--classes", "hugging"]);
+    assert!(!ok && out.contains("symmetric"), "{out}");
+    let (ok, out) = cli(&["role-swap", "--classes", "push,nope"]);
+    assert!(!ok && out.contains("no class 'nope'") && out.contains("give something"), "{out}");
     let (ok, out) = cli(&["data", "normalize", "--data", s(&dir)]);
     assert!(!ok && out.contains("manifest.json"), "{out}");
     let (ok, out) = cli(&["data", "synth", "--out", s(&dir.join("none")), "--train", "0"]);
@@ -113,6 +117,11 @@ fn flags_with_fixed_choices_list_them_in_help_and_refuse_others() {
         ("train-evaluator", "--backend", "gpu, cpu"),
         ("eval", "--sampler", "ddim, ddpm"),
         ("eval", "--backend", "gpu, cpu"),
+        ("eval", "--split", "test, val"),
+        ("eval", "--given", "actor, receiver"),
+        ("sample", "--given-role", "actor, receiver"),
+        ("role-swap", "--sampler", "ddim, ddpm"),
+        ("role-swap", "--backend", "gpu, cpu"),
     ];
     for (cmd, flag, values) in choices {
         let (ok, help) = cli(&[cmd, "--help"]);

@@ -51,6 +51,18 @@ pub struct ClassSwap {
 
 pub fn swap_rates(args: &RoleSwapArgs) -> Result<Vec<ClassSwap>> {
     let (backend, sampler) = args.sampling.resolve()?;
+    let classes: Vec<usize> = if args.classes.is_empty() {
+        (0..CLASSES.len()).filter(|&c| !CLASSES[c].symmetric).collect()
+    } else {
+        args.classes
+            .iter()
+            .map(|name| match CLASSES.iter().position(|c| c.name == name.as_str() || c.name.split('/').any(|n| n == name.as_str())) {
+                Some(c) if !CLASSES[c].symmetric => Ok(c),
+                Some(_) => bail!("--classes: '{name}' is symmetric: both persons do the same, there is no actor"),
+                None => bail!("--classes: no class '{name}'; the asymmetric ones are {}", CLASSES.iter().filter(|c| !c.symmetric).map(|c| c.name).collect::<Vec<_>>().join(", ")),
+            })
+            .collect::<Result<_>>()?
+    };
     let dev = engine::Device::open(backend)?;
     let checkpoint = match &args.checkpoint {
         Some(p) => p.clone(),
@@ -70,18 +82,6 @@ pub fn swap_rates(args: &RoleSwapArgs) -> Result<Vec<ClassSwap>> {
     if role.kind != Kind::Role {
         bail!("{}: a {} evaluator, not a role evaluator", evaluator.display(), role.kind.name());
     }
-    let classes: Vec<usize> = if args.classes.is_empty() {
-        (0..CLASSES.len()).filter(|&c| !CLASSES[c].symmetric).collect()
-    } else {
-        args.classes
-            .iter()
-            .map(|name| match CLASSES.iter().position(|c| c.name == name.as_str() || c.name.split('/').any(|n| n == name.as_str())) {
-                Some(c) if !CLASSES[c].symmetric => Ok(c),
-                Some(_) => bail!("--classes: '{name}' is symmetric: both persons do the same, there is no actor"),
-                None => bail!("--classes: no class '{name}'; the asymmetric ones are {}", CLASSES.iter().filter(|c| !c.symmetric).map(|c| c.name).collect::<Vec<_>>().join(", ")),
-            })
-            .collect::<Result<_>>()?
-    };
     let enc = args.sampling.text_encoder()?;
     let sentences: Vec<&str> = classes.iter().flat_map(|&c| [CLASSES[c].active, CLASSES[c].passive]).collect();
     let e = enc.encode(&sentences)?;
