@@ -72,9 +72,12 @@ EOF
 done
 column -t "$CURVE"
 
-# The chosen checkpoint as F16, scored again on val beside its F32 self.
+# The chosen checkpoint as F16, scored again on val beside its F32 self; the role evaluator
+# ships beside it (`role-swap` and the tests judge the roles with it).
 mkdir -p "$WEIGHTS"
 "$CLI" export --checkpoint "$OUT/run/ckpt-$chosen" --out "$WEIGHTS/model.safetensors" --f16
+cp "$EVALS/role/$(cat "$EVALS/role/latest")/model.safetensors" "$WEIGHTS/role-evaluator.safetensors"
+"$CLI" role-swap --checkpoint "$WEIGHTS/model.safetensors" --seeds 10 | tee "$OUT/role-swap.txt"
 "$CLI" eval --data "$DATA" --split val --evaluators "$EVALS" --checkpoint "$OUT/run/ckpt-$chosen" \
   --checkpoint "$WEIGHTS/model.safetensors" --runs 1 --samples "$SAMPLES" --sampler ddim --steps 50 --out "$OUT/final-val"
 last=$(tail -1 "$CURVE" | cut -f1)
@@ -91,7 +94,7 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
 - Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr 2e-4,
   --cond-drop 0.1, state weight 1, velocity weight 10; $train_s s of training on $CPU ($(nproc) cores, CPU backend).
 - Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50; the last
-  checkpoint that improved FID or MC before $PATIENCE evaluations without a gain (or $MAX steps).
+  checkpoint that improved FID or MC before $PATIENCE evaluations without a gain (or $MAX steps$( [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there"))).
 
 Val curve (fractions; FID on the recognition evaluator's features):
 
@@ -102,5 +105,13 @@ $(column -t "$CURVE")
 The chosen checkpoint in F32 and as stored (F16), val split:
 
 $(sed -n '1,/^$/p' "$OUT/final-val.md")
+
+Role control (\`engine-cli role-swap --seeds 10\`, DDIM 50): per asymmetric class, of 10 interactions
+with the actor's sentence on person 1 and 10 with it on person 2, how many the role evaluator
+(\`role-evaluator.safetensors\`, trained on the same set's true actor slots) finds acting as named:
+
+\`\`\`
+$(cat "$OUT/role-swap.txt")
+\`\`\`
 EOF
 echo "train-default: wrote $WEIGHTS/model.safetensors and $WEIGHTS/README.md (checkpoint $chosen)"

@@ -245,7 +245,7 @@ pub fn run(args: SampleArgs) -> Result<()> {
     for (k, g) in out.iter().enumerate() {
         let dir = if args.count == 1 { args.out.clone() } else { args.out.join(format!("sample-{k:03}")) };
         write_sample(&dir, g, k, &pair, actor_slot(&args), given.is_some().then_some(0))?;
-        println!("wrote {}", dir.display());
+        println!("wrote {}: preview.gif (and its filmstrip preview.png), person1.bvh, person2.bvh, joints.npy (joints_raw.npy before the skeleton fit), features.npy, state.npy, meta.json", dir.display());
     }
     Ok(())
 }

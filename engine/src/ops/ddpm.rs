@@ -32,7 +32,6 @@ struct UpdateParams {
     w0: f32,
     w1: f32,
     sigma: f32,
-    _pad: [u32; 3],
 }
 
 /// ddpm.wgsl's `QSample`: one timestep per `per_seq` elements.
@@ -177,7 +176,7 @@ impl Device {
             }
             Device::Gpu(g) => {
                 if n > 0 {
-                    let w = UpdateParams { n: u(n), per_row: u(per_row), per_group: u(per_group), branches: u(branches), stream: up.stream, a: up.a, w0: up.w[0], w1: if branches == 2 { up.w[1] } else { 0.0 }, sigma: up.sigma, _pad: [0; 3] };
+                    let w = UpdateParams { n: u(n), per_row: u(per_row), per_group: u(per_group), branches: u(branches), stream: up.stream, a: up.a, w0: up.w[0], w1: if branches == 2 { up.w[1] } else { 0.0 }, sigma: up.sigma };
                     g.dispatch(&SAMPLER_UPDATE, &w, &[x.buf(), pred.buf(), seeds.buf(), out.buf()], groups_for(n, WG));
                 }
             }
