@@ -94,7 +94,7 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
 - Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr 2e-4,
   --cond-drop 0.1, state weight 1, velocity weight 10; $train_s s of training on $CPU ($(nproc) cores, CPU backend).
 - Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50; the last
-  checkpoint that improved FID or MC before $PATIENCE evaluations without a gain (or $MAX steps$( [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there"))).
+  checkpoint that improved FID or MC before $PATIENCE evaluations without a gain (or $MAX steps$( [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there")).
 
 Val curve (fractions; FID on the recognition evaluator's features):
 
