@@ -25,8 +25,9 @@ pub struct Args {
     /// Steps of the run reported (1000: DDPM; fewer: DDIM).
     #[arg(long, default_value_t = 1000)]
     steps: usize,
-    /// Steps actually timed (0: all of them).
-    #[arg(long, default_value_t = 20)]
+    /// Steps actually timed (0: all of them); a multiple of 32, the steps whose stylization
+    /// inputs the sampler computes at once, so the timed prefix carries its share of that product.
+    #[arg(long, default_value_t = 64)]
     measure: usize,
     #[arg(long, default_value = "both", value_parser = crate::BACKENDS)]
     backend: String,
