@@ -70,17 +70,17 @@ struct MatmulParams {
 
 /// `matmul_reg` with tiles of 16, 8 and 4 rows (x 8 columns) per invocation.
 const REGISTER: [KernelDef; 3] = [
-    KernelDef { name: "matmul_reg16", files: &["matmul.wgsl"], entry: "matmul_reg16", buffers: REG_BUFFERS, params: size_of::<MatmulParams>() },
-    KernelDef { name: "matmul_reg8", files: &["matmul.wgsl"], entry: "matmul_reg8", buffers: REG_BUFFERS, params: size_of::<MatmulParams>() },
-    KernelDef { name: "matmul_reg4", files: &["matmul.wgsl"], entry: "matmul_reg4", buffers: REG_BUFFERS, params: size_of::<MatmulParams>() },
+    KernelDef { name: "matmul_reg16", files: &["matmul.wgsl"], entry: "matmul_reg16", buffers: MATMUL_BUFFERS, params: size_of::<MatmulParams>() },
+    KernelDef { name: "matmul_reg8", files: &["matmul.wgsl"], entry: "matmul_reg8", buffers: MATMUL_BUFFERS, params: size_of::<MatmulParams>() },
+    KernelDef { name: "matmul_reg4", files: &["matmul.wgsl"], entry: "matmul_reg4", buffers: MATMUL_BUFFERS, params: size_of::<MatmulParams>() },
 ];
 /// A, B, bias, residual, C.
-const REG_BUFFERS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite];
+const MATMUL_BUFFERS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite];
 const TILED: KernelDef = KernelDef {
     name: "matmul_tiled",
     files: &["matmul.wgsl"],
     entry: "matmul_tiled",
-    buffers: REG_BUFFERS,
+    buffers: MATMUL_BUFFERS,
     params: size_of::<MatmulParams>(),
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&PACK, &TRANSPOSE, &REGISTER[0], &REGISTER[1], &REGISTER[2], &TILED];
