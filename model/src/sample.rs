@@ -222,15 +222,14 @@ pub fn run(args: SampleArgs) -> Result<()> {
 
     let encoder = TextEncoder::load(&args.text_model.clone().unwrap_or_else(train::default_text_model), &Device::cpu())?;
     let wanted: Vec<&str> = if model.arch == Arch::Single { vec![&pair[0]] } else { vec![&pair[0], &pair[1]] };
-    let enc = encoder.encode(&wanted)?;
-    let feats: Vec<SentenceFeatures> = enc.token_rows().into_iter().zip(enc.lengths.iter()).zip(enc.pooled).map(|((tokens, &len), pooled)| SentenceFeatures { tokens, len, pooled }).collect();
+    let feats = encoder.encode(&wanted)?.into_features();
     let texts: Vec<&SentenceFeatures> = feats.iter().collect();
     let held_person = held.as_ref().map(|h| GivenPerson { slot: 0, features: &h.features, state: h.state });
     let items: Vec<Wanted> = (0..args.count).map(|_| Wanted { texts: texts.clone(), frames, given: held_person }).collect();
     let diff = Diffusion::new(&dev);
     // As many interactions per sampler run as the device's binding limit allows; the results
     // do not depend on the split.
-    let text_len = enc.lengths.iter().copied().max().unwrap_or(0);
+    let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
     let fits = batch_that_fits(&model, &dev, frames, text_len, args.guidance);
     if fits == 0 {
         model.check_batch(&dev, branches(args.guidance), frames, text_len, "--count")?;

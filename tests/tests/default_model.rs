@@ -7,7 +7,7 @@ use model::denoiser::Arch;
 use model::diffusion::{Diffusion, Sampler};
 use model::quality::measure_one;
 use model::sample::{self, Options, Wanted};
-use model::text::{SentenceFeatures, TextEncoder};
+use model::text::TextEncoder;
 
 fn the_default_model_samples_smooth_well_placed_motion(dev: &Device) {
     let path = sample::default_model().unwrap_or_else(|e| panic!("{e}"));
@@ -16,7 +16,7 @@ fn the_default_model_samples_smooth_well_placed_motion(dev: &Device) {
     assert!(cond_drop > 0.0, "the default model must be trained with --cond-drop so that --guidance works");
     let enc = TextEncoder::load(&model::train::default_text_model(), &Device::cpu()).unwrap_or_else(|e| panic!("{e}"));
     let e = enc.encode(&["a person pushes the other person", "a person is pushed by the other person"]).unwrap();
-    let feats: Vec<SentenceFeatures> = e.token_rows().into_iter().zip(&e.lengths).zip(e.pooled).map(|((tokens, &len), pooled)| SentenceFeatures { tokens, len, pooled }).collect();
+    let feats = e.into_features();
     let wanted: Vec<Wanted> = (0..4).map(|_| Wanted { texts: vec![&feats[0], &feats[1]], frames: 60, given: None }).collect();
     let opts = Options { seed: 0, sampler: Sampler::Ddim { steps: 50 }, guidance: None, batch: 4, passes: 1 };
     let out = sample::generate(&m, &Diffusion::new(dev), &norm, &wanted, &opts).unwrap();

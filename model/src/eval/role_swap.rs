@@ -12,7 +12,6 @@ use crate::diffusion::Diffusion;
 use crate::eval::evaluator::{argmax, Evaluator, Kind};
 use crate::motion::classes::CLASSES;
 use crate::sample::{self, GenerationArgs, Options, Wanted};
-use crate::text::SentenceFeatures;
 
 #[derive(Args, Clone, Debug)]
 pub struct RoleSwapArgs {
@@ -39,7 +38,7 @@ pub struct RoleSwapArgs {
 pub const DEFAULT_ROLE_EVALUATOR: &str = "role-evaluator.safetensors";
 
 /// One class: of `seeds` interactions per direction, how many the evaluator found acting as named.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug)]
 pub struct ClassSwap {
     pub class: String,
     pub seeds: usize,
@@ -85,7 +84,7 @@ pub fn swap_rates(args: &RoleSwapArgs) -> Result<Vec<ClassSwap>> {
     let enc = args.sampling.text_encoder()?;
     let sentences: Vec<&str> = classes.iter().flat_map(|&c| [CLASSES[c].active, CLASSES[c].passive]).collect();
     let e = enc.encode(&sentences)?;
-    let feats: Vec<SentenceFeatures> = e.token_rows().into_iter().zip(&e.lengths).zip(e.pooled).map(|((tokens, &len), pooled)| SentenceFeatures { tokens, len, pooled }).collect();
+    let feats = e.into_features();
     let diff = Diffusion::new(&dev);
     let frames = args.frames.min(model.cfg.max_frames);
     let mut out = Vec::new();

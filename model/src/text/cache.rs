@@ -55,9 +55,8 @@ impl TextEncoder {
         let computed = missing.len();
         if computed > 0 {
             let enc = self.encode(&missing)?;
-            for ((s, tokens), pooled) in missing.iter().zip(enc.token_rows()).zip(enc.pooled) {
-                let len = tokens.len() / HIDDEN;
-                entries.insert(s.to_string(), SentenceFeatures { tokens, len, pooled });
+            for (s, f) in missing.iter().zip(enc.into_features()) {
+                entries.insert(s.to_string(), f);
             }
             write(path, self.model_hash(), &entries)?;
         }

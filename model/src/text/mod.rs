@@ -77,6 +77,12 @@ impl Encoded {
             .map(|(i, &n)| all[i * len * HIDDEN..(i * len + n) * HIDDEN].to_vec())
             .collect()
     }
+
+    /// Each sentence's features as the models take them (token rows, length, pooled vector).
+    pub fn into_features(self) -> Vec<SentenceFeatures> {
+        let rows = self.token_rows();
+        rows.into_iter().zip(self.lengths).zip(self.pooled).map(|((tokens, len), pooled)| SentenceFeatures { tokens, len, pooled }).collect()
+    }
 }
 
 pub struct TextEncoder {
