@@ -57,9 +57,13 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
 
 /// Reads every tensor of a safetensors file; all must be F32 or F16 (widened to f32).
 pub fn read_safetensors(path: &Path) -> Result<TensorFile, Error> {
-    let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| file_err(path, format!("not a valid safetensors file ({e}); it may be truncated")))?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| file_err(path, e))?;
+    parse_safetensors(&std::fs::read(path).map_err(|e| file_err(path, e))?, path)
+}
+
+/// [`read_safetensors`] of a file's contents (a browser fetches them); `path` names it in errors.
+pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<TensorFile, Error> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| file_err(path, format!("not a valid safetensors file ({e}); it may be truncated")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| file_err(path, e))?;
     let mut tensors = Vec::new();
     let mut named = st.tensors();
     named.sort_by(|a, b| a.0.cmp(&b.0));

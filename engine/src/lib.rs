@@ -4,6 +4,9 @@
 //! Ops append work: on the GPU each op records a dispatch and nothing is submitted until a
 //! result is read or [`Device::flush`] is called; on the CPU each op runs at once.
 
+// In a browser (one thread) wgpu's handles are not Send; the Arcs serve native threads.
+#![cfg_attr(target_arch = "wasm32", allow(clippy::arc_with_non_send_sync))]
+
 pub mod checkpoint;
 mod cpu;
 pub use cpu::cpu_model_name;
@@ -97,6 +100,20 @@ impl Device {
     /// Opens a GPU adapter; fails with installation advice when there is none.
     pub fn gpu() -> Result<Device, Error> {
         Ok(Device::Gpu(Arc::new(Gpu::open()?)))
+    }
+
+    /// [`Device::gpu`] without blocking, for a browser.
+    pub async fn gpu_async() -> Result<Device, Error> {
+        Ok(Device::Gpu(Arc::new(Gpu::open_async().await?)))
+    }
+
+    /// Calls `f` once all work issued so far has finished (at once on the CPU): progress on
+    /// a device that runs ahead of the host.
+    pub fn when_done(&self, f: impl FnOnce() + Send + 'static) {
+        match self {
+            Device::Gpu(g) => g.when_done(f),
+            Device::Cpu(_) => f(),
+        }
     }
 
     pub fn is_gpu(&self) -> bool {

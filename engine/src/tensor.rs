@@ -78,6 +78,14 @@ impl Tensor {
         }
     }
 
+    /// [`Tensor::to_vec`] without blocking, for a browser (natively it also works, and waits).
+    pub async fn to_vec_async(&self) -> Vec<f32> {
+        match &*self.data {
+            Data::Gpu(b, g) if self.numel() > 0 => bytemuck::pod_collect_to_vec(&g.read_async(b, 4 * self.numel() as u64).await),
+            _ => self.to_vec(),
+        }
+    }
+
     pub fn to_scalar(&self) -> f32 {
         assert_eq!(self.numel(), 1, "to_scalar on a tensor of shape {:?}", self.shape);
         self.to_vec()[0]

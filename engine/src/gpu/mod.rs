@@ -3,6 +3,7 @@
 
 mod kernels;
 mod pool;
+mod signal;
 
 pub use kernels::{all_kernels, Access, KernelDef, SHADER_FILES};
 pub(crate) use pool::GpuBuf;
@@ -92,13 +93,20 @@ impl Gpu {
     /// Opens the best adapter (a real GPU when there is one, else lavapipe) with WebGPU's default
     /// limits, so everything that runs here also fits a browser.
     pub fn open() -> Result<Gpu, Error> {
+        pollster::block_on(Gpu::open_async())
+    }
+
+    /// [`Gpu::open`] without blocking: the form a browser needs, whose adapter and device
+    /// arrive on its event loop.
+    pub async fn open_async() -> Result<Gpu, Error> {
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+        let adapter = instance.request_adapter(&wgpu::RequestAdapterOptions {
             power_preference: wgpu::PowerPreference::HighPerformance,
             force_fallback_adapter: false,
             compatible_surface: None,
             apply_limit_buckets: false,
-        }))
+        })
+        .await
         .map_err(|e| Error::NoAdapter(format!("{NO_ADAPTER_HINT} (wgpu: {e})")))?;
         let info = adapter.get_info();
         let limits = wgpu::Limits::default();
@@ -112,14 +120,15 @@ impl Gpu {
             )));
         }
         // No optional features: none of the kernels needs f16, subgroups or timestamps.
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        let (device, queue) = adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("duet"),
             required_features: wgpu::Features::empty(),
             required_limits: limits.clone(),
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
-        }))
+        })
+        .await
         .map_err(|e| Error::NoAdapter(format!("adapter '{}' refused a device: {e}. {NO_ADAPTER_HINT}", info.name)))?;
         let params = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("params"),
@@ -153,10 +162,15 @@ impl Gpu {
         &self.info
     }
 
-    /// "NAME (driver DRIVER_INFO, TYPE, BACKEND)".
+    /// "NAME (DRIVER, DRIVER_INFO, TYPE, BACKEND)", the parts the adapter tells.
     pub fn describe(&self) -> String {
         let i = &self.info;
-        format!("{} ({} {}, {:?}, {:?})", i.name, i.driver, i.driver_info, i.device_type, i.backend)
+        // Browsers tell neither the adapter's name nor its driver.
+        let name = if i.name.is_empty() { "unnamed adapter" } else { &i.name };
+        let mut parts: Vec<String> = [&i.driver, &i.driver_info].into_iter().filter(|s| !s.is_empty()).cloned().collect();
+        parts.push(format!("{:?}", i.device_type));
+        parts.push(format!("{:?}", i.backend));
+        format!("{name} ({})", parts.join(", "))
     }
 
     pub fn matmul_variant(&self) -> MatmulVariant {
@@ -414,6 +428,15 @@ impl Gpu {
 
     /// Copies the first `bytes` of `buf` back to the host, after all recorded work.
     pub(crate) fn read(&self, buf: &GpuBuf, bytes: u64) -> Vec<u8> {
+        // A browser delivers the mapping on its event loop, which blocking here would stall.
+        if cfg!(target_arch = "wasm32") {
+            panic!("a blocking read of a GPU tensor in the browser: use Tensor::to_vec_async");
+        }
+        pollster::block_on(self.read_async(buf, bytes))
+    }
+
+    /// [`Gpu::read`] as a future: the engine's one await point.
+    pub(crate) async fn read_async(&self, buf: &GpuBuf, bytes: u64) -> Vec<u8> {
         let size = bytes.div_ceil(4) * 4;
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
@@ -422,14 +445,20 @@ impl Gpu {
             mapped_at_creation: false,
         });
         self.submit(Some((buf, size, &staging)));
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
-            let _ = tx.send(r);
-        });
+        let (done, mapped) = signal::pair();
+        staging.map_async(wgpu::MapMode::Read, .., done);
+        // Natively the mapping completes inside poll; a browser's device polls itself.
         self.device.poll(wgpu::PollType::wait_indefinitely()).expect("GPU device lost while waiting for a result");
-        rx.recv().expect("map callback").expect("mapping the readback buffer failed");
+        mapped.await.expect("mapping the readback buffer failed");
         let view = staging.get_mapped_range(..).expect("readback mapping");
         view[..bytes as usize].to_vec()
+    }
+
+    /// Submits what is recorded and calls `f` once the GPU has finished it (progress without a
+    /// read-back). Natively `f` runs during a later poll or read.
+    pub fn when_done(&self, f: impl FnOnce() + Send + 'static) {
+        self.flush();
+        self.queue.on_submitted_work_done(f);
     }
 
     /// Waits until all submitted work has finished (for timing).
