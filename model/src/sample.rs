@@ -14,7 +14,7 @@ use std::time::Instant;
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
 use engine::checkpoint;
-use engine::{Backend, Device};
+use engine::{Backend, Device, Tensor};
 
 use crate::denoiser::{Arch, Denoiser, MOTION_DIM, STATE_DIM};
 use crate::diffusion::{self, Diffusion, Inpaint, Request, Sampler, STEPS};
@@ -124,8 +124,16 @@ pub fn load_given(path: &Path, person: Option<u8>) -> Result<Vec<Pose>> {
 /// A checkpoint's model on `dev`, with the normalisation and condition-drop rate it was trained with.
 pub fn load_model(dev: &Device, path: &Path) -> Result<(Denoiser, Norm, f32)> {
     let paths = checkpoint::resolve_checkpoint(path)?;
-    let file = checkpoint::read_safetensors(&paths.model)?;
-    let name = paths.model.display().to_string();
+    model_from_file(dev, checkpoint::read_safetensors(&paths.model)?)
+}
+
+/// [`load_model`] of a model.safetensors' contents (a browser fetches them); `name` names it in errors.
+pub fn model_from_bytes(dev: &Device, bytes: &[u8], name: &str) -> Result<(Denoiser, Norm, f32)> {
+    model_from_file(dev, checkpoint::parse_safetensors(bytes, Path::new(name))?)
+}
+
+fn model_from_file(dev: &Device, file: checkpoint::TensorFile) -> Result<(Denoiser, Norm, f32)> {
+    let name = file.path.display().to_string();
     train::check_format(&file.metadata, &name)?;
     let (cfg, arch) = Denoiser::check_meta(&file.metadata).with_context(|| name.clone())?;
     let model = Denoiser::build(dev, &cfg, arch);
@@ -326,6 +334,9 @@ pub struct Options {
     pub passes: usize,
 }
 
+/// Both persons' poses.
+pub type Persons = [Vec<Pose>; 2];
+
 /// One generated interaction, denormalised: per person its feature frames and initial state.
 #[derive(Clone)]
 pub struct Generated {
@@ -335,8 +346,18 @@ pub struct Generated {
 
 impl Generated {
     /// Joint positions of both persons as the features give them (bone lengths not enforced).
-    pub fn raw_joints(&self) -> [Vec<Pose>; 2] {
+    pub fn raw_joints(&self) -> Persons {
         std::array::from_fn(|p| features::decode(&self.features[p], &self.state[p]))
+    }
+
+    /// The raw joints and the rigid skeleton fitted to them (what joints.npy and the BVH files
+    /// hold); refuses motion far outside any plausible range (a diverged model), naming
+    /// interaction `k`.
+    pub fn fitted_joints(&self, k: usize) -> Result<(Persons, Persons)> {
+        let raw = self.raw_joints();
+        bounds::check_joints(&raw, &format!("generated interaction {k}")).context("the checkpoint is probably broken")?;
+        let fitted = std::array::from_fn(|p| bvh::rigid_fit(&raw[p]));
+        Ok((raw, fitted))
     }
 }
 
@@ -353,27 +374,59 @@ pub fn batch_that_fits(model: &Denoiser, dev: &Device, frames: usize, text_len: 
 /// Samples every wanted interaction (interaction k's noise depends only on (seed, k)), in
 /// batches of `opts.batch`, with a progress bar over all steps.
 pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted], opts: &Options) -> Result<Vec<Generated>> {
-    let dev = model.device();
-    let per = model.arch.texts_per_pair();
     let steps = diffusion::timesteps(opts.sampler).len();
     let batches = items.len().div_ceil(opts.batch.max(1));
     let bar = indicatif::ProgressBar::new((steps * batches) as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("sample {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
     let mut out = Vec::with_capacity(items.len());
     for (bi, chunk) in items.chunks(opts.batch.max(1)).enumerate() {
-        assert!(chunk.iter().all(|w| w.texts.len() == per), "generate: each interaction needs {per} texts");
-        // Text k of every interaction, person 1 first.
-        let per_seq: Vec<Option<&SentenceFeatures>> = (0..per).flat_map(|k| chunk.iter().map(move |w| Some(w.texts[k]))).collect();
-        let text = text_batch(dev, &per_seq);
-        let lengths: Vec<usize> = chunk.iter().map(|w| w.frames).collect();
-        let first = (bi * opts.batch.max(1)) as u64;
-        let inpaint = held_rows(model, norm, chunk, opts.passes)?;
-        let req = Request { lengths: &lengths, seed: opts.seed, first, sampler: opts.sampler, text: &text, guidance: opts.guidance, stop_after: None, given: inpaint.as_ref() };
-        let (xm, xs) = diffusion::sample(model, diff, &req, |done, _| bar.set_position((bi * steps + done) as u64));
-        let (motion, state) = (xm.to_vec(), xs.to_vec());
-        let f = req.frames();
-        let n = chunk.len();
-        for (k, w) in chunk.iter().enumerate() {
+        let run = start(model, diff, norm, chunk, bi * opts.batch.max(1), opts, |done, _| bar.set_position((bi * steps + done) as u64))?;
+        let (motion, state) = (run.motion.to_vec(), run.state.to_vec());
+        match run.finish(&motion, &state, norm) {
+            Ok(g) => out.extend(g),
+            Err(e) => {
+                bar.abandon();
+                return Err(e);
+            }
+        }
+    }
+    bar.finish_and_clear();
+    Ok(out)
+}
+
+/// One sampler run over interactions `first..` recorded on the device, not yet read back.
+pub struct Pending<'a, 'b> {
+    chunk: &'b [Wanted<'a>],
+    first: usize,
+    frames: usize,
+    /// The run's normalised x_0, read back by the caller ([`Tensor::to_vec`], or
+    /// [`Tensor::to_vec_async`] in a browser) and handed to [`Pending::finish`].
+    pub motion: Tensor,
+    pub state: Tensor,
+}
+
+/// Records one sampler run of `chunk` (interactions `first`.. of the whole request); `progress`
+/// hears of each step as it is recorded.
+pub fn start<'a, 'b>(model: &Denoiser, diff: &Diffusion, norm: &Norm, chunk: &'b [Wanted<'a>], first: usize, opts: &Options, progress: impl FnMut(usize, usize)) -> Result<Pending<'a, 'b>> {
+    let dev = model.device();
+    let per = model.arch.texts_per_pair();
+    assert!(chunk.iter().all(|w| w.texts.len() == per), "generate: each interaction needs {per} texts");
+    // Text k of every interaction, person 1 first.
+    let per_seq: Vec<Option<&SentenceFeatures>> = (0..per).flat_map(|k| chunk.iter().map(move |w| Some(w.texts[k]))).collect();
+    let text = text_batch(dev, &per_seq);
+    let lengths: Vec<usize> = chunk.iter().map(|w| w.frames).collect();
+    let inpaint = held_rows(model, norm, chunk, opts.passes)?;
+    let req = Request { lengths: &lengths, seed: opts.seed, first: first as u64, sampler: opts.sampler, text: &text, guidance: opts.guidance, stop_after: None, given: inpaint.as_ref() };
+    let (motion, state) = diffusion::sample(model, diff, &req, progress);
+    Ok(Pending { chunk, first, frames: req.frames(), motion, state })
+}
+
+impl Pending<'_, '_> {
+    /// The interactions from the read-back `motion` and `state`, denormalised.
+    pub fn finish(self, motion: &[f32], state: &[f32], norm: &Norm) -> Result<Vec<Generated>> {
+        let (f, n) = (self.frames, self.chunk.len());
+        let mut out = Vec::with_capacity(n);
+        for (k, w) in self.chunk.iter().enumerate() {
             let person = |p: usize| -> (Vec<FeatureFrame>, [f32; STATE_DIM]) {
                 let s = p * n + k;
                 let frames = (0..w.frames).map(|t| std::array::from_fn(|i| motion[(s * f + t) * MOTION_DIM + i] * norm.feature_std[i] + norm.feature_mean[i])).collect();
@@ -381,8 +434,7 @@ pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted
             };
             let ((f1, s1), (f2, s2)) = (person(0), person(1));
             if f1.iter().chain(&f2).flatten().chain(&s1).chain(&s2).any(|v| !v.is_finite()) {
-                bar.abandon();
-                bail!("interaction {} of the sample contains NaN or infinite values: the checkpoint is probably broken", first as usize + k);
+                bail!("interaction {} of the sample contains NaN or infinite values: the checkpoint is probably broken", self.first + k);
             }
             let mut g = Generated { features: [f1, f2], state: [s1, s2] };
             if let Some(held) = &w.given {
@@ -393,9 +445,8 @@ pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted
             }
             out.push(g);
         }
+        Ok(out)
     }
-    bar.finish_and_clear();
-    Ok(out)
 }
 
 /// The held rows of a batch where any of its interactions has a given person.
@@ -432,21 +483,22 @@ fn write_sample(dir: &Path, g: &Generated, k: usize, captions: &[String; 2], act
     let f = g.features[0].len();
     let feats: Vec<f32> = g.features.iter().flatten().flatten().copied().collect();
     let states: Vec<f32> = g.state.iter().flatten().copied().collect();
-    let raw = g.raw_joints();
-    // A diverged model can write motion far outside any plausible range: refuse it here.
-    bounds::check_joints(&raw, &format!("generated interaction {k}")).context("the checkpoint is probably broken")?;
-    // joints.npy and the BVH files hold the rigid fit; the decoded positions stay beside them.
-    let persons: Vec<Vec<Pose>> = raw.iter().map(|p| bvh::rigid_fit(p)).collect();
-    let flat = |clips: &[Vec<Pose>]| -> Vec<f32> { clips.iter().flat_map(|p| p.iter().flat_map(|pose| pose.iter().flat_map(|v| [v.x as f32, v.y as f32, v.z as f32]))).collect() };
+    let (raw, persons) = g.fitted_joints(k)?;
     npy::write(&dir.join("features.npy"), &Array::new(vec![2, f, MOTION_DIM], feats)?)?;
     npy::write(&dir.join("state.npy"), &Array::new(vec![2, STATE_DIM], states)?)?;
-    npy::write(&dir.join("joints.npy"), &Array::new(vec![2, f + 1, NUM_JOINTS, 3], flat(&persons))?)?;
-    npy::write(&dir.join("joints_raw.npy"), &Array::new(vec![2, f + 1, NUM_JOINTS, 3], flat(&raw))?)?;
+    npy::write(&dir.join("joints.npy"), &joints_array(&persons)?)?;
+    npy::write(&dir.join("joints_raw.npy"), &joints_array(&raw)?)?;
     bvh::write_interaction(dir, &persons, synth::FPS)?;
     let meta = SampleMeta { id: format!("sample-{k:03}"), class_name: "generated".into(), sentences: captions.clone(), actor_slot };
     dataset::write_json(&dir.join("meta.json"), &meta)?;
     let captions = captions.iter().enumerate().map(|(p, c)| if given == Some(p) { format!("{c} (given)") } else { c.clone() }).collect();
-    let scene = render::Scene { persons, captions, title: format!("generated {k}"), given };
+    let scene = render::Scene { persons: persons.into(), captions, title: format!("generated {k}"), given };
     render::write_gif(&scene, &dir.join("preview.gif"))?;
     render::write_filmstrip(&scene, &dir.join("preview.png"))
+}
+
+/// Both persons' poses as one [2, poses, 22, 3] array, as joints.npy holds them.
+pub fn joints_array(persons: &Persons) -> Result<Array> {
+    let values = persons.iter().flat_map(|p| p.iter().flat_map(|pose| pose.iter().flat_map(|v| [v.x as f32, v.y as f32, v.z as f32]))).collect();
+    Array::new(vec![2, persons[0].len(), NUM_JOINTS, 3], values)
 }

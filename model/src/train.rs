@@ -494,8 +494,10 @@ fn restore(tr: &mut Trainer, run: &Path, norm: &Norm) -> Result<(PathBuf, Metada
 /// A flag that Ctrl-C sets, so that a training loop can save a checkpoint before it stops.
 pub fn stop_on_ctrl_c() -> Arc<AtomicBool> {
     let stop = Arc::new(AtomicBool::new(false));
+    #[cfg(not(target_arch = "wasm32"))]
     let flag = stop.clone();
     // A second Ctrl-C (or a handler that cannot be installed) falls back to the default.
+    #[cfg(not(target_arch = "wasm32"))]
     if let Err(e) = ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)) {
         eprintln!("warning: Ctrl-C will not save a checkpoint ({e})");
     }

@@ -115,3 +115,27 @@ pub fn assert_oracle(name: &str, got: &[f32], want: &[f64], atol: f64, rtol: f64
     };
     assert!(worst <= bound && nmse <= MAX_NMSE && !nmse.is_nan(), "{}", show());
 }
+
+/// Sentences whose all-MiniLM-L6-v2 token ids [`check_reference_ids`] knows (the last two: a
+/// sentence past [`model::text::MAX_TOKENS`] and its first half).
+pub fn reference_sentences() -> Vec<String> {
+    let long = "a person walks forward and then turns around and walks back ".repeat(4);
+    let start = long[..long.len() / 2].to_string();
+    vec!["A man is eating food.".into(), "two people shake hands".into(), long, start]
+}
+
+/// Checks a tokenizer's ids for [`reference_sentences`] against the reference (Hugging Face's
+/// tokenizer), wherever it runs (natively, or in the web page).
+pub fn check_reference_ids(tokenize: &dyn Fn(&str) -> Vec<u32>) {
+    use model::text::MAX_TOKENS;
+    let s = reference_sentences();
+    assert_eq!(tokenize(&s[0]), [101, 1037, 2158, 2003, 5983, 2833, 1012, 102]);
+    // No padding from the file's baked-in Fixed(128).
+    assert_eq!(tokenize(&s[1]).len(), 6);
+    let ids = tokenize(&s[2]);
+    assert_eq!(ids.len(), MAX_TOKENS);
+    assert_eq!((ids[0], ids[MAX_TOKENS - 1]), (101, 102));
+    // The cut keeps the start of the sentence.
+    let start = tokenize(&s[3]);
+    assert_eq!(ids[..start.len() - 1], start[..start.len() - 1]);
+}

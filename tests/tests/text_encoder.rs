@@ -3,7 +3,7 @@
 
 use duet_tests::*;
 use engine::Device;
-use model::text::{cache_file, TextEncoder, HIDDEN, MAX_TOKENS, MODEL_DIR};
+use model::text::{cache_file, TextEncoder, HIDDEN, MODEL_DIR};
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
@@ -43,16 +43,7 @@ const HANDS: &str = "two people shake hands";
 #[test]
 fn token_ids_match_the_reference() {
     let enc = encoder(false);
-    assert_eq!(enc.tokenize(FOOD).unwrap(), [101, 1037, 2158, 2003, 5983, 2833, 1012, 102]);
-    // No padding from the file's baked-in Fixed(128).
-    assert_eq!(enc.tokenize(HANDS).unwrap().len(), 6);
-    let long = "a person walks forward and then turns around and walks back ".repeat(4);
-    let ids = enc.tokenize(&long).unwrap();
-    assert_eq!(ids.len(), MAX_TOKENS);
-    assert_eq!((ids[0], ids[MAX_TOKENS - 1]), (101, 102));
-    // The cut keeps the start of the sentence.
-    let start = enc.tokenize(&long[..long.len() / 2]).unwrap();
-    assert_eq!(ids[..start.len() - 1], start[..start.len() - 1]);
+    check_reference_ids(&|s| enc.tokenize(s).unwrap());
 }
 
 #[test]

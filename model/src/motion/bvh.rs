@@ -528,9 +528,14 @@ pub fn to_string(bvh: &Bvh) -> String {
     out
 }
 
+/// One person as the text of a BVH file (metres, y up).
+pub fn person_text(joints: &[Pose], fps: f64) -> String {
+    to_string(&person_to_bvh(joints, fps))
+}
+
 /// Writes one person as BVH (metres, y up).
 pub fn write_person(path: &Path, joints: &[Pose], fps: f64) -> Result<()> {
-    std::fs::write(path, to_string(&person_to_bvh(joints, fps)))
+    std::fs::write(path, person_text(joints, fps))
         .with_context(|| format!("cannot write {}", path.display()))
 }
 

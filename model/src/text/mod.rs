@@ -107,11 +107,17 @@ impl TextEncoder {
             }
         };
         let (weights, vocab, config) = (file("model.safetensors")?, file("tokenizer.json")?, file("config.json")?);
-        check_config(&config)?;
-        let tokenizer = tokenizer::Tokenizer::load(&vocab)?;
-        let bytes = std::fs::read(&weights).map_err(|e| TextError::corrupt(&weights, e))?;
-        let bert = bert::Bert::load(&bytes, &weights, dev)?;
-        let model_hash = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
+        let read = |p: &Path| std::fs::read(p).map_err(|e| TextError::corrupt(p, e));
+        TextEncoder::from_bytes(&read(&weights)?, &read(&vocab)?, &read(&config)?, dir, dev)
+    }
+
+    /// The encoder from the contents of the three files of [`TextEncoder::load`]'s `dir` (a
+    /// browser fetches them); `dir` names them in errors.
+    pub fn from_bytes(weights: &[u8], tokenizer_json: &[u8], config_json: &[u8], dir: &Path, dev: &Device) -> Result<TextEncoder, TextError> {
+        check_config(config_json, &dir.join("config.json"))?;
+        let tokenizer = tokenizer::Tokenizer::from_bytes(tokenizer_json, &dir.join("tokenizer.json"))?;
+        let bert = bert::Bert::load(weights, &dir.join("model.safetensors"), dev)?;
+        let model_hash = Sha256::digest(weights).iter().map(|b| format!("{b:02x}")).collect();
         Ok(TextEncoder { dev: dev.clone(), tokenizer, bert, model_hash })
     }
 
@@ -175,9 +181,8 @@ fn l2_normalise(x: &[f32]) -> Vec<f32> {
 }
 
 /// The encoder is built for one architecture; a config.json that says otherwise is refused.
-fn check_config(path: &Path) -> Result<(), TextError> {
-    let text = std::fs::read_to_string(path).map_err(|e| TextError::corrupt(path, e))?;
-    let cfg: serde_json::Value = serde_json::from_str(&text).map_err(|e| TextError::corrupt(path, e))?;
+fn check_config(text: &[u8], path: &Path) -> Result<(), TextError> {
+    let cfg: serde_json::Value = serde_json::from_slice(text).map_err(|e| TextError::corrupt(path, e))?;
     let sizes = [
         ("hidden_size", HIDDEN),
         ("num_hidden_layers", LAYERS),

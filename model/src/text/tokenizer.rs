@@ -14,8 +14,9 @@ pub struct Tokenizer {
 }
 
 impl Tokenizer {
-    pub fn load(path: &Path) -> Result<Tokenizer, TextError> {
-        let mut inner = tokenizers::Tokenizer::from_file(path).map_err(|e| TextError::corrupt(path, e))?;
+    /// The tokenizer from the contents of `path` (a tokenizer.json).
+    pub fn from_bytes(json: &[u8], path: &Path) -> Result<Tokenizer, TextError> {
+        let mut inner = tokenizers::Tokenizer::from_bytes(json).map_err(|e| TextError::corrupt(path, e))?;
         // The file bakes in padding to 128 and truncation at 128; lengths are handled here.
         inner.with_padding(None);
         inner.with_truncation(None).map_err(|e| TextError::corrupt(path, e))?;
