@@ -3,7 +3,8 @@
 # Idempotent and quiet when everything is already there. Run as root (or with sudo available).
 #   lavapipe (software Vulkan; Mesa 25 from bookworm-backports when reachable), vulkan-tools,
 #   CMU BVH clips (assimp-testmodels), numpy for the python3 on PATH, the MiniLM text-encoder
-#   files under models/, and the release build.
+#   files under models/, the release build, and for the web page (scripts/web.sh and its test)
+#   Chromium, Rust's wasm32 target and wasm-bindgen's CLI at the version Cargo.lock holds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -14,7 +15,7 @@ say() { echo "setup: $*"; }
 
 # ---- Debian packages ---------------------------------------------------------------------
 need_pkgs=()
-for p in mesa-vulkan-drivers libvulkan1 vulkan-tools assimp-testmodels unzip; do
+for p in mesa-vulkan-drivers libvulkan1 vulkan-tools assimp-testmodels unzip chromium; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need_pkgs+=("$p")
 done
 
@@ -89,6 +90,17 @@ if ! command -v cargo >/dev/null; then
   echo "setup: cargo not found; install Rust (rustup) first" >&2
   exit 1
 fi
+# ---- Web build: the wasm32 target and the wasm-bindgen CLI matching the crate in Cargo.lock -----
+if ! rustup target list --installed 2>/dev/null | grep -qx wasm32-unknown-unknown; then
+  say "adding Rust's wasm32-unknown-unknown target"
+  rustup target add wasm32-unknown-unknown >/dev/null
+fi
+WB_VERSION=$(awk '/^name = "wasm-bindgen"$/ {getline; gsub(/[^0-9.]/, ""); print; exit}' Cargo.lock)
+if [ "$(wasm-bindgen --version 2>/dev/null | awk '{print $2}')" != "$WB_VERSION" ]; then
+  say "installing wasm-bindgen-cli $WB_VERSION (a few minutes)"
+  cargo install --quiet --force wasm-bindgen-cli --version "$WB_VERSION"
+fi
+
 if [ "${DUET_SETUP_SKIP_BUILD:-0}" != 1 ]; then
   cargo build --release --quiet --workspace --bins
 fi
