@@ -77,8 +77,10 @@ fn the_web_page_samples_in_chromium_what_the_cpu_backend_samples() {
     let expr = format!(
         "(async () => {{ const p = window.duetPage; const adapter = await p.ready; \
          const ids = {sentences}.map(s => p.tokenize(s)); \
+         const seen = new Set(); const poll = setInterval(() => seen.add(document.querySelector('#status').textContent), 50); \
          const r = await p.run({{actor: {ACTOR:?}, receiver: {RECEIVER:?}, sampler: 'ddim', steps: {STEPS}, frames: {FRAMES}, seed: {SEED}}}); \
-         return {{adapter, ids, poses: r.poses, joints: r.joints, seconds: r.seconds, colours: p.colourCounts()}}; }})()"
+         clearInterval(poll); \
+         return {{adapter, ids, progress: [...seen], poses: r.poses, joints: r.joints, seconds: r.seconds, colours: p.colourCounts()}}; }})()"
     );
     let (v, console) = drive(&expr, &[]);
     eprintln!("adapter {}, {} DDIM steps of {FRAMES} frames in {:.2} s in the page; console {console}", v["adapter"], STEPS, v["seconds"]);
@@ -86,6 +88,10 @@ fn the_web_page_samples_in_chromium_what_the_cpu_backend_samples() {
     let ids: Vec<Vec<u32>> = serde_json::from_value(v["ids"].clone()).unwrap_or_else(|e| panic!("the page's token ids ({e}): {}", v["ids"]));
     let reference = reference_sentences();
     check_reference_ids(&|s| ids[reference.iter().position(|r| r == s).unwrap()].clone());
+
+    // The status follows the GPU's progress while it samples.
+    let steps: Vec<&str> = v["progress"].as_array().unwrap().iter().filter_map(|s| s.as_str()).filter(|s| s.starts_with("step ")).collect();
+    assert!(steps.len() >= 2, "the page showed no progress while sampling (status seen: {})", v["progress"]);
 
     assert_eq!(v["poses"], FRAMES + 1, "poses per person; console {console}");
     let web: Vec<f32> = serde_json::from_value(v["joints"].clone()).unwrap();
