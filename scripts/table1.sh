@@ -32,7 +32,7 @@ if [ "$QUICK" = 1 ]; then
 else
   OUT=${OUT:-runs/table1}
   DATA=data/synth; SYNTH=(--train 4000 --val 600 --test 600 --seed 1)
-  CONFIG=small; LABEL_STEPS=3300; STEPS=3000; BATCH=32; EVAL_CONFIG=small; EVAL_STEPS=3000
+  CONFIG=small; LABEL_STEPS=2000; STEPS=3000; BATCH=32; EVAL_CONFIG=small; EVAL_STEPS=3000
   RUNS=4; SAMPLES=150; DDIM=50
 fi
 mkdir -p "$OUT"

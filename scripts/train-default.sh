@@ -27,7 +27,7 @@ resume_flag() { [ -f "$1/latest" ] && echo --resume || true; }
 
 [ -f "$DATA/manifest.json" ] || "$CLI" data synth --out "$DATA" "${SYNTH[@]}"
 grep -q '"pair_frame": true' "$DATA/norm.json" || "$CLI" data normalize --data "$DATA"
-[ -f "$ROLES" ] || "$CLI" label --data "$DATA" --out "$ROLES" --config small --steps 3300 $(resume_flag runs/table1/roles-run)
+[ -f "$ROLES" ] || "$CLI" label --data "$DATA" --out "$ROLES" --config small --steps 2000 $(resume_flag runs/table1/roles-run)
 for kind in recognition consistency role; do
   "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config small --steps 3000 --out "$EVALS/$kind" $(resume_flag "$EVALS/$kind")
 done

@@ -5,7 +5,10 @@
 //! token features go. For an asymmetric pair the loss is the smaller of the two assignments of
 //! (person 1, person 2) to (w1, w2), and only the better assignment is trained. A few annotated
 //! pairs per class then say which of w1, w2 is the actor, and every training pair is labelled by
-//! the assignment with the lower loss on fixed noise.
+//! the assignment with the lower loss on fixed noise. Those annotated pairs also anchor the
+//! training: half of each batch is drawn from them, and they train under their known assignment
+//! (w1 on the actor), which steers the split toward the roles from the start (a departure from
+//! eq. 5, measured in the README: 81.1% -> 95.1% agreement).
 //!
 //! Nothing here reads a sample's true actor slot except alignment, for the annotated pairs
 //! (annotation rank below `--annotated`), and the report, which scores the labels.
@@ -45,7 +48,7 @@ pub struct LabelArgs {
     #[arg(long, default_value = "small", value_parser = crate::denoiser::Config::NAMES)]
     pub config: String,
     /// Training steps (the default fits the default set's labelling in 30 minutes on 2 cores).
-    #[arg(long, default_value_t = 3300)]
+    #[arg(long, default_value_t = 2000)]
     pub steps: u64,
     /// Interactions per step (each runs under both assignments).
     #[arg(long, default_value_t = 16)]
@@ -54,6 +57,10 @@ pub struct LabelArgs {
     pub lr: f32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Share of each training batch drawn from the annotated pairs, which train under their
+    /// known assignment (w1 on the actor) and so steer which way w1 and w2 split from the start.
+    #[arg(long, default_value_t = 0.5)]
+    pub anchor_share: f32,
     /// Draws of (t, noise) per pair when labelling, with t spread evenly over --t-range.
     #[arg(long, default_value_t = 6)]
     pub noise_draws: usize,
@@ -173,17 +180,44 @@ impl Labeller {
 
     /// The PIT loss of one batch: the mean over its interactions of the better assignment's loss.
     pub fn pit_loss(&self, tape: &Tape, items: &[Item], classes: &[usize], idx: &[usize], t: &[u32], stream: u32) -> (Var, Vec<Var>) {
-        let (la, lb, mut v, conditions) = self.assignment_losses(tape, items, classes, idx, t, stream);
-        v.push(conditions);
-        (tape.sum_all(&tape.min(&la, &lb)), v)
+        self.anchored_pit_loss(tape, items, classes, idx, t, stream, &vec![None; idx.len()])
     }
 
-    /// One training step on `items`; returns the loss before the update.
-    pub fn step(&mut self, items: &[Item], classes: &[usize], batch: usize, lr: f32) -> Result<f32> {
+    /// [`Labeller::pit_loss`] where the interactions with a known actor slot (`actor`, per
+    /// entry of `idx`: the annotated pairs) take the assignment that gives w1 to their actor
+    /// instead of the better one: 0/1 masks over the two losses, no read-back.
+    #[allow(clippy::too_many_arguments)]
+    pub fn anchored_pit_loss(&self, tape: &Tape, items: &[Item], classes: &[usize], idx: &[usize], t: &[u32], stream: u32, actor: &[Option<u8>]) -> (Var, Vec<Var>) {
+        let (la, lb, mut v, conditions) = self.assignment_losses(tape, items, classes, idx, t, stream);
+        v.push(conditions);
+        let best = tape.min(&la, &lb);
+        if actor.iter().all(Option::is_none) {
+            return (tape.sum_all(&best), v);
+        }
+        let dev = tape.device();
+        let mask = |want: Option<u8>| tape.constant(&dev.tensor(&[idx.len()], &actor.iter().map(|&a| (a == want) as u8 as f32).collect::<Vec<_>>()));
+        // Assignment A puts w1 on person 1: the one for a pair whose actor is person 1.
+        let loss = tape.add(&tape.add(&tape.mul(&best, &mask(None)), &tape.mul(&la, &mask(Some(0)))), &tape.mul(&lb, &mask(Some(1))));
+        (tape.sum_all(&loss), v)
+    }
+
+    /// One training step on `items`; returns the loss before the update. `known` holds the
+    /// actor slot of the annotated items (None for the others): a share `anchor_share` of each
+    /// batch is drawn from them, and they train under their known assignment.
+    pub fn step(&mut self, items: &[Item], classes: &[usize], known: &[Option<u8>], batch: usize, anchor_share: f32, lr: f32) -> Result<f32> {
         let dev = self.model.device().clone();
-        let d = train::draw(self.seed, self.step, items.len(), batch, 2, 0.0);
+        let mut d = train::draw(self.seed, self.step, items.len(), batch, 2, 0.0);
+        let anchors: Vec<usize> = (0..items.len()).filter(|&i| known[i].is_some()).collect();
+        if !anchors.is_empty() {
+            let mut r = SplitMix::derive(self.seed, 41, self.step);
+            let n = ((anchor_share * batch as f32).round() as usize).min(batch);
+            for slot in d.idx.iter_mut().take(n) {
+                *slot = anchors[r.below(anchors.len())];
+            }
+        }
+        let actor: Vec<Option<u8>> = d.idx.iter().map(|&i| known[i]).collect();
         let tape = Tape::new(&dev);
-        let (loss, v) = self.pit_loss(&tape, items, classes, &d.idx, &d.t, self.step as u32);
+        let (loss, v) = self.anchored_pit_loss(&tape, items, classes, &d.idx, &d.t, self.step as u32, &actor);
         let value = train::apply_step(&dev, &mut self.adam, &tape, &loss, &v, lr, self.step)?;
         self.step += 1;
         Ok(value)
@@ -363,6 +397,9 @@ pub fn label(args: &LabelArgs) -> Result<Outcome> {
     if args.batch == 0 || args.noise_draws == 0 || args.annotated == 0 {
         bail!("--batch, --noise-draws and --annotated must be at least 1");
     }
+    if !(0.0..=1.0).contains(&args.anchor_share) {
+        bail!("--anchor-share {} must be between 0 and 1", args.anchor_share);
+    }
     let manifest = dataset::read_manifest(&args.data)?;
     let norm = normalize::read(&args.data)?;
     if norm.dataset_hash != manifest.hash {
@@ -376,6 +413,14 @@ pub fn label(args: &LabelArgs) -> Result<Outcome> {
     let no_texts = manifest.samples.iter().map(|e| (e.id.clone(), [e.sentence_actor.clone(), e.sentence_actor.clone()])).collect();
     let items = train::load_split(&args.data, &manifest, &norm, "train", Arch::Twin, cfg.max_frames, &no_texts, &mut Default::default(), usize::MAX)?;
     let classes: Vec<usize> = train_ids.iter().map(|&i| manifest.samples[i].class_id).collect();
+    // The annotated pairs' actor slots, the only ones training reads.
+    let known: Vec<Option<u8>> = train_ids
+        .iter()
+        .map(|&i| {
+            let e = &manifest.samples[i];
+            if e.symmetric || e.annotation_rank >= args.annotated { None } else { e.actor_slot }
+        })
+        .collect();
     let symmetric: Vec<bool> = manifest.classes.iter().map(|c| c.symmetric).collect();
 
     let dev = Device::open(backend)?;
@@ -405,7 +450,7 @@ pub fn label(args: &LabelArgs) -> Result<Outcome> {
     let mut avg: Option<f32> = None;
     let ckpt_every = (args.steps / 10).max(100);
     while lab.step < args.steps {
-        let loss = lab.step(&items, &classes, args.batch, args.lr)?;
+        let loss = lab.step(&items, &classes, &known, args.batch, args.anchor_share, args.lr)?;
         avg = Some(avg.map_or(loss, |a| 0.98 * a + 0.02 * loss));
         let rate = (lab.step - start_step) as f64 / start.elapsed().as_secs_f64();
         bar.set_position(lab.step);

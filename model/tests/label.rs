@@ -28,6 +28,7 @@ fn args(data: &Path, out: &Path, annotated: usize) -> LabelArgs {
         lr: 2e-4,
         seed: 3,
         noise_draws: 2,
+        anchor_share: 0.5,
         t_range: "100,700".into(),
         backend: "cpu".into(),
         resume: false,

@@ -79,3 +79,23 @@ fn pit_loss_takes_the_better_assignment_and_trains_only_it(dev: &Device) {
     assert!(pit_grads.get(last).map(|g| g.to_vec().iter().any(|v| *v != 0.0)).unwrap_or(false), "no gradient reached the condition vectors");
 }
 test_device!(pit_loss_takes_the_better_assignment_and_trains_only_it, pit_loss_takes_the_better_assignment_and_trains_only_it_cpu, pit_loss_takes_the_better_assignment_and_trains_only_it_gpu);
+
+fn anchored_pairs_train_under_their_known_assignment(dev: &Device) {
+    let cfg = Config::named("tiny").unwrap();
+    let lab = Labeller::new(dev, &cfg, vec![false], 12);
+    lab.model.params.init(dev, 12, true);
+    let items = vec![item(5, 6), item(6, 9), item(7, 5)];
+    let (classes, idx, t) = (vec![0, 0, 0], [0, 1, 2], [200, 400, 600]);
+    let tape = Tape::new(dev);
+    let (la, lb, _, _) = lab.assignment_losses(&tape, &items, &classes, &idx, &t, 9);
+    let (a, b) = (la.value().to_vec(), lb.value().to_vec());
+    // Pairs 0 and 2 are annotated with the assignment that loses (so min would not pick it).
+    let worse = |k: usize| if a[k] <= b[k] { 1u8 } else { 0 };
+    let actor = [Some(worse(0)), None, Some(worse(2))];
+    let tape = Tape::new(dev);
+    let (loss, _) = lab.anchored_pit_loss(&tape, &items, &classes, &idx, &t, 9, &actor);
+    let want = a[0].max(b[0]) + a[1].min(b[1]) + a[2].max(b[2]);
+    let got = loss.value().to_scalar();
+    assert!((got - want).abs() <= 1e-5 * want.max(1.0), "{}: anchored PIT loss {got}, want {want} (A {a:?}, B {b:?})", dev.describe());
+}
+test_device!(anchored_pairs_train_under_their_known_assignment, anchored_pairs_train_under_their_known_assignment_cpu, anchored_pairs_train_under_their_known_assignment_gpu);
