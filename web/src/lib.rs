@@ -93,19 +93,20 @@ impl Inner {
         let opts = Options { seed, sampler, guidance: None, batch: 1, passes: 1 };
         self.done.store(0, Ordering::Relaxed);
         self.total.store(diffusion::timesteps(sampler).len(), Ordering::Relaxed);
-        let run = sample::start(&self.model, &self.diff, &self.norm, &items, 0, &opts, |done, _| {
-            let counter = self.done.clone();
-            self.dev.when_done(move || counter.store(done, Ordering::Relaxed));
+        let run = sample::start(&self.model, &self.diff, &self.norm, &items, 0, &opts, |done, total| {
+            // At the sampler's own submits (and the last step), so that progress adds none.
+            if done % diffusion::STEPS_PER_SUBMIT == 0 || done == total {
+                let counter = self.done.clone();
+                self.dev.when_done(move || counter.store(done, Ordering::Relaxed));
+            }
         })?;
         let (motion, state) = (run.motion.to_vec_async().await, run.state.to_vec_async().await);
         let generated = run.finish(&motion, &state, &self.norm)?.remove(0);
         let (_, fitted) = generated.fitted_joints(0)?;
-        let array = sample::joints_array(&fitted)?;
         Ok(Interaction {
             poses: fitted[0].len(),
-            joints: array.data.clone(),
+            joints: sample::joints_array(&fitted)?,
             bvh: fitted.each_ref().map(|p| bvh::person_text(p, synth::FPS)),
-            npy: npy::to_bytes(&array),
             seconds: 0.0,
         })
     }
@@ -116,9 +117,9 @@ impl Inner {
 #[wasm_bindgen]
 pub struct Interaction {
     poses: usize,
-    joints: Vec<f32>,
+    /// [2, poses, 22, 3], as joints.npy holds it.
+    joints: npy::Array,
     bvh: [String; 2],
-    npy: Vec<u8>,
     seconds: f64,
 }
 
@@ -138,7 +139,7 @@ impl Interaction {
 
     /// [2, poses, 22, 3] joint positions in metres, y up, both persons in one world frame.
     pub fn joints(&self) -> Vec<f32> {
-        self.joints.clone()
+        self.joints.data.clone()
     }
 
     /// Person `person`'s (0 or 1) BVH file.
@@ -148,7 +149,7 @@ impl Interaction {
 
     /// The joints as a .npy file.
     pub fn npy(&self) -> Vec<u8> {
-        self.npy.clone()
+        npy::to_bytes(&self.joints)
     }
 }
 
