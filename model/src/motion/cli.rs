@@ -1,11 +1,12 @@
-//! The motion-data subcommands of `engine-cli`: `data synth|ntu|normalize|probe`, `render`, `bvh`.
+//! The motion-data subcommands of `engine-cli`: `data synth|synth-solo|ntu|normalize|probe`,
+//! `render`, `bvh`.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 
-use super::dataset::{self, SampleArrays, SampleMeta};
+use super::dataset::{self, SampleMeta};
 use super::features::{self, FeatureFrame, FEATURE_DIM, STATE_DIM};
 use super::skeleton::{Pose, NUM_JOINTS};
 use super::synth::SynthConfig;
@@ -31,6 +32,26 @@ pub enum DataCommand {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Generate the synthetic single-person text-motion set that pretrains the denoiser (one
+    /// person per sample, several phrasings per motion, none naming anyone else). It has no
+    /// norm.json: training normalises it with an interaction set's.
+    SynthSolo {
+        /// Output folder (created; existing samples are overwritten).
+        #[arg(long)]
+        out: PathBuf,
+        /// Samples in the train split (performers 40-69, none of the interaction set's).
+        #[arg(long, default_value_t = 3000)]
+        train: usize,
+        /// Samples in the val split (performers 70-74).
+        #[arg(long, default_value_t = 300)]
+        val: usize,
+        /// Samples in the test split (performers 75-79).
+        #[arg(long, default_value_t = 300)]
+        test: usize,
+        /// Seed of everything random: performers, motions, phrasings.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Convert a folder of NTU RGB+D .skeleton files (the 26 two-person classes).
     Ntu {
         /// Folder with S###C###P###R###A###.skeleton files.
@@ -39,7 +60,8 @@ pub enum DataCommand {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Recompute norm.json (mean/std of the train split) of a data set folder.
+    /// Recompute norm.json (mean/std of the train split) of an interaction set folder (a
+    /// single-person set has none: it is normalised with an interaction set's).
     Normalize {
         /// Data set folder (holding manifest.json).
         #[arg(long)]
@@ -100,6 +122,20 @@ pub fn run_data(cmd: DataCommand) -> Result<()> {
                 start.elapsed().as_secs_f64(),
                 m.hash,
                 out.join("norm.json").display()
+            );
+        }
+        DataCommand::SynthSolo { out, train, val, test, seed } => {
+            std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+            let cfg = SynthConfig { counts: [train, val, test], seed };
+            let start = std::time::Instant::now();
+            let m = synth::write_solo_dataset(&out, &cfg, true)?;
+            println!(
+                "wrote {} single-person samples ({train} train / {val} val / {test} test, {} motions) to {} in {:.1} s\nhash {}",
+                m.samples.len(),
+                m.classes.len(),
+                out.display(),
+                start.elapsed().as_secs_f64(),
+                m.hash
             );
         }
         DataCommand::Ntu { skeletons, out } => {
@@ -204,9 +240,11 @@ pub fn load_motion(path: &Path) -> Result<Loaded> {
             let source = joints_path.display().to_string();
             (joints_from_array(&npy::read(&joints_path)?, &source)?, source)
         } else if path.join("features.npy").exists() {
-            let s = SampleArrays::read(path, None)?;
-            let decoded = (0..2).map(|k| features::decode(&s.features[k], &s.state[k])).collect();
-            (decoded, format!("joints decoded from {} and {}", path.join("features.npy").display(), path.join("state.npy").display()))
+            // Any number of persons: a pair, or one person of a single-person set.
+            let (feats_path, state_path) = (path.join("features.npy"), path.join("state.npy"));
+            let (feats_name, state_name) = (feats_path.display().to_string(), state_path.display().to_string());
+            let decoded = decode_features(&npy::read(&feats_path)?, &npy::read(&state_path)?, &feats_name, &state_name)?;
+            (decoded, format!("joints decoded from {feats_name} and {state_name}"))
         } else {
             bail!("{name}: folder has neither joints.npy nor features.npy");
         }

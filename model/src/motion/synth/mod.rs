@@ -1,10 +1,12 @@
 //! The synthetic two-person interaction set: the 26 classes as motion programs on the 22-joint
-//! skeleton, 40 performers split by performer, the actor's slot drawn 50/50 per sample.
+//! skeleton, 40 performers split by performer, the actor's slot drawn 50/50 per sample; and the
+//! single-person set that pretrains the denoiser ([`solo`]).
 
 mod body;
 mod programs;
 mod rng;
 mod script;
+mod solo;
 
 use std::path::Path;
 
@@ -15,6 +17,7 @@ use sha2::{Digest, Sha256};
 pub use programs::{generate, Interaction};
 pub use rng::Rng;
 pub use script::{Style, FPS};
+pub use solo::{make_solo_sample, solo_split_performers, write_solo_dataset, SoloProgram, SoloSample, SOLO_PROGRAMS};
 
 use super::classes::{CLASSES, NUM_CLASSES};
 use super::dataset::{self, Manifest, SampleArrays, SampleEntry, SampleMeta, SPLITS};
@@ -89,17 +92,23 @@ pub fn make_sample(seed: u64, split: usize, index: usize) -> Result<Sample> {
     Ok(Sample { entry, arrays, contact: inter.contact })
 }
 
+/// A bar over `total` samples headed `label`, hidden unless `show`.
+fn progress_bar(total: usize, show: bool, label: &str) -> ProgressBar {
+    let bar = if show { ProgressBar::new(total as u64) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template(&format!("{label} {{bar:40}} {{pos}}/{{len}} samples  {{elapsed}} elapsed, ETA {{eta}}"))
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar
+}
+
 /// Writes the whole data set into `out` (manifest.json, norm.json and one folder per sample).
 pub fn write_dataset(out: &Path, cfg: &SynthConfig, show_progress: bool) -> Result<Manifest> {
     if cfg.counts[0] == 0 {
         bail!("--train must be at least 1 (the normalisation needs train samples)");
     }
     let total: usize = cfg.counts.iter().sum();
-    let bar = if show_progress { ProgressBar::new(total as u64) } else { ProgressBar::hidden() };
-    bar.set_style(
-        ProgressStyle::with_template("synth {bar:40} {pos}/{len} samples  {elapsed} elapsed, ETA {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    let bar = progress_bar(total, show_progress, "synth");
     let mut entries = Vec::with_capacity(total);
     let mut hasher = Sha256::new();
     for (split, &count) in cfg.counts.iter().enumerate() {

@@ -11,7 +11,7 @@ use super::script::{heading_of, wrap, Env, Person, Snap, Style, FPS, LEFT, RIGHT
 use crate::motion::classes::CLASSES;
 use crate::motion::skeleton::{Pose, HEAD, L_FOOT, L_HIP, L_SHOULDER, R_FOOT, R_HIP, R_SHOULDER, SPINE3};
 
-const UP: DVec3 = DVec3::Y;
+pub(super) const UP: DVec3 = DVec3::Y;
 
 /// A generated interaction, actor (or first person) first.
 pub struct Interaction {
@@ -245,7 +245,7 @@ fn aimed_at(sc: &mut Scene, rng: &mut Rng, c: usize, odds: [f64; 5]) {
 }
 
 /// How far behind the shoulder a wind-up goes: less the higher the arm is raised.
-fn wind_back(high: f64) -> f64 {
+pub(super) fn wind_back(high: f64) -> f64 {
     0.12 - 0.2 * high
 }
 
@@ -275,7 +275,7 @@ fn shove(sc: &mut Scene, rng: &mut Rng, j: f64) -> usize {
     c
 }
 
-fn shoulder(side: usize) -> usize {
+pub(super) fn shoulder(side: usize) -> usize {
     if side == LEFT {
         L_SHOULDER
     } else {
@@ -283,7 +283,7 @@ fn shoulder(side: usize) -> usize {
     }
 }
 
-fn hip(side: usize) -> usize {
+pub(super) fn hip(side: usize) -> usize {
     if side == LEFT {
         L_HIP
     } else {
@@ -341,7 +341,7 @@ pub fn generate(class: usize, styles: [&Style; 2], rng: &mut Rng) -> Interaction
 
 /// How `p` holds the arms while not using them: hanging, hands on the hips, folded in front,
 /// held back, or one hand in a pocket. Reaches start from this pose and return to it.
-fn rest_arms(p: &mut Person, rng: &mut Rng) {
+pub(super) fn rest_arms(p: &mut Person, rng: &mut Rng) {
     let one = rng.below(2);
     let (swing, spread, bend, both) = match rng.below(6) {
         0 | 1 => return,

@@ -242,8 +242,12 @@ impl Person {
 
     /// Derives the leg cycle and arm swing from the root's motion; call once the path is final.
     pub fn walk_cycle(&mut self) {
+        self.gait_cycle(1.3 * self.style.scale);
+    }
+
+    /// [`Person::walk_cycle`] with `stride` metres of travel per leg cycle (longer when running).
+    pub fn gait_cycle(&mut self, stride: f64) {
         let n = self.len();
-        let stride = 1.3 * self.style.scale;
         let mut speed = vec![0.0; n];
         let mut dir = vec![0.0; n];
         let mut phase = 0.0;
