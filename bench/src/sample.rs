@@ -44,7 +44,7 @@ pub struct Args {
 /// keys/values are computed once per sample and not counted).
 pub fn forward_flops(cfg: &Config, arch: Arch, b: usize, f: usize, l: usize) -> f64 {
     let (d, e, ff) = (cfg.d as f64, cfg.emb() as f64, cfg.ff as f64);
-    let seqs = 2.0 * b as f64;
+    let seqs = (arch.persons() * b) as f64;
     let rows = seqs * (f + 1) as f64;
     let n = match arch {
         Arch::Single => 2.0 * (f + 1) as f64,
@@ -126,7 +126,7 @@ pub fn run(args: &Args) -> Result<(), String> {
             dev.describe()
         );
         // The matmul bench's figure at this model's main shape, measured here for the ratio.
-        let rows = 2 * branches * b * (f + 1);
+        let rows = arch.persons() * branches * b * (f + 1);
         let a = dev.tensor(&[rows, cfg.d], &vec![0.5; rows * cfg.d]);
         let w = dev.tensor(&[cfg.d, 2 * cfg.ff], &vec![0.25; cfg.d * 2 * cfg.ff]);
         let _ = dev.matmul(&a, &w, Default::default()).to_vec();

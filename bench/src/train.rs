@@ -59,6 +59,7 @@ pub fn run(args: &Args, profile: bool) -> Result<(), String> {
     let backends = crate::backends(&args.backend);
     let (b, f, l) = (args.batch, args.frames, args.tokens);
     let texts = b * arch.texts_per_pair();
+    let p = arch.persons();
     println!("denoiser training step: {arch} {} ({:.2} M parameters), {b} interactions x {f} frames, {l} text tokens", cfg.name, Denoiser::build(&Device::cpu(), &cfg, arch).params.count() as f64 / 1e6);
     let mut results = Vec::new();
     for backend in backends {
@@ -71,9 +72,9 @@ pub fn run(args: &Args, profile: bool) -> Result<(), String> {
         };
         let mut tr = Trainer::new(Denoiser::new(&dev, &cfg, arch, 1), 1);
         let clean = Clean {
-            motion: dev.tensor(&[2 * b, f, MOTION_DIM], &values(2 * b * f * MOTION_DIM, 1)),
-            state: dev.tensor(&[2 * b, STATE_DIM], &values(2 * b * STATE_DIM, 2)),
-            lengths: vec![f; 2 * b],
+            motion: dev.tensor(&[p * b, f, MOTION_DIM], &values(p * b * f * MOTION_DIM, 1)),
+            state: dev.tensor(&[p * b, STATE_DIM], &values(p * b * STATE_DIM, 2)),
+            lengths: vec![f; p * b],
         };
         let text = TextBatch { tokens: dev.tensor(&[texts, l, TEXT_IN], &values(texts * l * TEXT_IN, 3)), lengths: vec![l; texts] };
         let t: Vec<u32> = (0..b as u32).map(|i| (i * 31) % diffusion::STEPS as u32).collect();

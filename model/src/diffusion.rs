@@ -5,7 +5,7 @@
 //! optional classifier-free guidance. The sampler's state stays on the device: noise comes from
 //! the device RNG inside `sampler_update`, nothing is read back until the end.
 
-use crate::denoiser::{Denoiser, Masks, Prepared, SplitMix, Target, TextBatch, TextContext, MOTION_DIM, STATE_DIM};
+use crate::denoiser::{repeat_per_person, Denoiser, Masks, Prepared, SplitMix, Target, TextBatch, TextContext, MOTION_DIM, STATE_DIM};
 use engine::ops::ddpm::{Schedule, Update};
 use engine::ops::rng::row_seeds;
 use engine::{Device, Tape, Tensor, Var};
@@ -35,7 +35,7 @@ impl Diffusion {
 }
 
 /// Clean data of a batch: normalised motion [2B, F, 263] and state [2B, 4], person 1 of every
-/// interaction first, and the valid frames of each of the 2B sequences.
+/// interaction first, and the valid frames of each of the 2B sequences (B of each for `solo`).
 pub struct Clean {
     pub motion: Tensor,
     pub state: Tensor,
@@ -55,11 +55,11 @@ pub struct LossWeights {
 
 /// Per-element loss weights: each person's masked MSE over its valid frames' 263 values, plus
 /// `w.state` times the MSE of its 4 state values, plus `w.velocity` times the masked MSE of the
-/// change between consecutive valid frames; summed over the two persons, averaged over
-/// interactions. The state is weighed on its own: as 4 more values of a mean over ~263·F, the
-/// placement of the two persons had almost no part in the loss.
-fn loss_weights(dev: &Device, lengths: &[usize], frames: usize, w: LossWeights) -> (Tensor, Tensor, Tensor) {
-    let b = lengths.len() / 2;
+/// change between consecutive valid frames; summed over the `persons` persons of a sample,
+/// averaged over samples. The state is weighed on its own: as 4 more values of a mean over
+/// ~263·F, the placement of the two persons had almost no part in the loss.
+fn loss_weights(dev: &Device, lengths: &[usize], persons: usize, frames: usize, w: LossWeights) -> (Tensor, Tensor, Tensor) {
+    let b = lengths.len() / persons;
     let mut wm = vec![0f32; lengths.len() * frames];
     let mut ws = vec![0f32; lengths.len()];
     let steps = frames.saturating_sub(1);
@@ -85,7 +85,7 @@ pub fn training_noise(dev: &Device, shape_motion: &[usize], seed: u64, stream: u
 #[allow(clippy::too_many_arguments)]
 fn predict<'a>(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &Prepared, x0: &'a Clean, t: &[u32], noise: &'a (Tensor, Tensor), masks: &Masks, text: &TextContext) -> (Var, Var, &'a Tensor, &'a Tensor) {
     let dev = tape.device();
-    let ts = dev.ids(&t.iter().chain(t).copied().collect::<Vec<_>>());
+    let ts = dev.ids(&repeat_per_person(t, model.arch.persons()));
     let xt_m = dev.q_sample(&x0.motion, &noise.0, &ts, &diff.table);
     let xt_s = dev.q_sample(&x0.state, &noise.1, &ts, &diff.table);
     let time = tape.constant(&model.time_features(dev, t));
@@ -105,7 +105,7 @@ pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &P
     let dev = tape.device();
     let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
     let (pm, ps, want_m, want_s) = predict(model, diff, tape, v, prep, x0, t, noise, masks, text);
-    let (wm, ws, wv) = loss_weights(dev, &x0.lengths, f, weights);
+    let (wm, ws, wv) = loss_weights(dev, &x0.lengths, model.arch.persons(), f, weights);
     let want_m = tape.constant(want_m);
     let lm = tape.weighted_mse(&pm, &want_m, &tape.constant(&wm));
     let ps = tape.reshape(&ps, &[b2, 1, STATE_DIM]);
@@ -126,7 +126,7 @@ pub fn interaction_losses(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[
     let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
     let b = b2 / 2;
     let (pm, ps, want_m, want_s) = predict(model, diff, tape, v, prep, x0, t, noise, masks, text);
-    let (wm, ws, wv) = loss_weights(dev, &x0.lengths, f, weights);
+    let (wm, ws, wv) = loss_weights(dev, &x0.lengths, 2, f, weights);
     // Σ w·(pred − want)² over everything but the sequence axis: [2B].
     let per_sequence = |pred: &Var, want: &Var, w: &Tensor| {
         let d = tape.sub(pred, want);
@@ -269,7 +269,8 @@ pub fn timesteps(sampler: Sampler) -> Vec<usize> {
 }
 
 /// Runs the sampler; `progress(done, total)` is called after each step is recorded (on the GPU
-/// the work is submitted but not awaited). Returns normalised motion [2B, F, 263] and state [2B, 4].
+/// the work is submitted but not awaited). Returns normalised motion [2B, F, 263] and state [2B, 4]
+/// ([B, ..] for `solo`).
 pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
     let dev = model.device();
     let tape = Tape::no_grad(dev);
@@ -290,10 +291,11 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
         req.text
     };
     let text = model.encode_text(&tape, &v, text);
-    let seq_lengths: Vec<usize> = (0..2 * branches).flat_map(|_| req.lengths.iter().copied()).collect();
+    let persons = model.arch.persons();
+    let seq_lengths: Vec<usize> = (0..persons * branches).flat_map(|_| req.lengths.iter().copied()).collect();
     let masks = model.masks(dev, &seq_lengths, frames);
     // Person p's rows of x, once per branch.
-    let duplicate = (branches == 2).then(|| dev.ids(&(0..2 * branches * count).map(|r| ((r / (branches * count)) * count + r % count) as u32).collect::<Vec<_>>()));
+    let duplicate = (branches == 2).then(|| dev.ids(&(0..persons * branches * count).map(|r| ((r / (branches * count)) * count + r % count) as u32).collect::<Vec<_>>()));
     let branch_rows = |x: &Tensor| match &duplicate {
         Some(ids) => {
             let width = x.numel() / x.shape()[0];
@@ -325,8 +327,8 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
         let (m, s) = model.forward_styled(&tape, &v, &prep, &tape.constant(&branch_rows(xm)), &tape.constant(&branch_rows(xs)), &style, &masks, &text);
         (m.value().clone(), s.value().clone())
     };
-    let seeds: Vec<u64> = (0..2).flat_map(|p| (0..count as u64).map(move |k| noise_seed(req.seed, req.first + k, p))).collect();
-    run_sampler(dev, diff, &seeds, frames, req.sampler, model.cfg.target, req.guidance, req.stop_after, req.given, predict, progress)
+    let seeds: Vec<u64> = (0..persons as u64).flat_map(|p| (0..count as u64).map(move |k| noise_seed(req.seed, req.first + k, p))).collect();
+    run_sampler(dev, diff, &seeds, persons, frames, req.sampler, model.cfg.target, req.guidance, req.stop_after, req.given, predict, progress)
 }
 
 /// `text` ([groups·count] texts, group-major) with an all-masked copy of each group after it:
@@ -342,13 +344,13 @@ fn with_unconditional(dev: &Device, text: &TextBatch, groups: usize, count: usiz
 }
 
 /// The sampling loop around any predictor `predict(x_motion, x_state, t)` of `target` for one
-/// sequence per noise seed (see [`noise_seed`]): x_T from the device RNG (streams 0 and 1), then
+/// sequence per noise seed (see [`noise_seed`]), `persons` per sample (2, or 1 for `solo`): x_T from the device RNG (streams 0 and 1), then
 /// DDPM steps (noise streams 2 + 2t and 3 + 2t) or DDIM steps, holding the rows of `given` fixed.
 /// With `guidance` the predictor returns both branches, [person, conditional | unconditional,
-/// sequences/2, ..], mixed as p_u + s (p_c - p_u) inside the update. Frame j of a sequence draws
+/// sequences/persons, ..], mixed as p_u + s (p_c - p_u) inside the update. Frame j of a sequence draws
 /// the same noise whatever the padding, the batch size or the other sequences.
 #[allow(clippy::too_many_arguments)]
-pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize, sampler: Sampler, target: Target, guidance: Option<f32>, stop_after: Option<usize>, given: Option<&Inpaint>, predict: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
+pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], persons: usize, frames: usize, sampler: Sampler, target: Target, guidance: Option<f32>, stop_after: Option<usize>, given: Option<&Inpaint>, predict: impl Fn(&Tensor, &Tensor, usize) -> (Tensor, Tensor), mut progress: impl FnMut(usize, usize)) -> (Tensor, Tensor) {
     let seqs = seeds.len();
     let seeds = row_seeds(dev, seeds);
     let mut xm = dev.randn_rows(&[seqs, frames, MOTION_DIM], &seeds, 0);
@@ -372,8 +374,8 @@ pub fn run_sampler(dev: &Device, diff: &Diffusion, seeds: &[u64], frames: usize,
             let (pm, ps) = predict(&xm, &xs, t);
             let (sm, ss) = if pass == 0 { (2 + 2 * t as u32, 3 + 2 * t as u32) } else { (pass_stream(t, pass, 0), pass_stream(t, pass, 1)) };
             let update = |stream: u32| Update { a: a as f32, w, sigma: sigma as f32, stream };
-            xm = dev.sampler_update(&xm, &pm, branches, 2, update(sm), &seeds);
-            xs = dev.sampler_update(&xs, &ps, branches, 2, update(ss), &seeds);
+            xm = dev.sampler_update(&xm, &pm, branches, persons, update(sm), &seeds);
+            xs = dev.sampler_update(&xs, &ps, branches, persons, update(ss), &seeds);
             let Some(g) = given else { continue };
             // The step reached `prev` (None: x_0, after t = 0 or DDIM's last step).
             xm = g.hold(dev, &xm, abar(prev), &seeds, pass_stream(t, pass, 2));

@@ -234,7 +234,7 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
         bail!("--samples must be at least 1");
     }
     let dev = Device::open(backend)?;
-    let (model, norm, _) = sample::load_model(&dev, &args.checkpoint)?;
+    let (model, norm, _) = sample::load_pair_model(&dev, &args.checkpoint)?;
     let manifest = dataset::read_manifest(&args.data)?;
     let test: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
     if test.is_empty() {

@@ -33,7 +33,8 @@ pub struct SampleArgs {
     /// (default: the shipped default model, weights/default).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// One text for both persons (symmetric actions, and the `single` architecture).
+    /// One text for both persons (symmetric actions, and the `single` architecture), or for the
+    /// one person of a `solo` model.
     #[arg(long)]
     pub text: Option<String>,
     /// The actor's text (person --actor-person); needs --receiver.
@@ -127,6 +128,16 @@ pub fn load_model(dev: &Device, path: &Path) -> Result<(Denoiser, Norm, f32)> {
     model_from_file(dev, checkpoint::read_safetensors(&paths.model)?)
 }
 
+/// [`load_model`] of a model that generates both persons of an interaction (every model but
+/// `solo`): what `eval`, `quality` and `role-swap` score.
+pub fn load_pair_model(dev: &Device, path: &Path) -> Result<(Denoiser, Norm, f32)> {
+    let loaded = load_model(dev, path)?;
+    if loaded.0.arch == Arch::Solo {
+        bail!("{}: a `solo` model generates one person alone; two-person interactions come from a twin, twin-no-cross or single model (a solo model starts a twin: `train --arch twin --init`)", path.display());
+    }
+    Ok(loaded)
+}
+
 /// [`load_model`] of a model.safetensors' contents (a browser fetches them); `name` names it in errors.
 pub fn model_from_bytes(dev: &Device, bytes: &[u8], name: &str) -> Result<(Denoiser, Norm, f32)> {
     model_from_file(dev, checkpoint::parse_safetensors(bytes, Path::new(name))?)
@@ -204,6 +215,9 @@ pub fn run(args: SampleArgs) -> Result<()> {
     if given.is_some() && model.arch == Arch::Single {
         bail!("--given: {} is a `single` model, which generates both persons as one sequence and has none to hold fixed; use a twin or twin-no-cross checkpoint", checkpoint.display());
     }
+    if given.is_some() && model.arch == Arch::Solo {
+        bail!("--given: {} is a `solo` model, which generates one person alone; use a twin or twin-no-cross checkpoint to answer a given person", checkpoint.display());
+    }
     let frames = match (args.frames, &given) {
         (Some(f), Some(g)) if f >= g.len() => bail!("--frames {f}: the --given clip has only {} feature frames ({} poses)", g.len() - 1, g.len()),
         (Some(f), _) => f,
@@ -225,6 +239,9 @@ pub fn run(args: SampleArgs) -> Result<()> {
         if !g.is_finite() {
             bail!("--guidance {g} is not a number");
         }
+    }
+    if model.arch == Arch::Solo {
+        return sample_solo(&args, &model, &norm, frames, sampler);
     }
     let pair = texts(&args, model.arch)?;
 
@@ -251,7 +268,8 @@ pub fn run(args: SampleArgs) -> Result<()> {
     println!("sampled {} interaction(s) of {frames} frames with {total} steps{passes} in {:.1} s on {}", args.count, start.elapsed().as_secs_f64(), dev.describe());
     for (k, g) in out.iter().enumerate() {
         let dir = if args.count == 1 { args.out.clone() } else { args.out.join(format!("sample-{k:03}")) };
-        write_sample(&dir, g, k, &pair, actor_slot(&args), given.is_some().then_some(0))?;
+        let (raw, fitted) = g.fitted_joints(k)?;
+        write_sample(&dir, &g.features, &g.state, (&raw, &fitted), k, &pair, actor_slot(&args), given.is_some().then_some(0))?;
         println!("wrote {}: preview.gif (and its filmstrip preview.png), person1.bvh, person2.bvh, joints.npy (joints_raw.npy before the skeleton fit), features.npy, state.npy, meta.json", dir.display());
     }
     Ok(())
@@ -355,10 +373,15 @@ impl Generated {
     /// interaction `k`.
     pub fn fitted_joints(&self, k: usize) -> Result<(Persons, Persons)> {
         let raw = self.raw_joints();
-        bounds::check_joints(&raw, &format!("generated interaction {k}")).context("the checkpoint is probably broken")?;
+        check_generated(&raw, &format!("generated interaction {k}"))?;
         let fitted = std::array::from_fn(|p| bvh::rigid_fit(&raw[p]));
         Ok((raw, fitted))
     }
+}
+
+/// Refuses generated motion far outside any plausible range (a diverged model).
+fn check_generated(raw: &[Vec<Pose>], what: &str) -> Result<()> {
+    bounds::check_joints(raw, what).context("the checkpoint is probably broken")
 }
 
 /// Prediction branches per interaction: 2 with classifier-free guidance (run as one batch).
@@ -371,9 +394,45 @@ pub fn batch_that_fits(model: &Denoiser, dev: &Device, frames: usize, text_len: 
     model.max_batch(dev, frames, text_len) / branches(guidance)
 }
 
+/// `sample` of a `solo` checkpoint: `--count` persons of `--text`, each written as a sample
+/// folder of one person (features [1, F, 263], state [1, 4], joints, person1.bvh, the preview).
+fn sample_solo(args: &SampleArgs, model: &Denoiser, norm: &Norm, frames: usize, sampler: Sampler) -> Result<()> {
+    let text = match (&args.text, &args.actor, &args.receiver, args.actor_person) {
+        (Some(t), None, None, None) if t.trim().is_empty() => bail!("the text must not be empty"),
+        (Some(t), None, None, None) => t.clone(),
+        _ => bail!("the checkpoint is a `solo` model (one person, no roles): give one --text, without --actor, --receiver or --actor-person"),
+    };
+    let dev = model.device();
+    let encoder = TextEncoder::load(&args.text_model.clone().unwrap_or_else(train::default_text_model), &Device::cpu())?;
+    let feats = encoder.encode(&[text.as_str()])?.into_features();
+    let items: Vec<Wanted> = (0..args.count).map(|_| Wanted { texts: vec![&feats[0]], frames, given: None }).collect();
+    let fits = batch_that_fits(model, dev, frames, feats[0].len, args.guidance);
+    if fits == 0 {
+        model.check_batch(dev, branches(args.guidance), frames, feats[0].len, "--count")?;
+    }
+    let opts = Options { seed: args.seed, sampler, guidance: args.guidance, batch: args.count.min(fits.max(1)), passes: 1 };
+    let start = Instant::now();
+    let out = run_batches(model, &Diffusion::new(dev), norm, &items, &opts, |run, motion, state| run.finish_solo(motion, state, norm))?;
+    println!("sampled {} person(s) of {frames} frames with {} steps in {:.1} s on {}", args.count, diffusion::timesteps(sampler).len(), start.elapsed().as_secs_f64(), dev.describe());
+    for (k, (features, state)) in out.into_iter().enumerate() {
+        let dir = if args.count == 1 { args.out.clone() } else { args.out.join(format!("sample-{k:03}")) };
+        let raw = vec![features::decode(&features, &state)];
+        check_generated(&raw, &format!("generated person {k}"))?;
+        let fitted = vec![bvh::rigid_fit(&raw[0])];
+        write_sample(&dir, &[features], &[state], (&raw, &fitted), k, &[text.clone(), text.clone()], None, None)?;
+        println!("wrote {}: preview.gif (and its filmstrip preview.png), person1.bvh, joints.npy (joints_raw.npy before the skeleton fit), features.npy, state.npy, meta.json", dir.display());
+    }
+    Ok(())
+}
+
 /// Samples every wanted interaction (interaction k's noise depends only on (seed, k)), in
 /// batches of `opts.batch`, with a progress bar over all steps.
 pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted], opts: &Options) -> Result<Vec<Generated>> {
+    run_batches(model, diff, norm, items, opts, |run, motion, state| run.finish(motion, state, norm))
+}
+
+/// [`generate`]'s batching and progress, each sampler run read back and turned into results by `finish`.
+fn run_batches<T>(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted], opts: &Options, finish: impl Fn(Pending, &[f32], &[f32]) -> Result<Vec<T>>) -> Result<Vec<T>> {
     let steps = diffusion::timesteps(opts.sampler).len();
     let batches = items.len().div_ceil(opts.batch.max(1));
     let bar = indicatif::ProgressBar::new((steps * batches) as u64);
@@ -382,7 +441,7 @@ pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted
     for (bi, chunk) in items.chunks(opts.batch.max(1)).enumerate() {
         let run = start(model, diff, norm, chunk, bi * opts.batch.max(1), opts, |done, _| bar.set_position((bi * steps + done) as u64))?;
         let (motion, state) = (run.motion.to_vec(), run.state.to_vec());
-        match run.finish(&motion, &state, norm) {
+        match finish(run, &motion, &state) {
             Ok(g) => out.extend(g),
             Err(e) => {
                 bar.abandon();
@@ -427,12 +486,7 @@ impl Pending<'_, '_> {
         let (f, n) = (self.frames, self.chunk.len());
         let mut out = Vec::with_capacity(n);
         for (k, w) in self.chunk.iter().enumerate() {
-            let person = |p: usize| -> (Vec<FeatureFrame>, [f32; STATE_DIM]) {
-                let s = p * n + k;
-                let frames = (0..w.frames).map(|t| std::array::from_fn(|i| motion[(s * f + t) * MOTION_DIM + i] * norm.feature_std[i] + norm.feature_mean[i])).collect();
-                (frames, std::array::from_fn(|i| state[s * STATE_DIM + i] * norm.state_std[i] + norm.state_mean[i]))
-            };
-            let ((f1, s1), (f2, s2)) = (person(0), person(1));
+            let ((f1, s1), (f2, s2)) = (denormalise(motion, state, norm, k, f, w.frames), denormalise(motion, state, norm, n + k, f, w.frames));
             if f1.iter().chain(&f2).flatten().chain(&s1).chain(&s2).any(|v| !v.is_finite()) {
                 bail!("interaction {} of the sample contains NaN or infinite values: the checkpoint is probably broken", self.first + k);
             }
@@ -447,6 +501,27 @@ impl Pending<'_, '_> {
         }
         Ok(out)
     }
+
+    /// The persons of a `solo` run (one per wanted item), denormalised.
+    pub fn finish_solo(self, motion: &[f32], state: &[f32], norm: &Norm) -> Result<Vec<(Vec<FeatureFrame>, [f32; STATE_DIM])>> {
+        let (f, n) = (self.frames, self.chunk.len());
+        (0..n)
+            .map(|k| {
+                let (frames, st) = denormalise(motion, state, norm, k, f, self.chunk[k].frames);
+                if frames.iter().flatten().chain(&st).any(|v| !v.is_finite()) {
+                    bail!("sample {} contains NaN or infinite values: the checkpoint is probably broken", self.first + k);
+                }
+                Ok((frames, st))
+            })
+            .collect()
+    }
+}
+
+/// Sequence `s`'s first `frames` feature frames and its state, out of a run's normalised
+/// motion [S, F, 263] and state [S, 4] (person p of interaction k is sequence p·n + k).
+fn denormalise(motion: &[f32], state: &[f32], norm: &Norm, s: usize, f: usize, frames: usize) -> (Vec<FeatureFrame>, [f32; STATE_DIM]) {
+    let feats = (0..frames).map(|t| std::array::from_fn(|i| motion[(s * f + t) * MOTION_DIM + i] * norm.feature_std[i] + norm.feature_mean[i])).collect();
+    (feats, std::array::from_fn(|i| state[s * STATE_DIM + i] * norm.state_std[i] + norm.state_mean[i]))
 }
 
 /// The held rows of a batch where any of its interactions has a given person.
@@ -476,29 +551,30 @@ fn held_rows(model: &Denoiser, norm: &Norm, chunk: &[Wanted], passes: usize) -> 
     Ok(Some(Inpaint::new(dev, dev.tensor(&[2 * n, f, MOTION_DIM], &motion), &held, &lengths, passes)))
 }
 
-/// Writes one generated interaction's files into `dir`; person `given` (if any) was held fixed
-/// and is drawn muted.
-fn write_sample(dir: &Path, g: &Generated, k: usize, captions: &[String; 2], actor_slot: Option<u8>, given: Option<usize>) -> Result<()> {
+/// Writes one generated sample's files into `dir`: its persons' features and states, their
+/// decoded (raw) and fitted joints, one caption each (the texts of `meta.json`: `texts`);
+/// person `given` (if any) was held fixed and is drawn muted.
+#[allow(clippy::too_many_arguments)]
+fn write_sample(dir: &Path, features: &[Vec<FeatureFrame>], states: &[[f32; STATE_DIM]], (raw, persons): (&[Vec<Pose>], &[Vec<Pose>]), k: usize, texts: &[String; 2], actor_slot: Option<u8>, given: Option<usize>) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let f = g.features[0].len();
-    let feats: Vec<f32> = g.features.iter().flatten().flatten().copied().collect();
-    let states: Vec<f32> = g.state.iter().flatten().copied().collect();
-    let (raw, persons) = g.fitted_joints(k)?;
-    npy::write(&dir.join("features.npy"), &Array::new(vec![2, f, MOTION_DIM], feats)?)?;
-    npy::write(&dir.join("state.npy"), &Array::new(vec![2, STATE_DIM], states)?)?;
-    npy::write(&dir.join("joints.npy"), &joints_array(&persons)?)?;
-    npy::write(&dir.join("joints_raw.npy"), &joints_array(&raw)?)?;
-    bvh::write_interaction(dir, &persons, synth::FPS)?;
-    let meta = SampleMeta { id: format!("sample-{k:03}"), class_name: "generated".into(), sentences: captions.clone(), actor_slot };
+    let (p, f) = (features.len(), features[0].len());
+    let feats: Vec<f32> = features.iter().flatten().flatten().copied().collect();
+    let flat_states: Vec<f32> = states.iter().flatten().copied().collect();
+    npy::write(&dir.join("features.npy"), &Array::new(vec![p, f, MOTION_DIM], feats)?)?;
+    npy::write(&dir.join("state.npy"), &Array::new(vec![p, STATE_DIM], flat_states)?)?;
+    npy::write(&dir.join("joints.npy"), &joints_array(persons)?)?;
+    npy::write(&dir.join("joints_raw.npy"), &joints_array(raw)?)?;
+    bvh::write_interaction(dir, persons, synth::FPS)?;
+    let meta = SampleMeta { id: format!("sample-{k:03}"), class_name: "generated".into(), sentences: texts.clone(), actor_slot };
     dataset::write_json(&dir.join("meta.json"), &meta)?;
-    let captions = captions.iter().enumerate().map(|(p, c)| if given == Some(p) { format!("{c} (given)") } else { c.clone() }).collect();
-    let scene = render::Scene { persons: persons.into(), captions, title: format!("generated {k}"), given };
+    let captions = texts.iter().take(p).enumerate().map(|(i, c)| if given == Some(i) { format!("{c} (given)") } else { c.clone() }).collect();
+    let scene = render::Scene { persons: persons.to_vec(), captions, title: format!("generated {k}"), given };
     render::write_gif(&scene, &dir.join("preview.gif"))?;
     render::write_filmstrip(&scene, &dir.join("preview.png"))
 }
 
-/// Both persons' poses as one [2, poses, 22, 3] array, as joints.npy holds them.
-pub fn joints_array(persons: &Persons) -> Result<Array> {
+/// The persons' poses as one [P, poses, 22, 3] array, as joints.npy holds them.
+pub fn joints_array(persons: &[Vec<Pose>]) -> Result<Array> {
     let values = persons.iter().flat_map(|p| p.iter().flat_map(|pose| pose.iter().flat_map(|v| [v.x as f32, v.y as f32, v.z as f32]))).collect();
-    Array::new(vec![2, persons[0].len(), NUM_JOINTS, 3], values)
+    Array::new(vec![persons.len(), persons[0].len(), NUM_JOINTS, 3], values)
 }

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
 use crate::diffusion::{self, Clean, Diffusion, LossWeights, STEPS};
-use crate::motion::dataset::{self, Manifest, SampleArrays, SampleEntry};
+use crate::motion::dataset::{self, Manifest, SampleArrays, SampleEntry, SoloArrays};
 use crate::motion::features::pair_frame;
 use crate::motion::normalize::{self, Norm};
 use crate::text::{self, SentenceFeatures, TextEncoder};
@@ -92,11 +92,16 @@ pub struct TrainArgs {
     /// Folder of the MiniLM text encoder.
     #[arg(long)]
     pub text_model: Option<PathBuf>,
-    /// Start from another checkpoint's weights (e.g. a twin-no-cross model for the twin): every
-    /// tensor of the same name is copied; the rest, such as the motion cross-attention whose
-    /// output starts at zero, keep their fresh initialisation.
+    /// Start from another checkpoint's weights (a `solo` or `twin-no-cross` model for the twin):
+    /// every tensor is copied by name; the motion cross-attention, whose output starts at zero,
+    /// keeps its fresh initialisation. Another config, prediction target or normalisation is refused.
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// Normalise with this interaction set's statistics (its norm.json) instead of --data's: a
+    /// `solo` run on a single-person set takes them from the interaction set the twin will train
+    /// on, so that its weights carry over in the same units.
+    #[arg(long)]
+    pub norm: Option<PathBuf>,
 }
 
 impl TrainArgs {
@@ -124,12 +129,13 @@ pub struct RoleLabel {
     pub confidence: f32,
 }
 
-/// One training interaction in memory: normalised arrays and the texts it is conditioned on.
+/// One training interaction (or person, for `solo`) in memory: normalised arrays and the texts
+/// it is conditioned on.
 pub struct Item {
     pub frames: usize,
-    /// [2, F, 263] normalised, slot order.
+    /// [P, F, 263] normalised, slot order (P = 2 persons, 1 for `solo`).
     pub motion: Vec<f32>,
-    /// [2, 4] normalised.
+    /// [P, 4] normalised.
     pub state: Vec<f32>,
     /// Index into the sentence table per text (two for the twins, one for `single`).
     pub texts: Vec<usize>,
@@ -199,28 +205,42 @@ fn slot_sentences(manifest: &Manifest, labels: &str) -> Result<HashMap<String, [
     Ok(out)
 }
 
-/// Reads one split, normalised, with each item's sentences resolved through `sentence_ids`.
+/// The initial state every person of a single-person set gets: at the origin, facing +x. Its
+/// placement says nothing about an interaction; a constant keeps the state token in the
+/// network (the twin's shares its weights) without teaching it a placement.
+pub const SOLO_STATE: [f32; STATE_DIM] = [0.0, 0.0, 0.0, 1.0];
+
+/// Reads one split, normalised, with each item's sentences resolved through `sentence_ids`
+/// (one person per item from a single-person set).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn load_split(dir: &Path, manifest: &Manifest, norm: &Norm, split: &str, arch: Arch, max_frames: usize, texts: &HashMap<String, [String; 2]>, sentence_ids: &mut HashMap<String, usize>, limit: usize) -> Result<Vec<Item>> {
     let mut items = Vec::new();
     for e in manifest.samples.iter().filter(|e| e.split == split).take(limit) {
-        let a = SampleArrays::read(&dir.join(&e.path), Some(e.frames)).with_context(|| format!("sample {}", e.id))?;
-        let f = a.frames().min(max_frames);
+        let path = dir.join(&e.path);
+        let (features, states) = if manifest.persons == 1 {
+            let a = SoloArrays::read(&path, Some(e.frames)).with_context(|| format!("sample {}", e.id))?;
+            (vec![a.features], vec![SOLO_STATE])
+        } else {
+            let a = SampleArrays::read(&path, Some(e.frames)).with_context(|| format!("sample {}", e.id))?;
+            let [f1, f2] = a.features;
+            (vec![f1, f2], pair_frame(&a.state).to_vec())
+        };
+        let f = features[0].len().min(max_frames);
         if f == 0 {
             bail!("sample {} has no frames", e.id);
         }
-        let mut motion = Vec::with_capacity(2 * f * MOTION_DIM);
-        let mut state = Vec::with_capacity(2 * STATE_DIM);
-        for p in 0..2 {
-            for fr in &a.features[p][..f] {
+        let mut motion = Vec::with_capacity(features.len() * f * MOTION_DIM);
+        let mut state = Vec::with_capacity(features.len() * STATE_DIM);
+        for person in &features {
+            for fr in &person[..f] {
                 motion.extend(fr.iter().enumerate().map(|(k, &x)| (x - norm.feature_mean[k]) / norm.feature_std[k]));
             }
         }
-        for st in pair_frame(&a.state) {
+        for st in states {
             state.extend(st.iter().enumerate().map(|(k, &x)| (x - norm.state_mean[k]) / norm.state_std[k]));
         }
         let pair = &texts[&e.id];
-        let wanted: Vec<&str> = if arch == Arch::Single { vec![e.sentence_actor.as_str()] } else { vec![&pair[0], &pair[1]] };
+        let wanted: Vec<&str> = if arch.texts_per_pair() == 1 { vec![e.sentence_actor.as_str()] } else { vec![&pair[0], &pair[1]] };
         let ids = wanted
             .into_iter()
             .map(|s| {
@@ -247,16 +267,18 @@ pub fn make_batch(dev: &Device, set: &TrainSet, idx: &[usize], drop: &[bool]) ->
 }
 
 /// The motion and states of items `idx` on the device: person 1 of every interaction, then
-/// person 2, padded to the longest.
+/// person 2 (one person per item for `solo`), padded to the longest.
 pub fn clean_batch(dev: &Device, items: &[Item], idx: &[usize]) -> Clean {
     let b = idx.len();
     let f = idx.iter().map(|&i| items[i].frames).max().unwrap_or(1);
-    let mut motion = vec![0f32; 2 * b * f * MOTION_DIM];
-    let mut state = vec![0f32; 2 * b * STATE_DIM];
-    let mut lengths = vec![0usize; 2 * b];
+    let persons = idx.first().map_or(2, |&i| items[i].state.len() / STATE_DIM);
+    let mut motion = vec![0f32; persons * b * f * MOTION_DIM];
+    let mut state = vec![0f32; persons * b * STATE_DIM];
+    let mut lengths = vec![0usize; persons * b];
     for (j, &i) in idx.iter().enumerate() {
         let it = &items[i];
-        for p in 0..2 {
+        assert_eq!(it.state.len(), persons * STATE_DIM, "clean_batch: items of {persons} and {} persons in one batch", it.state.len() / STATE_DIM);
+        for p in 0..persons {
             let s = p * b + j;
             let src = &it.motion[p * it.frames * MOTION_DIM..(p + 1) * it.frames * MOTION_DIM];
             motion[s * f * MOTION_DIM..s * f * MOTION_DIM + src.len()].copy_from_slice(src);
@@ -264,7 +286,7 @@ pub fn clean_batch(dev: &Device, items: &[Item], idx: &[usize]) -> Clean {
             lengths[s] = it.frames;
         }
     }
-    Clean { motion: dev.tensor(&[2 * b, f, MOTION_DIM], &motion), state: dev.tensor(&[2 * b, STATE_DIM], &state), lengths }
+    Clean { motion: dev.tensor(&[persons * b, f, MOTION_DIM], &motion), state: dev.tensor(&[persons * b, STATE_DIM], &state), lengths }
 }
 
 /// Pads token features into [S, L, 384]; None is the all-masked text (length 0).
@@ -449,24 +471,78 @@ pub fn load_with_moments(dev: &Device, paths: &checkpoint::CheckpointPaths, mode
     Ok((step, tf.metadata))
 }
 
-/// Copies the tensors of `path`'s checkpoint into `model` by name; returns how many.
-pub fn init_from(model: &Denoiser, path: &Path) -> Result<usize> {
+/// What `--init` copied: the tensors loaded, and this model's own ones left at their
+/// initialisation (the twin's motion cross-attention, when it starts from a `solo` or
+/// `twin-no-cross` model).
+pub struct Initialised {
+    pub loaded: Vec<String>,
+    pub fresh: Vec<String>,
+}
+
+/// The only parameters a model may have that its `--init` source lacks: the motion
+/// cross-attention, the one module the twin adds to the single-person block (its output layer
+/// starts at zero, so the twin at step 0 is the source applied to each person).
+const NEW_IN_TWIN: &str = ".motion_cross_attn.";
+
+/// Copies the tensors of `path`'s checkpoint (a run, a ckpt folder, or a bare weight file) into
+/// `model` by name. Refused, with the first mismatch named: another config (width, depth, ...) or
+/// prediction target, statistics other than `norm` (the run's; the weights would read other
+/// units), a tensor this model lacks, a tensor of another shape, or a missing tensor other than
+/// the motion cross-attention's. A bare file does not say its target: a warning says it is assumed.
+pub fn init_from(model: &Denoiser, path: &Path, norm: Option<&Norm>) -> Result<Initialised> {
     let paths = checkpoint::resolve_checkpoint(path).context("--init")?;
     let file = checkpoint::read_safetensors(&paths.model).context("--init")?;
-    // Bare weight files (no format) are welcome; a duet checkpoint must be of this format.
+    let name = paths.model.display().to_string();
     if file.metadata.contains_key("format") {
-        check_format(&file.metadata, &paths.model.display().to_string()).context("--init")?;
+        check_format(&file.metadata, &name).context("--init")?;
+        let (cfg, arch) = Denoiser::check_meta(&file.metadata).with_context(|| format!("--init {name}"))?;
         // Weights trained for another target would start from the wrong output.
-        let (cfg, _) = Denoiser::check_meta(&file.metadata).with_context(|| format!("--init {}", paths.model.display()))?;
         if cfg.target != model.cfg.target {
-            bail!("--init {}: that model predicts {:?}, this one {:?}", paths.model.display(), cfg.target, model.cfg.target);
+            bail!("--init {name}: that model predicts {:?}, this one {:?}", cfg.target, model.cfg.target);
         }
+        if let Some((field, theirs, ours)) = first_difference(&cfg, &model.cfg) {
+            bail!("--init {name}: a {arch} model of config {} whose {field} is {theirs}; this model's ({}) is {ours}", cfg.name, model.cfg.name);
+        }
+        let theirs: Option<Norm> = file.metadata.get("norm").and_then(|s| serde_json::from_str(s).ok());
+        if let (Some(theirs), Some(ours)) = (theirs, norm) {
+            if theirs != *ours {
+                bail!("--init {name}: trained with other normalisation statistics (of data set {}) than this run's (of {}): the weights would read other units; train it with --norm naming this run's data set", theirs.dataset_hash, ours.dataset_hash);
+            }
+        }
+    } else {
+        eprintln!("warning: --init {name}: a bare weight file, which does not say what it predicts; assuming {:?} as this {} model does", model.cfg.target, model.cfg.name);
     }
-    let loaded = file.load_into(model.device(), &model.params.named(), true).context("--init")?;
-    if loaded.is_empty() {
+    let ours = model.params.named();
+    if let Some((n, _, _)) = file.tensors.iter().find(|(n, _, _)| !ours.iter().any(|(o, _)| o == n)) {
+        bail!("--init {name}: tensor {n} is not part of this {} {} model (another architecture or depth?)", model.arch, model.cfg.name);
+    }
+    let fresh: Vec<String> = ours.iter().map(|(n, _)| n.clone()).filter(|n| file.tensors.iter().all(|(f, _, _)| f != n)).collect();
+    if let Some(n) = fresh.iter().find(|n| !n.contains(NEW_IN_TWIN)) {
+        bail!("--init {name}: this model's tensor {n} is missing from it (another depth or architecture?)");
+    }
+    if fresh.len() == ours.len() {
         bail!("--init {}: no tensor of that checkpoint belongs to this model", path.display());
     }
-    Ok(loaded.len())
+    let loaded = file.load_into(model.device(), &ours, true).context("--init")?;
+    Ok(Initialised { loaded, fresh })
+}
+
+/// The first field (in declaration order) in which two configs differ, with both values.
+fn first_difference(a: &Config, b: &Config) -> Option<(String, String, String)> {
+    let (serde_json::Value::Object(a), serde_json::Value::Object(b)) = (serde_json::to_value(a).ok()?, serde_json::to_value(b).ok()?) else { return None };
+    a.iter().filter(|(k, _)| k.as_str() != "name").find(|(k, v)| b.get(*k) != Some(v)).map(|(k, v)| (k.clone(), v.to_string(), b.get(k).map_or("absent".into(), |w| w.to_string())))
+}
+
+/// Names with every block index replaced by `*`, each once: `blocks.*.motion_cross_attn.q.weight`.
+fn grouped(names: &[String]) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for n in names {
+        let g = n.split('.').map(|p| if p.parse::<usize>().is_ok() { "*" } else { p }).collect::<Vec<_>>().join(".");
+        if !out.contains(&g) {
+            out.push(g);
+        }
+    }
+    out
 }
 
 /// Restores parameters, moments and step from the run's latest checkpoint; returns its folder
@@ -511,12 +587,24 @@ pub fn open_log(run: &Path) -> Result<(std::fs::File, PathBuf)> {
     Ok((file, path))
 }
 
-/// Loads the data set as the run wants it: train and (up to 64) validation items with texts.
-pub fn load_data(data: &Path, arch: Arch, cfg: &Config, labels: &str, text_model: &Path) -> Result<(TrainSet, TrainSet, Norm)> {
-    let manifest = dataset::read_manifest(data)?;
-    let norm = normalize::read(data)?;
-    if norm.dataset_hash != manifest.hash {
-        bail!("{}: norm.json belongs to another data set (hash {}, manifest {}); run `engine-cli data normalize --data {}`", data.display(), norm.dataset_hash, manifest.hash, data.display());
+/// Loads the data set as the run wants it: train and (up to 64) validation items with texts,
+/// normalised with the statistics of `norm_from` (an interaction set), else of `data`.
+pub fn load_data(data: &Path, norm_from: Option<&Path>, arch: Arch, cfg: &Config, labels: &str, text_model: &Path) -> Result<(TrainSet, TrainSet, Norm)> {
+    let (manifest, _) = dataset::read_any_manifest(data)?;
+    match (manifest.persons, arch) {
+        (1, Arch::Solo) | (2, Arch::Twin | Arch::TwinNoCross | Arch::Single) => {}
+        (1, _) => bail!("{}: a single-person set (one person per sample): train it with --arch solo, then the twin on an interaction set with --init", data.display()),
+        (_, Arch::Solo) => bail!("--arch solo trains on a single-person set (`engine-cli data synth-solo`); {} holds interactions of {} persons", data.display(), manifest.persons),
+        (n, _) => bail!("{}: samples of {n} persons; duet's models take 1 or 2", data.display()),
+    }
+    if manifest.persons == 1 && norm_from.is_none() {
+        bail!("--arch solo: a single-person set is normalised with the statistics of the interaction set the twin will train on, so that the weights carry over in the same units: pass --norm DIR (e.g. --norm data/synth)");
+    }
+    let stats = norm_from.unwrap_or(data);
+    let norm = normalize::read(stats)?;
+    let of = dataset::read_manifest(stats)?;
+    if norm.dataset_hash != of.hash {
+        bail!("{}: norm.json belongs to another data set (hash {}, manifest {}); run `engine-cli data normalize --data {}`", stats.display(), norm.dataset_hash, of.hash, stats.display());
     }
     let texts = slot_sentences(&manifest, labels)?;
     let mut ids = HashMap::new();
@@ -560,7 +648,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     let dev = Device::open(backend)?;
     let text_model = args.text_model.clone().unwrap_or_else(default_text_model);
-    let (set, val, norm) = load_data(&args.data, arch, &cfg, &args.labels, &text_model)?;
+    let (set, val, norm) = load_data(&args.data, args.norm.as_deref(), arch, &cfg, &args.labels, &text_model)?;
     let model = Denoiser::new(&dev, &cfg, arch, args.seed);
     // A batch too large for the device is refused here, before any step runs.
     let frames = set.items.iter().chain(&val.items).map(|i| i.frames).max().unwrap_or(1);
@@ -571,8 +659,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut last = None;
     if let (Some(init), false) = (&args.init, args.resume) {
-        let n = init_from(&tr.model, init)?;
-        println!("initialised {n} of {} tensors from {}", tr.model.params.names.len(), init.display());
+        let done = init_from(&tr.model, init, Some(&norm))?;
+        println!("initialised {} of {} tensors from {}", done.loaded.len(), tr.model.params.names.len(), init.display());
+        if !done.fresh.is_empty() {
+            println!("new, at their initialisation ({} tensors): {}", done.fresh.len(), grouped(&done.fresh).join(", "));
+        }
     }
     if args.resume {
         let (dir, meta) = restore(&mut tr, &args.out, &norm)?;

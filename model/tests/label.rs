@@ -96,7 +96,7 @@ fn labels_ignore_the_true_slots_beyond_the_annotated_pairs_and_train_reads_them(
     let again: RoleFile = serde_json::from_str(&serde_json::to_string(&roles).unwrap()).unwrap();
     assert_eq!(serde_json::to_string(&again).unwrap(), serde_json::to_string(&roles).unwrap());
     let cfg = Config::named("tiny").unwrap();
-    let (set, _, _) = train::load_data(&data, Arch::Twin, &cfg, first.to_str().unwrap(), &train::default_text_model()).unwrap();
+    let (set, _, _) = train::load_data(&data, None, Arch::Twin, &cfg, first.to_str().unwrap(), &train::default_text_model()).unwrap();
     assert_eq!(set.items.len(), 52);
     // The labelling model is kept beside roles.json, and a second run there is refused.
     assert!(label::run_folder(&first).join("latest").is_file());
@@ -115,7 +115,7 @@ fn oracle_labels_are_refused_without_true_actor_slots() {
     }
     std::fs::write(d.join("manifest.json"), serde_json::to_string_pretty(&m).unwrap()).unwrap();
     let cfg = Config::named("tiny").unwrap();
-    let e = train::load_data(&d, Arch::Twin, &cfg, "oracle", &train::default_text_model()).err().expect("oracle refused").to_string();
+    let e = train::load_data(&d, None, Arch::Twin, &cfg, "oracle", &train::default_text_model()).err().expect("oracle refused").to_string();
     assert!(e.contains("engine-cli label") && e.contains("actor"), "{e}");
     assert_eq!(dataset::read_manifest(&d).unwrap().samples.len(), 26);
     let _ = std::fs::remove_dir_all(&d);

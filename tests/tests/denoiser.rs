@@ -59,6 +59,12 @@ impl Inputs {
 
 /// The forward pass's (motion eps, state eps) on the host.
 fn forward(m: &Denoiser, x: &Inputs) -> (Vec<f32>, Vec<f32>) {
+    forward_as(m, x, &x.t)
+}
+
+/// [`forward`] with the timesteps given per text row as `m` wants them (a `solo` model takes the
+/// 2B sequences as 2B samples, so one t per sequence).
+fn forward_as(m: &Denoiser, x: &Inputs, t: &[u32]) -> (Vec<f32>, Vec<f32>) {
     let dev = m.device();
     let tape = Tape::no_grad(dev);
     let v = m.params.bind(&tape);
@@ -67,7 +73,7 @@ fn forward(m: &Denoiser, x: &Inputs) -> (Vec<f32>, Vec<f32>) {
     let masks = m.masks(dev, &x.lengths, x.f);
     let motion = tape.constant(&dev.tensor(&[2 * x.b, x.f, MOTION_DIM], &x.motion));
     let state = tape.constant(&dev.tensor(&[2 * x.b, STATE_DIM], &x.state));
-    let time = tape.constant(&m.time_features(dev, &x.t));
+    let time = tape.constant(&m.time_features(dev, t));
     let (em, es) = m.forward(&tape, &v, &prep, &motion, &state, &time, &masks, &ctx);
     (em.value().to_vec(), es.value().to_vec())
 }
@@ -253,7 +259,7 @@ fn guidance_as_one_batch_is_the_mix_of_two_passes(dev: &Device) {
             (mix(&cm, &um), mix(&cs, &us))
         };
         let seeds: Vec<u64> = (0..2).flat_map(|p| (0..2).map(move |k| diffusion::noise_seed(3, k, p))).collect();
-        let (wm, ws) = diffusion::run_sampler(dev, &diff, &seeds, 6, sampler, m.cfg.target, None, Some(3), None, mixed, |_, _| {});
+        let (wm, ws) = diffusion::run_sampler(dev, &diff, &seeds, 2, 6, sampler, m.cfg.target, None, Some(3), None, mixed, |_, _| {});
         assert_close(&format!("{} {arch} guided motion", dev.describe()), &gm.to_vec(), &wm.to_vec(), 1e-5, 1e-4);
         assert_close(&format!("{} {arch} guided state", dev.describe()), &gs.to_vec(), &ws.to_vec(), 1e-5, 1e-4);
         // Guidance changes the result (the masked branch is not the conditional one).
@@ -554,8 +560,8 @@ fn samplers_recover_the_data_with_an_oracle_denoiser() {
     for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 50 }] {
         for target in [Target::Eps, Target::X0] {
             let (m, s) = match target {
-                Target::Eps => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, None, None, eps_oracle, |_, _| {}),
-                Target::X0 => diffusion::run_sampler(&dev, &diff, &[9, 10], f, sampler, target, None, None, None, x0_oracle, |_, _| {}),
+                Target::Eps => diffusion::run_sampler(&dev, &diff, &[9, 10], 2, f, sampler, target, None, None, None, eps_oracle, |_, _| {}),
+                Target::X0 => diffusion::run_sampler(&dev, &diff, &[9, 10], 2, f, sampler, target, None, None, None, x0_oracle, |_, _| {}),
             };
             assert_close(&format!("{sampler:?} {target:?} motion"), &m.to_vec(), &x0m, 1e-3, 1e-3);
             assert_close(&format!("{sampler:?} {target:?} state"), &s.to_vec(), &x0s, 1e-3, 1e-3);
@@ -592,25 +598,107 @@ fn sampling_reads_nothing_back_and_allocates_nothing_once_warm_on_gpu() {
     }
 }
 
+/// Writes `m`'s weights to DIR/model.safetensors, with duet's checkpoint metadata (format, arch,
+/// config, `norm_hash` as the statistics' data set) or none (a bare weight file), leaving out the
+/// tensors `skip` names and adding `extra`.
+fn save_weights(dir: &std::path::Path, m: &Denoiser, meta: Option<(&Config, &str)>, skip: &str, extra: Option<(&str, &engine::Tensor)>) -> std::path::PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let named = m.params.named();
+    let mut tensors: Vec<(String, &engine::Tensor)> = named.iter().filter(|(n, _)| skip.is_empty() || !n.contains(skip)).map(|(n, t)| (n.clone(), t)).collect();
+    tensors.extend(extra.map(|(n, t)| (n.to_string(), t)));
+    let mut metadata = engine::checkpoint::Metadata::new();
+    if let Some((cfg, hash)) = meta {
+        let norm = norm_of(hash);
+        metadata = model::train::model_metadata(m, &norm, 0.0, 0).unwrap();
+        metadata.insert("config".into(), serde_json::to_string(cfg).unwrap());
+    }
+    let path = dir.join("model.safetensors");
+    engine::checkpoint::write_safetensors(&path, &tensors, &metadata).unwrap();
+    path
+}
+
+/// Feature statistics of a made-up data set `hash` (only their equality matters here).
+fn norm_of(hash: &str) -> model::motion::normalize::Norm {
+    model::motion::normalize::Norm { feature_mean: vec![0.0; MOTION_DIM], feature_std: vec![1.0; MOTION_DIM], state_mean: vec![0.0; STATE_DIM], state_std: vec![1.0; STATE_DIM], pair_frame: true, std_floor: 0.01, train_samples: 1, train_frames: 1, dataset_hash: hash.into() }
+}
+
 #[test]
 fn a_twin_initialised_from_a_twin_without_cross_attention_starts_identical() {
-    // The method's pretraining: the twin is the single-person model plus the motion
-    // cross-attention, whose zero output keeps the start identical.
+    // The twin is the single-person model plus the motion cross-attention, whose zero output
+    // keeps the start identical.
     let dev = cpu();
     let base = tiny(&dev, Arch::TwinNoCross);
     let dir = std::env::temp_dir().join(format!("duet-denoiser-init-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let named = base.params.named();
-    let tensors: Vec<(String, &engine::Tensor)> = named.iter().map(|(n, t)| (n.clone(), t)).collect();
-    engine::checkpoint::write_safetensors(&dir.join("model.safetensors"), &tensors, &Default::default()).unwrap();
+    let file = save_weights(&dir, &base, None, "", None);
     let twin = Denoiser::new(&dev, &Config::named("tiny").unwrap(), Arch::Twin, 3);
-    let n = model::train::init_from(&twin, &dir.join("model.safetensors")).unwrap();
-    assert_eq!(n, base.params.names.len(), "every tensor of the base model is copied");
+    let done = model::train::init_from(&twin, &file, None).unwrap();
+    assert_eq!(done.loaded.len(), base.params.names.len(), "every tensor of the base model is copied");
     let x = inputs(Arch::Twin, 2, 5, vec![5, 4, 5, 4], 81);
     let (a, sa) = forward(&base, &x);
     let (b, sb) = forward(&twin, &x);
     assert_close("motion eps", &b, &a, 1e-6, 1e-5);
     assert_close("state eps", &sb, &sa, 1e-6, 1e-5);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_twin_initialised_from_solo_is_the_solo_model_applied_to_each_person() {
+    // The paper's pretraining: every shared part comes from the single-person model; only the
+    // motion cross-attention is new, and its zero-initialised output layer leaves the twin at
+    // step 0 equal to the solo model run on each person alone (its own text, the pair's t).
+    let dev = cpu();
+    let cfg = Config::named("tiny").unwrap();
+    let solo = tiny(&dev, Arch::Solo);
+    let dir = std::env::temp_dir().join(format!("duet-denoiser-init-solo-{}", std::process::id()));
+    let file = save_weights(&dir, &solo, Some((&cfg, "data-a")), "", None);
+    let twin = Denoiser::new(&dev, &cfg, Arch::Twin, 3);
+    let done = model::train::init_from(&twin, &file, Some(&norm_of("data-a"))).unwrap();
+    assert_eq!(done.loaded.len(), solo.params.names.len(), "every tensor of the solo model is copied");
+    assert!(!done.fresh.is_empty() && done.fresh.iter().all(|n| n.contains(".motion_cross_attn.")), "new tensors: {:?}", done.fresh);
+    assert_eq!(done.loaded.len() + done.fresh.len(), twin.params.names.len());
+    let x = inputs(Arch::Twin, 2, 5, vec![5, 4, 5, 4], 83);
+    let (a, sa) = forward_as(&solo, &x, &[x.t.clone(), x.t.clone()].concat());
+    let (b, sb) = forward(&twin, &x);
+    assert_close("motion", &b, &a, 1e-6, 1e-5);
+    assert_close("state", &sb, &sa, 1e-6, 1e-5);
+    // And the twin differs from it once the cross-attention is trained (here: randomised).
+    twin.params.init(&dev, 9, true);
+    model::train::init_from(&twin, &file, Some(&norm_of("data-a"))).unwrap();
+    let (c, _) = forward(&twin, &x);
+    assert!(c.iter().zip(&a).any(|(c, a)| (c - a).abs() > 1e-3), "the motion cross-attention, when not zero, changes the output");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn init_refuses_another_config_target_statistics_or_tensor_set() {
+    let dev = cpu();
+    let tiny_cfg = Config::named("tiny").unwrap();
+    let solo = tiny(&dev, Arch::Solo);
+    let dir = std::env::temp_dir().join(format!("duet-denoiser-init-refused-{}", std::process::id()));
+    let err = |m: &Denoiser, file: &std::path::Path, hash: &str| format!("{:#}", model::train::init_from(m, file, Some(&norm_of(hash))).err().expect("refused"));
+    let twin = Denoiser::build(&dev, &tiny_cfg, Arch::Twin);
+    // Another width or depth: the first differing field is named.
+    let mut deeper = tiny_cfg.clone();
+    deeper.blocks += 1;
+    let e = err(&Denoiser::build(&dev, &deeper, Arch::Twin), &save_weights(&dir.join("a"), &solo, Some((&tiny_cfg, "h")), "", None), "h");
+    assert!(e.contains(&format!("blocks is {}", tiny_cfg.blocks)), "{e}");
+    // Another target.
+    let mut eps = tiny_cfg.clone();
+    eps.target = if tiny_cfg.target == Target::X0 { Target::Eps } else { Target::X0 };
+    let e = err(&twin, &save_weights(&dir.join("b"), &solo, Some((&eps, "h")), "", None), "h");
+    assert!(e.contains("predicts"), "{e}");
+    // Other statistics.
+    let e = err(&twin, &save_weights(&dir.join("c"), &solo, Some((&tiny_cfg, "other-data")), "", None), "h");
+    assert!(e.contains("normalisation statistics"), "{e}");
+    // Bare files get the same checks on names and shapes.
+    let e = err(&twin, &save_weights(&dir.join("d"), &solo, None, "blocks.1.self_attn", None), "h");
+    assert!(e.contains("blocks.1.self_attn") && e.contains("missing"), "{e}");
+    let person = dev.zeros(&[2, tiny_cfg.d]);
+    let e = err(&twin, &save_weights(&dir.join("e"), &solo, None, "", Some(("person", &person))), "h");
+    assert!(e.contains("person") && e.contains("not part of"), "{e}");
+    let wrong = dev.zeros(&[3, 3]);
+    let e = err(&twin, &save_weights(&dir.join("f"), &solo, None, "motion_out.bias", Some(("motion_out.bias", &wrong))), "h");
+    assert!(e.contains("motion_out.bias") && e.contains("shape"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -639,7 +727,7 @@ fn gradients_match_finite_differences() {
         match arch {
             Arch::Twin => names.push("blocks.1.motion_cross_attn.kv_norm.weight"),
             Arch::Single => names.push("person"),
-            Arch::TwinNoCross => {}
+            Arch::TwinNoCross | Arch::Solo => {}
         }
         for name in names {
             let i = m.params.names.iter().position(|n| n == name).unwrap_or_else(|| panic!("{arch}: no parameter {name}"));

@@ -60,7 +60,7 @@ fn held_rows_end_exactly_at_the_given_motion(dev: &Device) {
     let diff = Diffusion::new(dev);
     let (given, motion) = held(dev, &[4], 4, &[1], 22, 2);
     let zeros = |xm: &Tensor, xs: &Tensor, _t: usize| (dev.zeros(xm.shape()), dev.zeros(xs.shape()));
-    let (xm, _) = diffusion::run_sampler(dev, &diff, &[1, 2], 4, Sampler::Ddpm, Target::X0, None, None, Some(&given), zeros, |_, _| {});
+    let (xm, _) = diffusion::run_sampler(dev, &diff, &[1, 2], 2, 4, Sampler::Ddpm, Target::X0, None, None, Some(&given), zeros, |_, _| {});
     assert_eq!(rows(&xm.to_vec(), 4, 1, 4), rows(&motion, 4, 1, 4), "{} DDPM: held row", dev.describe());
 }
 

@@ -71,17 +71,21 @@ pub enum Arch {
     TwinNoCross,
     /// Both persons as one sequence with one shared text (no role control).
     Single,
+    /// One person per sample (single-person pretraining, MotionDiffuse's shape): the twin's
+    /// block without the motion cross-attention, with the twin's parameter names.
+    Solo,
 }
 
 impl Arch {
     /// The names `--arch` accepts.
-    pub const NAMES: [&'static str; 3] = ["twin", "twin-no-cross", "single"];
+    pub const NAMES: [&'static str; 4] = ["twin", "twin-no-cross", "single", "solo"];
 
     pub fn name(self) -> &'static str {
         match self {
             Arch::Twin => "twin",
             Arch::TwinNoCross => "twin-no-cross",
             Arch::Single => "single",
+            Arch::Solo => "solo",
         }
     }
 
@@ -89,14 +93,22 @@ impl Arch {
     pub fn sublayers(self) -> usize {
         match self {
             Arch::Twin => 4,
-            Arch::TwinNoCross | Arch::Single => 3,
+            Arch::TwinNoCross | Arch::Single | Arch::Solo => 3,
         }
     }
 
-    /// Texts per interaction: one per person, or one shared.
+    /// Texts per sample: one per person, or one shared (`single`); `solo`'s one person has one.
     pub fn texts_per_pair(self) -> usize {
         match self {
-            Arch::Single => 1,
+            Arch::Single | Arch::Solo => 1,
+            _ => 2,
+        }
+    }
+
+    /// Persons per sample: 2, or 1 for `solo`.
+    pub fn persons(self) -> usize {
+        match self {
+            Arch::Solo => 1,
             _ => 2,
         }
     }
@@ -109,7 +121,8 @@ impl std::str::FromStr for Arch {
             "twin" => Ok(Arch::Twin),
             "twin-no-cross" => Ok(Arch::TwinNoCross),
             "single" => Ok(Arch::Single),
-            _ => bail!("unknown --arch '{s}': use twin, twin-no-cross or single"),
+            "solo" => Ok(Arch::Solo),
+            _ => bail!("unknown --arch '{s}': use twin, twin-no-cross, single or solo"),
         }
     }
 }

@@ -4,7 +4,8 @@
 //! with timestep stylization; a small text transformer over frozen MiniLM token features.
 //!
 //! Both persons of B interactions run as one batch of 2B sequences — person 1 of every
-//! interaction, then person 2 — through shared weights. Everything is built from tape ops, so
+//! interaction, then person 2 — through shared weights (`solo`, the single-person pretraining
+//! model, runs B persons as B sequences). Everything is built from tape ops, so
 //! one forward serves training (recording tape) and sampling (no-grad tape), on either backend.
 //!
 //! Parameter names follow the module tree, e.g. `blocks.3.motion_cross_attn.q.weight`;
@@ -319,7 +320,7 @@ impl Denoiser {
                 let swapped: Vec<usize> = (0..b2).map(|i| lengths[(i + b) % b2]).collect();
                 Masks { frames, valid: valid_of(lengths), other_valid: Some(valid_of(&swapped)), single: None }
             }
-            Arch::TwinNoCross => Masks { frames, valid: valid_of(lengths), other_valid: None, single: None },
+            Arch::TwinNoCross | Arch::Solo => Masks { frames, valid: valid_of(lengths), other_valid: None, single: None },
         }
     }
 
@@ -329,9 +330,9 @@ impl Denoiser {
     }
 
     /// Sinusoidal features of timestep `t[b]` per text row (person 1 rows, then person 2 rows;
-    /// one row per pair for `single`): [rows, D].
+    /// one row per pair for `single`, per person for `solo`): [rows, D].
     pub fn time_features(&self, dev: &Device, t: &[u32]) -> Tensor {
-        let ts: Vec<u32> = if self.arch == Arch::Single { t.to_vec() } else { t.iter().chain(t).copied().collect() };
+        let ts: Vec<u32> = if self.arch == Arch::Single { t.to_vec() } else { repeat_per_person(t, self.arch.persons()) };
         dev.timestep_embedding(&self.time_table, &dev.ids(&ts))
     }
 
@@ -381,7 +382,7 @@ impl Denoiser {
         let (b2, f) = (motion.shape()[0], motion.shape()[1]);
         let b = b2 / 2;
         let d = self.cfg.d;
-        assert!(b2 % 2 == 0 && state.shape() == [b2, STATE_DIM] && masks.frames == f, "forward: motion {:?}, state {:?}, masks for {} frames", motion.shape(), state.shape(), masks.frames);
+        assert!(b2 % self.arch.persons() == 0 && state.shape() == [b2, STATE_DIM] && masks.frames == f, "forward: motion {:?}, state {:?}, masks for {} frames", motion.shape(), state.shape(), masks.frames);
         assert!(f <= self.cfg.max_frames, "forward: {f} frames above the model's {}", self.cfg.max_frames);
         let rows = if self.arch == Arch::Single { b } else { b2 };
         assert_eq!(text.emb.shape()[0], rows, "forward: {} texts for {rows} sequences", text.emb.shape()[0]);
@@ -450,6 +451,11 @@ impl Denoiser {
         let cfg: Config = serde_json::from_str(cfg).map_err(|e| anyhow::anyhow!("checkpoint metadata 'config' is not valid: {e}"))?;
         Ok((cfg, arch))
     }
+}
+
+/// `t` (one value per sample) once per person: person 1's rows, then person 2's.
+pub fn repeat_per_person<T: Copy>(t: &[T], persons: usize) -> Vec<T> {
+    (0..persons).flat_map(|_| t.iter().copied()).collect()
 }
 
 /// Row maps for `single`: both persons of interaction b share one sequence of 2n slots,

@@ -21,7 +21,7 @@ impl Denoiser {
         let style_rows = if self.arch == Arch::Single { interactions } else { texts };
         // Every token of both persons, as the activations [2B, F+1, D], the feed-forward's
         // [2B, F+1, FF] and the motion features [2B, F, 263] hold them (`single` packs the same rows).
-        let frame_rows = interactions.saturating_mul(2).saturating_mul(frames + 1).next_multiple_of(ROW_TILE);
+        let frame_rows = interactions.saturating_mul(self.arch.persons()).saturating_mul(frames + 1).next_multiple_of(ROW_TILE);
         let text_rows = texts.saturating_mul(text_len).next_multiple_of(ROW_TILE);
         [
             ("the frame activations", frame_rows, c.d.max(c.ff).max(MOTION_DIM)),

@@ -67,14 +67,14 @@ pub fn swap_rates(args: &RoleSwapArgs) -> Result<Vec<ClassSwap>> {
         Some(p) => p.clone(),
         None => sample::default_model()?,
     };
+    let (model, norm, _) = sample::load_pair_model(&dev, &checkpoint)?;
+    if model.arch.texts_per_pair() != 2 {
+        bail!("{}: a {} model takes one text for both persons, so it has no roles to swap", checkpoint.display(), model.arch);
+    }
     let evaluator = match &args.evaluator {
         Some(p) => p.clone(),
         None => checkpoint.parent().map(|d| d.join(DEFAULT_ROLE_EVALUATOR)).filter(|p| p.is_file()).ok_or_else(|| anyhow::anyhow!("no --evaluator given and no {DEFAULT_ROLE_EVALUATOR} beside {}", checkpoint.display()))?,
     };
-    let (model, norm, _) = sample::load_model(&dev, &checkpoint)?;
-    if model.arch.texts_per_pair() != 2 {
-        bail!("{}: a {} model takes one text for both persons, so it has no roles to swap", checkpoint.display(), model.arch);
-    }
     // The evaluator's data set is the generator's (the shipped pair is trained on one set).
     let meta = engine::checkpoint::read_safetensors(&engine::checkpoint::resolve_checkpoint(&evaluator)?.model)?.metadata;
     let (role, eval_norm, _) = Evaluator::load(&dev, &evaluator, meta.get("dataset").map_or("", String::as_str))?;

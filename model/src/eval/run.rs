@@ -274,7 +274,7 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
     }
     let dev = Device::open(backend)?;
     let evals = Evaluators::load(&dev, &args.evaluators, &manifest.hash)?;
-    let models = args.checkpoint.iter().map(|p| sample::load_model(&dev, p).with_context(|| format!("--checkpoint {}", p.display()))).collect::<Result<Vec<_>>>()?;
+    let models = args.checkpoint.iter().map(|p| sample::load_pair_model(&dev, p).with_context(|| format!("--checkpoint {}", p.display()))).collect::<Result<Vec<_>>>()?;
     if let (Some(_), Some(p)) = (&args.given, models.iter().zip(&args.checkpoint).find(|((m, _, _), _)| m.arch == Arch::Single).map(|(_, p)| p)) {
         bail!("--given: {} is a `single` model, which has no per-person sequence to hold fixed", p.display());
     }

@@ -354,8 +354,8 @@ pub fn read_solo_manifest(dir: &Path) -> Result<Manifest> {
     Ok(m)
 }
 
-/// The manifest in `dir` in the current format, and its path for messages.
-fn read_any_manifest(dir: &Path) -> Result<(Manifest, std::path::PathBuf)> {
+/// The manifest in `dir` in the current format, of either kind of set, and its path for messages.
+pub fn read_any_manifest(dir: &Path) -> Result<(Manifest, std::path::PathBuf)> {
     let path = dir.join("manifest.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
     let m: Manifest = serde_json::from_str(&text).with_context(|| format!("{}: not a valid manifest", path.display()))?;
