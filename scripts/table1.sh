@@ -5,6 +5,9 @@
 # after an interruption and every part continues where it stopped (finished parts are skipped).
 #   scripts/table1.sh            the full run (sizes below; about 3 hours on a 2-core Xeon)
 #   scripts/table1.sh --quick    the same with the tiny config on a tiny set, in a few minutes
+#   --pretrained                 adds the row twin+pretrained: a `solo` model pretrained on the
+#                                single-person set (`data synth-solo`), then the twin initialised
+#                                from it (`train --init`) and trained exactly like `twin`
 #   --out DIR                    where everything goes (default runs/table1 or runs/table1-quick)
 # The table is written to DIR/table1.md (and .json); DIR/times.txt holds each part's time.
 # DUET_CLI names the engine-cli binary to use (default target/release/engine-cli, built if missing).
@@ -12,12 +15,14 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 QUICK=0
+PRETRAINED=0
 OUT=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --quick) QUICK=1 ;;
+    --pretrained) PRETRAINED=1 ;;
     --out) OUT="$2"; shift ;;
-    *) echo "table1: unknown argument '$1' (use --quick and --out DIR)" >&2; exit 2 ;;
+    *) echo "table1: unknown argument '$1' (use --quick, --pretrained and --out DIR)" >&2; exit 2 ;;
   esac
   shift
 done
@@ -29,17 +34,20 @@ if [ "$QUICK" = 1 ]; then
   DATA="$OUT/data"; SYNTH=(--train 208 --val 52 --test 104 --seed 3)
   CONFIG=tiny; LABEL_STEPS=200; STEPS=200; BATCH=8; EVAL_CONFIG=tiny; EVAL_STEPS=200
   RUNS=2; SAMPLES=26; DDIM=10
+  SOLO_DATA="$OUT/solo-data"; SOLO=(--train 60 --val 10 --test 10 --seed 3); SOLO_STEPS=200
 else
   OUT=${OUT:-runs/table1}
   DATA=data/synth; SYNTH=(--train 4000 --val 600 --test 600 --seed 1)
   CONFIG=small; LABEL_STEPS=2000; STEPS=3000; BATCH=32; EVAL_CONFIG=small; EVAL_STEPS=3000
   RUNS=4; SAMPLES=150; DDIM=50
+  SOLO_DATA=data/synth-solo; SOLO=(--train 3000 --val 300 --test 300 --seed 1); SOLO_STEPS=6000
 fi
 mkdir -p "$OUT"
 TIMES="$OUT/times.txt"
 CPU=$( (lscpu 2>/dev/null || true) | sed -n "s/^Model name:[[:space:]]*//p" | head -1)
 echo "table1: $CPU, $(nproc) cores; data $DATA (${SYNTH[*]}), config $CONFIG, label $LABEL_STEPS steps," \
   "variants $STEPS steps at batch $BATCH, evaluators $EVAL_CONFIG $EVAL_STEPS steps, eval $RUNS runs x $SAMPLES items, DDIM $DDIM" | tee -a "$TIMES"
+[ "$PRETRAINED" = 1 ] && echo "table1: twin+pretrained: solo pretraining $SOLO_STEPS steps at batch $BATCH on $SOLO_DATA (${SOLO[*]}), then the twin's $STEPS steps" | tee -a "$TIMES"
 
 # Runs `$2...` as part `$1`, recording its time.
 part() {
@@ -55,7 +63,7 @@ resume_flag() { [ -f "$1/latest" ] && echo --resume || true; }
 
 if [ -f "$DATA/manifest.json" ] && ! grep -q '"duet-interactions/3"' "$DATA/manifest.json"; then
   echo "table1: $DATA is in an older format; making it again (and everything trained on it)"
-  rm -rf "$DATA" "$OUT"/{roles.json,roles-run,single,twin-no-cross,twin,evals,table1.md,table1.json}
+  rm -rf "$DATA" "$OUT"/{roles.json,roles-run,single,twin-no-cross,twin,solo,twin+pretrained,evals,table1.md,table1.json}
   mkdir -p "$OUT"
 fi
 [ -f "$DATA/manifest.json" ] || part "data" "$CLI" data synth --out "$DATA" "${SYNTH[@]}"
@@ -63,7 +71,7 @@ fi
 # start over (labels and evaluators do not read the state statistics).
 if ! grep -q '"pair_frame": true' "$DATA/norm.json"; then
   "$CLI" data normalize --data "$DATA"
-  rm -rf "$OUT"/{single,twin-no-cross,twin,table1.md,table1.json}
+  rm -rf "$OUT"/{single,twin-no-cross,twin,solo,twin+pretrained,table1.md,table1.json}
 fi
 
 [ -f "$OUT/roles.json" ] || part "label" "$CLI" label --data "$DATA" --out "$OUT/roles.json" --config "$CONFIG" \
@@ -74,12 +82,24 @@ for arch in single twin-no-cross twin; do
     --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/$arch" $(resume_flag "$OUT/$arch")
 done
 
+CHECKPOINTS=(--checkpoint "$OUT/single" --checkpoint "$OUT/twin-no-cross" --checkpoint "$OUT/twin")
+if [ "$PRETRAINED" = 1 ]; then
+  # The solo model reads the interaction set's statistics (--norm), so its weights carry over to
+  # the twin in the same units; --init is ignored when the twin's run resumes.
+  [ -f "$SOLO_DATA/manifest.json" ] || part "data solo" "$CLI" data synth-solo --out "$SOLO_DATA" "${SOLO[@]}"
+  part "train solo" "$CLI" train --data "$SOLO_DATA" --arch solo --norm "$DATA" --config "$CONFIG" \
+    --steps "$SOLO_STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/solo" $(resume_flag "$OUT/solo")
+  part "train twin+pretrained" "$CLI" train --data "$DATA" --arch twin --config "$CONFIG" --labels "$OUT/roles.json" \
+    --init "$OUT/solo" --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/twin+pretrained" \
+    $(resume_flag "$OUT/twin+pretrained")
+  CHECKPOINTS+=(--checkpoint "$OUT/twin+pretrained")
+fi
+
 for kind in recognition consistency role; do
   part "evaluator $kind" "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config "$EVAL_CONFIG" \
     --steps "$EVAL_STEPS" --out "$OUT/evals/$kind" $(resume_flag "$OUT/evals/$kind")
 done
 
 part "eval" "$CLI" eval --data "$DATA" --evaluators "$OUT/evals" --runs "$RUNS" --samples "$SAMPLES" \
-  --sampler ddim --steps "$DDIM" --checkpoint "$OUT/single" --checkpoint "$OUT/twin-no-cross" \
-  --checkpoint "$OUT/twin" --out "$OUT/table1"
+  --sampler ddim --steps "$DDIM" "${CHECKPOINTS[@]}" --out "$OUT/table1"
 echo "table1: done; the table is $OUT/table1.md, the times $TIMES"

@@ -678,12 +678,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
         last = Some(dir);
     }
     println!(
-        "training {} {} ({:.2} M parameters) on {} train / {} val interactions, batch {}, on {}",
+        "training {} {} ({:.2} M parameters) on {} train / {} val {}, batch {}, on {}",
         arch,
         cfg.name,
         tr.model.params.count() as f64 / 1e6,
         set.items.len(),
         val.items.len(),
+        if arch == Arch::Solo { "persons" } else { "interactions" },
         args.batch,
         dev.describe()
     );

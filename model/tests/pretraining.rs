@@ -53,7 +53,7 @@ fn solo_pretraining_samples_one_person_and_starts_the_twin() {
         ok(&args)
     };
     let log = train("10", &[]);
-    assert!(log.contains("training solo tiny") && log.contains("on 24 train / 4 val"), "{log}");
+    assert!(log.contains("training solo tiny") && log.contains("on 24 train / 4 val persons"), "{log}");
     let log = train("15", &["--resume"]);
     assert!(log.contains("resumed from") && log.contains("at step 10") && log.contains("done: 15 steps"), "{log}");
 

@@ -1,31 +1,33 @@
-//! `scripts/table1.sh --quick`: the whole reproduction (labels, three variants, three
-//! evaluators, eval) on a tiny set, and its resumption (a second run trains nothing again).
+//! `scripts/table1.sh --quick --pretrained`: the whole reproduction (labels, three variants, the
+//! solo pretraining and the twin started from it, three evaluators, eval) on a tiny set, and its
+//! resumption (a second run trains nothing again).
 
 use std::process::Command;
 
 #[test]
-fn table1_quick_makes_the_table_and_resumes_without_training_again() {
+fn table1_quick_with_pretraining_makes_the_table_and_resumes_without_training_again() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let out = std::env::temp_dir().join(format!("duet-table1-quick-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
     let run = || {
-        let o = Command::new("bash").arg(root.join("scripts/table1.sh")).arg("--quick").arg("--out").arg(&out).env("DUET_CLI", env!("CARGO_BIN_EXE_engine-cli")).output().unwrap();
+        let o = Command::new("bash").arg(root.join("scripts/table1.sh")).arg("--quick").arg("--pretrained").arg("--out").arg(&out).env("DUET_CLI", env!("CARGO_BIN_EXE_engine-cli")).output().unwrap();
         let log = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
         assert!(o.status.success(), "table1.sh --quick failed:\n{log}");
         log
     };
-    run();
+    let first = run();
+    assert!(first.contains("initialised ") && first.contains("blocks.*.motion_cross_attn."), "the pretrained twin starts from the solo model, its motion cross-attention new:\n{first}");
     let table = std::fs::read_to_string(out.join("table1.md")).unwrap();
-    for row in ["| ground truth |", "| single (", "| twin-no-cross (", "| twin ("] {
-        let line = table.lines().find(|l| l.starts_with(row)).unwrap_or_else(|| panic!("no row {row} in\n{table}"));
+    for (row, of) in [("| ground truth |", ""), ("| single (", ""), ("| twin-no-cross (", ""), ("| twin (", "/twin)"), ("| twin (", "/twin+pretrained)")] {
+        let line = table.lines().find(|l| l.starts_with(row) && l.contains(of)).unwrap_or_else(|| panic!("no row {row}..{of} in\n{table}"));
         // Five figures, each "mean ± half-width".
         assert_eq!(line.matches('±').count(), 5, "{line}");
     }
     let times = std::fs::read_to_string(out.join("times.txt")).unwrap();
-    for part in ["data:", "label:", "train single:", "train twin:", "evaluator consistency:", "eval:"] {
+    for part in ["data:", "label:", "train single:", "train twin:", "data solo:", "train solo:", "train twin+pretrained:", "evaluator consistency:", "eval:"] {
         assert!(times.contains(part), "times.txt lacks '{part}':\n{times}");
     }
     let again = run();
-    assert_eq!(again.matches("nothing to do").count(), 6, "every variant and evaluator should be finished already:\n{again}");
+    assert_eq!(again.matches("nothing to do").count(), 8, "every variant, the solo model and every evaluator should be finished already:\n{again}");
     let _ = std::fs::remove_dir_all(&out);
 }
