@@ -103,7 +103,7 @@ fn synth_render_and_bvh_from_the_command_line() {
 #[test]
 fn flags_with_fixed_choices_list_them_in_help_and_refuse_others() {
     let choices: &[(&str, &str, &str)] = &[
-        ("train", "--arch", "twin, twin-no-cross, single"),
+        ("train", "--arch", "twin, twin-no-cross, single, solo"),
         ("train", "--config", "tiny, small, paper"),
         ("train", "--backend", "gpu, cpu"),
         ("label", "--config", "tiny, small, paper"),
