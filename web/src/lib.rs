@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use engine::Device;
-use model::denoiser::Denoiser;
+use model::denoiser::{Arch, Denoiser};
 use model::diffusion::{self, Diffusion, Sampler};
 use model::motion::normalize::Norm;
 use model::motion::{bvh, npy, skeleton, synth};
@@ -42,6 +42,9 @@ impl Duet {
     pub async fn open(model: Vec<u8>, tokenizer_json: String, encoder_config: String, encoder_weights: Vec<u8>) -> Result<Duet, JsError> {
         let dev = Device::gpu_async().await.map_err(|e| JsError::new(&format!("no WebGPU: this browser offers no usable WebGPU adapter ({e})")))?;
         let (model, norm, _) = sample::model_from_bytes(&dev, &model, "model.safetensors").map_err(js)?;
+        if model.arch == Arch::Solo {
+            return Err(JsError::new("model.safetensors is a `solo` model, which generates one person alone; the page shows interactions (use a twin model)"));
+        }
         let encoder = TextEncoder::from_bytes(&encoder_weights, tokenizer_json.as_bytes(), encoder_config.as_bytes(), Path::new("minilm"), &Device::cpu()).map_err(|e| JsError::new(&e.to_string()))?;
         let diff = Diffusion::new(&dev);
         Ok(Duet { inner: Rc::new(Inner { dev, model, norm, diff, encoder, done: Arc::default(), total: AtomicUsize::new(0) }) })
