@@ -600,11 +600,14 @@ pub fn load_data(data: &Path, norm_from: Option<&Path>, arch: Arch, cfg: &Config
     if manifest.persons == 1 && norm_from.is_none() {
         bail!("--arch solo: a single-person set is normalised with the statistics of the interaction set the twin will train on, so that the weights carry over in the same units: pass --norm DIR (e.g. --norm data/synth)");
     }
-    let stats = norm_from.unwrap_or(data);
+    // The statistics must be of an interaction set (--data's own, or --norm's).
+    let (stats, hash) = match norm_from {
+        Some(dir) => (dir, dataset::read_manifest(dir).context("--norm")?.hash),
+        None => (data, manifest.hash.clone()),
+    };
     let norm = normalize::read(stats)?;
-    let of = dataset::read_manifest(stats)?;
-    if norm.dataset_hash != of.hash {
-        bail!("{}: norm.json belongs to another data set (hash {}, manifest {}); run `engine-cli data normalize --data {}`", stats.display(), norm.dataset_hash, of.hash, stats.display());
+    if norm.dataset_hash != hash {
+        bail!("{}: norm.json belongs to another data set (hash {}, manifest {hash}); run `engine-cli data normalize --data {}`", stats.display(), norm.dataset_hash, stats.display());
     }
     let texts = slot_sentences(&manifest, labels)?;
     let mut ids = HashMap::new();

@@ -33,12 +33,8 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// The shape in a .npy file's header.
 fn npy_shape(path: &Path) -> Vec<usize> {
-    let bytes = std::fs::read(path).unwrap();
-    let header = String::from_utf8_lossy(&bytes[10..10 + u16::from_le_bytes([bytes[8], bytes[9]]) as usize]).to_string();
-    let inner = header.split("'shape': (").nth(1).unwrap().split(')').next().unwrap();
-    inner.split(',').filter(|x| !x.trim().is_empty()).map(|x| x.trim().parse().unwrap()).collect()
+    model::motion::npy::read(path).unwrap().shape
 }
 
 #[test]

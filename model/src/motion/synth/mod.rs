@@ -102,6 +102,16 @@ fn progress_bar(total: usize, show: bool, label: &str) -> ProgressBar {
     bar
 }
 
+/// Writes a sample's folder under `out`: its arrays (by `write_arrays`) and meta.json, its
+/// identity and array bytes fed to the data set's hash.
+fn write_sample_folder(out: &Path, entry: &SampleEntry, hasher: &mut Sha256, write_arrays: impl FnOnce(&Path, &mut Sha256) -> Result<()>) -> Result<()> {
+    dataset::hash_entry(hasher, entry);
+    let dir = out.join(&entry.path);
+    write_arrays(&dir, hasher)?;
+    let meta = SampleMeta { id: entry.id.clone(), class_name: entry.class_name.clone(), sentences: entry.slot_sentences().map(str::to_string), actor_slot: entry.actor_slot };
+    dataset::write_json(&dir.join("meta.json"), &meta)
+}
+
 /// Writes the whole data set into `out` (manifest.json, norm.json and one folder per sample).
 pub fn write_dataset(out: &Path, cfg: &SynthConfig, show_progress: bool) -> Result<Manifest> {
     if cfg.counts[0] == 0 {
@@ -114,17 +124,7 @@ pub fn write_dataset(out: &Path, cfg: &SynthConfig, show_progress: bool) -> Resu
     for (split, &count) in cfg.counts.iter().enumerate() {
         for index in 0..count {
             let s = make_sample(cfg.seed, split, index)?;
-            dataset::hash_entry(&mut hasher, &s.entry);
-            let dir = out.join(&s.entry.path);
-            s.arrays.write(&dir, &mut hasher)?;
-            let sentences = s.entry.slot_sentences().map(str::to_string);
-            let meta = SampleMeta {
-                id: s.entry.id.clone(),
-                class_name: s.entry.class_name.clone(),
-                sentences,
-                actor_slot: s.entry.actor_slot,
-            };
-            dataset::write_json(&dir.join("meta.json"), &meta)?;
+            write_sample_folder(out, &s.entry, &mut hasher, |dir, h| s.arrays.write(dir, h))?;
             entries.push(s.entry);
             bar.inc(1);
         }

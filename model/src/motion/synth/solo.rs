@@ -18,8 +18,8 @@ use super::body::PoseSpec;
 use super::programs::{hip, rest_arms, shoulder, wind_back, UP};
 use super::rng::Rng;
 use super::script::{Env, Person, Style, FPS, LEFT, RIGHT};
-use super::{progress_bar, SynthConfig};
-use crate::motion::dataset::{self, ClassEntry, Manifest, SampleEntry, SampleMeta, SoloArrays, SPLITS};
+use super::{progress_bar, write_sample_folder, SynthConfig};
+use crate::motion::dataset::{self, ClassEntry, Manifest, SampleEntry, SoloArrays, SPLITS};
 use crate::motion::skeleton::{self, Pose, HEAD, SPINE3};
 use Side::{Either, Named};
 
@@ -772,16 +772,7 @@ pub fn write_solo_dataset(out: &Path, cfg: &SynthConfig, show_progress: bool) ->
     for (split, &count) in cfg.counts.iter().enumerate() {
         for index in 0..count {
             let s = make_solo_sample(cfg.seed, split, index)?;
-            dataset::hash_entry(&mut hasher, &s.entry);
-            let dir = out.join(&s.entry.path);
-            s.arrays.write(&dir, &mut hasher)?;
-            let meta = SampleMeta {
-                id: s.entry.id.clone(),
-                class_name: s.entry.class_name.clone(),
-                sentences: [s.entry.sentence_actor.clone(), s.entry.sentence_actor.clone()],
-                actor_slot: None,
-            };
-            dataset::write_json(&dir.join("meta.json"), &meta)?;
+            write_sample_folder(out, &s.entry, &mut hasher, |dir, h| s.arrays.write(dir, h))?;
             entries.push(s.entry);
             bar.inc(1);
         }
