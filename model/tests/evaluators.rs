@@ -1,12 +1,13 @@
 //! The evaluators: the placement they see, the mismatched pairs the consistency evaluator learns
 //! to reject, a short training on a tiny synthetic set (all three beat chance by a wide margin,
 //! time-shifted and re-placed partners rejected), checkpoints tied to their data set, and
-//! `engine-cli eval` end to end.
+//! `engine-cli eval` and `engine-cli consistency-check` end to end.
 
 use std::path::{Path, PathBuf};
 
 use glam::{DQuat, DVec3};
 use model::eval::evaluator::{partner_view, state_at, EvalConfig, Evaluator, Kind};
+use model::eval::check::{self, ConsistencyCheckArgs};
 use model::eval::run::{self, EvalArgs};
 use model::eval::train::{self as etrain, TrainEvaluatorArgs};
 use model::motion::features::{decode, root_track, state_yaw};
@@ -151,6 +152,7 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
         out: Some(d.join("table")),
         given: None,
         resample: 1,
+        reencode: false,
     };
     let r = run::report(&args).unwrap();
     print!("{}", run::markdown(&r));
@@ -187,9 +189,35 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
         assert_eq!(row.classes.iter().map(|c| c.items).sum::<usize>(), 2 * 8, "{}", row.name);
     }
     assert!(completed.rows[1].name.ends_with(", given actor"), "{}", completed.rows[1].name);
+    // `--reencode` scores the generated pairs as their joints show them; the real pairs are the
+    // same (ground-truth row unchanged), and the table says so.
+    let decoded = run::report(&EvalArgs { reencode: true, out: None, ..args.clone() }).unwrap();
+    assert!(decoded.reencoded && run::markdown(&decoded).contains("decoded to joints and encoded again"));
+    assert_eq!(format!("{:?}", decoded.rows[0].accuracy), format!("{:?}", gt.accuracy));
+    assert!((decoded.rows[0].mc.mean - gt.mc.mean).abs() < 1e-12 && (decoded.rows[0].fid.mean - gt.fid.mean).abs() < 1e-9);
     run::run(args).unwrap();
     let md = std::fs::read_to_string(d.join("table.md")).unwrap();
     assert!(md.contains("| ground truth |") && md.contains("| twin (") && md.contains("| punch/slap |"), "{md}");
+
+    // `consistency-check`: graded mismatches of real pairs, then the generator's pairs.
+    let check = ConsistencyCheckArgs { data: data.clone(), split: "val".into(), evaluators: evals.clone(), checkpoint: vec![d.join("gen")], samples: Some(24), sampling: model::sample::GenerationArgs::ddim(5, 8), labels: None, out: Some(d.join("check.json")) };
+    let rows = check::report(&check).unwrap();
+    print!("{}", check::markdown(&rows));
+    assert_eq!(rows.len(), 1 + check::MOVES.len() + check::TURNS.len() + check::SHIFTS.len() + 1 + 4, "{rows:?}");
+    let p = |start: &str| rows.iter().find(|r| r.pairs.starts_with(start)).unwrap_or_else(|| panic!("no row '{start}' in {rows:?}")).mean_probability;
+    assert!(p("real pairs") > p("partner moved 0.5 m") + 0.1 && p("real pairs") > p("partner turned 60°") + 0.1, "{rows:?}");
+    assert!(rows.iter().all(|r| r.shown > 0 && (0.0..=1.0).contains(&r.judged_true)), "{rows:?}");
+    // A real pair decoded and encoded again is the same pair: the re-encoded row measures only
+    // what the generator's redundant channels disagree on.
+    let real = &val[0].pair;
+    let again = check::reencoded(real).unwrap();
+    for p in 0..2 {
+        assert!(again.state[p].iter().zip(&real.state[p]).all(|(a, b)| (a - b).abs() < 1e-4), "state {p}: {:?} vs {:?}", again.state[p], real.state[p]);
+        let worst = again.features[p].iter().zip(&real.features[p]).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0f32, f32::max);
+        assert!(worst < 1e-3, "person {p}: re-encoded features differ by {worst}");
+    }
+    check::run(check).unwrap();
+    assert!(std::fs::read_to_string(d.join("check.json")).unwrap().contains("\"judged_true\""));
     let _ = std::fs::remove_dir_all(&d);
 }
 

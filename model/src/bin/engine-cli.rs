@@ -28,6 +28,9 @@ enum Cli {
     TrainEvaluator(model::eval::train::TrainEvaluatorArgs),
     /// The paper's metrics (Accuracy, FID, Diversity, MC, role accuracy) with 95% intervals.
     Eval(model::eval::run::EvalArgs),
+    /// How strict the consistency evaluator is (real pairs with graded mismatches) and where
+    /// generated pairs stand against it.
+    ConsistencyCheck(model::eval::check::ConsistencyCheckArgs),
     /// Whether naming the actor (person 1 or 2) swaps the roles, by the role evaluator.
     RoleSwap(model::eval::role_swap::RoleSwapArgs),
 }
@@ -44,6 +47,7 @@ fn main() -> ExitCode {
         Cli::Quality(args) => model::quality::run(args),
         Cli::TrainEvaluator(args) => model::eval::train::run(args),
         Cli::Eval(args) => model::eval::run::run(args),
+        Cli::ConsistencyCheck(args) => model::eval::check::run(args),
         Cli::RoleSwap(args) => model::eval::role_swap::run(args),
     };
     match result {

@@ -29,16 +29,17 @@ use clap::Args;
 use engine::{checkpoint, Device};
 use serde::Serialize;
 
+use super::check::reencoded;
 use super::evaluator::{argmax, Evaluator, Kind};
 use super::metrics::{self, Interval};
 use super::train::{load_examples, true_probability, Example};
-use crate::denoiser::{Arch, SplitMix};
+use crate::denoiser::{Arch, Denoiser, SplitMix};
 use crate::diffusion::{Diffusion, Sampler};
 use crate::motion::classes::{CLASSES, NUM_CLASSES};
-use crate::motion::dataset::{self, Manifest};
+use crate::motion::dataset::{self, Manifest, SampleEntry};
 use crate::motion::normalize::Norm;
 use crate::sample::{self, Generated, GenerationArgs, GivenPerson, Options, Wanted};
-use crate::text;
+use crate::text::{self, TextEncoder};
 use crate::train::{self, RoleFile};
 
 #[derive(Args, Clone, Debug)]
@@ -75,6 +76,11 @@ pub struct EvalArgs {
     /// Passes per denoising step with --given (`sample --resample`).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=crate::diffusion::MAX_PASSES as u64))]
     pub resample: u64,
+    /// Score each generated pair decoded to joints and encoded again (the motion the joints and
+    /// BVH files show, its redundant feature channels made consistent) instead of the network's
+    /// raw features; real pairs are unchanged by it.
+    #[arg(long)]
+    pub reencode: bool,
     /// Also write the table (Markdown) and the figures (JSON) to FILE.md and FILE.json.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -154,6 +160,8 @@ pub struct Report {
     pub guidance: Option<f32>,
     /// The role held fixed in completions (`--given`), or none.
     pub given: Option<String>,
+    /// Whether generated pairs were scored decoded and encoded again (`--reencode`).
+    pub reencoded: bool,
     pub runs: usize,
     /// Interactions per set (half the test split, or --samples).
     pub set_size: usize,
@@ -228,11 +236,52 @@ impl Evaluators {
     }
 }
 
+/// A test item to generate: its pair, its manifest entry (the sentences) and its actor slot.
+pub struct Item<'a> {
+    pub example: &'a Example,
+    pub entry: &'a SampleEntry,
+    pub actor: Option<u8>,
+}
+
+/// One generator's pair for each item, with the item's texts by role (the actor's sentence to
+/// the slot the item's actor is in, slot 1 where unknown; `single` gets the actor's sentence
+/// alone) and its length; with `given` (a role), the item's person of that role is held fixed.
+#[allow(clippy::too_many_arguments)]
+pub fn generate_items<'a>(model: &Denoiser, norm: &Norm, diff: &Diffusion, encoder: &TextEncoder, data: &Path, items: &[Item<'a>], given: Option<&str>, sampling: &GenerationArgs, passes: usize, seed: u64) -> Result<Vec<Generated>> {
+    let dev = model.device();
+    let sentences: Vec<&str> = items
+        .iter()
+        .flat_map(|it| {
+            let (act, rec) = (it.entry.sentence_actor.as_str(), it.entry.sentence_receiver.as_str());
+            match (model.arch, it.actor) {
+                (Arch::Single, _) => vec![act],
+                (_, Some(1)) => vec![rec, act],
+                _ => vec![act, rec],
+            }
+        })
+        .collect();
+    let feats = encoder.cached_features(&text::cache_file(data), &sentences)?.features;
+    let per = model.arch.texts_per_pair();
+    // The held person of a completion: the actor's slot, or the other one.
+    let held = |it: &Item<'a>| -> Option<GivenPerson<'a>> {
+        let actor = it.actor? as usize;
+        let slot = if given? == "receiver" { 1 - actor } else { actor };
+        Some(GivenPerson { slot, features: &it.example.pair.features[slot], state: it.example.pair.state[slot] })
+    };
+    let wanted: Vec<Wanted> = items.iter().enumerate().map(|(k, it)| Wanted { texts: feats[per * k..per * (k + 1)].iter().collect(), frames: it.example.pair.features[0].len().min(model.cfg.max_frames), given: held(it) }).collect();
+    let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
+    let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
+    model.check_batch(dev, 1, longest, text_len, "--batch")?;
+    let (_, sampler) = sampling.resolve()?;
+    let opts = Options { seed, sampler, guidance: sampling.guidance, batch: sampling.batch.min(sample::batch_that_fits(model, dev, longest, text_len, sampling.guidance).max(1)), passes };
+    sample::generate(model, diff, norm, &wanted, &opts)
+}
+
 /// Diversity's subset size S_d.
 pub const DIVERSITY_SET: usize = 300;
 
 /// The actor slot of each example of `split`: the data's, else the labels file's, else none.
-fn actor_slots(manifest: &Manifest, split: &str, examples: &[Example], labels: Option<&Path>) -> Result<Vec<Option<u8>>> {
+pub(crate) fn actor_slots(manifest: &Manifest, split: &str, examples: &[Example], labels: Option<&Path>) -> Result<Vec<Option<u8>>> {
     let roles: Option<RoleFile> = labels.map(|p| train::read_roles(p, manifest)).transpose()?;
     let test: Vec<_> = manifest.samples.iter().filter(|e| e.split == split).collect();
     Ok(examples
@@ -294,34 +343,11 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
         let (gt, _) = evals.score(&pairs_of(&a), &a_classes, &a_actors, &reference, seed);
         gt_runs.push(gt);
         for (m, (model, norm, _)) in models.iter().enumerate() {
-            // Each item's texts by role: the actor's sentence to the slot the item's actor is
-            // in (slot 1 where unknown); `single` gets the actor's sentence alone.
-            let sentences: Vec<&str> = a
-                .iter()
-                .flat_map(|&i| {
-                    let e = test_entries[i];
-                    let (act, rec) = (e.sentence_actor.as_str(), e.sentence_receiver.as_str());
-                    match (model.arch, actors[i]) {
-                        (Arch::Single, _) => vec![act],
-                        (_, Some(1)) => vec![rec, act],
-                        _ => vec![act, rec],
-                    }
-                })
-                .collect();
-            let feats = encoder.cached_features(&text::cache_file(&args.data), &sentences)?.features;
-            let per = model.arch.texts_per_pair();
-            // The held person of a completion: the actor's slot, or the other one.
-            let given = |i: usize| {
-                let actor = actors[i]? as usize;
-                let slot = if args.given.as_deref() == Some("receiver") { 1 - actor } else { actor };
-                args.given.as_ref().map(|_| GivenPerson { slot, features: &test[i].pair.features[slot], state: test[i].pair.state[slot] })
-            };
-            let wanted: Vec<Wanted> = a.iter().enumerate().map(|(k, &i)| Wanted { texts: feats[per * k..per * (k + 1)].iter().collect(), frames: test[i].pair.features[0].len().min(model.cfg.max_frames), given: given(i) }).collect();
-            let longest = wanted.iter().map(|w| w.frames).max().unwrap_or(1);
-            let text_len = feats.iter().map(|f| f.len).max().unwrap_or(0);
-            model.check_batch(&dev, 1, longest, text_len, "--batch")?;
-            let opts = Options { seed, sampler, guidance: args.sampling.guidance, batch: args.sampling.batch.min(sample::batch_that_fits(model, &dev, longest, text_len, args.sampling.guidance).max(1)), passes: args.resample as usize };
-            let generated = sample::generate(model, &diff, norm, &wanted, &opts)?;
+            let items: Vec<Item> = a.iter().map(|&i| Item { example: &test[i], entry: test_entries[i], actor: actors[i] }).collect();
+            let mut generated = generate_items(model, norm, &diff, &encoder, &args.data, &items, args.given.as_deref(), &args.sampling, args.resample as usize, seed)?;
+            if args.reencode {
+                generated = generated.iter().map(reencoded).collect::<Result<_>>().context("--reencode")?;
+            }
             let refs: Vec<&Generated> = generated.iter().collect();
             gen_runs[m].push(evals.score(&refs, &a_classes, &a_actors, &reference, seed).0);
         }
@@ -342,6 +368,7 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
         },
         guidance: args.sampling.guidance,
         given: args.given.clone(),
+        reencoded: args.reencode,
         runs: args.runs,
         set_size: size,
         diversity_subset: DIVERSITY_SET.min(size),
@@ -361,13 +388,14 @@ pub fn markdown(r: &Report) -> String {
         s += &format!("| {} | {} | {} | {} | {} | {} |\n", row.name, pct(&row.accuracy), num(&row.fid), num(&row.diversity), pct(&row.mc), role);
     }
     s += &format!(
-        "\n{} runs of {} {}interactions each of the {} split ({}{}); ± is 1.96·σ/√runs over the runs; Diversity over subsets of {}; {:.0} s on {}.\n",
+        "\n{} runs of {} {}interactions each of the {} split ({}{}{}); ± is 1.96·σ/√runs over the runs; Diversity over subsets of {}; {:.0} s on {}.\n",
         r.runs,
         r.set_size,
         r.given.as_ref().map_or(String::new(), |g| format!("asymmetric pairs (generated: each completed from its {g}), ")),
         r.split,
         r.sampler,
         r.guidance.map_or(String::new(), |g| format!(", guidance {g}")),
+        if r.reencoded { "; generated pairs decoded to joints and encoded again" } else { "" },
         r.diversity_subset,
         r.seconds,
         r.cpu
