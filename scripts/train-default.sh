@@ -2,8 +2,10 @@
 # The default model that `engine-cli sample` uses without --checkpoint: the twin, `small`,
 # trained by duet on the default synthetic set with the PIT role labels and --cond-drop 0.1 (so
 # that guidance works), on the CPU backend (the faster one without a GPU). Every EVERY steps the
-# checkpoint is scored on the val split (never test) with DDIM 50; training stops after PATIENCE
-# evaluations in a row that improve neither FID nor MC, or at MAX steps. The chosen checkpoint
+# checkpoint is scored on the val split (never test) with DDIM 50, its pairs decoded to joints and
+# encoded again (`eval --reencode`: the motion the joints and BVH show; on raw features MC rewards
+# an early model's inconsistent channels, README "How strict MC is"); training stops after
+# PATIENCE evaluations in a row that improve neither FID nor MC, or at MAX steps. The chosen checkpoint
 # (the last that improved either) is exported as F16 to weights/default/ with a model card.
 # Several hours on 2 cores: it resumes where it stopped, so run it again after an interruption.
 #   DUET_DEFAULT_OUT   run folder (default runs/default)
@@ -21,7 +23,8 @@ DATA=data/synth; SYNTH=(--train 4000 --val 600 --test 600 --seed 1)
 ROLES=runs/table1/roles.json; EVALS=runs/table1/evals
 WEIGHTS=weights/default
 mkdir -p "$OUT/evals"
-CURVE="$OUT/curve.tsv"
+# (curve.tsv, if there, is an earlier run's curve on raw features.)
+CURVE="$OUT/curve-decoded.tsv"
 CPU=$( (lscpu 2>/dev/null || true) | sed -n "s/^Model name:[[:space:]]*//p" | head -1)
 resume_flag() { [ -f "$1/latest" ] && echo --resume || true; }
 
@@ -47,9 +50,9 @@ while [ "$step" -le "$MAX" ]; do
     echo "train to $step: $((SECONDS - t0)) s" >> "$OUT/times.txt"
     t0=$SECONDS
     "$CLI" eval --data "$DATA" --split val --evaluators "$EVALS" --checkpoint "$OUT/run/ckpt-$step" --runs 1 \
-      --samples "$SAMPLES" --sampler ddim --steps 50 --out "$OUT/evals/step-$step" > /dev/null
-    echo "eval at $step: $((SECONDS - t0)) s" >> "$OUT/times.txt"
-    figures "$OUT/evals/step-$step.json" "$step" >> "$CURVE"
+      --samples "$SAMPLES" --sampler ddim --steps 50 --reencode --out "$OUT/evals/step-$step-decoded" > /dev/null
+    echo "eval at $step (decoded): $((SECONDS - t0)) s" >> "$OUT/times.txt"
+    figures "$OUT/evals/step-$step-decoded.json" "$step" >> "$CURVE"
   fi
   # Stop after PATIENCE evaluations in a row without a new best FID or MC.
   verdict=$(python3 - "$CURVE" "$PATIENCE" <<'EOF'
@@ -79,7 +82,7 @@ mkdir -p "$WEIGHTS"
 cp "$EVALS/role/$(cat "$EVALS/role/latest")/model.safetensors" "$WEIGHTS/role-evaluator.safetensors"
 "$CLI" role-swap --checkpoint "$WEIGHTS/model.safetensors" --seeds 10 | tee "$OUT/role-swap.txt"
 "$CLI" eval --data "$DATA" --split val --evaluators "$EVALS" --checkpoint "$OUT/run/ckpt-$chosen" \
-  --checkpoint "$WEIGHTS/model.safetensors" --runs 1 --samples "$SAMPLES" --sampler ddim --steps 50 --out "$OUT/final-val"
+  --checkpoint "$WEIGHTS/model.safetensors" --runs 1 --samples "$SAMPLES" --sampler ddim --steps 50 --reencode --out "$OUT/final-val"
 last=$(tail -1 "$CURVE" | cut -f1)
 train_s=$(awk '/^train to/ {s += $(NF-1)} END {print s}' "$OUT/times.txt")
 cat > "$WEIGHTS/README.md" <<EOF
@@ -96,13 +99,14 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
 - Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50; the last
   checkpoint that improved FID or MC before $PATIENCE evaluations without a gain (or $MAX steps$( [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there")).
 
-Val curve (fractions; FID on the recognition evaluator's features):
+Val curve (fractions; FID on the recognition evaluator's features; generated pairs decoded to joints
+and encoded again, `eval --reencode`):
 
 \`\`\`
 $(column -t "$CURVE")
 \`\`\`
 
-The chosen checkpoint in F32 and as stored (F16), val split:
+The chosen checkpoint in F32 and as stored (F16), val split, decoded (`--reencode`):
 
 $(sed -n '1,/^$/p' "$OUT/final-val.md")
 
