@@ -363,6 +363,16 @@ pub struct Generated {
 }
 
 impl Generated {
+    /// Both persons decoded to joint positions and encoded again: the features a real motion with
+    /// those joints would have (a real pair comes back unchanged to float precision).
+    pub fn reencoded(&self) -> Result<Generated> {
+        let [a, b] = [0, 1].map(|p| features::encode(&features::decode(&self.features[p], &self.state[p])));
+        let (a, b) = (a?, b?);
+        Ok(Generated { features: [a.features, b.features], state: [a.state, b.state] })
+    }
+}
+
+impl Generated {
     /// Joint positions of both persons as the features give them (bone lengths not enforced).
     pub fn raw_joints(&self) -> Persons {
         std::array::from_fn(|p| features::decode(&self.features[p], &self.state[p]))

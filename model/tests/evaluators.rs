@@ -210,7 +210,7 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
     // A real pair decoded and encoded again is the same pair: the re-encoded row measures only
     // what the generator's redundant channels disagree on.
     let real = &val[0].pair;
-    let again = check::reencoded(real).unwrap();
+    let again = real.reencoded().unwrap();
     for p in 0..2 {
         assert!(again.state[p].iter().zip(&real.state[p]).all(|(a, b)| (a - b).abs() < 1e-4), "state {p}: {:?} vs {:?}", again.state[p], real.state[p]);
         let worst = again.features[p].iter().zip(&real.features[p]).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0f32, f32::max);

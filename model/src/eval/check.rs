@@ -23,7 +23,6 @@ use super::train::{load_examples, replaced, time_shifted, true_probability};
 use crate::denoiser::SplitMix;
 use crate::diffusion::Diffusion;
 use crate::motion::dataset;
-use crate::motion::features;
 use crate::sample::{self, Generated, GenerationArgs};
 
 #[derive(Args, Clone, Debug)]
@@ -130,10 +129,10 @@ pub fn report(args: &ConsistencyCheckArgs) -> Result<Vec<CheckRow>> {
             let name = path.display();
             let generated = generate_items(&model, &norm, &diff, &encoder, &args.data, &items, None, &args.sampling, 1, args.sampling.seed)?;
             judge(format!("{name}: generated"), &owned(&generated));
-            let again = generated.iter().map(reencoded).collect::<Result<Vec<_>>>().with_context(|| format!("--checkpoint {name}: re-encoding a generated pair"))?;
+            let again = generated.iter().map(Generated::reencoded).collect::<Result<Vec<_>>>().with_context(|| format!("--checkpoint {name}: re-encoding a generated pair"))?;
             judge(format!("{name}: generated, decoded to joints and encoded again"), &owned(&again));
             let with_true = |g: &Generated, t: &Generated, keep: usize| {
-                let f = g.features[0].len().min(t.features[1 - keep].len()).min(t.features[keep].len());
+                let f = g.features[1 - keep].len().min(t.features[0].len()).min(t.features[1].len());
                 let mut features = [t.features[0][..f].to_vec(), t.features[1][..f].to_vec()];
                 features[1 - keep] = g.features[1 - keep][..f].to_vec();
                 Generated { features, state: t.state }
@@ -149,14 +148,6 @@ pub fn report(args: &ConsistencyCheckArgs) -> Result<Vec<CheckRow>> {
 
 fn owned(v: &[Generated]) -> Vec<&Generated> {
     v.iter().collect()
-}
-
-/// Both persons decoded to joint positions and encoded again: the features a real motion with
-/// those joints would have (a real pair comes back unchanged to float precision).
-pub fn reencoded(pair: &Generated) -> Result<Generated> {
-    let [a, b] = [0, 1].map(|p| features::encode(&features::decode(&pair.features[p], &pair.state[p])));
-    let (a, b) = (a?, b?);
-    Ok(Generated { features: [a.features, b.features], state: [a.state, b.state] })
 }
 
 pub fn markdown(rows: &[CheckRow]) -> String {

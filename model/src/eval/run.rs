@@ -29,7 +29,6 @@ use clap::Args;
 use engine::{checkpoint, Device};
 use serde::Serialize;
 
-use super::check::reencoded;
 use super::evaluator::{argmax, Evaluator, Kind};
 use super::metrics::{self, Interval};
 use super::train::{load_examples, true_probability, Example};
@@ -346,7 +345,7 @@ pub fn report(args: &EvalArgs) -> Result<Report> {
             let items: Vec<Item> = a.iter().map(|&i| Item { example: &test[i], entry: test_entries[i], actor: actors[i] }).collect();
             let mut generated = generate_items(model, norm, &diff, &encoder, &args.data, &items, args.given.as_deref(), &args.sampling, args.resample as usize, seed)?;
             if args.reencode {
-                generated = generated.iter().map(reencoded).collect::<Result<_>>().context("--reencode")?;
+                generated = generated.iter().map(Generated::reencoded).collect::<Result<_>>().context("--reencode")?;
             }
             let refs: Vec<&Generated> = generated.iter().collect();
             gen_runs[m].push(evals.score(&refs, &a_classes, &a_actors, &reference, seed).0);
