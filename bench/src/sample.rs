@@ -38,6 +38,12 @@ pub struct Args {
     /// Also list the time per op of the timed steps (CPU backend).
     #[arg(long)]
     profile: bool,
+    /// Rounds of (the timed steps, then the reference matmul for about as long): the figures
+    /// printed are the medians over rounds and the share is the median of each round's own
+    /// share, so that the drift of a shared machine's speed (up to 2x within minutes here)
+    /// falls on both sides of the ratio alike.
+    #[arg(long, default_value_t = 5)]
+    rounds: usize,
 }
 
 /// Multiply-adds ×2 of one denoiser pass: every Linear and both attention products (text
@@ -97,27 +103,62 @@ pub fn run(args: &Args) -> Result<(), String> {
         };
         // Warm-up: pipelines compile and the buffer pool fills.
         run(1);
-        let d0 = dev.as_gpu().map(|g| g.stats().dispatches);
-        if args.profile {
-            engine::trace::start_ops();
-        }
-        let start = Instant::now();
-        run(measure);
-        let secs = start.elapsed().as_secs_f64();
-        if args.profile {
-            let ops = engine::trace::take_ops();
-            println!("      time per op over the {measure} timed steps (wall time of each call):");
-            for o in ops {
-                println!("      {:<24} {:>6} calls {:>9.3} ms/step {:>5.1}%", o.name, o.calls, o.seconds * 1e3 / measure as f64, 100.0 * o.seconds / secs);
+        // The matmul bench's figure at this model's main shape, measured beside the sampler.
+        let rows = arch.persons() * branches * b * (f + 1);
+        let a = dev.tensor(&[rows, cfg.d], &vec![0.5; rows * cfg.d]);
+        let w = dev.tensor(&[cfg.d, 2 * cfg.ff], &vec![0.25; cfg.d * 2 * cfg.ff]);
+        let mm_flop = 2.0 * (rows * cfg.d * 2 * cfg.ff) as f64;
+        let _ = dev.matmul(&a, &w, Default::default()).to_vec();
+        // GFLOP/s of the reference product over about `secs` seconds.
+        let reference = |secs: f64| {
+            let (start, mut reps) = (Instant::now(), 0);
+            while reps < 20 || start.elapsed().as_secs_f64() < secs {
+                drop(dev.matmul(&a, &w, Default::default()));
+                reps += 1;
+                if reps % 10 == 0 {
+                    dev.sync();
+                }
             }
+            dev.sync();
+            mm_flop * reps as f64 / start.elapsed().as_secs_f64() / 1e9
+        };
+        let (mut steps_s, mut mm_rates, mut shares) = (Vec::new(), Vec::new(), Vec::new());
+        let mut dispatches = None;
+        for round in 0..args.rounds.max(1) {
+            let d0 = dev.as_gpu().map(|g| g.stats().dispatches);
+            let profile = args.profile && round == 0;
+            if profile {
+                engine::trace::start_ops();
+            }
+            let start = Instant::now();
+            run(measure);
+            let secs = start.elapsed().as_secs_f64();
+            if profile {
+                let ops = engine::trace::take_ops();
+                println!("      time per op over the {measure} timed steps (wall time of each call):");
+                for o in ops {
+                    println!("      {:<24} {:>6} calls {:>9.3} ms/step {:>5.1}%", o.name, o.calls, o.seconds * 1e3 / measure as f64, 100.0 * o.seconds / secs);
+                }
+            }
+            dispatches = dev.as_gpu().map(|g| (g.stats().dispatches - d0.unwrap()) as f64 / measure as f64);
+            let mm = reference(secs);
+            let per_step = secs / measure as f64;
+            steps_s.push(per_step);
+            mm_rates.push(mm);
+            shares.push(flops / per_step / 1e9 / mm);
+            if args.rounds > 1 {
+                println!("      round {}: {:.2} ms/step, matmul {mm:.1} GFLOP/s, {:.0}%", round + 1, per_step * 1e3, 100.0 * shares[round]);
+            }
+        }
+        if args.profile {
             engine::trace::start();
             run(1);
             profile_matmuls(&dev, &engine::trace::take());
         }
-        let per_step = secs / measure as f64;
-        let dispatches = dev.as_gpu().map(|g| (g.stats().dispatches - d0.unwrap()) as f64 / measure as f64);
+        let (per_step, mm, share) = (median(&mut steps_s), median(&mut mm_rates), median(&mut shares));
+        let over = if args.rounds > 1 { format!(" (medians of {} rounds)", args.rounds) } else { String::new() };
         println!(
-            "{:<5} {:>8.2} s per {total}-step run, {:>8.2} ms/step, {:>7.2} GFLOP/s{}  on {}",
+            "{:<5} {:>8.2} s per {total}-step run, {:>8.2} ms/step, {:>7.2} GFLOP/s{}  on {}{over}",
             format!("{backend:?}"),
             per_step * total as f64,
             per_step * 1e3,
@@ -125,25 +166,20 @@ pub fn run(args: &Args) -> Result<(), String> {
             dispatches.map_or(String::new(), |d| format!(", {d:.0} dispatches/step")),
             dev.describe()
         );
-        // The matmul bench's figure at this model's main shape, measured here for the ratio.
-        let rows = arch.persons() * branches * b * (f + 1);
-        let a = dev.tensor(&[rows, cfg.d], &vec![0.5; rows * cfg.d]);
-        let w = dev.tensor(&[cfg.d, 2 * cfg.ff], &vec![0.25; cfg.d * 2 * cfg.ff]);
-        let _ = dev.matmul(&a, &w, Default::default()).to_vec();
-        let reps = 20;
-        let start = Instant::now();
-        for _ in 0..reps {
-            drop(dev.matmul(&a, &w, Default::default()));
-        }
-        dev.sync();
-        let mm = 2.0 * (rows * cfg.d * 2 * cfg.ff) as f64 * reps as f64 / start.elapsed().as_secs_f64() / 1e9;
-        println!("      matmul [{rows}, {}] x [{}, {}]: {mm:.2} GFLOP/s; the sampler reaches {:.0}% of it", cfg.d, cfg.d, 2 * cfg.ff, 100.0 * flops / per_step / 1e9 / mm);
+        println!("      matmul [{rows}, {}] x [{}, {}]: {mm:.2} GFLOP/s; the sampler reaches {:.0}% of it", cfg.d, cfg.d, 2 * cfg.ff, 100.0 * share);
         results.push(per_step);
     }
     if let [g, c] = results[..] {
         println!("gpu/cpu time ratio {:.2}", g / c);
     }
     Ok(())
+}
+
+/// The middle value (the mean of the two middle ones for an even count).
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { (v[n / 2 - 1] + v[n / 2]) / 2.0 }
 }
 
 /// Each distinct matmul shape of one step (recorded with the text encoding that precedes it),

@@ -101,6 +101,11 @@ pub struct Prepared {
     /// gives (1 + scale, shift) directly.
     style: Vec<(Var, Var)>,
     per_part: usize,
+    /// Per block, the self-attention's q, k and v Linears side by side ([D, 3D] and its bias),
+    /// and the motion cross-attention's k and v ([D, 2D]): one wider product each instead of
+    /// three or two narrow ones, which run at a lower rate (the sampler's step is mostly these).
+    qkv: Vec<(Var, Var)>,
+    cross_kv: Vec<Option<(Var, Var)>>,
 }
 
 /// Key-padding counts and, for `single`, the packing of both persons into one sequence.
@@ -248,7 +253,13 @@ impl Denoiser {
                 (tape.concat(&ws, 1), tape.add(&tape.concat(&bs, 0), &ones))
             })
             .collect();
-        Prepared { style, per_part }
+        let side_by_side = |ls: &[&Linear]| {
+            let (ws, bs): (Vec<&Var>, Vec<&Var>) = ls.iter().map(|l| (&v[l.w], &v[l.b])).unzip();
+            (tape.concat(&ws, 1), tape.concat(&bs, 0))
+        };
+        let qkv = self.blocks.iter().map(|b| side_by_side(&[&b.self_attn.q, &b.self_attn.k, &b.self_attn.v])).collect();
+        let cross_kv = self.blocks.iter().map(|b| b.motion_attn.as_ref().map(|a| side_by_side(&[&a.k, &a.v]))).collect();
+        Prepared { style, per_part, qkv, cross_kv }
     }
 
     fn lin(&self, tape: &Tape, v: &[Var], l: &Linear, x: &Var) -> Var {
@@ -414,7 +425,9 @@ impl Denoiser {
             let heads = self.cfg.heads;
             let a = &blk.self_attn;
             let x = self.norm(tape, v, &a.norm, &h);
-            let y = tape.attention(&self.lin(tape, v, &a.q, &x), &self.lin(tape, v, &a.k, &x), &self.lin(tape, v, &a.v, &x), valid, heads);
+            let (w, bias) = &prep.qkv[i];
+            let qkv = tape.linear(&x, w, Some(bias));
+            let y = tape.attention(&tape.slice(&qkv, -1, 0, d), &tape.slice(&qkv, -1, d, d), &tape.slice(&qkv, -1, 2 * d, d), valid, heads);
             h = styled(tape, &a.style, &h, &y);
 
             let a = &blk.text_attn;
@@ -424,11 +437,13 @@ impl Denoiser {
             h = styled(tape, &a.style, &h, &y);
 
             if let Some(a) = &blk.motion_attn {
-                // The other person's rows: swap the two halves of the batch.
-                let other = tape.concat(&[&tape.slice(&h, 0, b, b), &tape.slice(&h, 0, 0, b)], 0);
+                // Keys and values from the other person's rows: those of every row, the two
+                // halves of the batch then swapped (the norm and the Linears act row by row).
                 let x = self.norm(tape, v, &a.norm, &h);
-                let o = self.norm(tape, v, a.kv_norm.as_ref().unwrap(), &other);
-                let y = tape.attention(&self.lin(tape, v, &a.q, &x), &self.lin(tape, v, &a.k, &o), &self.lin(tape, v, &a.v, &o), masks.other_valid.as_ref().unwrap(), heads);
+                let (w, bias) = prep.cross_kv[i].as_ref().unwrap();
+                let kv = tape.linear(&self.norm(tape, v, a.kv_norm.as_ref().unwrap(), &h), w, Some(bias));
+                let kv = tape.concat(&[&tape.slice(&kv, 0, b, b), &tape.slice(&kv, 0, 0, b)], 0);
+                let y = tape.attention(&self.lin(tape, v, &a.q, &x), &tape.slice(&kv, -1, 0, d), &tape.slice(&kv, -1, d, d), masks.other_valid.as_ref().unwrap(), heads);
                 h = styled(tape, &a.style, &h, &y);
             }
 
