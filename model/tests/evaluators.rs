@@ -254,3 +254,31 @@ fn a_mismatch_as_close_as_the_true_partner_is_not_made() {
     assert_eq!(made(&still), 0, "persons standing still, shifted in time, made negatives");
     assert_eq!(made(&pair), 40, "persons walking apart, shifted by 1-2.5 s, did not always make a negative");
 }
+
+/// The hash of the default set (`engine-cli data synth --train 4000 --val 600 --test 600 --seed 1`),
+/// which the committed evaluators and the shipped role evaluator were trained on.
+const DEFAULT_SET: &str = "b740a9a5ec209ddd53251738dd87e63ffc23fa53593276d733a2415b9ce6252f";
+
+#[test]
+fn the_committed_evaluators_are_the_default_sets_and_judge_its_val_pairs() {
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights");
+    let dev = engine::Device::cpu();
+    // The exported layout (one model.safetensors per kind) loads as `eval --evaluators` reads it.
+    let evals = run::Evaluators::load(&dev, &weights.join("evaluators"), DEFAULT_SET).unwrap();
+    let shipped = Evaluator::load(&dev, &weights.join("default/role-evaluator.safetensors"), DEFAULT_SET);
+    assert!(shipped.is_ok(), "the default model's role evaluator is of another data set: {:?}", shipped.err());
+    // The set's first 156 val pairs (6 per class), made again in memory: what the evaluators
+    // reported on the whole val split at the end of their training (92.5%, 91.3%, 99.7%), less
+    // a margin for the smaller sample.
+    let val: Vec<etrain::Example> = (0..156)
+        .map(|i| {
+            let s = synth::make_sample(1, 1, i).unwrap();
+            etrain::Example { pair: Generated { features: s.arrays.features, state: s.arrays.state }, class: s.entry.class_id, symmetric: s.entry.symmetric, actor_slot: s.entry.actor_slot }
+        })
+        .collect();
+    for (ev, floor) in [(&evals.recognition, 0.85), (&evals.consistency, 0.85), (evals.role.as_ref().unwrap(), 0.95)] {
+        let v = etrain::validate(ev, &evals.norm, &val, 1);
+        println!("{}: {:.1}% of {} val items", ev.kind.name(), 100.0 * v.accuracy, v.items);
+        assert!(v.accuracy > floor, "{}: {:.1}% of {} val items of the default set, below {:.0}%", ev.kind.name(), 100.0 * v.accuracy, v.items, 100.0 * floor);
+    }
+}

@@ -184,7 +184,8 @@ impl Evaluators {
     pub fn load(dev: &Device, dir: &Path, dataset: &str) -> Result<Evaluators> {
         let entries = std::fs::read_dir(dir).with_context(|| format!("--evaluators: cannot read {}", dir.display()))?;
         let mut found: HashMap<Kind, (Evaluator, Norm, PathBuf)> = HashMap::new();
-        let mut subdirs: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join(checkpoint::LATEST).is_file()).collect();
+        // A run folder (`latest`) or an exported model (`model.safetensors`) per evaluator.
+        let mut subdirs: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join(checkpoint::LATEST).is_file() || p.join("model.safetensors").is_file()).collect();
         subdirs.sort();
         for path in subdirs {
             let (ev, norm, _) = Evaluator::load(dev, &path, dataset).with_context(|| format!("--evaluators {}", dir.display()))?;
