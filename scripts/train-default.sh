@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The default model that `engine-cli sample` uses without --checkpoint: the twin, `small`,
-# trained by duet on the default synthetic set with the PIT role labels and --cond-drop 0.1 (so
-# that guidance works), on the CPU backend (the faster one without a GPU). Every EVERY steps the
+# initialised from the solo model pretrained on the single-person set (Table 1's twin+pretrained
+# row: better Accuracy, FID, MC and role accuracy than the twin from scratch), trained by duet on
+# the default synthetic set with the PIT role labels and --cond-drop 0.1 (so that guidance works),
+# on the CPU backend (the faster one without a GPU). Every EVERY steps the
 # checkpoint is scored on the val split (never test) with DDIM 50, its pairs decoded to joints and
 # encoded again (`eval --reencode`: the motion the joints and BVH show; on raw features MC rewards
 # an early model's inconsistent channels, README "How strict MC is"); training stops after
@@ -10,8 +12,11 @@
 # Several hours on 2 cores: it resumes where it stopped, so run it again after an interruption.
 #   DUET_DEFAULT_OUT   run folder (default runs/default)
 #   DUET_DEFAULT_MAX   most training steps (default 30000)
-# The labels and evaluators are the Table 1 run's (runs/table1), made here the same way where
-# that run has not made them. Run scripts/setup.sh first.
+# The role labels and the evaluators are the ones committed with the repo (weights/roles.json,
+# weights/evaluators/: made by the commands below on this data set, weights/evaluators/README.md)
+# where present, else the Table 1 run's (runs/table1); the pretrained solo model is the Table 1
+# run's (`scripts/table1.sh --pretrained`). What is missing is made here the same way.
+# Run scripts/setup.sh first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CLI=${DUET_CLI:-target/release/engine-cli}
@@ -20,8 +25,18 @@ OUT=${DUET_DEFAULT_OUT:-runs/default}
 MAX=${DUET_DEFAULT_MAX:-30000}
 EVERY=2000; PATIENCE=3; BATCH=32; SAMPLES=150
 DATA=data/synth; SYNTH=(--train 4000 --val 600 --test 600 --seed 1)
-ROLES=runs/table1/roles.json; EVALS=runs/table1/evals
+if [ -f weights/roles.json ] && [ -d weights/evaluators ]; then
+  ROLES=weights/roles.json; EVALS=weights/evaluators
+else
+  ROLES=runs/table1/roles.json; EVALS=runs/table1/evals
+fi
+SOLO_DATA=data/synth-solo; SOLO=(--train 3000 --val 300 --test 300 --seed 1); SOLO_STEPS=6000; SOLO_RUN=runs/table1/solo
 WEIGHTS=weights/default
+# A run folder from before the pretraining would resume without it (--init is ignored on resume).
+if [ -d "$OUT/run" ] && [ ! -f "$OUT/pretrained" ]; then
+  echo "train-default: $OUT/run was trained from scratch (before the default became pretrained); move it aside" >&2
+  exit 1
+fi
 mkdir -p "$OUT/evals"
 # (curve.tsv, if there, is an earlier run's curve on raw features.)
 CURVE="$OUT/curve-decoded.tsv"
@@ -32,20 +47,26 @@ resume_flag() { [ -f "$1/latest" ] && echo --resume || true; }
 grep -q '"pair_frame": true' "$DATA/norm.json" || "$CLI" data normalize --data "$DATA"
 [ -f "$ROLES" ] || "$CLI" label --data "$DATA" --out "$ROLES" --config small --steps 2000 $(resume_flag runs/table1/roles-run)
 for kind in recognition consistency role; do
-  "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config small --steps 3000 --out "$EVALS/$kind" $(resume_flag "$EVALS/$kind")
+  [ -f "$EVALS/$kind/model.safetensors" ] || "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config small --steps 3000 \
+    --out "$EVALS/$kind" $(resume_flag "$EVALS/$kind")
 done
+# The solo model reads the interaction set's statistics (--norm), so its weights carry over.
+[ -f "$SOLO_DATA/manifest.json" ] || "$CLI" data synth-solo --out "$SOLO_DATA" "${SOLO[@]}"
+"$CLI" train --data "$SOLO_DATA" --arch solo --norm "$DATA" --config small --steps "$SOLO_STEPS" --batch "$BATCH" \
+  --val-every 0 --ckpt-every 500 --out "$SOLO_RUN" $(resume_flag "$SOLO_RUN")
+touch "$OUT/pretrained"
 
 # One row per evaluation: step, Accuracy, FID, MC, role accuracy (val split, fractions).
 figures() {
   python3 -c 'import json,sys; r=json.load(open(sys.argv[1]))["rows"][1]; print(sys.argv[2], *("%.4f" % r[k]["mean"] for k in ("accuracy","fid","mc","role_accuracy")), sep="\t")' "$1" "$2"
 }
 [ -f "$CURVE" ] || printf "step\taccuracy\tfid\tmc\trole_accuracy\n" > "$CURVE"
-echo "train-default: $CPU, $(nproc) cores; twin small, batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
+echo "train-default: $CPU, $(nproc) cores; twin small from the solo model ($SOLO_STEPS steps), batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
 step=$EVERY
 while [ "$step" -le "$MAX" ]; do
   if ! grep -q "^$step	" "$CURVE"; then
     t0=$SECONDS
-    "$CLI" train --data "$DATA" --arch twin --config small --labels "$ROLES" --cond-drop 0.1 --steps "$step" \
+    "$CLI" train --data "$DATA" --arch twin --config small --labels "$ROLES" --init "$SOLO_RUN" --cond-drop 0.1 --steps "$step" \
       --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/run" $(resume_flag "$OUT/run")
     echo "train to $step: $((SECONDS - t0)) s" >> "$OUT/times.txt"
     t0=$SECONDS
@@ -79,7 +100,9 @@ column -t "$CURVE"
 # ships beside it (`role-swap` and the tests judge the roles with it).
 mkdir -p "$WEIGHTS"
 "$CLI" export --checkpoint "$OUT/run/ckpt-$chosen" --out "$WEIGHTS/model.safetensors" --f16
-cp "$EVALS/role/$(cat "$EVALS/role/latest")/model.safetensors" "$WEIGHTS/role-evaluator.safetensors"
+role_model="$EVALS/role/model.safetensors"
+[ -f "$role_model" ] || role_model="$EVALS/role/$(cat "$EVALS/role/latest")/model.safetensors"
+cp "$role_model" "$WEIGHTS/role-evaluator.safetensors"
 "$CLI" role-swap --checkpoint "$WEIGHTS/model.safetensors" --seeds 10 | tee "$OUT/role-swap.txt"
 "$CLI" eval --data "$DATA" --split val --evaluators "$EVALS" --checkpoint "$OUT/run/ckpt-$chosen" \
   --checkpoint "$WEIGHTS/model.safetensors" --runs 1 --samples "$SAMPLES" --sampler ddim --steps 50 --reencode --out "$OUT/final-val"
@@ -94,6 +117,9 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
 
 - Data: the default synthetic set (\`engine-cli data synth --out data/synth ${SYNTH[*]}\`, 26 classes),
   role pseudo-labels by PIT (\`engine-cli label\`, 5 annotated pairs per class).
+- Pretraining: a \`solo\` model, $SOLO_STEPS steps of batch $BATCH on the single-person set
+  (\`engine-cli data synth-solo --out $SOLO_DATA ${SOLO[*]}\`, in the interaction set's units);
+  the twin starts from its weights (\`train --init\`; Table 1's twin+pretrained row).
 - Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr 2e-4,
   --cond-drop 0.1, state weight 1, velocity weight 10; $train_s s of training on $CPU ($(nproc) cores, CPU backend).
 - Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50; the last
