@@ -370,9 +370,7 @@ impl Generated {
         let (a, b) = (a?, b?);
         Ok(Generated { features: [a.features, b.features], state: [a.state, b.state] })
     }
-}
 
-impl Generated {
     /// Joint positions of both persons as the features give them (bone lengths not enforced).
     pub fn raw_joints(&self) -> Persons {
         std::array::from_fn(|p| features::decode(&self.features[p], &self.state[p]))
