@@ -14,8 +14,9 @@
 #   DUET_DEFAULT_MAX   most training steps (default 30000)
 # The role labels and the evaluators are the ones committed with the repo (weights/roles.json,
 # weights/evaluators/: made by the commands below on this data set, weights/evaluators/README.md)
-# where present, else the Table 1 run's (runs/table1); the pretrained solo model is the Table 1
-# run's (`scripts/table1.sh --pretrained`). What is missing is made here the same way.
+# where present, else the Table 1 run's (runs/table1); so is the pretrained solo model
+# (weights/solo, else runs/table1/solo as `scripts/table1.sh --pretrained` makes it). What is
+# missing is made here the same way.
 # Run scripts/setup.sh first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -31,6 +32,7 @@ else
   ROLES=runs/table1/roles.json; EVALS=runs/table1/evals
 fi
 SOLO_DATA=data/synth-solo; SOLO=(--train 3000 --val 300 --test 300 --seed 1); SOLO_STEPS=6000; SOLO_RUN=runs/table1/solo
+SOLO_WEIGHTS=weights/solo/model.safetensors
 WEIGHTS=weights/default
 # A run folder from before the pretraining would resume without it (--init is ignored on resume).
 if [ -d "$OUT/run" ] && [ ! -f "$OUT/pretrained" ]; then
@@ -51,9 +53,16 @@ for kind in recognition consistency role; do
     --out "$EVALS/$kind" $(resume_flag "$EVALS/$kind")
 done
 # The solo model reads the interaction set's statistics (--norm), so its weights carry over.
-[ -f "$SOLO_DATA/manifest.json" ] || "$CLI" data synth-solo --out "$SOLO_DATA" "${SOLO[@]}"
-"$CLI" train --data "$SOLO_DATA" --arch solo --norm "$DATA" --config small --steps "$SOLO_STEPS" --batch "$BATCH" \
-  --val-every 0 --ckpt-every 500 --out "$SOLO_RUN" $(resume_flag "$SOLO_RUN")
+# The committed solo model (weights/solo, made by these two commands and exported as F16) saves
+# the 40 minutes of pretraining; without it the solo model is trained here.
+if [ -f "$SOLO_WEIGHTS" ]; then
+  INIT=$SOLO_WEIGHTS
+else
+  [ -f "$SOLO_DATA/manifest.json" ] || "$CLI" data synth-solo --out "$SOLO_DATA" "${SOLO[@]}"
+  "$CLI" train --data "$SOLO_DATA" --arch solo --norm "$DATA" --config small --steps "$SOLO_STEPS" --batch "$BATCH" \
+    --val-every 0 --ckpt-every 500 --out "$SOLO_RUN" $(resume_flag "$SOLO_RUN")
+  INIT=$SOLO_RUN
+fi
 touch "$OUT/pretrained"
 
 # One row per evaluation: step, Accuracy, FID, MC, role accuracy (val split, fractions).
@@ -66,7 +75,7 @@ step=$EVERY
 while [ "$step" -le "$MAX" ]; do
   if ! grep -q "^$step	" "$CURVE"; then
     t0=$SECONDS
-    "$CLI" train --data "$DATA" --arch twin --config small --labels "$ROLES" --init "$SOLO_RUN" --cond-drop 0.1 --steps "$step" \
+    "$CLI" train --data "$DATA" --arch twin --config small --labels "$ROLES" --init "$INIT" --cond-drop 0.1 --steps "$step" \
       --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/run" $(resume_flag "$OUT/run")
     echo "train to $step: $((SECONDS - t0)) s" >> "$OUT/times.txt"
     t0=$SECONDS
@@ -119,7 +128,7 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
   role pseudo-labels by PIT (\`engine-cli label\`, 5 annotated pairs per class).
 - Pretraining: a \`solo\` model, $SOLO_STEPS steps of batch $BATCH on the single-person set
   (\`engine-cli data synth-solo --out $SOLO_DATA ${SOLO[*]}\`, in the interaction set's units);
-  the twin starts from its weights (\`train --init\`; Table 1's twin+pretrained row).
+  the twin starts from its weights (\`train --init $INIT\`; Table 1's twin+pretrained row).
 - Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr 2e-4,
   --cond-drop 0.1, state weight 1, velocity weight 10; $train_s s of training on $CPU ($(nproc) cores, CPU backend).
 - Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50; the last

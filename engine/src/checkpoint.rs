@@ -121,6 +121,8 @@ pub struct CheckpointPaths {
 }
 
 pub const LATEST: &str = "latest";
+/// The model weights' file in a checkpoint folder (and in an exported model's folder).
+pub const MODEL_FILE: &str = "model.safetensors";
 
 /// Saves checkpoint `step` under `run_dir` and moves `latest` to it. The files go to
 /// `ckpt-STEP.partial` first; `install_steps` then puts it in place so that a crash at any
@@ -132,7 +134,7 @@ pub fn save_checkpoint(run_dir: &Path, step: u64, model: &[(String, &Tensor)], m
         s.run(run_dir)?;
     }
     let dir = run_dir.join(&name);
-    Ok(CheckpointPaths { model: dir.join("model.safetensors"), train: dir.join("train.safetensors"), dir })
+    Ok(CheckpointPaths { model: dir.join(MODEL_FILE), train: dir.join("train.safetensors"), dir })
 }
 
 /// Writes the checkpoint's files to `NAME.partial`.
@@ -143,7 +145,7 @@ fn write_partial(run_dir: &Path, name: &str, model: &[(String, &Tensor)], model_
         std::fs::remove_dir_all(&partial).map_err(|e| file_err(&partial, e))?;
     }
     std::fs::create_dir_all(&partial).map_err(|e| file_err(&partial, e))?;
-    write_safetensors(&partial.join("model.safetensors"), model, model_meta)?;
+    write_safetensors(&partial.join(MODEL_FILE), model, model_meta)?;
     write_safetensors(&partial.join("train.safetensors"), train, train_meta)?;
     sync_dir(&partial)
 }
@@ -224,11 +226,11 @@ pub fn resolve_checkpoint(path: &Path) -> Result<CheckpointPaths, Error> {
         dir = path.join(name.trim());
         // A save that crashed while replacing the directory `latest` names left the previous one as its backup.
         let backup = backup_of(&dir);
-        if !dir.join("model.safetensors").is_file() && backup.join("model.safetensors").is_file() {
+        if !dir.join(MODEL_FILE).is_file() && backup.join(MODEL_FILE).is_file() {
             dir = backup;
         }
     }
-    let model = dir.join("model.safetensors");
+    let model = dir.join(MODEL_FILE);
     if !model.is_file() {
         return Err(file_err(&model, "missing: not a checkpoint directory"));
     }

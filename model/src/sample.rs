@@ -93,7 +93,7 @@ pub const DEFAULT_MODEL_DIR: &str = "weights/default";
 
 /// The default model's file: under the working directory, else beside this build's sources.
 pub fn default_model() -> Result<PathBuf> {
-    let file = Path::new(DEFAULT_MODEL_DIR).join("model.safetensors");
+    let file = Path::new(DEFAULT_MODEL_DIR).join(engine::checkpoint::MODEL_FILE);
     let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(&file);
     [file, built].into_iter().find(|p| p.is_file()).ok_or_else(|| anyhow!("no --checkpoint given and no default model in {DEFAULT_MODEL_DIR}/: give --checkpoint RUN (e.g. the demo's runs/demo), or train the default model with scripts/train-default.sh"))
 }

@@ -76,3 +76,23 @@ fn solo_pretraining_samples_one_person_and_starts_the_twin() {
     refused(&["role-swap", "--checkpoint", s(&run), "--seeds", "1"], "`solo` model");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The committed solo model (weights/solo, `scripts/train-default.sh`'s pretraining) is a `solo`
+/// `small` in the default set's units, and it initialises the default twin: every tensor but
+/// the motion cross-attention's comes from it.
+#[test]
+fn the_committed_solo_model_initialises_the_default_twin() {
+    use model::denoiser::{Arch, Denoiser};
+    let solo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/solo/model.safetensors");
+    let meta = engine::checkpoint::read_safetensors(&solo).unwrap_or_else(|e| panic!("{}: {e}", solo.display())).metadata;
+    let (cfg, arch) = Denoiser::check_meta(&meta).unwrap();
+    assert!(arch == Arch::Solo && cfg.name == "small", "{}: a {arch} {} model, not the solo small", solo.display(), cfg.name);
+    let norm: model::motion::normalize::Norm = serde_json::from_str(&meta["norm"]).unwrap();
+    // The default set's hash (model/tests/evaluators.rs).
+    assert_eq!(norm.dataset_hash, "b740a9a5ec209ddd53251738dd87e63ffc23fa53593276d733a2415b9ce6252f", "{}: not in the default set's units", solo.display());
+    let twin = Denoiser::new(&engine::Device::cpu(), &cfg, Arch::Twin, 0);
+    let init = model::train::init_from(&twin, &solo, Some(&norm)).unwrap();
+    assert!(init.fresh.iter().all(|n| n.contains(".motion_cross_attn.")), "fresh after --init: {:?}", init.fresh);
+    assert_eq!(init.loaded.len() + init.fresh.len(), twin.params.named().len());
+    assert!(init.loaded.len() > init.fresh.len(), "only {} tensors loaded", init.loaded.len());
+}

@@ -185,7 +185,7 @@ impl Evaluators {
         let entries = std::fs::read_dir(dir).with_context(|| format!("--evaluators: cannot read {}", dir.display()))?;
         let mut found: HashMap<Kind, (Evaluator, Norm, PathBuf)> = HashMap::new();
         // A run folder (`latest`) or an exported model (`model.safetensors`) per evaluator.
-        let mut subdirs: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join(checkpoint::LATEST).is_file() || p.join("model.safetensors").is_file()).collect();
+        let mut subdirs: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join(checkpoint::LATEST).is_file() || p.join(checkpoint::MODEL_FILE).is_file()).collect();
         subdirs.sort();
         for path in subdirs {
             let (ev, norm, _) = Evaluator::load(dev, &path, dataset).with_context(|| format!("--evaluators {}", dir.display()))?;
