@@ -88,8 +88,10 @@ fn the_committed_solo_model_initialises_the_default_twin() {
     let (cfg, arch) = Denoiser::check_meta(&meta).unwrap();
     assert!(arch == Arch::Solo && cfg.name == "small", "{}: a {arch} {} model, not the solo small", solo.display(), cfg.name);
     let norm: model::motion::normalize::Norm = serde_json::from_str(&meta["norm"]).unwrap();
-    // The default set's hash (model/tests/evaluators.rs).
-    assert_eq!(norm.dataset_hash, "b740a9a5ec209ddd53251738dd87e63ffc23fa53593276d733a2415b9ce6252f", "{}: not in the default set's units", solo.display());
+    // The shipped default twin was trained on the default set: the same statistics, the same units.
+    let shipped = engine::checkpoint::read_safetensors(&model::sample::default_model().unwrap()).unwrap().metadata;
+    let default_norm: model::motion::normalize::Norm = serde_json::from_str(&shipped["norm"]).unwrap();
+    assert_eq!(norm.dataset_hash, default_norm.dataset_hash, "{}: not in the default set's units", solo.display());
     let twin = Denoiser::new(&engine::Device::cpu(), &cfg, Arch::Twin, 0);
     let init = model::train::init_from(&twin, &solo, Some(&norm)).unwrap();
     assert!(init.fresh.iter().all(|n| n.contains(".motion_cross_attn.")), "fresh after --init: {:?}", init.fresh);
