@@ -1,14 +1,15 @@
 // Multi-head softmax attention, one query row of one head per invocation, single pass with an
 // online softmax: out = softmax(q k^T * scale) v over the first valid[b] keys only, so padding
 // never enters the max or the sum and no inf is needed. A row with no valid key gives zeros.
-// Rows are addressed with strides and column offsets so q, k, v may live in one fused tensor.
+// Rows are addressed with strides and column offsets so q, k, v may live in one fused tensor;
+// batch entry b reads the keys and values of entry (b + kv_shift) mod batch (the other person's).
 // Also writes the row's log-sum-exp (for the backward pass). Head size at most 64.
 
 struct Params {
     batch: u32, heads: u32, lq: u32, lk: u32,
     dh: u32, q_stride: u32, q_off: u32, k_stride: u32,
     k_off: u32, v_stride: u32, v_off: u32, o_stride: u32,
-    scale: f32,
+    scale: f32, kv_shift: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -27,13 +28,14 @@ fn attention(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
     let h = (t / p.lq) % p.heads;
     let b = t / (p.lq * p.heads);
     let nk = min(valid[b], p.lk);
+    let kbat = (b + p.kv_shift) % p.batch;
     let qb = (b * p.lq + i) * p.q_stride + p.q_off + h * p.dh;
     var acc: array<f32, 64>;
     for (var d = 0u; d < p.dh; d++) { acc[d] = 0.0; }
     var m = -1.0e30;
     var l = 0.0;
     for (var j = 0u; j < nk; j++) {
-        let kb = (b * p.lk + j) * p.k_stride + p.k_off + h * p.dh;
+        let kb = (kbat * p.lk + j) * p.k_stride + p.k_off + h * p.dh;
         var s = 0.0;
         for (var d = 0u; d < p.dh; d++) { s += q[qb + d] * k[kb + d]; }
         s *= p.scale;
@@ -41,7 +43,7 @@ fn attention(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
         let c = exp(m - m_new);
         let e = exp(s - m_new);
         l = l * c + e;
-        let vb = (b * p.lk + j) * p.v_stride + p.v_off + h * p.dh;
+        let vb = (kbat * p.lk + j) * p.v_stride + p.v_off + h * p.dh;
         for (var d = 0u; d < p.dh; d++) { acc[d] = acc[d] * c + e * v[vb + d]; }
         m = m_new;
     }
@@ -94,6 +96,7 @@ fn attention_backward_dq(@builtin(global_invocation_id) gid: vec3<u32>, @builtin
     let h = (t / bp.lq) % bp.heads;
     let b = t / (bp.lq * bp.heads);
     let nk = min(g_valid[b], bp.lk);
+    let kbat = (b + bp.kv_shift) % bp.batch;
     let qb = (b * bp.lq + i) * bp.q_stride + bp.q_off + h * bp.dh;
     let ob = (b * bp.lq + i) * bp.o_stride + h * bp.dh;
     let lse = g_stats[2u * t];
@@ -101,8 +104,8 @@ fn attention_backward_dq(@builtin(global_invocation_id) gid: vec3<u32>, @builtin
     var acc: array<f32, 64>;
     for (var d = 0u; d < bp.dh; d++) { acc[d] = 0.0; }
     for (var j = 0u; j < nk; j++) {
-        let kb = (b * bp.lk + j) * bp.k_stride + bp.k_off + h * bp.dh;
-        let vb = (b * bp.lk + j) * bp.v_stride + bp.v_off + h * bp.dh;
+        let kb = (kbat * bp.lk + j) * bp.k_stride + bp.k_off + h * bp.dh;
+        let vb = (kbat * bp.lk + j) * bp.v_stride + bp.v_off + h * bp.dh;
         var s = 0.0;
         var dp = 0.0;
         for (var d = 0u; d < bp.dh; d++) {
@@ -115,7 +118,7 @@ fn attention_backward_dq(@builtin(global_invocation_id) gid: vec3<u32>, @builtin
     for (var d = 0u; d < bp.dh; d++) { g_dq[ob + d] = acc[d]; }
 }
 
-// dk is written to g_dq's binding (7) and dv to binding 8.
+// dk is written to g_dq's binding (7) and dv to binding 8, at the key row's own batch entry.
 @compute @workgroup_size(64)
 fn attention_backward_dkv(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let t = gid.x + gid.y * nwg.x * 64u;
@@ -124,9 +127,10 @@ fn attention_backward_dkv(@builtin(global_invocation_id) gid: vec3<u32>, @builti
     let h = (t / bp.lk) % bp.heads;
     let b = t / (bp.lk * bp.heads);
     let nk = min(g_valid[b], bp.lk);
-    let kb = (b * bp.lk + j) * bp.k_stride + bp.k_off + h * bp.dh;
-    let vb = (b * bp.lk + j) * bp.v_stride + bp.v_off + h * bp.dh;
-    let ob_k = (b * bp.lk + j) * bp.o_stride + h * bp.dh;
+    let kbat = (b + bp.kv_shift) % bp.batch;
+    let kb = (kbat * bp.lk + j) * bp.k_stride + bp.k_off + h * bp.dh;
+    let vb = (kbat * bp.lk + j) * bp.v_stride + bp.v_off + h * bp.dh;
+    let ob_k = (kbat * bp.lk + j) * bp.o_stride + h * bp.dh;
     var dk: array<f32, 64>;
     var dv: array<f32, 64>;
     for (var d = 0u; d < bp.dh; d++) { dk[d] = 0.0; dv[d] = 0.0; }

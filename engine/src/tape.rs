@@ -3,6 +3,7 @@
 //! to the inputs' gradients; [`Tape::backward`] walks the records in reverse, summing gradients.
 //! A no-grad tape records nothing (sampling).
 
+use crate::ops::attention::AttentionInputs;
 use crate::ops::matmul::Matmul;
 use crate::{Device, Ids, Tensor};
 use std::cell::RefCell;
@@ -303,11 +304,34 @@ impl Tape {
 
     /// Multi-head attention over the first `valid[b]` keys, see [`Device::attention`].
     pub fn attention(&self, q: &Var, k: &Var, v: &Var, valid: &Ids, heads: usize) -> Var {
-        let (o, lse) = self.dev.attention_with_lse(&q.value, &k.value, &v.value, valid, heads);
+        let (o, lse) = self.dev.attention_with_lse(&AttentionInputs::plain(&q.value, &k.value, &v.value), valid, heads);
         let (qv, kv, vv, ov, valid) = (q.value.clone(), k.value.clone(), v.value.clone(), o.clone(), valid.clone());
         self.push(o, &[q, k, v], move |d, g, _| {
-            let (dq, dk, dv) = d.attention_backward(&qv, &kv, &vv, &ov, &lse, g, &valid, heads);
+            let (dq, dk, dv) = d.attention_backward(&AttentionInputs::plain(&qv, &kv, &vv), &ov, &lse, g, &valid, heads);
             vec![Some(dq), Some(dk), Some(dv)]
+        })
+    }
+
+    /// Self-attention whose q, k and v lie side by side in `qkv` [B, L, 3W] (one fused
+    /// product's output), read in place rather than sliced out.
+    pub fn attention_fused_qkv(&self, qkv: &Var, valid: &Ids, heads: usize) -> Var {
+        let (o, lse) = self.dev.attention_with_lse(&AttentionInputs::fused_qkv(&qkv.value), valid, heads);
+        let (xv, ov, valid) = (qkv.value.clone(), o.clone(), valid.clone());
+        self.push(o, &[qkv], move |d, g, _| {
+            let (dq, dk, dv) = d.attention_backward(&AttentionInputs::fused_qkv(&xv), &ov, &lse, g, &valid, heads);
+            vec![Some(d.concat(&[&dq, &dk, &dv], -1))]
+        })
+    }
+
+    /// q [B, Lq, W] attending to the keys and values side by side in `kv` [B, Lk, 2W], read in
+    /// place; with `swap_halves` entry b attends to entry (b + B/2) mod B's keys (the other
+    /// person's), see [`AttentionInputs`].
+    pub fn attention_fused_kv(&self, q: &Var, kv: &Var, swap_halves: bool, valid: &Ids, heads: usize) -> Var {
+        let (o, lse) = self.dev.attention_with_lse(&AttentionInputs::fused_kv(&q.value, &kv.value, swap_halves), valid, heads);
+        let (qv, kvv, ov, valid) = (q.value.clone(), kv.value.clone(), o.clone(), valid.clone());
+        self.push(o, &[q, kv], move |d, g, _| {
+            let (dq, dk, dv) = d.attention_backward(&AttentionInputs::fused_kv(&qv, &kvv, swap_halves), &ov, &lse, g, &valid, heads);
+            vec![Some(dq), Some(d.concat(&[&dk, &dv], -1))]
         })
     }
 

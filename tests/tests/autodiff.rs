@@ -162,6 +162,20 @@ fn attention_gradients(dev: &Device) {
 }
 test_device!(attention_gradients, attention_gradients_cpu, attention_gradients_gpu);
 
+/// The fused forms read q, k and v as column blocks of one tensor (the cross form from the other
+/// half of the batch): their gradients land in those blocks (and halves).
+fn fused_attention_gradients(dev: &Device) {
+    let (b, l, lk, heads, dh) = (4usize, 5usize, 3usize, 2usize, 4usize);
+    let w = heads * dh;
+    grad_check(dev, "attention_fused_qkv", &[(&[b, l, 3 * w], 1.0)], &move |t, x| t.attention_fused_qkv(&x[0], &t.device().ids(&[5, 2, 4, 1]), heads));
+    for swap in [false, true] {
+        grad_check(dev, &format!("attention_fused_kv swap {swap}"), &[(&[b, l, w], 1.0), (&[b, lk, 2 * w], 1.0)], &move |t, x| {
+            t.attention_fused_kv(&x[0], &x[1], swap, &t.device().ids(&[3, 1, 2, 3]), heads)
+        });
+    }
+}
+test_device!(fused_attention_gradients, fused_attention_gradients_cpu, fused_attention_gradients_gpu);
+
 fn cross_entropy_gradients(dev: &Device) {
     grad_check(dev, "cross_entropy", &[(&[6, 5], 3.0)], &|t, x| t.cross_entropy(&x[0], &t.device().ids(&[0, 4, 2, 2, 1, 3])));
     grad_check(dev, "cross_entropy 26 classes", &[(&[3, 26], 4.0)], &|t, x| t.cross_entropy(&x[0], &t.device().ids(&[25, 0, 13])));

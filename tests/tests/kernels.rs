@@ -4,6 +4,7 @@
 
 use duet_tests::*;
 use engine::ops::adam::AdamStep;
+use engine::ops::attention::AttentionInputs;
 use engine::{Device, Tensor};
 
 const ATOL: f64 = 1e-6;
@@ -347,8 +348,9 @@ fn attention_masks(dev: &Device) {
             let a = oracle::Attn { b, lq, lk, heads, dh };
             check(dev, &format!("attention b{b} lq{lq} lk{lk} h{heads} dh{dh}"), &[(&[b, lq, w], 2.0), (&[b, lk, w], 2.0), (&[b, lk, w], 1.0), (&[b, lq, w], 1.0)], |d, x| {
                 let ids = d.ids(valid);
-                let (o, lse) = d.attention_with_lse(&x[0], &x[1], &x[2], &ids, heads);
-                let (dq, dk, dv) = d.attention_backward(&x[0], &x[1], &x[2], &o, &lse, &x[3], &ids, heads);
+                let inputs = AttentionInputs::plain(&x[0], &x[1], &x[2]);
+                let (o, lse) = d.attention_with_lse(&inputs, &ids, heads);
+                let (dq, dk, dv) = d.attention_backward(&inputs, &o, &lse, &x[3], &ids, heads);
                 vec![o, lse, dq, dk, dv]
             }, |x| {
                 let (o, lse) = oracle::attention(&x[0], &x[1], &x[2], a, valid);
@@ -359,6 +361,36 @@ fn attention_masks(dev: &Device) {
     }
 }
 test_device!(attention_masks, attention_masks_cpu, attention_masks_gpu);
+
+/// Attention reading column blocks of wider tensors, with the halves of the batch swapped for
+/// the keys, gives what the plain op gives on the blocks copied out and the key entries
+/// reordered, forward and backward (whose dk and dv go back to the keys' own entries).
+fn attention_on_column_blocks(d: &Device) {
+    let (b, lq, lk, heads, dh) = (4usize, 9usize, 6usize, 2usize, 8usize);
+    let w = heads * dh;
+    let (q_cols, kv_cols) = (w + 5, 2 * w + 3);
+    let q_wide = d.tensor(&[b, lq, q_cols], &random(b * lq * q_cols, 1, 2.0));
+    let kv_wide = d.tensor(&[b, lk, kv_cols], &random(b * lk * kv_cols, 2, 2.0));
+    let d_o = d.tensor(&[b, lq, w], &random(b * lq * w, 3, 1.0));
+    let valid = d.ids(&[6, 2, 5, 0]);
+    for swap in [false, true] {
+        let x = AttentionInputs { q: &q_wide, q_off: 5, k: &kv_wide, k_off: 1, v: &kv_wide, v_off: 1 + w, width: w, swap_halves: swap };
+        let (o, lse) = d.attention_with_lse(&x, &valid, heads);
+        let (dq, dk, dv) = d.attention_backward(&x, &o, &lse, &d_o, &valid, heads);
+
+        let swapped = |t: &Tensor| if swap { d.concat(&[&d.slice(t, 0, b / 2, b / 2), &d.slice(t, 0, 0, b / 2)], 0) } else { d.slice(t, 0, 0, b) };
+        let q = d.slice(&q_wide, -1, 5, w);
+        let (k, v) = (swapped(&d.slice(&kv_wide, -1, 1, w)), swapped(&d.slice(&kv_wide, -1, 1 + w, w)));
+        let plain = AttentionInputs::plain(&q, &k, &v);
+        let (o2, lse2) = d.attention_with_lse(&plain, &valid, heads);
+        let (dq2, dk2, dv2) = d.attention_backward(&plain, &o2, &lse2, &d_o, &valid, heads);
+        let name = format!("{} attention on column blocks, swap {swap}", d.describe());
+        for (what, got, want) in [("out", o, o2), ("lse", lse, lse2), ("dq", dq, dq2), ("dk", dk, swapped(&dk2)), ("dv", dv, swapped(&dv2))] {
+            assert_close(&format!("{name}: {what}"), &got.to_vec(), &want.to_vec(), 1e-6, 1e-5);
+        }
+    }
+}
+test_device!(attention_on_column_blocks, attention_on_column_blocks_cpu, attention_on_column_blocks_gpu);
 
 fn attention_ignores_padded_keys_and_zeroes_empty_rows(d: &Device) {
     let (b, l, w) = (2, 6, 8);

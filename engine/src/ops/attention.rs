@@ -22,6 +22,7 @@ struct AttentionParams {
     v_off: u32,
     o_stride: u32,
     scale: f32,
+    kv_shift: u32,
 }
 const PARAMS: usize = size_of::<AttentionParams>();
 
@@ -55,6 +56,42 @@ const ATTENTION_BACKWARD_DKV: KernelDef = KernelDef {
 };
 pub(crate) const KERNELS: &[&KernelDef] = &[&ATTENTION, &ATTENTION_DELTA, &ATTENTION_BACKWARD_DQ, &ATTENTION_BACKWARD_DKV];
 
+/// Attention's operands: q, k and v are the columns `*_off..*_off + width` of [B, L, C] tensors
+/// (C at least the block's end), e.g. the blocks of one fused q/k/v product's output, read in
+/// place instead of copied out. With `swap_halves` the keys and values of batch entry b are
+/// those of entry (b + B/2) mod B: the other person's rows in the twin's person-major batch.
+#[derive(Clone, Copy)]
+pub struct AttentionInputs<'a> {
+    pub q: &'a Tensor,
+    pub q_off: usize,
+    pub k: &'a Tensor,
+    pub k_off: usize,
+    pub v: &'a Tensor,
+    pub v_off: usize,
+    pub width: usize,
+    pub swap_halves: bool,
+}
+
+impl<'a> AttentionInputs<'a> {
+    /// Whole tensors q [B, Lq, W] and k, v [B, Lk, W], each entry attending to its own keys.
+    pub fn plain(q: &'a Tensor, k: &'a Tensor, v: &'a Tensor) -> AttentionInputs<'a> {
+        let width = q.shape().last().copied().unwrap_or(0);
+        AttentionInputs { q, q_off: 0, k, k_off: 0, v, v_off: 0, width, swap_halves: false }
+    }
+
+    /// Self-attention over q, k and v side by side in `qkv` [B, L, 3W].
+    pub fn fused_qkv(qkv: &'a Tensor) -> AttentionInputs<'a> {
+        let width = qkv.shape().last().copied().unwrap_or(0) / 3;
+        AttentionInputs { q: qkv, q_off: 0, k: qkv, k_off: width, v: qkv, v_off: 2 * width, width, swap_halves: false }
+    }
+
+    /// q [B, Lq, W] attending to the keys and values side by side in `kv` [B, Lk, 2W].
+    pub fn fused_kv(q: &'a Tensor, kv: &'a Tensor, swap_halves: bool) -> AttentionInputs<'a> {
+        let width = q.shape().last().copied().unwrap_or(0);
+        AttentionInputs { q, q_off: 0, k: kv, k_off: 0, v: kv, v_off: width, width, swap_halves }
+    }
+}
+
 /// Shapes of one attention call, checked once for forward and backward.
 struct Dims {
     b: usize,
@@ -64,37 +101,63 @@ struct Dims {
     heads: usize,
     dh: usize,
     scale: f32,
+    /// Row strides of q, k and v (their tensors' last dimensions).
+    strides: [usize; 3],
+    offsets: [usize; 3],
+    /// The batch entry whose keys entry b reads is (b + kv_shift) mod B.
+    kv_shift: usize,
 }
 
 impl Dims {
-    fn new(q: &Tensor, k: &Tensor, v: &Tensor, valid: &Ids, heads: usize) -> Dims {
-        assert!(q.rank() == 3 && k.rank() == 3 && v.rank() == 3, "attention takes [B, L, H*dh] tensors, got {:?} {:?} {:?}", q.shape(), k.shape(), v.shape());
-        let (b, lq, width) = (q.shape()[0], q.shape()[1], q.shape()[2]);
-        let lk = k.shape()[1];
-        assert!(k.shape() == [b, lk, width] && v.shape() == [b, lk, width], "attention: q {:?}, k {:?}, v {:?} disagree", q.shape(), k.shape(), v.shape());
+    fn new(x: &AttentionInputs, valid: &Ids, heads: usize) -> Dims {
+        let (q, k, v) = (x.q, x.k, x.v);
+        assert!(q.rank() == 3 && k.rank() == 3 && v.rank() == 3, "attention takes [B, L, C] tensors, got {:?} {:?} {:?}", q.shape(), k.shape(), v.shape());
+        let (b, lq, lk, width) = (q.shape()[0], q.shape()[1], k.shape()[1], x.width);
+        assert!(k.shape()[0] == b && v.shape()[0] == b && v.shape()[1] == lk, "attention: q {:?}, k {:?}, v {:?} disagree", q.shape(), k.shape(), v.shape());
+        for (name, t, off) in [("q", q, x.q_off), ("k", k, x.k_off), ("v", v, x.v_off)] {
+            assert!(off + width <= t.shape()[2], "attention: {name}'s columns {off}..{} outside its {:?}", off + width, t.shape());
+        }
         assert!(heads > 0 && width % heads == 0, "attention: width {width} is not a multiple of {heads} heads");
+        assert!(!x.swap_halves || b % 2 == 0, "attention: swapping the halves of an odd batch of {b}");
         assert_eq!(valid.len(), b, "attention: {} valid counts for batch {b}", valid.len());
         let dh = width / heads;
         assert!(dh <= MAX_HEAD_DIM, "attention: head size {dh} above {MAX_HEAD_DIM}");
-        Dims { b, lq, lk, width, heads, dh, scale: 1.0 / (dh as f32).sqrt() }
+        Dims {
+            b,
+            lq,
+            lk,
+            width,
+            heads,
+            dh,
+            scale: 1.0 / (dh as f32).sqrt(),
+            strides: [q.shape()[2], k.shape()[2], v.shape()[2]],
+            offsets: [x.q_off, x.k_off, x.v_off],
+            kv_shift: if x.swap_halves { b / 2 } else { 0 },
+        }
+    }
+
+    /// The batch entry whose keys and values entry `b` reads.
+    fn key_entry(&self, b: usize) -> usize {
+        (b + self.kv_shift) % self.b
     }
 
     fn params(&self) -> AttentionParams {
-        let w = u(self.width);
+        let ([qs, ks, vs], [qo, ko, vo]) = (self.strides.map(u), self.offsets.map(u));
         AttentionParams {
             batch: u(self.b),
             heads: u(self.heads),
             lq: u(self.lq),
             lk: u(self.lk),
             dh: u(self.dh),
-            q_stride: w,
-            q_off: 0,
-            k_stride: w,
-            k_off: 0,
-            v_stride: w,
-            v_off: 0,
-            o_stride: w,
+            q_stride: qs,
+            q_off: qo,
+            k_stride: ks,
+            k_off: ko,
+            v_stride: vs,
+            v_off: vo,
+            o_stride: u(self.width),
             scale: self.scale,
+            kv_shift: u(self.kv_shift),
         }
     }
 }
@@ -107,43 +170,46 @@ impl Device {
     /// q: [B, Lq, H*dh]; k, v: [B, Lk, H*dh]; valid: B counts; out: [B, Lq, H*dh].
     /// A query whose batch entry has no valid key gets zeros.
     pub fn attention(&self, q: &Tensor, k: &Tensor, v: &Tensor, valid: &Ids, heads: usize) -> Tensor {
-        self.attention_with_lse(q, k, v, valid, heads).0
+        self.attention_with_lse(&AttentionInputs::plain(q, k, v), valid, heads).0
     }
 
-    /// Attention plus each row's log-sum-exp of the scaled scores, [B, H, Lq].
-    pub fn attention_with_lse(&self, q: &Tensor, k: &Tensor, v: &Tensor, valid: &Ids, heads: usize) -> (Tensor, Tensor) {
+    /// Attention over the column blocks `x` names (out: [B, Lq, width]), plus each row's
+    /// log-sum-exp of the scaled scores, [B, H, Lq]. `valid[b]` counts the keys entry b reads.
+    pub fn attention_with_lse(&self, x: &AttentionInputs, valid: &Ids, heads: usize) -> (Tensor, Tensor) {
         let _t = crate::trace::op("attention_with_lse");
-        let d = Dims::new(q, k, v, valid, heads);
+        let d = Dims::new(x, valid, heads);
         let out = self.empty(&[d.b, d.lq, d.width]);
         let lse = self.empty(&[d.b, heads, d.lq]);
         match self {
-            Device::Cpu(_) => attention_cpu(q, k, v, valid.cpu(), heads, d.scale, &out, &lse),
+            Device::Cpu(_) => attention_cpu(&d, x, valid.cpu(), &out, &lse),
             Device::Gpu(g) => g.dispatch(
                 &ATTENTION,
                 &d.params(),
-                &[q.buf(), k.buf(), v.buf(), valid.buf(), out.buf(), lse.buf()],
+                &[x.q.buf(), x.k.buf(), x.v.buf(), valid.buf(), out.buf(), lse.buf()],
                 groups_for(d.b * heads * d.lq, WG),
             ),
         }
         (out, lse)
     }
 
-    /// Gradients (dq, dk, dv) of attention from the forward's output `o`, its `lse` and the
-    /// output gradient `d_o`. Padded keys get zero gradient.
+    /// Gradients (dq [B, Lq, width], dk and dv [B, Lk, width], each entry's keys at their own
+    /// place even with `swap_halves`) of attention from the forward's output `o`, its `lse` and
+    /// the output gradient `d_o`. Padded keys get zero gradient.
     #[allow(clippy::too_many_arguments)]
-    pub fn attention_backward(&self, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor, lse: &Tensor, d_o: &Tensor, valid: &Ids, heads: usize) -> (Tensor, Tensor, Tensor) {
+    pub fn attention_backward(&self, x: &AttentionInputs, o: &Tensor, lse: &Tensor, d_o: &Tensor, valid: &Ids, heads: usize) -> (Tensor, Tensor, Tensor) {
         let _t = crate::trace::op("attention_backward");
-        let d = Dims::new(q, k, v, valid, heads);
-        assert!(o.shape() == q.shape() && d_o.shape() == q.shape(), "attention_backward: o {:?} / d_o {:?} vs q {:?}", o.shape(), d_o.shape(), q.shape());
-        let (dq, dk, dv) = (self.empty(q.shape()), self.empty(k.shape()), self.empty(v.shape()));
+        let d = Dims::new(x, valid, heads);
+        let q_shape = [d.b, d.lq, d.width];
+        assert!(o.shape() == q_shape && d_o.shape() == q_shape, "attention_backward: o {:?} / d_o {:?} vs {q_shape:?}", o.shape(), d_o.shape());
+        let (dq, dk, dv) = (self.empty(&q_shape), self.empty(&[d.b, d.lk, d.width]), self.empty(&[d.b, d.lk, d.width]));
         match self {
-            Device::Cpu(_) => attention_backward_cpu(&d, q, k, v, o, lse, d_o, valid.cpu(), &dq, &dk, &dv),
+            Device::Cpu(_) => attention_backward_cpu(&d, x, o, lse, d_o, valid.cpu(), &dq, &dk, &dv),
             Device::Gpu(g) => {
                 let p = d.params();
                 let stats = self.empty(&[d.b, heads, d.lq, 2]);
                 let rows = d.b * heads * d.lq;
                 g.dispatch(&ATTENTION_DELTA, &p, &[o.buf(), d_o.buf(), lse.buf(), stats.buf()], groups_for(rows, WG));
-                let ins = [q.buf(), k.buf(), v.buf(), d_o.buf(), stats.buf(), valid.buf()];
+                let ins = [x.q.buf(), x.k.buf(), x.v.buf(), d_o.buf(), stats.buf(), valid.buf()];
                 g.dispatch(&ATTENTION_BACKWARD_DQ, &p, &[&ins[..], &[dq.buf()]].concat(), groups_for(rows, WG));
                 g.dispatch(&ATTENTION_BACKWARD_DKV, &p, &[&ins[..], &[dk.buf(), dv.buf()]].concat(), groups_for(d.b * heads * d.lk, WG));
             }
@@ -162,27 +228,27 @@ unsafe fn small_gemm(m: usize, n: usize, k: usize, c: (*mut f32, isize, isize), 
 }
 
 /// Scores and weighted sums through gemm (strided views of each head), the batch in parallel.
-#[allow(clippy::too_many_arguments)]
-fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, valid: &[u32], heads: usize, scale: f32, out: &Tensor, lse: &Tensor) {
-    let (lq, width) = (q.shape()[1], q.shape()[2]);
-    let lk = k.shape()[1];
-    let (dh, w) = (width / heads, width as isize);
-    let (qs, ks, vs) = (q.cpu(), k.cpu(), v.cpu());
+fn attention_cpu(d: &Dims, x: &AttentionInputs, valid: &[u32], out: &Tensor, lse: &Tensor) {
+    let (lq, lk, width, dh) = (d.lq, d.lk, d.width, d.dh);
+    let ([q_rs, k_rs, v_rs], [q_off, k_off, v_off]) = (d.strides, d.offsets);
+    let (qs, ks, vs) = (x.q.cpu(), x.k.cpu(), x.v.cpu());
     let (mut os, mut ls) = (out.cpu_mut(), lse.cpu_mut());
-    for_chunks2(&mut os, lq * width, &mut ls, heads * lq, |bi, o, l| {
+    for_chunks2(&mut os, lq * width, &mut ls, d.heads * lq, |bi, o, l| {
         let nk = (valid[bi] as usize).min(lk);
         if nk == 0 {
             o.fill(0.0);
             l.fill(0.0);
             return;
         }
+        let kb = d.key_entry(bi);
         let mut scores = vec![0f32; lq * nk];
-        for h in 0..heads {
-            let (qp, kp, vp) = (qs[bi * lq * width + h * dh..].as_ptr(), ks[bi * lk * width + h * dh..].as_ptr(), vs[bi * lk * width + h * dh..].as_ptr());
+        for h in 0..d.heads {
+            let qp = qs[bi * lq * q_rs + q_off + h * dh..].as_ptr();
+            let (kp, vp) = (ks[kb * lk * k_rs + k_off + h * dh..].as_ptr(), vs[kb * lk * v_rs + v_off + h * dh..].as_ptr());
             // Safety: each view is a [rows, dh] block of this sequence's head, or the scores.
-            unsafe { small_gemm(lq, nk, dh, (scores.as_mut_ptr(), 1, nk as isize), (qp, 1, w), (kp, w, 1), scale) };
+            unsafe { small_gemm(lq, nk, dh, (scores.as_mut_ptr(), 1, nk as isize), (qp, 1, q_rs as isize), (kp, k_rs as isize, 1), d.scale) };
             softmax_rows(&mut scores, nk, &mut l[h * lq..(h + 1) * lq]);
-            unsafe { small_gemm(lq, dh, nk, (o[h * dh..].as_mut_ptr(), 1, w), (scores.as_ptr(), 1, nk as isize), (vp, 1, w), 1.0) };
+            unsafe { small_gemm(lq, dh, nk, (o[h * dh..].as_mut_ptr(), 1, width as isize), (scores.as_ptr(), 1, nk as isize), (vp, 1, v_rs as isize), 1.0) };
         }
     });
 }
@@ -190,13 +256,16 @@ fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, valid: &[u32], heads: usize
 /// Per head through gemm: P from the scores and the saved lse, dP = dO·Vᵀ, dS = P ⊙ (dP - D),
 /// then dQ = dS·K, dK = dSᵀ·Q, dV = Pᵀ·dO (scaled as the forward was); the batch in parallel.
 #[allow(clippy::too_many_arguments)]
-fn attention_backward_cpu(d: &Dims, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor, lse: &Tensor, d_o: &Tensor, valid: &[u32], dq: &Tensor, dk: &Tensor, dv: &Tensor) {
-    let (qs, ks, vs, os, ls, dos) = (q.cpu(), k.cpu(), v.cpu(), o.cpu(), lse.cpu(), d_o.cpu());
+fn attention_backward_cpu(d: &Dims, x: &AttentionInputs, o: &Tensor, lse: &Tensor, d_o: &Tensor, valid: &[u32], dq: &Tensor, dk: &Tensor, dv: &Tensor) {
+    let (qs, ks, vs, os, ls, dos) = (x.q.cpu(), x.k.cpu(), x.v.cpu(), o.cpu(), lse.cpu(), d_o.cpu());
     let (mut dqs, mut dks, mut dvs) = (dq.cpu_mut(), dk.cpu_mut(), dv.cpu_mut());
     let (width, dh, lq, lk) = (d.width, d.dh, d.lq, d.lk);
+    let ([q_rs, k_rs, v_rs], [q_off, k_off, v_off]) = (d.strides, d.offsets);
     let w = width as isize;
     let per_q = lq * width;
     let per_k = lk * width;
+    // Entry b's chunk of dk and dv holds the gradient of the keys entry b read; they move to
+    // their own entries after.
     for_chunks3(&mut dqs, per_q, &mut dks, per_k, &mut dvs, per_k, |b, dq, dk, dv| {
         let nk = (valid[b] as usize).min(lk);
         // Padded keys get no gradient; with no key at all the output was constant zero, and
@@ -208,26 +277,32 @@ fn attention_backward_cpu(d: &Dims, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tens
             return;
         }
         let n = nk as isize;
+        let kb = d.key_entry(b);
         let (mut p, mut ds) = (vec![0f32; lq * nk], vec![0f32; lq * nk]);
         for h in 0..d.heads {
-            let (qb, kb) = (b * per_q + h * dh, b * per_k + h * dh);
-            let (qp, kp, vp, dop) = (qs[qb..].as_ptr(), ks[kb..].as_ptr(), vs[kb..].as_ptr(), dos[qb..].as_ptr());
+            let (ob, qp) = (b * per_q + h * dh, qs[b * lq * q_rs + q_off + h * dh..].as_ptr());
+            let (kp, vp) = (ks[kb * lk * k_rs + k_off + h * dh..].as_ptr(), vs[kb * lk * v_rs + v_off + h * dh..].as_ptr());
+            let dop = dos[ob..].as_ptr();
+            let (q_rs, k_rs, v_rs) = (q_rs as isize, k_rs as isize, v_rs as isize);
             // Safety: every view below is a [rows, dh] block of this sequence's head, or [lq, nk].
             unsafe {
                 // p = scale q kᵀ, ds = dO vᵀ
-                small_gemm(lq, nk, dh, (p.as_mut_ptr(), 1, n), (qp, 1, w), (kp, w, 1), d.scale);
-                small_gemm(lq, nk, dh, (ds.as_mut_ptr(), 1, n), (dop, 1, w), (vp, w, 1), 1.0);
+                small_gemm(lq, nk, dh, (p.as_mut_ptr(), 1, n), (qp, 1, q_rs), (kp, k_rs, 1), d.scale);
+                small_gemm(lq, nk, dh, (ds.as_mut_ptr(), 1, n), (dop, 1, w), (vp, v_rs, 1), 1.0);
             }
             let lse_h = &ls[(b * d.heads + h) * lq..][..lq];
-            score_grads(&mut p, &mut ds, nk, lse_h, &os[qb..], &dos[qb..], width, dh, d.scale);
+            score_grads(&mut p, &mut ds, nk, lse_h, &os[ob..], &dos[ob..], width, dh, d.scale);
             unsafe {
                 // dq = ds k, dk = dsᵀ q, dv = pᵀ dO
-                small_gemm(lq, dh, nk, (dq[h * dh..].as_mut_ptr(), 1, w), (ds.as_ptr(), 1, n), (kp, 1, w), 1.0);
-                small_gemm(nk, dh, lq, (dk[h * dh..].as_mut_ptr(), 1, w), (ds.as_ptr(), n, 1), (qp, 1, w), 1.0);
+                small_gemm(lq, dh, nk, (dq[h * dh..].as_mut_ptr(), 1, w), (ds.as_ptr(), 1, n), (kp, 1, k_rs), 1.0);
+                small_gemm(nk, dh, lq, (dk[h * dh..].as_mut_ptr(), 1, w), (ds.as_ptr(), n, 1), (qp, 1, q_rs), 1.0);
                 small_gemm(nk, dh, lq, (dv[h * dh..].as_mut_ptr(), 1, w), (p.as_ptr(), n, 1), (dop, 1, w), 1.0);
             }
         }
     });
+    // Entry b read the keys of entry b + shift.
+    dks.rotate_right(d.kv_shift * per_k);
+    dvs.rotate_right(d.kv_shift * per_k);
 }
 
 vectorised! {

@@ -427,7 +427,7 @@ impl Denoiser {
             let x = self.norm(tape, v, &a.norm, &h);
             let (w, bias) = &prep.qkv[i];
             let qkv = tape.linear(&x, w, Some(bias));
-            let y = tape.attention(&tape.slice(&qkv, -1, 0, d), &tape.slice(&qkv, -1, d, d), &tape.slice(&qkv, -1, 2 * d, d), valid, heads);
+            let y = tape.attention_fused_qkv(&qkv, valid, heads);
             h = styled(tape, &a.style, &h, &y);
 
             let a = &blk.text_attn;
@@ -437,13 +437,12 @@ impl Denoiser {
             h = styled(tape, &a.style, &h, &y);
 
             if let Some(a) = &blk.motion_attn {
-                // Keys and values from the other person's rows: those of every row, the two
-                // halves of the batch then swapped (the norm and the Linears act row by row).
+                // Keys and values from the other person's rows: those of every row, read from
+                // the other half of the batch (the norm and the Linears act row by row).
                 let x = self.norm(tape, v, &a.norm, &h);
                 let (w, bias) = prep.cross_kv[i].as_ref().unwrap();
                 let kv = tape.linear(&self.norm(tape, v, a.kv_norm.as_ref().unwrap(), &h), w, Some(bias));
-                let kv = tape.concat(&[&tape.slice(&kv, 0, b, b), &tape.slice(&kv, 0, 0, b)], 0);
-                let y = tape.attention(&self.lin(tape, v, &a.q, &x), &tape.slice(&kv, -1, 0, d), &tape.slice(&kv, -1, d, d), masks.other_valid.as_ref().unwrap(), heads);
+                let y = tape.attention_fused_kv(&self.lin(tape, v, &a.q, &x), &kv, true, masks.other_valid.as_ref().unwrap(), heads);
                 h = styled(tape, &a.style, &h, &y);
             }
 
