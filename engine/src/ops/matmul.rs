@@ -299,13 +299,24 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
     let plan = plan_cpu(g, cpu.matmul_parts());
     let per = plan.per;
     // The bias and the residual go into C first and the product is added to them, in gemm's
-    // own pass over C (split K adds its partial products to C in the same way).
+    // own pass over C (split K adds its partial products to C in the same way). Parts that own
+    // whole rows of C fill them themselves, just before their product reads them.
     let accumulate = bias.is_some() || residual.is_some();
-    if accumulate {
+    let fills_own_rows = matches!(plan.split, CpuSplit::Rows | CpuSplit::Batch);
+    if accumulate && !fills_own_rows {
         crate::cpu::par_units(c, g.n, |r0, rows| fill_rows(rows, bias, residual.map(|r| &r[r0 * g.n..r0 * g.n + rows.len()]), g.n));
     }
     // Pointers cross threads as addresses; the parts below touch disjoint pieces of C.
-    let (pa, pb, pc) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize);
+    let (pa, pb, pc, len_c) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize, c.len());
+    // Rows r0..r1 of C (all batch entries' rows counted in order) set to bias + residual.
+    let fill_own = |r0: usize, r1: usize| {
+        if accumulate {
+            // Safety: the caller's part alone writes these rows of C, which lie inside it.
+            let rows = unsafe { std::slice::from_raw_parts_mut((pc as *mut f32).add(r0 * g.n), (r1 - r0) * g.n) };
+            debug_assert!(r1 * g.n <= len_c);
+            fill_rows(rows, bias, residual.map(|r| &r[r0 * g.n..r1 * g.n]), g.n);
+        }
+    };
     let none = gemm::Parallelism::None;
     match plan.split {
         CpuSplit::K => {
@@ -327,6 +338,7 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
             }
         }
         CpuSplit::Batch => crate::cpu::parallel(g.batch, |bi| {
+            fill_own(bi * g.m, (bi + 1) * g.m);
             // Safety: as above, for batch entry bi, which this part alone writes.
             unsafe { gemm_view(g, g.m, g.n, g.k, (pa as *const f32).add(bi * g.a_bs), (pb as *const f32).add(bi * g.b_bs), (pc as *mut f32).add(bi * g.m * g.n), accumulate, none) };
         }),
@@ -336,6 +348,9 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
                 crate::cpu::parallel(plan.parts, |t| {
                     let (r0, r1) = (t * per, ((t + 1) * per).min(len));
                     let (a0, b0, c0) = (bi * g.a_bs, bi * g.b_bs, bi * g.m * g.n);
+                    if plan.split == CpuSplit::Rows {
+                        fill_own(bi * g.m + r0, bi * g.m + r1);
+                    }
                     // Safety: as above, for the rows (or columns) r0..r1 of C, which this part alone writes.
                     unsafe {
                         if plan.split == CpuSplit::Rows {
