@@ -208,6 +208,20 @@ impl Tape {
         self.reshape(&y, &shape)
     }
 
+    /// GELU(x·W + b), [`Tape::linear`] then [`Tape::gelu`]: on a no-grad tape, which keeps
+    /// no pre-activation, the activation inside the product ([`Device::matmul_gelu`]).
+    pub fn linear_gelu(&self, x: &Var, w: &Var, b: Option<&Var>) -> Var {
+        if self.record {
+            return self.gelu(&self.linear(x, w, b));
+        }
+        let inp = x.value.dim(-1);
+        let rows = x.value.numel() / inp;
+        let y = self.dev.matmul_gelu(&x.value.reshape(&[rows, inp]), &w.value, Matmul { ta: false, tb: false, bias: b.map(|v| &v.value), residual: None });
+        let mut shape = x.shape().to_vec();
+        *shape.last_mut().unwrap() = w.value.dim(-1);
+        Var { id: NOT_RECORDED, value: y.reshape(&shape) }
+    }
+
     /// r + x·W + b (r of the output's shape): a residual connection folded into the product.
     pub fn linear_add(&self, r: &Var, x: &Var, w: &Var, b: Option<&Var>) -> Var {
         let inp = x.value.dim(-1);
@@ -282,6 +296,17 @@ impl Tape {
             let (dy, ds, dh) = d.scale_shift_silu_backward(&yv, &sv, &hv, g);
             vec![Some(dy), Some(ds), Some(dh)]
         })
+    }
+
+    /// SiLU(LN(x) · scale + shift), [`Tape::layer_norm`] then [`Tape::scale_shift_silu`]: on a
+    /// no-grad tape, which keeps no intermediates, as one op
+    /// ([`Device::layer_norm_scale_shift_silu`], the same values).
+    pub fn layer_norm_scale_shift_silu(&self, x: &Var, affine: Option<(&Var, &Var)>, eps: f32, scale: &Var, shift: &Var) -> Var {
+        if self.record {
+            return self.scale_shift_silu(&self.layer_norm(x, affine, eps), scale, shift);
+        }
+        let value = self.dev.layer_norm_scale_shift_silu(&x.value, affine.map(|(g, b)| (&g.value, &b.value)), eps, &scale.value, &shift.value);
+        Var { id: NOT_RECORDED, value }
     }
 
     /// Layer norm over the last axis with optional (gain, bias).

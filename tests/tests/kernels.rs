@@ -74,6 +74,20 @@ fn scale_shift_silu_forward_and_backward(dev: &Device) {
 }
 test_device!(scale_shift_silu_forward_and_backward, scale_shift_silu_forward_and_backward_cpu, scale_shift_silu_forward_and_backward_gpu);
 
+/// The sampling path's fused layer norm and stylization gives exactly the two ops' values.
+fn layer_norm_scale_shift_silu_equals_its_two_ops(dev: &Device) {
+    let (s, l, d) = (3, 5, 37);
+    let x = dev.tensor(&[s, l, d], &random(s * l * d, 1, 3.0));
+    let (g, b) = (dev.tensor(&[d], &random(d, 2, 1.0)), dev.tensor(&[d], &random(d, 3, 1.0)));
+    let (a, c) = (dev.tensor(&[s, 1, d], &random(s * d, 4, 1.5)), dev.tensor(&[s, 1, d], &random(s * d, 5, 1.0)));
+    for affine in [Some((&g, &b)), None] {
+        let fused = dev.layer_norm_scale_shift_silu(&x, affine, 1e-5, &a, &c).to_vec();
+        let two = dev.scale_shift_silu(&dev.layer_norm_with_stats(&x, affine, 1e-5).0, &a, &c).to_vec();
+        assert!(fused == two, "{}: fused layer norm + stylization (affine {}) differs from the two ops", dev.describe(), affine.is_some());
+    }
+}
+test_device!(layer_norm_scale_shift_silu_equals_its_two_ops, layer_norm_scale_shift_silu_equals_its_two_ops_cpu, layer_norm_scale_shift_silu_equals_its_two_ops_gpu);
+
 fn scale_shift_silu_equals_its_separate_ops(dev: &Device) {
     let (y, a, b) = (dev.tensor(&[3, 5, 7], &random(105, 1, 3.0)), dev.tensor(&[3, 1, 7], &random(21, 2, 1.5)), dev.tensor(&[3, 1, 7], &random(21, 3, 1.0)));
     let fused = dev.scale_shift_silu(&y, &a, &b).to_vec();

@@ -176,3 +176,40 @@ fn every_cpu_split_matches_the_oracle_cpu() {
         eprintln!("{shape:?} in {parts} parts: {split:?} over {runs} parts, {n} products match the oracle");
     }
 }
+
+/// GELU inside the product (sampling's feed-forward) gives exactly GELU after it, with bias and
+/// with the residual, for each way the CPU splits a product, and on the GPU.
+fn gelu_inside_equals_gelu_after(dev: &Device, shape: Shape, seed: u64) {
+    let (sa, sb) = shapes(shape, false, false, false);
+    let sc: Vec<usize> = if shape.0 > 1 { vec![shape.0, shape.1, shape.3] } else { vec![shape.1, shape.3] };
+    let (a, b) = (dev.tensor(&sa, &random(sa.iter().product(), seed, 1.0)), dev.tensor(&sb, &random(sb.iter().product(), seed + 1, 1.0)));
+    let bias = dev.tensor(&[shape.3], &random(shape.3, seed + 2, 1.0));
+    let residual = dev.tensor(&sc, &random(sc.iter().product(), seed + 3, 1.0));
+    for (bias, residual) in [(None, None), (Some(&bias), None), (Some(&bias), Some(&residual))] {
+        let opt = Matmul { ta: false, tb: false, bias, residual };
+        let inside = dev.matmul_gelu(&a, &b, opt).to_vec();
+        let after = dev.gelu(&dev.matmul(&a, &b, opt)).to_vec();
+        assert!(inside == after, "{}: A{sa:?} B{sb:?} (bias {}, residual {}): GELU inside the product differs from GELU after", dev.describe(), bias.is_some(), residual.is_some());
+    }
+}
+
+#[test]
+fn gelu_inside_the_product_equals_gelu_after_cpu() {
+    let cases: &[(usize, Shape, CpuSplit)] = &[
+        (2, (1, 16, 1025, 16), CpuSplit::K),
+        (4, (5, 64, 70, 80), CpuSplit::Batch),
+        (2, (1, 200, 70, 300), CpuSplit::Rows),
+        (33, (2, 600, 30, 40), CpuSplit::Rows),
+        (2, (1, 16, 128, 1536), CpuSplit::Columns),
+    ];
+    for (ci, &(parts, shape, split)) in cases.iter().enumerate() {
+        let (sa, sb) = shapes(shape, false, false, false);
+        assert_eq!(cpu_plan(&sa, &sb, false, false, parts).split, split, "{shape:?} in {parts} parts");
+        gelu_inside_equals_gelu_after(&Device::cpu_with_matmul_parts(parts), shape, 7 + ci as u64);
+    }
+}
+
+#[test]
+fn gelu_inside_the_product_equals_gelu_after_gpu() {
+    gelu_inside_equals_gelu_after(&gpu(), (2, 33, 64, 65), 3);
+}

@@ -146,6 +146,20 @@ impl Geometry {
 impl Device {
     /// C = A·B (+ bias); the output is [M, N] or [batch, M, N] as A's rank says.
     pub fn matmul(&self, a: &Tensor, b: &Tensor, opt: Matmul) -> Tensor {
+        self.matmul_then(a, b, opt, false)
+    }
+
+    /// GELU of [`Device::matmul`]'s C, for a forward pass that keeps no pre-activation
+    /// (sampling): on the CPU each part applies it to its rows of C while they are in its
+    /// cache, the same values as [`Device::gelu`] after; on a GPU the two ops.
+    pub fn matmul_gelu(&self, a: &Tensor, b: &Tensor, opt: Matmul) -> Tensor {
+        match self {
+            Device::Cpu(_) => self.matmul_then(a, b, opt, true),
+            Device::Gpu(_) => self.gelu(&self.matmul(a, b, opt)),
+        }
+    }
+
+    fn matmul_then(&self, a: &Tensor, b: &Tensor, opt: Matmul, gelu: bool) -> Tensor {
         let _t = crate::trace::op("matmul");
         let g = Geometry::new(a.shape(), b.shape(), opt.ta, opt.tb);
         if let Some(bias) = opt.bias {
@@ -160,7 +174,7 @@ impl Device {
         match self {
             Device::Cpu(cpu) => {
                 let (bias, residual) = (opt.bias.map(|t| t.cpu()), opt.residual.map(|t| t.cpu()));
-                matmul_cpu(cpu, &g, &a.cpu(), &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), &mut c.cpu_mut())
+                matmul_cpu(cpu, &g, &a.cpu(), &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), gelu, &mut c.cpu_mut())
             }
             Device::Gpu(gpu) => matmul_gpu(gpu, &g, a.buf(), b.buf(), opt.bias.map(|t| t.buf()), opt.residual.map(|t| t.buf()), c.buf()),
         }
@@ -295,7 +309,9 @@ fn plan_cpu(g: &Geometry, parts: usize) -> CpuPlan {
     CpuPlan { split, parts: len.div_ceil(per), per }
 }
 
-pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, c: &mut [f32]) {
+/// C = A·B (+ bias) (+ residual), then GELU of C with `gelu`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, c: &mut [f32]) {
     let plan = plan_cpu(g, cpu.matmul_parts());
     let per = plan.per;
     // The bias and the residual go into C first and the product is added to them, in gemm's
@@ -309,12 +325,19 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
     // Pointers cross threads as addresses; the parts below touch disjoint pieces of C.
     let (pa, pb, pc, len_c) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize, c.len());
     // Rows r0..r1 of C (all batch entries' rows counted in order) set to bias + residual.
+    // Safety (both): the caller's part alone writes these rows of C, which lie inside it.
+    let own_rows = |r0: usize, r1: usize| {
+        debug_assert!(r1 * g.n <= len_c);
+        unsafe { std::slice::from_raw_parts_mut((pc as *mut f32).add(r0 * g.n), (r1 - r0) * g.n) }
+    };
     let fill_own = |r0: usize, r1: usize| {
         if accumulate {
-            // Safety: the caller's part alone writes these rows of C, which lie inside it.
-            let rows = unsafe { std::slice::from_raw_parts_mut((pc as *mut f32).add(r0 * g.n), (r1 - r0) * g.n) };
-            debug_assert!(r1 * g.n <= len_c);
-            fill_rows(rows, bias, residual.map(|r| &r[r0 * g.n..r1 * g.n]), g.n);
+            fill_rows(own_rows(r0, r1), bias, residual.map(|r| &r[r0 * g.n..r1 * g.n]), g.n);
+        }
+    };
+    let gelu_own = |r0: usize, r1: usize| {
+        if gelu {
+            gelu_rows(own_rows(r0, r1));
         }
     };
     let none = gemm::Parallelism::None;
@@ -341,6 +364,7 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
             fill_own(bi * g.m, (bi + 1) * g.m);
             // Safety: as above, for batch entry bi, which this part alone writes.
             unsafe { gemm_view(g, g.m, g.n, g.k, (pa as *const f32).add(bi * g.a_bs), (pb as *const f32).add(bi * g.b_bs), (pc as *mut f32).add(bi * g.m * g.n), accumulate, none) };
+            gelu_own(bi * g.m, (bi + 1) * g.m);
         }),
         CpuSplit::Rows | CpuSplit::Columns => {
             let len = if plan.split == CpuSplit::Rows { g.m } else { g.n };
@@ -359,9 +383,16 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
                             gemm_view(g, g.m, r1 - r0, g.k, (pa as *const f32).add(a0), (pb as *const f32).add(b0 + r0 * g.b_cs), (pc as *mut f32).add(c0 + r0), accumulate, none);
                         }
                     }
+                    if plan.split == CpuSplit::Rows {
+                        gelu_own(bi * g.m + r0, bi * g.m + r1);
+                    }
                 });
             }
         }
+    }
+    // Parts that own no whole rows leave the activation to a pass of its own.
+    if gelu && !fills_own_rows {
+        crate::cpu::par_units(c, g.n, |_, rows| gelu_rows(rows));
     }
 }
 
@@ -379,6 +410,12 @@ unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b
             b, g.b_cs as isize, g.b_rs as isize,
             1.0, 1.0, false, false, false, par,
         );
+    }
+}
+crate::cpu::vectorised! {
+    /// GELU in place, as [`Device::gelu`] computes it.
+    fn gelu_rows(c: &mut [f32]) {
+        c.iter_mut().for_each(|v| *v = crate::cpu::math::gelu(*v));
     }
 }
 crate::cpu::vectorised! {

@@ -3,7 +3,7 @@
 //! forward, and five passes backward; fused, one pass each way (plus the per-sequence sums).
 
 use super::u;
-use crate::cpu::{math, vectorised};
+use crate::cpu::{math, sum, sum_sq_dev, vectorised};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::{Device, Tensor};
 
@@ -72,6 +72,32 @@ impl Device {
         out
     }
 
+    /// SiLU(LN(x) · scale + shift) for x [S, L, D]: layer norm over D (with its optional
+    /// affine, as [`Device::layer_norm_with_stats`]) then [`Device::scale_shift_silu`], for a
+    /// forward pass that keeps neither the normalised x nor its statistics (sampling). One pass
+    /// over x on the CPU, the same values as the two ops; the two ops' dispatches on a GPU.
+    pub fn layer_norm_scale_shift_silu(&self, x: &Tensor, affine: Option<(&Tensor, &Tensor)>, eps: f32, scale: &Tensor, shift: &Tensor) -> Tensor {
+        let Device::Cpu(_) = self else {
+            return self.scale_shift_silu(&self.layer_norm_with_stats(x, affine, eps).0, scale, shift);
+        };
+        let _t = crate::trace::op("layer_norm_scale_shift_silu");
+        let (_, l, d) = dims(x, scale, shift);
+        if let Some((g, b)) = affine {
+            assert!(g.numel() == d && b.numel() == d, "layer_norm over {d}: gain {:?}, bias {:?}", g.shape(), b.shape());
+        }
+        let out = self.empty(x.shape());
+        let (xs, sc, sh) = (x.cpu(), scale.cpu(), shift.cpu());
+        let gb = affine.map(|(g, b)| (g.cpu(), b.cpu()));
+        let gb = gb.as_ref().map(|(g, b)| (&g[..], &b[..]));
+        crate::cpu::par_units(&mut out.cpu_mut(), l * d, |s0, o| {
+            for (k, seq) in o.chunks_mut((l * d).max(1)).enumerate() {
+                let s = s0 + k;
+                normalised_forward_seq(&xs[s * l * d..(s + 1) * l * d], gb, eps, &sc[s * d..(s + 1) * d], &sh[s * d..(s + 1) * d], seq);
+            }
+        });
+        out
+    }
+
     /// Gradients (dy, dscale, dshift) of [`Device::scale_shift_silu`] from the output's `dout`;
     /// dscale and dshift take the shape of scale and shift.
     pub fn scale_shift_silu_backward(&self, y: &Tensor, scale: &Tensor, shift: &Tensor, dout: &Tensor) -> (Tensor, Tensor, Tensor) {
@@ -105,6 +131,22 @@ vectorised! {
         for (o, yr) in out.chunks_mut(scale.len().max(1)).zip(y.chunks(scale.len().max(1))) {
             for (((o, &y), &a), &b) in o.iter_mut().zip(yr).zip(scale).zip(shift) {
                 *o = math::silu(y * a + b);
+            }
+        }
+    }
+}
+
+vectorised! {
+    /// One sequence: rows of D values of x layer-normed (as layernorm.rs's rows, the same
+    /// operations in the same order) and stylised into rows of `out`.
+    fn normalised_forward_seq(x: &[f32], affine: Option<(&[f32], &[f32])>, eps: f32, scale: &[f32], shift: &[f32], out: &mut [f32]) {
+        let d = scale.len().max(1);
+        for (o, row) in out.chunks_mut(d).zip(x.chunks(d)) {
+            let mean = sum(row) / d as f32;
+            let rstd = 1.0 / (sum_sq_dev(row, mean) / d as f32 + eps).sqrt();
+            match affine {
+                Some((g, b)) => o.iter_mut().zip(row).zip(g.iter().zip(b)).zip(scale.iter().zip(shift)).for_each(|(((o, &v), (&g, &b)), (&a, &c))| *o = math::silu(((v - mean) * rstd * g + b) * a + c)),
+                None => o.iter_mut().zip(row).zip(scale.iter().zip(shift)).for_each(|((o, &v), (&a, &c))| *o = math::silu((v - mean) * rstd * a + c)),
             }
         }
     }

@@ -419,7 +419,9 @@ impl Denoiser {
             let scale1 = tape.reshape(&tape.slice(part, 1, at, d), &[rows, 1, d]);
             let shift = tape.reshape(&tape.slice(part, 1, at + d, d), &[rows, 1, d]);
             slot += 1;
-            tape.linear_add(h, &tape.scale_shift_silu(&self.norm(tape, v, &s.norm, y), &scale1, &shift), &v[s.out.w], Some(&v[s.out.b]))
+            let n = &s.norm;
+            let modulated = tape.layer_norm_scale_shift_silu(y, Some((&v[n.g], &v[n.b])), LN_EPS, &scale1, &shift);
+            tape.linear_add(h, &modulated, &v[s.out.w], Some(&v[s.out.b]))
         };
         for (i, blk) in self.blocks.iter().enumerate() {
             let heads = self.cfg.heads;
@@ -446,7 +448,7 @@ impl Denoiser {
                 h = styled(tape, &a.style, &h, &y);
             }
 
-            let y = self.lin(tape, v, &blk.ff2, &tape.gelu(&self.lin(tape, v, &blk.ff1, &h)));
+            let y = self.lin(tape, v, &blk.ff2, &tape.linear_gelu(&h, &v[blk.ff1.w], Some(&v[blk.ff1.b])));
             h = styled(tape, &blk.ff_style, &h, &y);
         }
 
