@@ -119,9 +119,17 @@ macro_rules! vectorised {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx2,fma")]
-                unsafe fn wide($($arg: $ty),*) $(-> $ret)? $body
+                unsafe fn wide($($arg: $ty),*) $(-> $ret)? {
+                    #[allow(unused_imports)]
+                    use $crate::cpu::math::fused as math;
+                    $body
+                }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn mid($($arg: $ty),*) $(-> $ret)? $body
+                unsafe fn mid($($arg: $ty),*) $(-> $ret)? {
+                    #[allow(unused_imports)]
+                    use $crate::cpu::math::fused as math;
+                    $body
+                }
                 // Safety: each path runs only where its features were detected.
                 match $crate::cpu::simd_level() {
                     2 => return unsafe { wide($($arg),*) },
@@ -129,6 +137,8 @@ macro_rules! vectorised {
                     _ => {}
                 }
             }
+            #[allow(unused_imports)]
+            use $crate::cpu::math::plain as math;
             $body
         }
     };

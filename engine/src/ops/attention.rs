@@ -2,7 +2,7 @@
 
 use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
-use crate::cpu::{dot, for_chunks2, for_chunks3, math, max, sum, vectorised};
+use crate::cpu::{dot, for_chunks2, for_chunks3, max, sum, vectorised};
 use crate::{Device, Ids, Tensor};
 
 /// attention.wgsl's `Params`: rows of q, k, v and out are `*_stride` apart, heads start at `*_off`.

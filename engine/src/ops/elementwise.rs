@@ -2,7 +2,7 @@
 
 use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
-use crate::cpu::{math, par_units, vectorised};
+use crate::cpu::{par_units, vectorised};
 use crate::{Device, Tensor};
 
 /// elementwise.wgsl's `Unary`: op (a `UnaryOp`) on n elements with the affine's (or fill's) a, b.

@@ -415,7 +415,7 @@ unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b
 crate::cpu::vectorised! {
     /// GELU in place, as [`Device::gelu`] computes it.
     fn gelu_rows(c: &mut [f32]) {
-        c.iter_mut().for_each(|v| *v = crate::cpu::math::gelu(*v));
+        c.iter_mut().for_each(|v| *v = math::gelu(*v));
     }
 }
 crate::cpu::vectorised! {

@@ -3,7 +3,7 @@
 //! forward, and five passes backward; fused, one pass each way (plus the per-sequence sums).
 
 use super::u;
-use crate::cpu::{math, sum, sum_sq_dev, vectorised};
+use crate::cpu::{sum, sum_sq_dev, vectorised};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::{Device, Tensor};
 

@@ -8,7 +8,7 @@
 //! from host data (`Device::ids`) and can check them there.
 
 use super::u;
-use crate::cpu::{math, max, par_units, par_units2, sum, vectorised};
+use crate::cpu::{max, par_units, par_units2, sum, vectorised};
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::{Device, Ids, Tensor};
 
