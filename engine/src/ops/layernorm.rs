@@ -128,15 +128,21 @@ impl Device {
     }
 }
 
+/// A row's mean and 1/std (the fused layer norm + stylization computes them the same way).
+#[inline(always)]
+pub(crate) fn mean_rstd(row: &[f32], eps: f32) -> (f32, f32) {
+    let width = row.len() as f32;
+    let mean = sum(row) / width;
+    (mean, 1.0 / (sum_sq_dev(row, mean) / width + eps).sqrt())
+}
+
 vectorised! {
     /// Normalised rows of `xs` into `out` and their (mean, 1/std) into `stats`.
     fn layer_norm_rows(xs: &[f32], affine: Option<(&[f32], &[f32])>, eps: f32, out: &mut [f32], stats: &mut [f32]) {
         let width = out.len() / (stats.len() / 2).max(1);
         for (r, (o, pair)) in out.chunks_mut(width.max(1)).zip(stats.chunks_mut(2)).enumerate() {
             let row = &xs[r * width..(r + 1) * width];
-            let mean = sum(row) / width as f32;
-            let centred_sq = sum_sq_dev(row, mean);
-            let rstd = 1.0 / (centred_sq / width as f32 + eps).sqrt();
+            let (mean, rstd) = mean_rstd(row, eps);
             (pair[0], pair[1]) = (mean, rstd);
             match affine {
                 Some((g, b)) => o.iter_mut().zip(row).zip(g.iter().zip(b)).for_each(|((o, &v), (&g, &b))| *o = (v - mean) * rstd * g + b),

@@ -324,8 +324,9 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
     }
     // Pointers cross threads as addresses; the parts below touch disjoint pieces of C.
     let (pa, pb, pc, len_c) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize, c.len());
-    // Rows r0..r1 of C (all batch entries' rows counted in order) set to bias + residual.
-    // Safety (both): the caller's part alone writes these rows of C, which lie inside it.
+    // Rows r0..r1 of C (all batch entries' rows counted in order), filled with bias + residual
+    // before a part's product and passed through GELU after it.
+    // Safety: the caller's part alone writes these rows of C, which lie inside it.
     let own_rows = |r0: usize, r1: usize| {
         debug_assert!(r1 * g.n <= len_c);
         unsafe { std::slice::from_raw_parts_mut((pc as *mut f32).add(r0 * g.n), (r1 - r0) * g.n) }

@@ -3,7 +3,8 @@
 //! forward, and five passes backward; fused, one pass each way (plus the per-sequence sums).
 
 use super::u;
-use crate::cpu::{sum, sum_sq_dev, vectorised};
+use super::layernorm::mean_rstd;
+use crate::cpu::vectorised;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::{Device, Tensor};
 
@@ -138,12 +139,11 @@ vectorised! {
 
 vectorised! {
     /// One sequence: rows of D values of x layer-normed (as layernorm.rs's rows, the same
-    /// operations in the same order) and stylised into rows of `out`.
+    /// operations in the same order, so the same values) and stylised into rows of `out`.
     fn normalised_forward_seq(x: &[f32], affine: Option<(&[f32], &[f32])>, eps: f32, scale: &[f32], shift: &[f32], out: &mut [f32]) {
         let d = scale.len().max(1);
         for (o, row) in out.chunks_mut(d).zip(x.chunks(d)) {
-            let mean = sum(row) / d as f32;
-            let rstd = 1.0 / (sum_sq_dev(row, mean) / d as f32 + eps).sqrt();
+            let (mean, rstd) = mean_rstd(row, eps);
             match affine {
                 Some((g, b)) => o.iter_mut().zip(row).zip(g.iter().zip(b)).zip(scale.iter().zip(shift)).for_each(|(((o, &v), (&g, &b)), (&a, &c))| *o = math::silu(((v - mean) * rstd * g + b) * a + c)),
                 None => o.iter_mut().zip(row).zip(scale.iter().zip(shift)).for_each(|((o, &v), (&a, &c))| *o = math::silu((v - mean) * rstd * a + c)),
