@@ -30,6 +30,8 @@ pub struct AdamW {
     acc: Tensor,
     /// Steps taken (the bias corrections use it).
     pub step: u64,
+    /// Each parameter's learning rate as a multiple of the one `update` is given (1 unless set).
+    lr_scale: Vec<f32>,
 }
 
 impl AdamW {
@@ -41,7 +43,14 @@ impl AdamW {
             v: params.iter().map(|p| dev.zeros(p.shape())).collect(),
             acc: dev.zeros(&[params.len() + 2]),
             step: 0,
+            lr_scale: vec![1.0; params.len()],
         }
+    }
+
+    /// Parameter `i` learns at `scale` times the rate of each update (a pretrained weight more
+    /// slowly than a new module beside it).
+    pub fn set_lr_scale(&mut self, i: usize, scale: f32) {
+        self.lr_scale[i] = scale;
     }
 
     /// One update with `grads[i]` for parameter i (None: no gradient, left unchanged).
@@ -57,7 +66,7 @@ impl AdamW {
         dev.clip_factor(&self.acc, n, self.cfg.max_grad_norm);
         self.step += 1;
         let t = self.step as i32;
-        let s = AdamStep {
+        let mut s = AdamStep {
             lr,
             beta1: self.cfg.beta1,
             beta2: self.cfg.beta2,
@@ -68,6 +77,7 @@ impl AdamW {
         };
         for (i, g) in grads.iter().enumerate() {
             if let Some(g) = g {
+                s.lr = lr * self.lr_scale[i];
                 dev.adamw_update(&self.params[i], &self.m[i], &self.v[i], g, &self.acc, n, &s);
             }
         }

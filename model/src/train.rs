@@ -97,6 +97,11 @@ pub struct TrainArgs {
     /// keeps its fresh initialisation. Another config, prediction target or normalisation is refused.
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// Learning rate of the tensors --init copied, as a multiple of --lr (the new motion
+    /// cross-attention keeps --lr): below 1 the pretrained weights stay nearer where they start
+    /// while the new module learns.
+    #[arg(long, default_value_t = 1.0)]
+    pub init_lr_scale: f32,
     /// Normalise with this interaction set's statistics (its norm.json) instead of --data's: a
     /// `solo` run on a single-person set takes them from the interaction set the twin will train
     /// on, so that its weights carry over in the same units.
@@ -362,13 +367,23 @@ pub struct Trainer {
     pub step: u64,
     /// `--state-weight` and `--velocity-weight`.
     pub weights: LossWeights,
+    /// For a run started from --init: the tensors it did not load (they learn at the full rate).
+    pub init_fresh: Option<Vec<String>>,
 }
 
 impl Trainer {
     pub fn new(model: Denoiser, seed: u64) -> Trainer {
         let dev = model.device().clone();
         let adam = AdamW::new(&dev, &model.params.tensors, AdamConfig { max_grad_norm: 0.5, ..Default::default() });
-        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, weights: DEFAULT_WEIGHTS }
+        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, weights: DEFAULT_WEIGHTS, init_fresh: None }
+    }
+
+    /// Every tensor but `fresh` (those --init did not load) learns at `scale` times the rate.
+    pub fn scale_loaded_lr(&mut self, fresh: Vec<String>, scale: f32) {
+        for (i, name) in self.model.params.names.iter().enumerate() {
+            self.adam.set_lr_scale(i, if fresh.contains(name) { 1.0 } else { scale });
+        }
+        self.init_fresh = Some(fresh);
     }
 
     /// One step on `set`; returns the loss before the update, or an error when it is not finite
@@ -428,7 +443,7 @@ pub fn model_metadata(model: &Denoiser, norm: &Norm, cond_drop: f32, step: u64) 
 }
 
 fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathBuf> {
-    let train_meta = Metadata::from([
+    let mut train_meta = Metadata::from([
         ("step".to_string(), tr.step.to_string()),
         ("seed".to_string(), tr.seed.to_string()),
         ("batch".to_string(), args.batch.to_string()),
@@ -438,6 +453,10 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
         ("velocity_weight".to_string(), args.velocity_weight.to_string()),
         ("data".to_string(), args.data.display().to_string()),
     ]);
+    if let Some(fresh) = &tr.init_fresh {
+        train_meta.insert("init_lr_scale".to_string(), args.init_lr_scale.to_string());
+        train_meta.insert("init_fresh".to_string(), fresh.join(","));
+    }
     save_with_moments(run, tr.step, &tr.model.params.named(), &tr.adam, &model_metadata(&tr.model, norm, args.cond_drop, tr.step)?, &train_meta)
 }
 
@@ -642,6 +661,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if !(args.lr > 0.0 && args.lr.is_finite()) {
         bail!("--lr {} must be a positive number", args.lr);
     }
+    if !(args.init_lr_scale > 0.0 && args.init_lr_scale.is_finite()) {
+        bail!("--init-lr-scale {} must be a positive number", args.init_lr_scale);
+    }
+    if args.init_lr_scale != 1.0 && args.init.is_none() && !args.resume {
+        bail!("--init-lr-scale {} applies to the tensors --init loads: pass --init", args.init_lr_scale);
+    }
     let has_ckpt = args.out.join(checkpoint::LATEST).is_file();
     if has_ckpt && !args.resume {
         bail!("{} already holds a run; pass --resume to continue it or choose another --out", args.out.display());
@@ -667,12 +692,21 @@ pub fn run(args: TrainArgs) -> Result<()> {
         if !done.fresh.is_empty() {
             println!("new, at their initialisation ({} tensors): {}", done.fresh.len(), grouped(&done.fresh).join(", "));
         }
+        if args.init_lr_scale != 1.0 {
+            println!("the loaded tensors learn at {} x --lr", args.init_lr_scale);
+        }
+        tr.scale_loaded_lr(done.fresh, args.init_lr_scale);
     }
     if args.resume {
         let (dir, meta) = restore(&mut tr, &args.out, &norm)?;
         println!("resumed from {} at step {}", dir.display(), tr.step);
         // The run stays exact only with the settings it was started with.
-        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone()), ("state-weight", args.state_weight.to_string()), ("velocity-weight", args.velocity_weight.to_string())] {
+        match meta.get("init_fresh") {
+            Some(fresh) => tr.scale_loaded_lr(fresh.split(',').filter(|n| !n.is_empty()).map(String::from).collect(), args.init_lr_scale),
+            None if args.init_lr_scale != 1.0 => bail!("--init-lr-scale: the run in {} was not started from --init", args.out.display()),
+            None => {}
+        }
+        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone()), ("state-weight", args.state_weight.to_string()), ("velocity-weight", args.velocity_weight.to_string()), ("init-lr-scale", args.init_lr_scale.to_string())] {
             match meta.get(&key.replace('-', "_")) {
                 Some(was) if *was != now => eprintln!("warning: --{key} {now} differs from the run's {was}; the continuation is not the same as an uninterrupted run"),
                 _ => {}

@@ -379,6 +379,43 @@ fn sample_args(ckpt: &std::path::Path, out: &std::path::Path) -> model::sample::
 }
 
 #[test]
+fn init_lr_scale_slows_the_loaded_tensors_and_survives_resume() {
+    let root = std::env::temp_dir().join(format!("duet-denoiser-init-lr-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let data = root.join("data");
+    model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
+    let source = root.join("no-cross");
+    model::train::run(model::train::TrainArgs { arch: "twin-no-cross".into(), ..train_args(&data, &source, 2) }).unwrap();
+    let scaled = |out: &std::path::Path, steps| model::train::TrainArgs { init: Some(source.clone()), init_lr_scale: 0.01, ..train_args(&data, out, steps) };
+    let run = root.join("run");
+    model::train::run(scaled(&run, 4)).unwrap();
+    // Resumed at step 2, the run takes the same steps 3 and 4 (the scale comes back with it).
+    let log = |dir: &std::path::Path| std::fs::read_to_string(dir.join("train-log.jsonl")).unwrap();
+    let again = root.join("again");
+    model::train::run(scaled(&again, 2)).unwrap();
+    model::train::run(model::train::TrainArgs { resume: true, init: None, ..scaled(&again, 4) }).unwrap();
+    assert_eq!(log(&again), log(&run), "the resumed run's loss curve differs");
+    // Steps 3 and 4 move a weight by about 2 lr at most (lr = 2e-4): a loaded one by a hundredth
+    // of that, one of the motion cross-attention (new, not in the source) by the full rate.
+    let weights = |dir: std::path::PathBuf| engine::checkpoint::read_safetensors(&dir.join("model.safetensors")).unwrap().tensors;
+    let (source_names, mid, end) = (weights(source.join("ckpt-2")), weights(again.join("ckpt-2")), weights(run.join("ckpt-4")));
+    let (mut loaded, mut fresh) = (0.0f32, 0.0f32);
+    for ((name, _, a), (_, _, b)) in mid.iter().zip(&end) {
+        let moved = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        if source_names.iter().any(|(n, _, _)| n == name) {
+            loaded = loaded.max(moved);
+        } else {
+            fresh = fresh.max(moved);
+        }
+    }
+    assert!(loaded > 0.0 && loaded < 1e-5, "a loaded tensor moved by {loaded} in 2 steps");
+    assert!(fresh > 1e-4, "the new tensors moved by at most {fresh} in 2 steps");
+    // Without --init the flag has nothing to apply to.
+    let err = model::train::run(model::train::TrainArgs { init: None, ..scaled(&root.join("bare"), 2) }).unwrap_err().to_string();
+    assert!(err.contains("--init-lr-scale") && err.contains("--init"), "{err}");
+}
+
+#[test]
 fn train_then_sample_end_to_end() {
     let root = std::env::temp_dir().join(format!("duet-denoiser-e2e-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);

@@ -132,6 +132,20 @@ fn gradient_clipping_bounds_the_update_norm(dev: &Device) {
 }
 test_device!(gradient_clipping_bounds_the_update_norm, gradient_clipping_bounds_the_update_norm_cpu, gradient_clipping_bounds_the_update_norm_gpu);
 
+fn lr_scale_slows_one_parameter(dev: &Device) {
+    // Adam's first step moves a weight by lr whatever the gradient's size: the scaled one by
+    // lr times its scale, the other by lr.
+    let (a, b) = (dev.tensor(&[2], &[0.0; 2]), dev.tensor(&[2], &[0.0; 2]));
+    let mut opt = AdamW::new(dev, &[a.clone(), b.clone()], AdamConfig::default());
+    opt.set_lr_scale(1, 0.25);
+    let g = || Some(dev.tensor(&[2], &[0.3, -0.2]));
+    opt.update(dev, &[g(), g()], 0.1);
+    let (va, vb) = (a.to_vec(), b.to_vec());
+    assert!((va[0] + 0.1).abs() < 1e-5 && (va[1] - 0.1).abs() < 1e-5, "{}: {va:?}", dev.describe());
+    assert!((vb[0] + 0.025).abs() < 1e-5 && (vb[1] - 0.025).abs() < 1e-5, "{}: {vb:?}", dev.describe());
+}
+test_device!(lr_scale_slows_one_parameter, lr_scale_slows_one_parameter_cpu, lr_scale_slows_one_parameter_gpu);
+
 #[test]
 fn lr_schedule_warms_up_and_decays() {
     use engine::optim::LrSchedule;
