@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The default model that `engine-cli sample` uses without --checkpoint: the twin, `small`,
 # initialised from the solo model pretrained on the single-person set (Table 1's twin+pretrained
-# row: better Accuracy, FID, MC and role accuracy than the twin from scratch), trained by duet on
+# row: better Accuracy, FID, MC and role accuracy than the twin from scratch) or, with
+# DUET_DEFAULT_FROM, from an earlier twin (how the shipped one was made: README "The default
+# model" has the command and why), trained by duet on
 # the default synthetic set with the PIT role labels and --cond-drop 0.1 (so that guidance works),
 # on the CPU backend (the faster one without a GPU). Every EVERY steps the
 # checkpoint is scored on the val split (never test) with DDIM 50, its pairs decoded to joints and
@@ -12,6 +14,12 @@
 # Several hours on 2 cores: it resumes where it stopped, so run it again after an interruption.
 #   DUET_DEFAULT_OUT   run folder (default runs/default)
 #   DUET_DEFAULT_MAX   most training steps (default 30000)
+#   DUET_DEFAULT_EVERY steps between evaluations (default 2000)
+#   DUET_DEFAULT_LR    Adam's learning rate (default 2e-4)
+#   DUET_DEFAULT_FROM  a twin model to retrain instead of starting from the solo model (an earlier
+#                      default whose motion is kept while its roles are relearnt with the current
+#                      labels; the shipped model was made so, weights/default/README.md), and
+#                      DUET_DEFAULT_FROM_NOTE what it is, for the model card
 # The role labels and the evaluators are the ones committed with the repo (weights/roles.json,
 # weights/evaluators/: made by the commands below on this data set, weights/evaluators/README.md)
 # where present, else the Table 1 run's (runs/table1); so is the pretrained solo model
@@ -24,7 +32,7 @@ CLI=${DUET_CLI:-target/release/engine-cli}
 [ -x "$CLI" ] || cargo build --release -q -p model --bin engine-cli
 OUT=${DUET_DEFAULT_OUT:-runs/default}
 MAX=${DUET_DEFAULT_MAX:-30000}
-EVERY=2000; PATIENCE=3; BATCH=32; SAMPLES=150
+EVERY=${DUET_DEFAULT_EVERY:-2000}; LR=${DUET_DEFAULT_LR:-2e-4}; PATIENCE=3; BATCH=32; SAMPLES=150
 DATA=data/synth; SYNTH=(--train 4000 --val 600 --test 600 --seed 1)
 if [ -f weights/roles.json ] && [ -d weights/evaluators ]; then
   ROLES=weights/roles.json; EVALS=weights/evaluators
@@ -55,7 +63,10 @@ done
 # The solo model reads the interaction set's statistics (--norm), so its weights carry over.
 # The committed solo model (weights/solo, made by these two commands and exported as F16) saves
 # the 40 minutes of pretraining; without it the solo model is trained here.
-if [ -f "$SOLO_WEIGHTS" ]; then
+if [ -n "${DUET_DEFAULT_FROM:-}" ]; then
+  INIT=$DUET_DEFAULT_FROM
+  START="the twin starts from \`$INIT\` (${DUET_DEFAULT_FROM_NOTE:-an earlier twin}), retrained with the labels above"
+elif [ -f "$SOLO_WEIGHTS" ]; then
   INIT=$SOLO_WEIGHTS
 else
   [ -f "$SOLO_DATA/manifest.json" ] || "$CLI" data synth-solo --out "$SOLO_DATA" "${SOLO[@]}"
@@ -63,6 +74,7 @@ else
     --val-every 0 --ckpt-every 500 --out "$SOLO_RUN" $(resume_flag "$SOLO_RUN")
   INIT=$SOLO_RUN
 fi
+: "${START:=a \`solo\` model, $SOLO_STEPS steps of batch $BATCH on the single-person set (\`engine-cli data synth-solo --out $SOLO_DATA ${SOLO[*]}\`, in the interaction set's units); the twin starts from its weights (\`train --init $INIT\`; Table 1's twin+pretrained row)}"
 touch "$OUT/pretrained"
 
 # One row per evaluation: step, Accuracy, FID, MC, role accuracy (val split, fractions).
@@ -70,12 +82,12 @@ figures() {
   python3 -c 'import json,sys; r=json.load(open(sys.argv[1]))["rows"][1]; print(sys.argv[2], *("%.4f" % r[k]["mean"] for k in ("accuracy","fid","mc","role_accuracy")), sep="\t")' "$1" "$2"
 }
 [ -f "$CURVE" ] || printf "step\taccuracy\tfid\tmc\trole_accuracy\n" > "$CURVE"
-echo "train-default: $CPU, $(nproc) cores; twin small from the solo model ($SOLO_STEPS steps), batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
+echo "train-default: $CPU, $(nproc) cores; twin small from $INIT, lr $LR, batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
 step=$EVERY
 while [ "$step" -le "$MAX" ]; do
   if ! grep -q "^$step	" "$CURVE"; then
     t0=$SECONDS
-    "$CLI" train --data "$DATA" --arch twin --config small --labels "$ROLES" --init "$INIT" --cond-drop 0.1 --steps "$step" \
+    "$CLI" train --data "$DATA" --arch twin --config small --labels "$ROLES" --init "$INIT" --lr "$LR" --cond-drop 0.1 --steps "$step" \
       --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/run" $(resume_flag "$OUT/run")
     echo "train to $step: $((SECONDS - t0)) s" >> "$OUT/times.txt"
     t0=$SECONDS
@@ -126,22 +138,20 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
 
 - Data: the default synthetic set (\`engine-cli data synth --out data/synth ${SYNTH[*]}\`, 26 classes),
   role pseudo-labels by PIT (\`engine-cli label\`, 5 annotated pairs per class).
-- Pretraining: a \`solo\` model, $SOLO_STEPS steps of batch $BATCH on the single-person set
-  (\`engine-cli data synth-solo --out $SOLO_DATA ${SOLO[*]}\`, in the interaction set's units);
-  the twin starts from its weights (\`train --init $INIT\`; Table 1's twin+pretrained row).
-- Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr 2e-4,
+- Start: $START.
+- Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr $LR,
   --cond-drop 0.1, state weight 1, velocity weight 10; $train_s s of training on $CPU ($(nproc) cores, CPU backend).
 - Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50; the last
   checkpoint that improved FID or MC before $PATIENCE evaluations without a gain (or $MAX steps$( [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there")).
 
 Val curve (fractions; FID on the recognition evaluator's features; generated pairs decoded to joints
-and encoded again, `eval --reencode`):
+and encoded again, \`eval --reencode\`):
 
 \`\`\`
 $(column -t "$CURVE")
 \`\`\`
 
-The chosen checkpoint in F32 and as stored (F16), val split, decoded (`--reencode`):
+The chosen checkpoint in F32 and as stored (F16), val split, decoded (\`--reencode\`):
 
 $(sed -n '1,/^$/p' "$OUT/final-val.md")
 

@@ -31,3 +31,26 @@ fn the_default_model_samples_smooth_well_placed_motion(dev: &Device) {
     }
 }
 test_device!(the_default_model_samples_smooth_well_placed_motion, the_default_model_samples_smooth_well_placed_motion_cpu, the_default_model_samples_smooth_well_placed_motion_gpu);
+
+#[test]
+fn the_default_model_swaps_roles_with_the_actor_person() {
+    // The test: push, kick and give something, seeds 0-9, the active sentence on person 1
+    // and then on person 2; the shipped role evaluator (trained on the data's true actor slots,
+    // not the generator) must find the named actor in at least 8 of 10 per class and direction.
+    let args = model::eval::role_swap::RoleSwapArgs {
+        checkpoint: None,
+        evaluator: None,
+        classes: vec!["push".into(), "kick".into(), "give something".into()],
+        seeds: 10,
+        frames: 60,
+        sampling: model::sample::GenerationArgs::ddim(50, 10),
+    };
+    let rates = model::eval::role_swap::swap_rates(&args).unwrap_or_else(|e| panic!("{e:#}"));
+    assert_eq!(rates.len(), 3);
+    for r in &rates {
+        eprintln!("{}: actor = 1 found in {}/10, actor = 2 in {}/10", r.class, r.found_as_1, r.found_as_2);
+    }
+    for r in &rates {
+        assert!(r.found_as_1 >= 8 && r.found_as_2 >= 8, "{}: the named actor acts in {}/10 (person 1) and {}/10 (person 2) seeds, fewer than 8", r.class, r.found_as_1, r.found_as_2);
+    }
+}
