@@ -54,6 +54,10 @@ pub fn cpu_model_name() -> String {
 
 /// Below this many output values an op runs on the calling thread alone.
 pub(crate) const MIN_CHUNK: usize = 1 << 14;
+/// The same for ops that spend about a nanosecond per value (layer norm's passes over each row,
+/// the exp of SiLU, GELU and softmax): sampling one interaction, the layer norms over [122, 128]
+/// ran single-threaded below [`MIN_CHUNK`].
+pub(crate) const MIN_CHUNK_SLOW: usize = 1 << 12;
 
 /// Runs `f(i)` for i in 0..parts on all cores.
 pub(crate) fn parallel(parts: usize, f: impl Fn(usize) + Sync) {
@@ -83,10 +87,11 @@ pub(crate) fn for_chunks3(a: &mut [f32], ca: usize, b: &mut [f32], cb: usize, c:
 }
 
 /// Runs `f(first_unit, chunk)` over `out` cut into chunks of whole units (rows of `unit`
-/// values), in parallel when there is enough work to pay for it.
-pub(crate) fn par_units(out: &mut [f32], unit: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+/// values), in parallel when there are more than `min_chunk` values ([`MIN_CHUNK`] or
+/// [`MIN_CHUNK_SLOW`]).
+pub(crate) fn par_units(out: &mut [f32], unit: usize, min_chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
     let unit = unit.max(1);
-    let units_per_chunk = MIN_CHUNK.div_ceil(unit).max(1);
+    let units_per_chunk = min_chunk.div_ceil(unit).max(1);
     if out.len() <= units_per_chunk * unit {
         f(0, out);
         return;
@@ -206,9 +211,9 @@ pub(crate) fn sum(a: &[f32]) -> f32 {
 
 /// [`par_units`] over two outputs cut at the same units: `a` in rows of `unit_a` values and `b`
 /// in rows of `unit_b` (e.g. normalised rows and their statistics).
-pub(crate) fn par_units2(a: &mut [f32], unit_a: usize, b: &mut [f32], unit_b: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) {
+pub(crate) fn par_units2(a: &mut [f32], unit_a: usize, b: &mut [f32], unit_b: usize, min_chunk: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) {
     let (unit_a, unit_b) = (unit_a.max(1), unit_b.max(1));
-    let units_per_chunk = MIN_CHUNK.div_ceil(unit_a).max(1);
+    let units_per_chunk = min_chunk.div_ceil(unit_a).max(1);
     if a.len() <= units_per_chunk * unit_a {
         f(0, a, b);
         return;

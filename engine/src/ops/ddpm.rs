@@ -156,7 +156,7 @@ impl Device {
                 // of both lengths, at most 4096 so that even one interaction splits over cores.
                 let common = gcd(per_row, per_group);
                 let cut = (1..=common.min(4096)).rev().find(|d| common.is_multiple_of(*d)).unwrap_or(1);
-                crate::cpu::par_units(&mut o, cut, |at, chunk| {
+                crate::cpu::par_units(&mut o, cut, crate::cpu::MIN_CHUNK, |at, chunk| {
                     let at = at * cut;
                     for (c, piece) in chunk.chunks_mut(cut).enumerate() {
                         let i = at + c * cut;

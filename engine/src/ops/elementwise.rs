@@ -95,7 +95,7 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let xs = x.cpu();
-                par_units(&mut y.cpu_mut(), 1, |at, ys| unary_rows(op, a, b, &xs[at..at + ys.len()], ys));
+                par_units(&mut y.cpu_mut(), 1, crate::cpu::MIN_CHUNK, |at, ys| unary_rows(op, a, b, &xs[at..at + ys.len()], ys));
             }
             Device::Gpu(g) => g.dispatch(&UNARY, &UnaryParams { op: op as u32, n: u(x.numel()), a, b }, &[x.buf(), y.buf()], groups_for(x.numel(), WG)),
         }
@@ -138,7 +138,7 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let (xs, ds) = (x.cpu(), dy.cpu());
-                par_units(&mut dx.cpu_mut(), 1, |at, o| unary_backward_rows(op, &xs[at..at + o.len()], &ds[at..at + o.len()], o));
+                par_units(&mut dx.cpu_mut(), 1, crate::cpu::MIN_CHUNK, |at, o| unary_backward_rows(op, &xs[at..at + o.len()], &ds[at..at + o.len()], o));
             }
             Device::Gpu(g) => g.dispatch(&UNARY_BACKWARD, &UnaryParams { op: op as u32, n: u(x.numel()), a: 0.0, b: 0.0 }, &[x.buf(), dy.buf(), dx.buf()], groups_for(x.numel(), WG)),
         }
@@ -211,7 +211,7 @@ impl Device {
             Device::Cpu(_) => {
                 let (xa, xb) = (a.cpu(), b.cpu());
                 let run = plan.dims[plan.dims.len() - 1].max(1);
-                par_units(&mut out.cpu_mut(), run, |r0, rows| binary_rows(op, &plan, &xa, &xb, r0, rows));
+                par_units(&mut out.cpu_mut(), run, crate::cpu::MIN_CHUNK, |r0, rows| binary_rows(op, &plan, &xa, &xb, r0, rows));
             }
             Device::Gpu(g) => {
                 let n = out.numel();

@@ -61,7 +61,7 @@ impl Device {
                 let gb = affine.map(|(g, b)| (g.cpu(), b.cpu()));
                 let (mut ys, mut st) = (y.cpu_mut(), stats.cpu_mut());
                 let gb = gb.as_ref().map(|(g, b)| (&g[..], &b[..]));
-                par_units2(&mut ys, width, &mut st, 2, |r0, out, pairs| layer_norm_rows(&xs[r0 * width..], gb, eps, out, pairs));
+                par_units2(&mut ys, width, &mut st, 2, crate::cpu::MIN_CHUNK_SLOW, |r0, out, pairs| layer_norm_rows(&xs[r0 * width..], gb, eps, out, pairs));
             }
             Device::Gpu(gpu) => {
                 let (g, b) = match affine {

@@ -320,7 +320,7 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
     let accumulate = bias.is_some() || residual.is_some();
     let fills_own_rows = matches!(plan.split, CpuSplit::Rows | CpuSplit::Batch);
     if accumulate && !fills_own_rows {
-        crate::cpu::par_units(c, g.n, |r0, rows| fill_rows(rows, bias, residual.map(|r| &r[r0 * g.n..r0 * g.n + rows.len()]), g.n));
+        crate::cpu::par_units(c, g.n, crate::cpu::MIN_CHUNK, |r0, rows| fill_rows(rows, bias, residual.map(|r| &r[r0 * g.n..r0 * g.n + rows.len()]), g.n));
     }
     // Pointers cross threads as addresses; the parts below touch disjoint pieces of C.
     let (pa, pb, pc, len_c) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize, c.len());
@@ -393,7 +393,7 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
     }
     // Parts that own no whole rows leave the activation to a pass of its own.
     if gelu && !fills_own_rows {
-        crate::cpu::par_units(c, g.n, |_, rows| gelu_rows(rows));
+        crate::cpu::par_units(c, g.n, crate::cpu::MIN_CHUNK_SLOW, |_, rows| gelu_rows(rows));
     }
 }
 

@@ -58,7 +58,7 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let (ys, sc, sh) = (y.cpu(), scale.cpu(), shift.cpu());
-                crate::cpu::par_units(&mut out.cpu_mut(), l * d, |s0, o| {
+                crate::cpu::par_units(&mut out.cpu_mut(), l * d, crate::cpu::MIN_CHUNK_SLOW, |s0, o| {
                     for (k, seq) in o.chunks_mut((l * d).max(1)).enumerate() {
                         let s = s0 + k;
                         forward_seq(&ys[s * l * d..], &sc[s * d..(s + 1) * d], &sh[s * d..(s + 1) * d], seq);
@@ -90,7 +90,7 @@ impl Device {
         let (xs, sc, sh) = (x.cpu(), scale.cpu(), shift.cpu());
         let gb = affine.map(|(g, b)| (g.cpu(), b.cpu()));
         let gb = gb.as_ref().map(|(g, b)| (&g[..], &b[..]));
-        crate::cpu::par_units(&mut out.cpu_mut(), l * d, |s0, o| {
+        crate::cpu::par_units(&mut out.cpu_mut(), l * d, crate::cpu::MIN_CHUNK_SLOW, |s0, o| {
             for (k, seq) in o.chunks_mut((l * d).max(1)).enumerate() {
                 let s = s0 + k;
                 normalised_forward_seq(&xs[s * l * d..(s + 1) * l * d], gb, eps, &sc[s * d..(s + 1) * d], &sh[s * d..(s + 1) * d], seq);

@@ -124,7 +124,7 @@ impl Device {
                 let s = seeds.cpu();
                 let mut o = out.cpu_mut();
                 // Chunks of elements, each cut where a row ends.
-                crate::cpu::par_units(&mut o, 1, |at, chunk| {
+                crate::cpu::par_units(&mut o, 1, crate::cpu::MIN_CHUNK, |at, chunk| {
                     let (mut i, mut rest) = (at, chunk);
                     while !rest.is_empty() {
                         let (r, c) = (i / per_row, i % per_row);

@@ -73,7 +73,7 @@ impl Device {
                 let xs = logits.cpu();
                 let ls = labels_host.expect("GPU ids were passed to a CPU op");
                 let (mut ps, mut lo) = (probs.cpu_mut(), loss.cpu_mut());
-                par_units2(&mut ps, classes, &mut lo, 1, |r0, p, l| softmax_rows(&xs[r0 * classes..], classes, Some((&ls[r0..], l)), p));
+                par_units2(&mut ps, classes, &mut lo, 1, crate::cpu::MIN_CHUNK_SLOW, |r0, p, l| softmax_rows(&xs[r0 * classes..], classes, Some((&ls[r0..], l)), p));
             }
             Device::Gpu(g) => g.dispatch(
                 &CROSS_ENTROPY,
@@ -94,7 +94,7 @@ impl Device {
         match self {
             Device::Cpu(_) => {
                 let xs = logits.cpu();
-                par_units(&mut probs.cpu_mut(), classes, |r0, p| softmax_rows(&xs[r0 * classes..], classes, None, p));
+                par_units(&mut probs.cpu_mut(), classes, crate::cpu::MIN_CHUNK_SLOW, |r0, p| softmax_rows(&xs[r0 * classes..], classes, None, p));
             }
             Device::Gpu(g) => {
                 // The loss binding is written only with labels; it still needs a buffer of its
@@ -123,7 +123,7 @@ impl Device {
             Device::Cpu(_) => {
                 let (ps, gs) = (probs.cpu(), g.cpu());
                 let ls = labels_host.expect("GPU ids were passed to a CPU op");
-                par_units(&mut dx.cpu_mut(), classes, |r0, o| {
+                par_units(&mut dx.cpu_mut(), classes, crate::cpu::MIN_CHUNK_SLOW, |r0, o| {
                     for (r, row) in o.chunks_mut(classes.max(1)).enumerate() {
                         let n = r0 + r;
                         let p = &ps[n * classes..(n + 1) * classes];
