@@ -9,8 +9,11 @@
 # checkpoint is scored on the val split (never test) with DDIM 50, its pairs decoded to joints and
 # encoded again (`eval --reencode`: the motion the joints and BVH show; on raw features MC rewards
 # an early model's inconsistent channels, README "How strict MC is"); training stops after
-# PATIENCE evaluations in a row that improve neither FID nor MC, or at MAX steps. The chosen checkpoint
-# (the last that improved either) is exported as F16 to weights/default/ with a model card.
+# PATIENCE evaluations in a row that improve neither FID nor MC, or at MAX steps. One run of 150
+# items is noisy (FID moved by 6 between seeds of one checkpoint), so the checkpoints with the best
+# FID and the best MC on the curve are scored again over RESCORE runs and the one with the higher MC
+# is chosen unless its FID is worse beyond both 95% intervals; it is exported as F16 to
+# weights/default/ with a model card.
 # Several hours on 2 cores: it resumes where it stopped, so run it again after an interruption.
 #   DUET_DEFAULT_OUT   run folder (default runs/default)
 #   DUET_DEFAULT_MAX   most training steps (default 30000)
@@ -32,7 +35,7 @@ CLI=${DUET_CLI:-target/release/engine-cli}
 [ -x "$CLI" ] || cargo build --release -q -p model --bin engine-cli
 OUT=${DUET_DEFAULT_OUT:-runs/default}
 MAX=${DUET_DEFAULT_MAX:-30000}
-EVERY=${DUET_DEFAULT_EVERY:-2000}; LR=${DUET_DEFAULT_LR:-2e-4}; PATIENCE=3; BATCH=32; SAMPLES=150
+EVERY=${DUET_DEFAULT_EVERY:-2000}; LR=${DUET_DEFAULT_LR:-2e-4}; PATIENCE=3; RESCORE=4; BATCH=32; SAMPLES=150
 DATA=data/synth; SYNTH=(--train 4000 --val 600 --test 600 --seed 1)
 if [ -f weights/roles.json ] && [ -d weights/evaluators ]; then
   ROLES=weights/roles.json; EVALS=weights/evaluators
@@ -100,22 +103,42 @@ while [ "$step" -le "$MAX" ]; do
   verdict=$(python3 - "$CURVE" "$PATIENCE" <<'EOF'
 import sys
 rows = [l.split("\t") for l in open(sys.argv[1]).read().split("\n")[1:] if l]
-best_fid, best_mc, chosen, since = float("inf"), -1.0, None, 0
+best_fid, best_mc, since = float("inf"), -1.0, 0
 for r in rows:
     fid, mc = float(r[2]), float(r[3])
-    if fid < best_fid or mc > best_mc:
-        chosen, since = r[0], 0
-    else:
-        since += 1
+    since = 0 if fid < best_fid or mc > best_mc else since + 1
     best_fid, best_mc = min(best_fid, fid), max(best_mc, mc)
-print(chosen, "stop" if since >= int(sys.argv[2]) else "go")
+print("stop" if since >= int(sys.argv[2]) else "go")
 EOF
 )
-  chosen=${verdict% *}
-  [ "${verdict#* }" = stop ] && { echo "train-default: $PATIENCE evaluations without a gain; stopping at $step"; break; }
+  [ "$verdict" = stop ] && { echo "train-default: $PATIENCE evaluations without a gain; stopping at $step"; STOPPED=1; break; }
   step=$((step + EVERY))
 done
 column -t "$CURVE"
+
+# The best-FID and the best-MC checkpoint of the curve, scored again over RESCORE runs.
+read -r by_fid by_mc < <(python3 -c '
+import sys
+rows = [l.split("\t") for l in open(sys.argv[1]).read().split("\n")[1:] if l]
+print(min(rows, key=lambda r: float(r[2]))[0], max(rows, key=lambda r: float(r[3]))[0])' "$CURVE")
+if [ "$by_fid" = "$by_mc" ]; then
+  chosen=$by_fid; CHOICE="step $chosen had both the best FID and the best MC of the curve"
+else
+  RESCORED="$OUT/evals/rescore-$by_fid-$by_mc"
+  [ -f "$RESCORED.json" ] || "$CLI" eval --data "$DATA" --split val --evaluators "$EVALS" --checkpoint "$OUT/run/ckpt-$by_fid" \
+    --checkpoint "$OUT/run/ckpt-$by_mc" --runs "$RESCORE" --samples "$SAMPLES" --sampler ddim --steps 50 --reencode --out "$RESCORED" > /dev/null
+  read -r chosen CHOICE < <(python3 -c '
+import json, sys
+f, m = json.load(open(sys.argv[1]))["rows"][1:3]
+fid_worse = m["fid"]["mean"] - f["fid"]["mean"] > m["fid"]["half_width"] + f["fid"]["half_width"]
+higher_mc = m["mc"]["mean"] > f["mc"]["mean"]
+step = sys.argv[3] if higher_mc and not fid_worse else sys.argv[2]
+figs = lambda r: "FID %.2f ± %.2f, MC %.1f ± %.1f%%" % (r["fid"]["mean"], r["fid"]["half_width"], 100 * r["mc"]["mean"], 100 * r["mc"]["half_width"])
+print(step, "over %d runs, step %s (the best FID of the curve): %s; step %s (the best MC): %s" % (len(f["runs"]), sys.argv[2], figs(f), sys.argv[3], figs(m)))
+' "$RESCORED.json" "$by_fid" "$by_mc")
+fi
+[ -n "${chosen:-}" ] || { echo "train-default: no checkpoint chosen from $CURVE" >&2; exit 1; }
+echo "train-default: chose step $chosen ($CHOICE)"
 
 # The chosen checkpoint as F16, scored again on val beside its F32 self; the role evaluator
 # ships beside it (`role-swap` and the tests judge the roles with it).
@@ -141,8 +164,10 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
 - Start: $START.
 - Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr $LR,
   --cond-drop 0.1, state weight 1, velocity weight 10; $train_s s of training on $CPU ($(nproc) cores, CPU backend).
-- Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50; the last
-  checkpoint that improved FID or MC before $PATIENCE evaluations without a gain (or $MAX steps$( [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there")).
+- Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50, until
+  $PATIENCE evaluations in a row improved neither FID nor MC (or $MAX steps$( [ -z "${STOPPED:-}" ] && [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there"));
+  then the checkpoints with the curve's best FID and best MC scored again over $RESCORE runs, the one with
+  the higher MC kept unless its FID is worse beyond both 95% intervals: $CHOICE.
 
 Val curve (fractions; FID on the recognition evaluator's features; generated pairs decoded to joints
 and encoded again, \`eval --reencode\`):
