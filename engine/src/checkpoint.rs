@@ -43,7 +43,20 @@ pub fn write_host(path: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)], metad
         .map(|((n, s, _), b)| Ok((n.clone(), safetensors::tensor::TensorView::new(dtype, s.clone(), b).map_err(|e| file_err(path, format!("tensor {n}: {e}")))?)))
         .collect::<Result<Vec<_>, Error>>()?;
     let bytes = safetensors::serialize(views, Some(metadata.clone())).map_err(|e| file_err(path, e))?;
-    write_atomic(path, &bytes)
+    write_atomic(path, &with_sorted_header(&bytes))
+}
+
+/// A safetensors file with its JSON header's keys in sorted order: `safetensors::serialize`
+/// writes the metadata in the map's hash order, which changes from one process to the next, so
+/// the same model exported twice gave two different files.
+fn with_sorted_header(file: &[u8]) -> Vec<u8> {
+    let n = u64::from_le_bytes(file[..8].try_into().expect("an 8-byte header length")) as usize;
+    // serde_json's objects are sorted maps.
+    let header: serde_json::Value = serde_json::from_slice(&file[8..8 + n]).expect("safetensors writes a JSON header");
+    let mut json = serde_json::to_vec(&header).expect("a JSON value serialises");
+    // The data stays 8-byte aligned, the header padded with spaces as safetensors pads it.
+    json.resize(json.len().next_multiple_of(8), b' ');
+    [&(json.len() as u64).to_le_bytes()[..], &json, &file[8 + n..]].concat()
 }
 
 /// Writes to `path.tmp`, syncs, then renames over `path`.
@@ -254,6 +267,34 @@ mod tests {
         let paths = resolve_checkpoint(run).unwrap_or_else(|e| panic!("no checkpoint resolves: {e}"));
         read_safetensors(&paths.train).unwrap();
         read_safetensors(&paths.model).unwrap().metadata["tag"].clone()
+    }
+
+    #[test]
+    fn the_same_tensors_and_metadata_give_the_same_bytes() {
+        let dir = std::env::temp_dir();
+        let tensors = vec![("b.weight".to_string(), vec![2], vec![1.5f32, -2.0]), ("a.bias".to_string(), vec![1], vec![0.25f32])];
+        let entries: Vec<(String, String)> = (0..16).map(|i| (format!("key{i}"), format!("value \"{i}\""))).collect();
+        let mut files = Vec::new();
+        for k in 0..2 {
+            // A map built anew (its own hash seed), its entries inserted in another order.
+            let mut meta = Metadata::new();
+            for i in 0..16 {
+                let (key, value) = &entries[if k == 0 { i } else { 15 - i }];
+                meta.insert(key.clone(), value.clone());
+            }
+            let path = dir.join(format!("duet-sorted-{}-{k}.safetensors", std::process::id()));
+            write_host(&path, &tensors, &meta, false).unwrap();
+            files.push((std::fs::read(&path).unwrap(), read_safetensors(&path).unwrap()));
+            std::fs::remove_file(&path).unwrap();
+        }
+        assert!(files[0].0 == files[1].0, "two writes of the same model differ");
+        let back = &files[0].1;
+        assert_eq!(back.metadata, entries.iter().cloned().collect::<Metadata>());
+        let mut got = back.tensors.clone();
+        got.sort_by(|a, b| a.0.cmp(&b.0));
+        let mut want = tensors.clone();
+        want.sort_by(|a, b| a.0.cmp(&b.0));
+        assert_eq!(got, want);
     }
 
     #[test]
