@@ -34,6 +34,10 @@ pub struct QualityArgs {
     /// repeat, each time with fresh noise.
     #[arg(long, default_value_t = 100)]
     pub samples: usize,
+    /// Only these classes of the data set, comma-separated (default: all): their test items are
+    /// generated and measured, and the test split's figures are over them too.
+    #[arg(long, value_delimiter = ',')]
+    pub classes: Vec<String>,
     #[command(flatten)]
     pub sampling: GenerationArgs,
     /// Print JSON instead of a table.
@@ -196,6 +200,25 @@ impl PlacementGaps {
     }
 }
 
+/// The ids of the classes `--classes` names (a name, or one of its '/'-separated parts, e.g.
+/// "punch" of "punch/slap"), or None for all classes.
+fn class_ids(manifest: &dataset::Manifest, names: &[String]) -> Result<Option<Vec<usize>>> {
+    if names.is_empty() {
+        return Ok(None);
+    }
+    let ids = names
+        .iter()
+        .map(|name| {
+            let name = name.trim();
+            match manifest.classes.iter().find(|c| c.name == name || c.name.split('/').any(|n| n == name)) {
+                Some(c) => Ok(c.id),
+                None => bail!("--classes: no class '{name}'; this data set's are {}", manifest.classes.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", ")),
+            }
+        })
+        .collect::<Result<_>>()?;
+    Ok(Some(ids))
+}
+
 /// `count` items spread over the classes: round robin over the classes in manifest order, a
 /// class's items repeating once all of them are taken.
 fn pick<T: Clone>(by_class: &BTreeMap<usize, Vec<T>>, count: usize) -> Vec<T> {
@@ -236,9 +259,10 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
     let dev = Device::open(backend)?;
     let (model, norm, _) = sample::load_pair_model(&dev, &args.checkpoint)?;
     let manifest = dataset::read_manifest(&args.data)?;
-    let test: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test").collect();
+    let wanted_classes = class_ids(&manifest, &args.classes).map_err(|e| anyhow::anyhow!("{}: {e}", args.data.display()))?;
+    let test: Vec<_> = manifest.samples.iter().filter(|e| e.split == "test" && wanted_classes.as_ref().is_none_or(|w| w.contains(&e.class_id))).collect();
     if test.is_empty() {
-        bail!("{}: the data set has no test samples", args.data.display());
+        bail!("{}: the data set has no test samples{}", args.data.display(), if args.classes.is_empty() { "" } else { " of those classes" });
     }
     let mut by_class: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
     for (i, e) in test.iter().enumerate() {
@@ -339,6 +363,17 @@ fn print_table(r: &Report) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn classes_are_named_whole_or_by_a_part_and_unknown_ones_are_listed() {
+        let m = dataset::Manifest::new("synthetic", Some(1), 20.0, String::new(), vec![]);
+        assert_eq!(class_ids(&m, &[]).unwrap(), None);
+        let id = |name: &str| m.classes.iter().find(|c| c.name == name).unwrap().id;
+        let got = class_ids(&m, &["follow".into(), " slap".into()]).unwrap();
+        assert_eq!(got, Some(vec![id("follow"), id("punch/slap")]));
+        let err = class_ids(&m, &["dance".into()]).unwrap_err().to_string();
+        assert!(err.contains("'dance'") && err.contains("exchange things"), "{err}");
+    }
 
     #[test]
     fn pick_goes_round_the_classes_and_repeats_their_items() {
