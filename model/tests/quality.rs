@@ -66,7 +66,7 @@ fn quality_runs_on_a_trained_model_and_reports_every_class_it_sampled() {
     synth::write_dataset(&data, &synth::SynthConfig { counts: [6, 1, 30], seed: 4 }, false).unwrap();
     let run = root.join("run");
     model::train::run(model::train::TrainArgs { config: "tiny".into(), steps: 2, batch: 2, val_every: 0, ckpt_every: 2, ..model::train::TrainArgs::with_defaults(&data, &run) }).unwrap();
-    let args = QualityArgs { checkpoint: run.clone(), data: data.clone(), samples: 8, sampling: GenerationArgs::ddim(4, 3), json: true };
+    let args = QualityArgs { checkpoint: run.clone(), data: data.clone(), samples: 8, classes: vec![], sampling: GenerationArgs::ddim(4, 3), json: true };
     let r = model::quality::report(&args).unwrap();
     assert_eq!(r.overall.generated.count, 8);
     assert_eq!(r.overall.data.count, 30, "the data's figures cover the whole test split");
@@ -79,6 +79,15 @@ fn quality_runs_on_a_trained_model_and_reports_every_class_it_sampled() {
     // Real motion (the train split's items of the class) scores a placement gap of its own.
     let real = r.placement_of_real_motion;
     assert!(real.worst_distance_gap > 0.0 && real.worst_distance_gap < 3.0 && real.mean_facing_gap.is_finite(), "{real:?}");
+
+    // --classes: only those classes' items, generated and in the data's figures.
+    let two: Vec<String> = r.classes[..2].iter().map(|c| c.class.clone()).collect();
+    let some = model::quality::report(&QualityArgs { samples: 4, classes: two.clone(), ..args.clone() }).unwrap();
+    assert_eq!(some.classes.iter().map(|c| c.class.clone()).collect::<Vec<_>>(), two);
+    assert_eq!(some.overall.generated.count, 4);
+    assert_eq!(some.overall.data.count, some.classes.iter().map(|c| c.data.count).sum::<usize>(), "the data's figures cover those classes only");
+    let err = model::quality::report(&QualityArgs { classes: vec!["dancing".into()], ..args.clone() }).unwrap_err().to_string();
+    assert!(err.contains("'dancing'"), "{err}");
 
     // More samples than test items: the items repeat, each class as often as the round robin says.
     let more = model::quality::report(&QualityArgs { samples: 70, ..args }).unwrap();
