@@ -48,11 +48,15 @@ pub fn write_host(path: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)], metad
 
 /// A safetensors file with its JSON header's keys in sorted order: `safetensors::serialize`
 /// writes the metadata in the map's hash order, which changes from one process to the next, so
-/// the same model exported twice gave two different files.
+/// the same model exported twice gave two different files. A header that is not JSON is kept as
+/// written: safetensors 0.8 writes `{},"__metadata__":{}}` for a file without tensors (an
+/// optimizer state with none), which has nothing to sort.
 fn with_sorted_header(file: &[u8]) -> Vec<u8> {
     let n = u64::from_le_bytes(file[..8].try_into().expect("an 8-byte header length")) as usize;
     // serde_json's objects are sorted maps.
-    let header: serde_json::Value = serde_json::from_slice(&file[8..8 + n]).expect("safetensors writes a JSON header");
+    let Ok(header) = serde_json::from_slice::<serde_json::Value>(&file[8..8 + n]) else {
+        return file.to_vec();
+    };
     let mut json = serde_json::to_vec(&header).expect("a JSON value serialises");
     // The data stays 8-byte aligned, the header padded with spaces as safetensors pads it.
     json.resize(json.len().next_multiple_of(8), b' ');
