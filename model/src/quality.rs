@@ -210,7 +210,7 @@ fn class_ids(manifest: &dataset::Manifest, names: &[String]) -> Result<Option<Ve
         .iter()
         .map(|name| {
             let name = name.trim();
-            match manifest.classes.iter().find(|c| c.name == name || c.name.split('/').any(|n| n == name)) {
+            match manifest.classes.iter().find(|c| crate::motion::classes::names_class(name, &c.name)) {
                 Some(c) => Ok(c.id),
                 None => bail!("--classes: no class '{name}'; this data set's are {}", manifest.classes.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", ")),
             }

@@ -55,7 +55,7 @@ pub fn swap_rates(args: &RoleSwapArgs) -> Result<Vec<ClassSwap>> {
     } else {
         args.classes
             .iter()
-            .map(|name| match CLASSES.iter().position(|c| c.name == name.as_str() || c.name.split('/').any(|n| n == name.as_str())) {
+            .map(|name| match CLASSES.iter().position(|c| crate::motion::classes::names_class(name, c.name)) {
                 Some(c) if !CLASSES[c].symmetric => Ok(c),
                 Some(_) => bail!("--classes: '{name}' is symmetric: both persons do the same, there is no actor"),
                 None => bail!("--classes: no class '{name}'; the asymmetric ones are {}", CLASSES.iter().filter(|c| !c.symmetric).map(|c| c.name).collect::<Vec<_>>().join(", ")),

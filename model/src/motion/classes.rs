@@ -51,6 +51,12 @@ pub const CLASSES: [ClassInfo; NUM_CLASSES] = [
     sym(120, "rock-paper-scissors", "two people play rock-paper-scissors"),
 ];
 
+/// Whether a flag's `name` names the class `class_name`: the whole name or one of its
+/// '/'-separated parts ("punch" or "slap" for "punch/slap").
+pub fn names_class(name: &str, class_name: &str) -> bool {
+    class_name == name || class_name.split('/').any(|part| part == name)
+}
+
 /// Class id of an NTU action number, if it is one of the 26.
 pub fn class_of_ntu_action(action: u32) -> Option<usize> {
     CLASSES.iter().position(|c| c.ntu_action == action)
