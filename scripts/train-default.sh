@@ -23,6 +23,9 @@
 #                      default whose motion is kept while its roles are relearnt with the current
 #                      labels; the shipped model was made so, weights/default/README.md), and
 #                      DUET_DEFAULT_FROM_NOTE what it is, for the model card
+#   DUET_DEFAULT_INIT_LR_SCALE  learning rate of the tensors --init loads, times LR (default 1)
+#   DUET_DEFAULT_PERSON  1: the twins get a person embedding (`train --person-embedding`; the
+#                      shipped model has one, README "Motion quality" says why)
 # The role labels and the evaluators are the ones committed with the repo (weights/roles.json,
 # weights/evaluators/: made by the commands below on this data set, weights/evaluators/README.md)
 # where present, else the Table 1 run's (runs/table1); so is the pretrained solo model
@@ -35,7 +38,7 @@ CLI=${DUET_CLI:-target/release/engine-cli}
 [ -x "$CLI" ] || cargo build --release -q -p model --bin engine-cli
 OUT=${DUET_DEFAULT_OUT:-runs/default}
 MAX=${DUET_DEFAULT_MAX:-30000}
-EVERY=${DUET_DEFAULT_EVERY:-2000}; LR=${DUET_DEFAULT_LR:-2e-4}; PATIENCE=3; RESCORE=4; BATCH=32; SAMPLES=150
+EVERY=${DUET_DEFAULT_EVERY:-2000}; LR=${DUET_DEFAULT_LR:-2e-4}; INIT_LR_SCALE=${DUET_DEFAULT_INIT_LR_SCALE:-1}; PATIENCE=3; RESCORE=4; BATCH=32; SAMPLES=150
 DATA=data/synth; SYNTH=(--train 4000 --val 600 --test 600 --seed 1)
 if [ -f weights/roles.json ] && [ -d weights/evaluators ]; then
   ROLES=weights/roles.json; EVALS=weights/evaluators
@@ -55,6 +58,7 @@ mkdir -p "$OUT/evals"
 CURVE="$OUT/curve-decoded.tsv"
 CPU=$( (lscpu 2>/dev/null || true) | sed -n "s/^Model name:[[:space:]]*//p" | head -1)
 resume_flag() { [ -f "$1/latest" ] && echo --resume || true; }
+PERSON=(); [ "${DUET_DEFAULT_PERSON:-0}" = 1 ] && PERSON=(--person-embedding)
 
 [ -f "$DATA/manifest.json" ] || "$CLI" data synth --out "$DATA" "${SYNTH[@]}"
 grep -q '"pair_frame": true' "$DATA/norm.json" || "$CLI" data normalize --data "$DATA"
@@ -85,13 +89,13 @@ figures() {
   python3 -c 'import json,sys; r=json.load(open(sys.argv[1]))["rows"][1]; print(sys.argv[2], *("%.4f" % r[k]["mean"] for k in ("accuracy","fid","mc","role_accuracy")), sep="\t")' "$1" "$2"
 }
 [ -f "$CURVE" ] || printf "step\taccuracy\tfid\tmc\trole_accuracy\n" > "$CURVE"
-echo "train-default: $CPU, $(nproc) cores; twin small from $INIT, lr $LR, batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
+echo "train-default: $CPU, $(nproc) cores; twin small from $INIT, lr $LR (the loaded tensors x $INIT_LR_SCALE)${PERSON:+, person embedding}, batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
 step=$EVERY
 while [ "$step" -le "$MAX" ]; do
   if ! grep -q "^$step	" "$CURVE"; then
     t0=$SECONDS
-    "$CLI" train --data "$DATA" --arch twin --config small --labels "$ROLES" --init "$INIT" --lr "$LR" --cond-drop 0.1 --steps "$step" \
-      --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/run" $(resume_flag "$OUT/run")
+    "$CLI" train --data "$DATA" --arch twin --config small --labels "$ROLES" --init "$INIT" --lr "$LR" --init-lr-scale "$INIT_LR_SCALE" \
+      "${PERSON[@]}" --cond-drop 0.1 --steps "$step" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/run" $(resume_flag "$OUT/run")
     echo "train to $step: $((SECONDS - t0)) s" >> "$OUT/times.txt"
     t0=$SECONDS
     "$CLI" eval --data "$DATA" --split val --evaluators "$EVALS" --checkpoint "$OUT/run/ckpt-$step" --runs 1 \
@@ -162,8 +166,8 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
 - Data: the default synthetic set (\`engine-cli data synth --out data/synth ${SYNTH[*]}\`, 26 classes),
   role pseudo-labels by PIT (\`engine-cli label\`, 5 annotated pairs per class).
 - Start: $START.
-- Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr $LR,
-  --cond-drop 0.1, state weight 1, velocity weight 10; $train_s s of training on $CPU ($(nproc) cores, CPU backend).
+- Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr $LR$( [ "$INIT_LR_SCALE" != 1 ] && echo " ($INIT_LR_SCALE x that for the tensors --init loaded)"),
+  --cond-drop 0.1, state weight 1, velocity weight 10$( [ ${#PERSON[@]} -gt 0 ] && echo ", a person embedding (\`--person-embedding\`)"); $train_s s of training on $CPU ($(nproc) cores, CPU backend).
 - Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50, until
   $PATIENCE evaluations in a row improved neither FID nor MC (or $MAX steps$( [ -z "${STOPPED:-}" ] && [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there"));
   then the checkpoints with the curve's best FID and best MC scored again over $RESCORE runs, the one with

@@ -107,6 +107,10 @@ pub struct TrainArgs {
     /// on, so that its weights carry over in the same units.
     #[arg(long)]
     pub norm: Option<PathBuf>,
+    /// Give the twins (`twin`, `twin-no-cross`) a learned embedding of their person index, which
+    /// starts at zero (so an --init model without one starts unchanged).
+    #[arg(long)]
+    pub person_embedding: bool,
 }
 
 impl TrainArgs {
@@ -500,8 +504,11 @@ pub struct Initialised {
 
 /// The only parameters a model may have that its `--init` source lacks: the motion
 /// cross-attention, the one module the twin adds to the single-person block (its output layer
-/// starts at zero, so the twin at step 0 is the source applied to each person).
-const NEW_IN_TWIN: &str = ".motion_cross_attn.";
+/// starts at zero, so the twin at step 0 is the source applied to each person), and the person
+/// embedding (it starts at zero too).
+fn new_at_init(name: &str, model: &Denoiser) -> bool {
+    name.contains(".motion_cross_attn.") || (name == "person" && model.cfg.person_embedding)
+}
 
 /// Copies the tensors of `path`'s checkpoint (a run, a ckpt folder, or a bare weight file) into
 /// `model` by name. Refused, with the first mismatch named: another config (width, depth, ...) or
@@ -519,7 +526,9 @@ pub fn init_from(model: &Denoiser, path: &Path, norm: Option<&Norm>) -> Result<I
         if cfg.target != model.cfg.target {
             bail!("--init {name}: that model predicts {:?}, this one {:?}", cfg.target, model.cfg.target);
         }
-        if let Some((field, theirs, ours)) = first_difference(&cfg, &model.cfg) {
+        // A person embedding may be added (it starts at zero).
+        let ours_but_theirs_embedding = Config { person_embedding: cfg.person_embedding, ..model.cfg.clone() };
+        if let Some((field, theirs, ours)) = first_difference(&cfg, &ours_but_theirs_embedding) {
             bail!("--init {name}: a {arch} model of config {} whose {field} is {theirs}; this model's ({}) is {ours}", cfg.name, model.cfg.name);
         }
         let theirs: Option<Norm> = file.metadata.get("norm").and_then(|s| serde_json::from_str(s).ok());
@@ -536,7 +545,7 @@ pub fn init_from(model: &Denoiser, path: &Path, norm: Option<&Norm>) -> Result<I
         bail!("--init {name}: tensor {n} is not part of this {} {} model (another architecture or depth?)", model.arch, model.cfg.name);
     }
     let fresh: Vec<String> = ours.iter().map(|(n, _)| n.clone()).filter(|n| file.tensors.iter().all(|(f, _, _)| f != n)).collect();
-    if let Some(n) = fresh.iter().find(|n| !n.contains(NEW_IN_TWIN)) {
+    if let Some(n) = fresh.iter().find(|n| !new_at_init(n, model)) {
         bail!("--init {name}: this model's tensor {n} is missing from it (another depth or architecture?)");
     }
     if fresh.len() == ours.len() {
@@ -572,6 +581,10 @@ fn restore(tr: &mut Trainer, run: &Path, norm: &Norm) -> Result<(PathBuf, Metada
     let mf = checkpoint::read_safetensors(&paths.model)?;
     check_format(&mf.metadata, &paths.model.display().to_string()).context("--resume")?;
     let (cfg, arch) = Denoiser::check_meta(&mf.metadata).with_context(|| paths.model.display().to_string())?;
+    if cfg.person_embedding != tr.model.cfg.person_embedding && arch == tr.model.arch && cfg.name == tr.model.cfg.name {
+        let (how, fix) = if cfg.person_embedding { ("with", "pass") } else { ("without", "leave out") };
+        bail!("--resume: {} was trained {how} a person embedding: {fix} --person-embedding", paths.model.display());
+    }
     if cfg != tr.model.cfg || arch != tr.model.arch {
         bail!("--resume: {} is a {} {} model predicting {:?}, but --arch {} --config {} (predicting {:?}) was given", paths.model.display(), arch, cfg.name, cfg.target, tr.model.arch, tr.model.cfg.name, tr.model.cfg.target);
     }
@@ -645,8 +658,14 @@ pub fn load_data(data: &Path, norm_from: Option<&Path>, arch: Arch, cfg: &Config
 
 pub fn run(args: TrainArgs) -> Result<()> {
     let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
-    let cfg = Config::named(&args.config)?;
+    let mut cfg = Config::named(&args.config)?;
     let arch: Arch = args.arch.parse()?;
+    if args.person_embedding {
+        if !matches!(arch, Arch::Twin | Arch::TwinNoCross) {
+            bail!("--person-embedding is for the twins (--arch twin or twin-no-cross); {arch} has {}", if arch == Arch::Single { "one already" } else { "one person" });
+        }
+        cfg.person_embedding = true;
+    }
     if args.batch == 0 || args.steps == 0 || args.ckpt_every == 0 {
         bail!("--batch, --steps and --ckpt-every must be at least 1");
     }

@@ -100,6 +100,17 @@ fn forward_matches_the_cpu_on_gpu() {
         assert_close(&format!("{arch} motion eps"), &gm, &cm, 1e-6, 1e-4);
         assert_close(&format!("{arch} state eps"), &gs, &cs, 1e-6, 1e-4);
     }
+    // The twin with its person embedding (randomised, as every parameter here).
+    let with = Config { person_embedding: true, ..Config::named("tiny").unwrap() };
+    let on = |dev: &Device| {
+        let m = Denoiser::build(dev, &with, Arch::Twin);
+        m.params.init(dev, 7, true);
+        m
+    };
+    let x = inputs(Arch::Twin, 2, 6, vec![6, 4, 6, 3], 13);
+    let ((cm, cs), (gm, gs)) = (forward(&on(&cpu()), &x), forward(&on(&gpu()), &x));
+    assert_close("twin with person embedding, motion", &gm, &cm, 1e-6, 1e-4);
+    assert_close("twin with person embedding, state", &gs, &cs, 1e-6, 1e-4);
 }
 
 /// Loss and every parameter's gradient on one backend.
@@ -416,6 +427,36 @@ fn init_lr_scale_slows_the_loaded_tensors_and_survives_resume() {
 }
 
 #[test]
+fn a_person_embedding_trains_from_a_twin_resumes_and_samples() {
+    let root = std::env::temp_dir().join(format!("duet-denoiser-person-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let data = root.join("data");
+    model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
+    let source = root.join("twin");
+    model::train::run(train_args(&data, &source, 2)).unwrap();
+    let run = root.join("run");
+    let with = |steps| model::train::TrainArgs { person_embedding: true, init: Some(source.clone()), ..train_args(&data, &run, steps) };
+    model::train::run(with(2)).unwrap();
+    let file = engine::checkpoint::read_safetensors(&run.join("ckpt-2").join("model.safetensors")).unwrap();
+    assert!(file.tensors.iter().any(|(n, shape, _)| n == "person" && shape == &[2, Config::named("tiny").unwrap().d]), "the checkpoint holds the embedding");
+    assert!(file.metadata["config"].contains("\"person_embedding\":true"), "{}", file.metadata["config"]);
+    // Resumed as it was started it goes on; without the flag it is refused, saying which.
+    model::train::run(model::train::TrainArgs { resume: true, init: None, ..with(3) }).unwrap();
+    let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, ..train_args(&data, &run, 4) }).unwrap_err());
+    assert!(err.contains("--person-embedding") && err.contains("with a person embedding"), "{err}");
+    let out = root.join("sample");
+    model::sample::run(sample_args(&run, &out)).unwrap();
+    assert!(out.join("joints.npy").is_file());
+    // Only the twins take one.
+    for arch in ["single", "solo"] {
+        let args = model::train::TrainArgs { arch: arch.into(), person_embedding: true, ..train_args(&data, &root.join(arch), 1) };
+        let err = model::train::run(args).unwrap_err().to_string();
+        assert!(err.contains("--person-embedding") && err.contains("twin"), "{arch}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
 fn train_then_sample_end_to_end() {
     let root = std::env::temp_dir().join(format!("duet-denoiser-e2e-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
@@ -703,6 +744,38 @@ fn a_twin_initialised_from_solo_is_the_solo_model_applied_to_each_person() {
     model::train::init_from(&twin, &file, Some(&norm_of("data-a"))).unwrap();
     let (c, _) = forward(&twin, &x);
     assert!(c.iter().zip(&a).any(|(c, a)| (c - a).abs() > 1e-3), "the motion cross-attention, when not zero, changes the output");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_person_embedding_starts_at_zero_from_init_and_then_tells_the_twins_apart() {
+    // `train --person-embedding --init TWIN`: the embedding is the one new tensor and starts at
+    // zero, so the model starts as the twin it came from (which swaps its outputs exactly with
+    // the persons); once trained (here: randomised) person 1 and person 2 differ, so the same
+    // inputs swapped no longer give the outputs swapped.
+    let dev = cpu();
+    let cfg = Config::named("tiny").unwrap();
+    let base = tiny(&dev, Arch::Twin);
+    let dir = std::env::temp_dir().join(format!("duet-denoiser-init-person-{}", std::process::id()));
+    let file = save_weights(&dir, &base, Some((&cfg, "data-a")), "", None);
+    let with = Config { person_embedding: true, ..cfg.clone() };
+    let m = Denoiser::new(&dev, &with, Arch::Twin, 3);
+    let done = model::train::init_from(&m, &file, Some(&norm_of("data-a"))).unwrap();
+    assert_eq!(done.fresh, ["person"], "only the embedding is new");
+    let x = inputs(Arch::Twin, 2, 5, vec![5, 4, 5, 4], 87);
+    let (a, sa) = forward(&base, &x);
+    let (b, sb) = forward(&m, &x);
+    assert_eq!((&b, &sb), (&a, &sa), "a zero embedding leaves the twin as it was");
+    dev.write(&m.params.tensors[m.params.names.iter().position(|n| n == "person").unwrap()], &random(2 * with.d, 5, 0.5));
+    let (c, sc) = forward(&m, &x);
+    let (d, sd) = forward(&m, &swapped(&x));
+    let n = 2 * x.f * MOTION_DIM;
+    assert!([&c[n..], &c[..n]].concat().iter().zip(&d).any(|(c, d)| (c - d).abs() > 1e-3), "with an embedding the persons are told apart");
+    assert!([&sc[2 * STATE_DIM..], &sc[..2 * STATE_DIM]].concat().iter().zip(&sd).any(|(c, d)| (c - d).abs() > 1e-3));
+    // A model without one does not take an embedding from its --init source.
+    let file = save_weights(&dir.join("with"), &m, Some((&with, "data-a")), "", None);
+    let e = format!("{:#}", model::train::init_from(&base, &file, Some(&norm_of("data-a"))).err().expect("refused"));
+    assert!(e.contains("person") && e.contains("not part of"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

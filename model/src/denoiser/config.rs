@@ -26,6 +26,11 @@ pub struct Config {
     pub max_frames: usize,
     /// What the network predicts.
     pub target: Target,
+    /// The twins add a learned embedding of their person index (1 or 2) to their tokens, so that
+    /// each knows which side of the pair frame is its own (README "Motion quality"). Absent in
+    /// checkpoints from before it: false.
+    #[serde(default)]
+    pub person_embedding: bool,
 }
 
 /// The network's prediction target. The paper predicts the noise (eq. 4); a network narrower
@@ -54,7 +59,7 @@ impl Config {
             _ => bail!("unknown --config '{name}': use tiny, small or paper"),
         };
         let target = if d < MOTION_DIM { Target::X0 } else { Target::Eps };
-        Ok(Config { name: name.to_string(), d, blocks, heads, ff, text_d, text_layers, text_heads, text_ff, max_frames: 196, target })
+        Ok(Config { name: name.to_string(), d, blocks, heads, ff, text_d, text_layers, text_heads, text_ff, max_frames: 196, target, person_embedding: false })
     }
 
     /// Width of the timestep embedding (MotionDiffuse: 4 D).

@@ -108,13 +108,15 @@ pub struct Prepared {
     cross_kv: Vec<Option<(Var, Var)>>,
 }
 
-/// Key-padding counts and, for `single`, the packing of both persons into one sequence.
+/// Key-padding counts, the person index of each sequence (where the model embeds it) and, for
+/// `single`, the packing of both persons into one sequence.
 pub struct Masks {
     frames: usize,
     valid: Ids,
     other_valid: Option<Ids>,
-    /// (pack, unpack, person id per sequence).
-    single: Option<(Ids, Ids, Ids)>,
+    person: Option<Ids>,
+    /// (pack, unpack).
+    single: Option<(Ids, Ids)>,
 }
 
 /// Token features for S texts: [S, L, 384] with S lengths (0 = the all-masked, unconditional text).
@@ -138,7 +140,12 @@ impl Denoiser {
         let motion_in = p.linear(dev, "motion_in", MOTION_DIM, d);
         let state_in = p.linear(dev, "state_in", STATE_DIM, d);
         let pos = p.add(dev, "pos".into(), &[cfg.max_frames, d], Init::Normal);
-        let person = (arch == Arch::Single).then(|| p.add(dev, "person".into(), &[2, d], Init::Normal));
+        // The twins' starts at zero: the weight-shared twin, until it learns to tell them apart.
+        let person = match arch {
+            Arch::Single => Some(p.add(dev, "person".into(), &[2, d], Init::Normal)),
+            Arch::Twin | Arch::TwinNoCross if cfg.person_embedding => Some(p.add(dev, "person".into(), &[2, d], Init::Const(0.0))),
+            _ => None,
+        };
         let time1 = p.linear(dev, "time_embed.0", d, e);
         let time2 = p.linear(dev, "time_embed.2", e, e);
         let text_in = p.linear(dev, "text_in", TEXT_IN, dt);
@@ -321,17 +328,17 @@ impl Denoiser {
         let b = b2 / 2;
         let n = frames + 1;
         let valid_of = |l: &[usize]| -> Ids { dev.ids(&l.iter().map(|&l| (l.min(frames) + 1) as u32).collect::<Vec<_>>()) };
+        let person = self.person.map(|_| dev.ids(&(0..b2).map(|i| (i >= b) as u32).collect::<Vec<_>>()));
         match self.arch {
             Arch::Single => {
                 let (pack, unpack, valid) = single_layout(b, n, lengths);
-                let person = dev.ids(&(0..b2).map(|i| (i >= b) as u32).collect::<Vec<_>>());
-                Masks { frames, valid: dev.ids(&valid), other_valid: None, single: Some((dev.ids(&pack), dev.ids(&unpack), person)) }
+                Masks { frames, valid: dev.ids(&valid), other_valid: None, person, single: Some((dev.ids(&pack), dev.ids(&unpack))) }
             }
             Arch::Twin => {
                 let swapped: Vec<usize> = (0..b2).map(|i| lengths[(i + b) % b2]).collect();
-                Masks { frames, valid: valid_of(lengths), other_valid: Some(valid_of(&swapped)), single: None }
+                Masks { frames, valid: valid_of(lengths), other_valid: Some(valid_of(&swapped)), person, single: None }
             }
-            Arch::TwinNoCross | Arch::Solo => Masks { frames, valid: valid_of(lengths), other_valid: None, single: None },
+            Arch::TwinNoCross | Arch::Solo => Masks { frames, valid: valid_of(lengths), other_valid: None, person, single: None },
         }
     }
 
@@ -404,9 +411,11 @@ impl Denoiser {
         let hm = tape.add(&self.lin(tape, v, &self.motion_in, motion), &tape.slice(&v[self.pos], 0, 0, f));
         let mut h = tape.concat(&[&hs, &hm], 1);
         let n = f + 1;
-        if let Some((pack, _, person)) = &masks.single {
+        if let Some(person) = &masks.person {
             let pe = tape.gather_rows(&v[self.person.unwrap()], person);
             h = tape.add(&h, &tape.reshape(&pe, &[b2, 1, d]));
+        }
+        if let Some((pack, _)) = &masks.single {
             h = tape.reshape(&tape.gather_rows(&tape.reshape(&h, &[b2 * n, d]), pack), &[b, 2 * n, d]);
         }
         let valid = &masks.valid;
@@ -452,7 +461,7 @@ impl Denoiser {
             h = styled(tape, &blk.ff_style, &h, &y);
         }
 
-        if let Some((_, unpack, _)) = &masks.single {
+        if let Some((_, unpack)) = &masks.single {
             h = tape.reshape(&tape.gather_rows(&tape.reshape(&h, &[b * 2 * n, d]), unpack), &[b2, n, d]);
         }
         let eps_state = tape.reshape(&self.lin(tape, v, &self.state_out, &tape.slice(&h, 1, 0, 1)), &[b2, STATE_DIM]);
