@@ -11,7 +11,11 @@ use model::diffusion::{self, Clean, Diffusion, LossWeights, Request, Sampler};
 const ARCHS: [Arch; 3] = [Arch::Twin, Arch::TwinNoCross, Arch::Single];
 
 fn tiny(dev: &Device, arch: Arch) -> Denoiser {
-    let m = Denoiser::build(dev, &Config::named("tiny").unwrap(), arch);
+    randomised(dev, &Config::named("tiny").unwrap(), arch)
+}
+
+fn randomised(dev: &Device, cfg: &Config, arch: Arch) -> Denoiser {
+    let m = Denoiser::build(dev, cfg, arch);
     m.params.init(dev, 7, true);
     m
 }
@@ -102,13 +106,8 @@ fn forward_matches_the_cpu_on_gpu() {
     }
     // The twin with its person embedding (randomised, as every parameter here).
     let with = Config { person_embedding: true, ..Config::named("tiny").unwrap() };
-    let on = |dev: &Device| {
-        let m = Denoiser::build(dev, &with, Arch::Twin);
-        m.params.init(dev, 7, true);
-        m
-    };
     let x = inputs(Arch::Twin, 2, 6, vec![6, 4, 6, 3], 13);
-    let ((cm, cs), (gm, gs)) = (forward(&on(&cpu()), &x), forward(&on(&gpu()), &x));
+    let ((cm, cs), (gm, gs)) = (forward(&randomised(&cpu(), &with, Arch::Twin), &x), forward(&randomised(&gpu(), &with, Arch::Twin), &x));
     assert_close("twin with person embedding, motion", &gm, &cm, 1e-6, 1e-4);
     assert_close("twin with person embedding, state", &gs, &cs, 1e-6, 1e-4);
 }

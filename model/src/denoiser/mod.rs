@@ -141,11 +141,12 @@ impl Denoiser {
         let state_in = p.linear(dev, "state_in", STATE_DIM, d);
         let pos = p.add(dev, "pos".into(), &[cfg.max_frames, d], Init::Normal);
         // The twins' starts at zero: the weight-shared twin, until it learns to tell them apart.
-        let person = match arch {
-            Arch::Single => Some(p.add(dev, "person".into(), &[2, d], Init::Normal)),
-            Arch::Twin | Arch::TwinNoCross if cfg.person_embedding => Some(p.add(dev, "person".into(), &[2, d], Init::Const(0.0))),
+        let person_init = match arch {
+            Arch::Single => Some(Init::Normal),
+            Arch::Twin | Arch::TwinNoCross if cfg.person_embedding => Some(Init::Const(0.0)),
             _ => None,
         };
+        let person = person_init.map(|init| p.add(dev, "person".into(), &[2, d], init));
         let time1 = p.linear(dev, "time_embed.0", d, e);
         let time2 = p.linear(dev, "time_embed.2", e, e);
         let text_in = p.linear(dev, "text_in", TEXT_IN, dt);
