@@ -2,7 +2,8 @@
 //! raw output (no smoothing after sampling). Test items are generated with their own texts and
 //! lengths and measured beside the test split's own motion, per class and overall: joint speed
 //! and acceleration, bone-length spread, the rigid fit's residual, foot skating, the two
-//! persons' placement at frame 0 (pelvis distance, facing) and interpenetration.
+//! persons' placement at frame 0 (pelvis distance, facing), their closest approach and
+//! interpenetration.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -63,6 +64,9 @@ pub struct Figures {
     pub foot_skate: f64,
     /// Distance between the two pelvises at frame 0, m.
     pub start_distance: f64,
+    /// The smallest distance between the two pelvises over the frames, m: with the frame-0
+    /// distance it tells a start placed wrong from a walk of the wrong length.
+    pub closest_distance: f64,
     /// Angle between each person's heading and the direction to the other at frame 0, degrees.
     pub facing_deg: f64,
     /// Share of frames where a joint of one person comes within 10 cm of one of the other's.
@@ -79,6 +83,7 @@ struct One {
     residual: f64,
     skate: f64,
     distance: f64,
+    closest: f64,
     facing: f64,
     interpenetration: f64,
 }
@@ -136,6 +141,7 @@ fn measure(feats: &[Vec<FeatureFrame>; 2], state: &[[f32; STATE_DIM]; 2]) -> One
         o.facing += cos.acos().to_degrees() / 2.0;
     }
     let frames = joints[0].len().min(joints[1].len());
+    o.closest = (0..frames).map(|t| DVec3::new(joints[1][t][0].x - joints[0][t][0].x, 0.0, joints[1][t][0].z - joints[0][t][0].z).length()).fold(f64::INFINITY, f64::min);
     let close = (0..frames).filter(|&t| joints[0][t].iter().any(|a| joints[1][t].iter().any(|b| (*a - *b).length() < CONTACT_CLOSER_THAN))).count();
     o.interpenetration = close as f64 / frames.max(1) as f64;
     o
@@ -153,6 +159,7 @@ fn average(items: &[One]) -> Figures {
         fit_residual: mean(|o| o.residual),
         foot_skate: mean(|o| o.skate),
         start_distance: mean(|o| o.distance),
+        closest_distance: mean(|o| o.closest),
         facing_deg: mean(|o| o.facing),
         interpenetration: mean(|o| o.interpenetration),
     }
@@ -332,13 +339,13 @@ pub fn report(args: &QualityArgs) -> Result<Report> {
 fn print_table(r: &Report) {
     println!("{} ({}), generated / test data; raw output, no filtering", r.checkpoint, r.sampler);
     println!(
-        "{:<28} {:>5} {:>13} {:>13} {:>13} {:>11} {:>13} {:>13} {:>13} {:>11}",
-        "class", "n", "speed m/s", "accel m/s2", "bone spread", "fit res m", "skate m/s", "dist0 m", "facing deg", "interpen"
+        "{:<28} {:>5} {:>13} {:>13} {:>13} {:>11} {:>13} {:>13} {:>13} {:>13} {:>11}",
+        "class", "n", "speed m/s", "accel m/s2", "bone spread", "fit res m", "skate m/s", "dist0 m", "closest m", "facing deg", "interpen"
     );
     let row = |name: &str, g: &Figures, d: &Figures| {
         println!(
-            "{:<28} {:>5} {:>6.2}/{:<6.2} {:>6.2}/{:<6.2} {:>6.3}/{:<6.3} {:>11.3} {:>6.2}/{:<6.2} {:>6.2}/{:<6.2} {:>6.1}/{:<6.1} {:>5.2}/{:<5.2}",
-            name, g.count, g.joint_speed, d.joint_speed, g.joint_accel, d.joint_accel, g.bone_spread_mean, d.bone_spread_mean, g.fit_residual, g.foot_skate, d.foot_skate, g.start_distance, d.start_distance, g.facing_deg, d.facing_deg, g.interpenetration, d.interpenetration
+            "{:<28} {:>5} {:>6.2}/{:<6.2} {:>6.2}/{:<6.2} {:>6.3}/{:<6.3} {:>11.3} {:>6.2}/{:<6.2} {:>6.2}/{:<6.2} {:>6.2}/{:<6.2} {:>6.1}/{:<6.1} {:>5.2}/{:<5.2}",
+            name, g.count, g.joint_speed, d.joint_speed, g.joint_accel, d.joint_accel, g.bone_spread_mean, d.bone_spread_mean, g.fit_residual, g.foot_skate, d.foot_skate, g.start_distance, d.start_distance, g.closest_distance, d.closest_distance, g.facing_deg, d.facing_deg, g.interpenetration, d.interpenetration
         );
     };
     for c in &r.classes {
@@ -363,6 +370,31 @@ fn print_table(r: &Report) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_closest_approach_is_where_hugs_meet_and_the_start_where_walks_apart_begin() {
+        // On the synthetic set's own motion: a hug starts apart and ends in contact; walking apart
+        // is closest at its start.
+        let dir = std::env::temp_dir().join(format!("duet-quality-closest-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        synth::write_dataset(&dir, &synth::SynthConfig { counts: [26, 0, 52], seed: 4 }, false).unwrap();
+        let manifest = dataset::read_manifest(&dir).unwrap();
+        let (mut hugs, mut apart) = (0, 0);
+        for e in manifest.samples.iter().filter(|e| e.class_name == "hugging" || e.class_name == "walking apart") {
+            let a = SampleArrays::read(&dir.join(&e.path), Some(e.frames)).unwrap();
+            let f = measure_one(&a.features, &a.state);
+            assert!(f.closest_distance <= f.start_distance + 1e-9, "{}: closest {} beyond the start {}", e.id, f.closest_distance, f.start_distance);
+            if e.class_name == "hugging" {
+                assert!(f.closest_distance < 0.5 && f.start_distance > f.closest_distance + 0.3, "{}: hug from {:.2} m to {:.2} m", e.id, f.start_distance, f.closest_distance);
+                hugs += 1;
+            } else {
+                assert!((f.start_distance - f.closest_distance).abs() < 0.05, "{}: walking apart from {:.2} m, closest {:.2} m", e.id, f.start_distance, f.closest_distance);
+                apart += 1;
+            }
+        }
+        assert!(hugs > 0 && apart > 0, "{hugs} hugs, {apart} walks apart in the set");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn classes_are_named_whole_or_by_a_part_and_unknown_ones_are_listed() {
