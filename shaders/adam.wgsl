@@ -1,7 +1,8 @@
 // The optimizer. Global-norm clipping without a read-back: `sumsq_partial` writes the sum of
 // squares of one gradient into acc[slot] (one workgroup, tree reduction); `clip_factor` turns
 // acc[0..count] into acc[count] = min(1, max_norm / (norm + 1e-6)) and acc[count + 1] = norm;
-// `adamw` updates a parameter and its moments in place, reading the factor.
+// `adamw` updates a parameter and its moments in place, reading the factor; `ema` moves a
+// parameter's running average towards it.
 
 struct SumSq { n: u32, slot: u32 }
 struct Clip { count: u32, max_norm: f32 }
@@ -61,4 +62,17 @@ fn adamw(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
     a_v[i] = v;
     let update = (m / ap.bc1) / (sqrt(v / ap.bc2) + ap.eps);
     a_p[i] = a_p[i] - ap.lr * (update + ap.weight_decay * a_p[i]);
+}
+
+struct Ema { n: u32, decay: f32 }
+
+@group(0) @binding(0) var<uniform> ep: Ema;
+@group(0) @binding(1) var<storage, read_write> e_avg: array<f32>;
+@group(0) @binding(2) var<storage, read> e_p: array<f32>;
+
+@compute @workgroup_size(64)
+fn ema(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * 64u;
+    if (i >= ep.n) { return; }
+    e_avg[i] = ep.decay * e_avg[i] + (1.0 - ep.decay) * e_p[i];
 }

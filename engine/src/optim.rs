@@ -89,6 +89,35 @@ impl AdamW {
     }
 }
 
+/// An exponential moving average of parameters (`decay` per update), on the device: a
+/// diffusion model sampled from the average of its recent weights instead of the last ones.
+pub struct Ema {
+    pub decay: f32,
+    pub avg: Vec<Tensor>,
+}
+
+impl Ema {
+    /// Starts at the parameters' current values.
+    pub fn new(dev: &Device, params: &[Tensor], decay: f32) -> Ema {
+        Ema { decay, avg: params.iter().map(|p| dev.tensor(p.shape(), &p.to_vec())).collect() }
+    }
+
+    /// The decay of update `step` (0-based): `decay`, but (1 + step) / (10 + step) while that is
+    /// smaller, so that early on the average follows the weights instead of holding on to where
+    /// they started (a fresh run's random initialisation).
+    pub fn decay_at(&self, step: u64) -> f32 {
+        self.decay.min((1.0 + step as f64) as f32 / (10.0 + step as f64) as f32)
+    }
+
+    /// Moves the average towards `params` after update `step`.
+    pub fn update(&self, dev: &Device, params: &[Tensor], step: u64) {
+        let decay = self.decay_at(step);
+        for (a, p) in self.avg.iter().zip(params) {
+            dev.ema_update(a, p, decay);
+        }
+    }
+}
+
 /// Learning rate by step: linear warm-up, then constant or cosine decay to `min_lr`.
 #[derive(Clone, Copy, Debug)]
 pub struct LrSchedule {

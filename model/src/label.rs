@@ -334,7 +334,7 @@ fn save(lab: &Labeller, run: &Path, norm: &normalize::Norm, args: &LabelArgs) ->
         ("batch".to_string(), args.batch.to_string()),
         ("lr".to_string(), args.lr.to_string()),
     ]);
-    train::save_with_moments(run, lab.step, &lab.named(), &lab.adam, &meta, &train_meta)
+    train::save_with_moments(run, lab.step, &lab.named(), &lab.adam, &meta, &train_meta, &[])
 }
 
 fn restore(lab: &mut Labeller, run: &Path) -> Result<PathBuf> {
@@ -347,7 +347,7 @@ fn restore(lab: &mut Labeller, run: &Path) -> Result<PathBuf> {
         bail!("--resume: {} is a {} labelling model, but --config {} was given", paths.model.display(), cfg.name, lab.model.cfg.name);
     }
     let named = lab.named();
-    lab.step = train::load_with_moments(&dev, &paths, &mf, &named, &mut lab.adam)?.0;
+    lab.step = train::load_with_moments(&dev, &paths, &mf, &named, &mut lab.adam, &[])?.0;
     Ok(paths.dir)
 }
 

@@ -13,7 +13,7 @@ use std::time::Instant;
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
 use engine::checkpoint::{self, Metadata};
-use engine::optim::{AdamConfig, AdamW};
+use engine::optim::{AdamConfig, AdamW, Ema};
 use engine::{Backend, Device, Tape, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -36,6 +36,9 @@ pub fn check_format(meta: &Metadata, name: &str) -> Result<()> {
         _ => bail!("{name}: not a duet denoiser checkpoint (metadata format is not {FORMAT})"),
     }
 }
+
+/// The raw weights' names in train.safetensors of a run with `--ema` (its model.safetensors holds the average).
+const RAW_PREFIX: &str = "raw.";
 
 /// The defaults of `--state-weight` and `--velocity-weight` (README: "Departures from the paper").
 pub const DEFAULT_WEIGHTS: LossWeights = LossWeights { state: 1.0, velocity: 10.0 };
@@ -107,6 +110,12 @@ pub struct TrainArgs {
     /// on, so that its weights carry over in the same units.
     #[arg(long)]
     pub norm: Option<PathBuf>,
+    /// Keep an exponential moving average of the weights with this decay per step (e.g. 0.999;
+    /// 0: none), warmed up as (1 + step) / (10 + step) while that is smaller. Checkpoints then
+    /// hold the average in model.safetensors, which `sample`, `eval`, `quality` and `--init`
+    /// read, and the raw weights beside the optimizer state for --resume.
+    #[arg(long, default_value_t = 0.0)]
+    pub ema: f32,
     /// Give the twins (`twin`, `twin-no-cross`) a learned embedding of their person index, which
     /// starts at zero (so an --init model without one starts unchanged).
     #[arg(long)]
@@ -373,13 +382,15 @@ pub struct Trainer {
     pub weights: LossWeights,
     /// For a run started from --init: the tensors it did not load (they learn at the full rate).
     pub init_fresh: Option<Vec<String>>,
+    /// `--ema`: the average of the weights, updated after every step.
+    pub ema: Option<Ema>,
 }
 
 impl Trainer {
     pub fn new(model: Denoiser, seed: u64) -> Trainer {
         let dev = model.device().clone();
         let adam = AdamW::new(&dev, &model.params.tensors, AdamConfig { max_grad_norm: 0.5, ..Default::default() });
-        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, weights: DEFAULT_WEIGHTS, init_fresh: None }
+        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, weights: DEFAULT_WEIGHTS, init_fresh: None, ema: None }
     }
 
     /// Every tensor but `fresh` (those --init did not load) learns at `scale` times the rate.
@@ -400,6 +411,9 @@ impl Trainer {
         let tape = Tape::new(&dev);
         let (loss, v) = self.loss(&tape, &clean, &text, &d.t, self.step as u32);
         let value = apply_step(&dev, &mut self.adam, &tape, &loss, &v, lr, self.step)?;
+        if let Some(ema) = &self.ema {
+            ema.update(&dev, &self.model.params.tensors, self.step);
+        }
         self.step += 1;
         Ok(value)
     }
@@ -461,14 +475,25 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
         train_meta.insert("init_lr_scale".to_string(), args.init_lr_scale.to_string());
         train_meta.insert("init_fresh".to_string(), fresh.join(","));
     }
-    save_with_moments(run, tr.step, &tr.model.params.named(), &tr.adam, &model_metadata(&tr.model, norm, args.cond_drop, tr.step)?, &train_meta)
+    let named = tr.model.params.named();
+    let model_meta = model_metadata(&tr.model, norm, args.cond_drop, tr.step)?;
+    match &tr.ema {
+        // The average is the model; the raw weights go with the optimizer state.
+        Some(ema) => {
+            train_meta.insert("ema".to_string(), ema.decay.to_string());
+            let averaged: Vec<(String, Tensor)> = named.iter().map(|(n, _)| n.clone()).zip(ema.avg.iter().cloned()).collect();
+            let raw: Vec<(String, &Tensor)> = named.iter().map(|(n, t)| (format!("{RAW_PREFIX}{n}"), t)).collect();
+            save_with_moments(run, tr.step, &averaged, &tr.adam, &model_meta, &train_meta, &raw)
+        }
+        None => save_with_moments(run, tr.step, &named, &tr.adam, &model_meta, &train_meta, &[]),
+    }
 }
 
 /// Saves parameters `named` (model.safetensors) and their AdamW moments (train.safetensors,
-/// `adam.m.NAME` / `adam.v.NAME`) as checkpoint `step` of the run folder `run`.
-pub fn save_with_moments(run: &Path, step: u64, named: &[(String, Tensor)], adam: &AdamW, model_meta: &Metadata, train_meta: &Metadata) -> Result<PathBuf> {
+/// `adam.m.NAME` / `adam.v.NAME`, and `extra`) as checkpoint `step` of the run folder `run`.
+pub fn save_with_moments(run: &Path, step: u64, named: &[(String, Tensor)], adam: &AdamW, model_meta: &Metadata, train_meta: &Metadata, extra: &[(String, &Tensor)]) -> Result<PathBuf> {
     let model: Vec<(String, &Tensor)> = named.iter().map(|(n, t)| (n.clone(), t)).collect();
-    let mut moments: Vec<(String, &Tensor)> = Vec::new();
+    let mut moments: Vec<(String, &Tensor)> = extra.to_vec();
     for (i, (n, _)) in named.iter().enumerate() {
         moments.push((format!("adam.m.{n}"), &adam.m[i]));
         moments.push((format!("adam.v.{n}"), &adam.v[i]));
@@ -477,12 +502,12 @@ pub fn save_with_moments(run: &Path, step: u64, named: &[(String, Tensor)], adam
 }
 
 /// Loads what [`save_with_moments`] wrote: the parameters from `model` (already read, so that
-/// the caller could check its metadata), the moments from `paths.train`; sets the optimizer's
-/// step and returns it with the training metadata.
-pub fn load_with_moments(dev: &Device, paths: &checkpoint::CheckpointPaths, model: &checkpoint::TensorFile, named: &[(String, Tensor)], adam: &mut AdamW) -> Result<(u64, Metadata)> {
+/// the caller could check its metadata), the moments and `extra` from `paths.train`; sets the
+/// optimizer's step and returns it with the training metadata.
+pub fn load_with_moments(dev: &Device, paths: &checkpoint::CheckpointPaths, model: &checkpoint::TensorFile, named: &[(String, Tensor)], adam: &mut AdamW, extra: &[(String, Tensor)]) -> Result<(u64, Metadata)> {
     model.load_into(dev, named, false)?;
     let tf = checkpoint::read_safetensors(&paths.train)?;
-    let mut moments = Vec::new();
+    let mut moments = extra.to_vec();
     for (i, (n, _)) in named.iter().enumerate() {
         moments.push((format!("adam.m.{n}"), adam.m[i].clone()));
         moments.push((format!("adam.v.{n}"), adam.v[i].clone()));
@@ -593,7 +618,19 @@ fn restore(tr: &mut Trainer, run: &Path, norm: &Norm) -> Result<(PathBuf, Metada
     if was.as_ref() != Some(norm) {
         bail!("--resume: {} was trained with other normalisation statistics than the data set's norm.json (another data set, or states in the world frame from before the pair frame); start a new run", paths.model.display());
     }
-    let (step, meta) = load_with_moments(&dev, &paths, &mf, &tr.model.params.named(), &mut tr.adam)?;
+    let named = tr.model.params.named();
+    let has_ema = checkpoint::read_safetensors(&paths.train)?.metadata.contains_key("ema");
+    let (step, meta) = match &tr.ema {
+        Some(ema) if has_ema => {
+            // model.safetensors holds the average; the raw weights are in train.safetensors.
+            let averaged: Vec<(String, Tensor)> = named.iter().map(|(n, _)| n.clone()).zip(ema.avg.iter().cloned()).collect();
+            let raw: Vec<(String, Tensor)> = named.iter().map(|(n, t)| (format!("{RAW_PREFIX}{n}"), t.clone())).collect();
+            load_with_moments(&dev, &paths, &mf, &averaged, &mut tr.adam, &raw)?
+        }
+        None if !has_ema => load_with_moments(&dev, &paths, &mf, &named, &mut tr.adam, &[])?,
+        Some(_) => bail!("--resume: {} keeps no weight average: leave out --ema", paths.dir.display()),
+        None => bail!("--resume: {} keeps a weight average: pass --ema as the run was started", paths.dir.display()),
+    };
     tr.step = step;
     tr.seed = meta.get("seed").ok_or_else(|| anyhow!("{}: metadata has no 'seed'", paths.train.display()))?.parse().with_context(|| format!("{}: bad seed", paths.train.display()))?;
     Ok((paths.dir, meta))
@@ -677,6 +714,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
             bail!("{flag} {w} must be a number of at least 0");
         }
     }
+    if !(0.0..1.0).contains(&args.ema) {
+        bail!("--ema {} must be in [0, 1) (e.g. 0.999; 0 keeps no average)", args.ema);
+    }
     if !(args.lr > 0.0 && args.lr.is_finite()) {
         bail!("--lr {} must be a positive number", args.lr);
     }
@@ -716,6 +756,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
         }
         tr.scale_loaded_lr(done.fresh, args.init_lr_scale);
     }
+    // The average starts at the weights a new run starts from (a resumed run loads its own).
+    if args.ema > 0.0 {
+        tr.ema = Some(Ema::new(&dev, &tr.model.params.tensors, args.ema));
+    }
     if args.resume {
         let (dir, meta) = restore(&mut tr, &args.out, &norm)?;
         println!("resumed from {} at step {}", dir.display(), tr.step);
@@ -725,7 +769,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             None if args.init_lr_scale != 1.0 => bail!("--init-lr-scale: the run in {} was not started from --init", args.out.display()),
             None => {}
         }
-        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone()), ("state-weight", args.state_weight.to_string()), ("velocity-weight", args.velocity_weight.to_string()), ("init-lr-scale", args.init_lr_scale.to_string())] {
+        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone()), ("state-weight", args.state_weight.to_string()), ("velocity-weight", args.velocity_weight.to_string()), ("init-lr-scale", args.init_lr_scale.to_string()), ("ema", args.ema.to_string())] {
             match meta.get(&key.replace('-', "_")) {
                 Some(was) if *was != now => eprintln!("warning: --{key} {now} differs from the run's {was}; the continuation is not the same as an uninterrupted run"),
                 _ => {}

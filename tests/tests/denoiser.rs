@@ -456,6 +456,51 @@ fn a_person_embedding_trains_from_a_twin_resumes_and_samples() {
 }
 
 #[test]
+fn a_weight_average_is_the_sampled_model_and_resumes_exactly() {
+    let root = std::env::temp_dir().join(format!("duet-denoiser-ema-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let data = root.join("data");
+    model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
+    let with = |out: &std::path::Path, steps| model::train::TrainArgs { ema: 0.5, ..train_args(&data, out, steps) };
+    let (run, plain) = (root.join("run"), root.join("plain"));
+    model::train::run(with(&run, 4)).unwrap();
+    model::train::run(train_args(&data, &plain, 4)).unwrap();
+    let read = |p: std::path::PathBuf| engine::checkpoint::read_safetensors(&p).unwrap();
+    let log = |dir: &std::path::Path| std::fs::read_to_string(dir.join("train-log.jsonl")).unwrap();
+    // The average does not change the training itself: the same losses, the same raw weights.
+    assert_eq!(log(&run), log(&plain));
+    let (averaged, train, raw) = (read(run.join("ckpt-4/model.safetensors")), read(run.join("ckpt-4/train.safetensors")), read(plain.join("ckpt-4/model.safetensors")));
+    assert_eq!(train.metadata.get("ema").map(String::as_str), Some("0.5"));
+    let mut moved = 0.0f32;
+    for (name, shape, want) in &raw.tensors {
+        let (_, s, got) = train.tensors.iter().find(|(n, _, _)| *n == format!("raw.{name}")).expect("raw weights kept");
+        assert!(s == shape && got == want, "raw.{name} differs from the run without an average");
+        // model.safetensors holds the average of the weights after each step, not the last ones.
+        let (_, _, avg) = averaged.tensors.iter().find(|(n, _, _)| n == name).unwrap();
+        moved = moved.max(avg.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max));
+    }
+    assert!(moved > 1e-6, "model.safetensors holds the raw weights, not their average");
+    // The step-4 average from step 2's checkpoint resumed equals the uninterrupted one.
+    let again = root.join("again");
+    model::train::run(with(&again, 2)).unwrap();
+    model::train::run(model::train::TrainArgs { resume: true, ..with(&again, 4) }).unwrap();
+    assert_eq!(log(&again), log(&run), "the resumed run's loss curve differs");
+    assert_eq!(read(again.join("ckpt-4/model.safetensors")).tensors, averaged.tensors, "the resumed average differs");
+    // Resuming with or without the average as the run was not started is refused, naming it.
+    let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, ..train_args(&data, &again, 5) }).unwrap_err());
+    assert!(err.contains("--ema"), "{err}");
+    let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, ..with(&plain, 5) }).unwrap_err());
+    assert!(err.contains("--ema"), "{err}");
+    let err = model::train::run(model::train::TrainArgs { ema: 1.0, ..train_args(&data, &root.join("bad"), 1) }).unwrap_err().to_string();
+    assert!(err.contains("--ema 1"), "{err}");
+    // `sample` reads the average.
+    let out = root.join("sample");
+    model::sample::run(sample_args(&run, &out)).unwrap();
+    assert!(out.join("joints.npy").is_file());
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
 fn train_then_sample_end_to_end() {
     let root = std::env::temp_dir().join(format!("duet-denoiser-e2e-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);

@@ -3,7 +3,7 @@
 //! the CPU run step by step.
 
 use duet_tests::*;
-use engine::optim::{AdamConfig, AdamW};
+use engine::optim::{AdamConfig, AdamW, Ema};
 use engine::{Device, Ids, Tape, Tensor, Var};
 
 /// Parameters initialised from seeded uniform values scaled by 1/sqrt(fan_in).
@@ -154,3 +154,29 @@ fn lr_schedule_warms_up_and_decays() {
     assert!((s.at(60) - 0.5).abs() < 1e-5 && s.at(110) < 1e-6);
     assert_eq!(LrSchedule::constant(2e-4).at(12345), 2e-4);
 }
+
+fn weight_average_follows_its_formula(dev: &Device) {
+    // Each update moves the average by avg = d·avg + (1 - d)·p towards parameters that change
+    // every step, element by element (f64 oracle), d = min(decay, (1 + step) / (10 + step)).
+    let n = 70_001;
+    let start = random(n, 31, 1.0);
+    let p = dev.tensor(&[n], &start);
+    let ema = Ema::new(dev, &[p.clone()], 0.9);
+    assert_eq!((ema.decay_at(0), ema.decay_at(2), ema.decay_at(80), ema.decay_at(1000)), (0.1, 0.25, 0.9, 0.9));
+    let mut want: Vec<f64> = start.iter().map(|&v| v as f64).collect();
+    for (k, step) in [0u64, 1, 500].into_iter().enumerate() {
+        let values = random(n, 40 + k as u64, 2.0);
+        dev.write(&p, &values);
+        ema.update(dev, &[p.clone()], step);
+        let d = ema.decay_at(step) as f64;
+        for (w, &v) in want.iter_mut().zip(&values) {
+            *w = d * *w + (1.0 - d) * v as f64;
+        }
+    }
+    let got = ema.avg[0].to_vec();
+    let worst = got.iter().zip(&want).map(|(&g, &w)| (g as f64 - w).abs()).fold(0.0, f64::max);
+    assert!(worst < 1e-5, "average off by up to {worst} on {}", dev.describe());
+    // The parameters themselves are left as they were.
+    assert_eq!(p.to_vec(), random(n, 42, 2.0));
+}
+test_device!(weight_average_follows_its_formula, weight_average_follows_its_formula_cpu, weight_average_follows_its_formula_gpu);

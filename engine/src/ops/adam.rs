@@ -1,5 +1,6 @@
 //! The optimizer's kernels: per-gradient sums of squares, the global-norm clip factor and the
-//! in-place AdamW update, all on the device so a training step needs no read-back.
+//! in-place AdamW update, all on the device so a training step needs no read-back; and the
+//! running average of the weights that sampling uses.
 
 use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
@@ -36,6 +37,14 @@ struct AdamParams {
     bc2: f32,
 }
 
+/// adam.wgsl's `Ema`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct EmaParams {
+    n: u32,
+    decay: f32,
+}
+
 const SUMSQ_PARTIAL: KernelDef =
     KernelDef { name: "sumsq_partial", files: &["adam.wgsl"], entry: "sumsq_partial", buffers: &[Access::Read, Access::ReadWrite], params: size_of::<SumSqParams>() };
 const CLIP_FACTOR: KernelDef = KernelDef { name: "clip_factor", files: &["adam.wgsl"], entry: "clip_factor", buffers: &[Access::ReadWrite], params: size_of::<ClipParams>() };
@@ -46,7 +55,8 @@ const ADAMW: KernelDef = KernelDef {
     buffers: &[Access::ReadWrite, Access::ReadWrite, Access::ReadWrite, Access::Read, Access::Read],
     params: size_of::<AdamParams>(),
 };
-pub(crate) const KERNELS: &[&KernelDef] = &[&SUMSQ_PARTIAL, &CLIP_FACTOR, &ADAMW];
+const EMA: KernelDef = KernelDef { name: "ema", files: &["adam.wgsl"], entry: "ema", buffers: &[Access::ReadWrite, Access::Read], params: size_of::<EmaParams>() };
+pub(crate) const KERNELS: &[&KernelDef] = &[&SUMSQ_PARTIAL, &CLIP_FACTOR, &ADAMW, &EMA];
 
 /// AdamW hyper-parameters of one step (bias corrections already for this step).
 #[derive(Clone, Copy, Debug)]
@@ -119,6 +129,27 @@ impl Device {
                 };
                 g.dispatch(&ADAMW, &w, &[p.buf(), m.buf(), v.buf(), grad.buf(), acc.buf()], groups_for(p.numel(), WG));
             }
+        }
+    }
+}
+
+impl Device {
+    /// In place: avg = decay avg + (1 - decay) p.
+    pub fn ema_update(&self, avg: &Tensor, p: &Tensor, decay: f32) {
+        let _t = crate::trace::op("ema_update");
+        assert_eq!(avg.numel(), p.numel(), "ema: sizes differ for {:?}", p.shape());
+        match self {
+            Device::Cpu(_) => ema_rows(&mut avg.cpu_mut(), &p.cpu(), decay),
+            Device::Gpu(g) => g.dispatch(&EMA, &EmaParams { n: u(p.numel()), decay }, &[avg.buf(), p.buf()], groups_for(p.numel(), WG)),
+        }
+    }
+}
+
+crate::cpu::vectorised! {
+    /// One stretch of the running average.
+    fn ema_rows(avg: &mut [f32], p: &[f32], decay: f32) {
+        for (a, &x) in avg.iter_mut().zip(p) {
+            *a = decay * *a + (1.0 - decay) * x;
         }
     }
 }

@@ -394,7 +394,7 @@ fn save(tr: &EvalTrainer, run: &Path, dataset: &str, norm: &Norm, args: &TrainEv
         ("lr".to_string(), args.lr.to_string()),
         ("steps".to_string(), args.steps.to_string()),
     ]);
-    train::save_with_moments(run, tr.step, &tr.ev.params.named(), &tr.adam, &meta, &train_meta)
+    train::save_with_moments(run, tr.step, &tr.ev.params.named(), &tr.adam, &meta, &train_meta, &[])
 }
 
 fn restore(tr: &mut EvalTrainer, run: &Path, dataset: &str) -> Result<PathBuf> {
@@ -409,7 +409,7 @@ fn restore(tr: &mut EvalTrainer, run: &Path, dataset: &str) -> Result<PathBuf> {
         bail!("--resume: {name} was trained on another data set");
     }
     let dev = tr.ev.device().clone();
-    tr.step = train::load_with_moments(&dev, &paths, &mf, &tr.ev.params.named(), &mut tr.adam)?.0;
+    tr.step = train::load_with_moments(&dev, &paths, &mf, &tr.ev.params.named(), &mut tr.adam, &[])?.0;
     Ok(paths.dir)
 }
 
