@@ -611,7 +611,8 @@ fn restore(tr: &mut Trainer, run: &Path, norm: &Norm) -> Result<(PathBuf, Metada
         bail!("--resume: {} was trained {how} a person embedding: {fix} --person-embedding", paths.model.display());
     }
     if cfg != tr.model.cfg || arch != tr.model.arch {
-        bail!("--resume: {} is a {} {} model predicting {:?}, but --arch {} --config {} (predicting {:?}) was given", paths.model.display(), arch, cfg.name, cfg.target, tr.model.arch, tr.model.cfg.name, tr.model.cfg.target);
+        let field = first_difference(&cfg, &tr.model.cfg).map(|(f, theirs, ours)| format!("; its {f} is {theirs}, this run's {ours}")).unwrap_or_default();
+        bail!("--resume: {} is a {} {} model predicting {:?}, but --arch {} --config {} (predicting {:?}) was given{field}", paths.model.display(), arch, cfg.name, cfg.target, tr.model.arch, tr.model.cfg.name, tr.model.cfg.target);
     }
     // Training on with other statistics would feed the weights differently scaled data.
     let was: Option<Norm> = mf.metadata.get("norm").and_then(|s| serde_json::from_str(s).ok());

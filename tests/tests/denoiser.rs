@@ -491,6 +491,9 @@ fn a_weight_average_is_the_sampled_model_and_resumes_exactly() {
     assert!(err.contains("--ema"), "{err}");
     let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, ..with(&plain, 5) }).unwrap_err());
     assert!(err.contains("--ema"), "{err}");
+    // Another config is refused, naming the first field that differs.
+    let err = format!("{:#}", model::train::run(model::train::TrainArgs { config: "small".into(), resume: true, ..with(&again, 5) }).unwrap_err());
+    assert!(err.contains("--config small") && err.contains("its blocks is 2, this run's 4"), "{err}");
     let err = model::train::run(model::train::TrainArgs { ema: 1.0, ..train_args(&data, &root.join("bad"), 1) }).unwrap_err().to_string();
     assert!(err.contains("--ema 1"), "{err}");
     // `sample` reads the average.
