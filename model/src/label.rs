@@ -347,7 +347,7 @@ fn restore(lab: &mut Labeller, run: &Path) -> Result<PathBuf> {
         bail!("--resume: {} is a {} labelling model, but --config {} was given", paths.model.display(), cfg.name, lab.model.cfg.name);
     }
     let named = lab.named();
-    lab.step = train::load_with_moments(&dev, &paths, &mf, &named, &mut lab.adam, &[])?.0;
+    lab.step = train::load_with_moments(&dev, &paths, &mf, checkpoint::read_safetensors(&paths.train)?, &named, &mut lab.adam, &[])?.0;
     Ok(paths.dir)
 }
 

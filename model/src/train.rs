@@ -481,19 +481,26 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
         // The average is the model; the raw weights go with the optimizer state.
         Some(ema) => {
             train_meta.insert("ema".to_string(), ema.decay.to_string());
-            let averaged: Vec<(String, Tensor)> = named.iter().map(|(n, _)| n.clone()).zip(ema.avg.iter().cloned()).collect();
-            let raw: Vec<(String, &Tensor)> = named.iter().map(|(n, t)| (format!("{RAW_PREFIX}{n}"), t)).collect();
+            let (averaged, raw) = averaged_and_raw(&named, ema);
             save_with_moments(run, tr.step, &averaged, &tr.adam, &model_meta, &train_meta, &raw)
         }
         None => save_with_moments(run, tr.step, &named, &tr.adam, &model_meta, &train_meta, &[]),
     }
 }
 
+/// For a run with `--ema`: the average under the parameters' names (its model) and the raw
+/// weights under [`RAW_PREFIX`]ed ones (kept with the optimizer state).
+fn averaged_and_raw(named: &[(String, Tensor)], ema: &Ema) -> (Vec<(String, Tensor)>, Vec<(String, Tensor)>) {
+    let averaged = named.iter().map(|(n, _)| n.clone()).zip(ema.avg.iter().cloned()).collect();
+    let raw = named.iter().map(|(n, t)| (format!("{RAW_PREFIX}{n}"), t.clone())).collect();
+    (averaged, raw)
+}
+
 /// Saves parameters `named` (model.safetensors) and their AdamW moments (train.safetensors,
 /// `adam.m.NAME` / `adam.v.NAME`, and `extra`) as checkpoint `step` of the run folder `run`.
-pub fn save_with_moments(run: &Path, step: u64, named: &[(String, Tensor)], adam: &AdamW, model_meta: &Metadata, train_meta: &Metadata, extra: &[(String, &Tensor)]) -> Result<PathBuf> {
+pub fn save_with_moments(run: &Path, step: u64, named: &[(String, Tensor)], adam: &AdamW, model_meta: &Metadata, train_meta: &Metadata, extra: &[(String, Tensor)]) -> Result<PathBuf> {
     let model: Vec<(String, &Tensor)> = named.iter().map(|(n, t)| (n.clone(), t)).collect();
-    let mut moments: Vec<(String, &Tensor)> = extra.to_vec();
+    let mut moments: Vec<(String, &Tensor)> = extra.iter().map(|(n, t)| (n.clone(), t)).collect();
     for (i, (n, _)) in named.iter().enumerate() {
         moments.push((format!("adam.m.{n}"), &adam.m[i]));
         moments.push((format!("adam.v.{n}"), &adam.v[i]));
@@ -501,12 +508,11 @@ pub fn save_with_moments(run: &Path, step: u64, named: &[(String, Tensor)], adam
     Ok(checkpoint::save_checkpoint(run, step, &model, model_meta, &moments, train_meta)?.dir)
 }
 
-/// Loads what [`save_with_moments`] wrote: the parameters from `model` (already read, so that
-/// the caller could check its metadata), the moments and `extra` from `paths.train`; sets the
-/// optimizer's step and returns it with the training metadata.
-pub fn load_with_moments(dev: &Device, paths: &checkpoint::CheckpointPaths, model: &checkpoint::TensorFile, named: &[(String, Tensor)], adam: &mut AdamW, extra: &[(String, Tensor)]) -> Result<(u64, Metadata)> {
+/// Loads what [`save_with_moments`] wrote: the parameters from `model` and the moments and
+/// `extra` from `train` (paths.train; both already read, so that the caller could check their
+/// metadata); sets the optimizer's step and returns it with the training metadata.
+pub fn load_with_moments(dev: &Device, paths: &checkpoint::CheckpointPaths, model: &checkpoint::TensorFile, tf: checkpoint::TensorFile, named: &[(String, Tensor)], adam: &mut AdamW, extra: &[(String, Tensor)]) -> Result<(u64, Metadata)> {
     model.load_into(dev, named, false)?;
-    let tf = checkpoint::read_safetensors(&paths.train)?;
     let mut moments = extra.to_vec();
     for (i, (n, _)) in named.iter().enumerate() {
         moments.push((format!("adam.m.{n}"), adam.m[i].clone()));
@@ -620,15 +626,15 @@ fn restore(tr: &mut Trainer, run: &Path, norm: &Norm) -> Result<(PathBuf, Metada
         bail!("--resume: {} was trained with other normalisation statistics than the data set's norm.json (another data set, or states in the world frame from before the pair frame); start a new run", paths.model.display());
     }
     let named = tr.model.params.named();
-    let has_ema = checkpoint::read_safetensors(&paths.train)?.metadata.contains_key("ema");
+    let tf = checkpoint::read_safetensors(&paths.train)?;
+    let has_ema = tf.metadata.contains_key("ema");
     let (step, meta) = match &tr.ema {
         Some(ema) if has_ema => {
             // model.safetensors holds the average; the raw weights are in train.safetensors.
-            let averaged: Vec<(String, Tensor)> = named.iter().map(|(n, _)| n.clone()).zip(ema.avg.iter().cloned()).collect();
-            let raw: Vec<(String, Tensor)> = named.iter().map(|(n, t)| (format!("{RAW_PREFIX}{n}"), t.clone())).collect();
-            load_with_moments(&dev, &paths, &mf, &averaged, &mut tr.adam, &raw)?
+            let (averaged, raw) = averaged_and_raw(&named, ema);
+            load_with_moments(&dev, &paths, &mf, tf, &averaged, &mut tr.adam, &raw)?
         }
-        None if !has_ema => load_with_moments(&dev, &paths, &mf, &named, &mut tr.adam, &[])?,
+        None if !has_ema => load_with_moments(&dev, &paths, &mf, tf, &named, &mut tr.adam, &[])?,
         Some(_) => bail!("--resume: {} keeps no weight average: leave out --ema", paths.dir.display()),
         None => bail!("--resume: {} keeps a weight average: pass --ema as the run was started", paths.dir.display()),
     };

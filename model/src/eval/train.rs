@@ -409,7 +409,7 @@ fn restore(tr: &mut EvalTrainer, run: &Path, dataset: &str) -> Result<PathBuf> {
         bail!("--resume: {name} was trained on another data set");
     }
     let dev = tr.ev.device().clone();
-    tr.step = train::load_with_moments(&dev, &paths, &mf, &tr.ev.params.named(), &mut tr.adam, &[])?.0;
+    tr.step = train::load_with_moments(&dev, &paths, &mf, checkpoint::read_safetensors(&paths.train)?, &tr.ev.params.named(), &mut tr.adam, &[])?.0;
     Ok(paths.dir)
 }
 
