@@ -40,7 +40,7 @@ fn step(tr: &mut Trainer, clean: &Clean, text: &TextBatch, t: &[u32], k: u32) ->
     let dev = tr.model.device().clone();
     let t0 = Instant::now();
     let tape = Tape::new(&dev);
-    let (loss, v) = tr.loss(&tape, clean, text, t, k);
+    let (loss, v) = tr.loss(&tape, &tr.model.params.tensors, clean, text, t, k);
     let _ = loss.value().to_scalar();
     let t1 = Instant::now();
     let grads = tape.backward(&loss);

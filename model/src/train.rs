@@ -409,7 +409,7 @@ impl Trainer {
         let d = draw(self.seed, self.step, set.items.len(), batch, texts, cond_drop);
         let (clean, text) = make_batch(&dev, set, &d.idx, &d.drop);
         let tape = Tape::new(&dev);
-        let (loss, v) = self.loss(&tape, &clean, &text, &d.t, self.step as u32);
+        let (loss, v) = self.loss(&tape, &self.model.params.tensors, &clean, &text, &d.t, self.step as u32);
         let value = apply_step(&dev, &mut self.adam, &tape, &loss, &v, lr, self.step)?;
         if let Some(ema) = &self.ema {
             ema.update(&dev, &self.model.params.tensors, self.step);
@@ -418,10 +418,11 @@ impl Trainer {
         Ok(value)
     }
 
-    /// The loss of one batch and the parameter variables it was computed from.
-    pub fn loss(&self, tape: &Tape, clean: &Clean, text: &TextBatch, t: &[u32], stream: u32) -> (engine::Var, Vec<engine::Var>) {
+    /// The loss of one batch with the model's parameters set to `weights` (its own, or the
+    /// average), and the parameter variables it was computed from.
+    pub fn loss(&self, tape: &Tape, weights: &[Tensor], clean: &Clean, text: &TextBatch, t: &[u32], stream: u32) -> (engine::Var, Vec<engine::Var>) {
         let dev = tape.device();
-        let v = self.model.params.bind(tape);
+        let v: Vec<engine::Var> = weights.iter().map(|w| tape.param(w)).collect();
         let prep = self.model.prepare(tape, &v);
         let ctx = self.model.encode_text(tape, &v, text);
         let masks = self.model.masks(dev, &clean.lengths, clean.motion.shape()[1]);
@@ -430,9 +431,11 @@ impl Trainer {
     }
 
     /// Mean loss over `set` in batches, with t and noise fixed by the item index (comparable
-    /// from one evaluation to the next).
+    /// from one evaluation to the next), of the weights a checkpoint's model holds: the average
+    /// with `--ema`, else the raw weights.
     pub fn validation_loss(&self, set: &TrainSet, batch: usize) -> f32 {
         let dev = self.model.device().clone();
+        let weights = self.ema.as_ref().map_or(&self.model.params.tensors, |e| &e.avg);
         let mut total = 0.0;
         let n = set.items.len();
         for start in (0..n).step_by(batch.max(1)) {
@@ -441,7 +444,7 @@ impl Trainer {
             let drop = vec![false; idx.len() * self.model.arch.texts_per_pair()];
             let (clean, text) = make_batch(&dev, set, &idx, &drop);
             let tape = Tape::no_grad(&dev);
-            let l = self.loss(&tape, &clean, &text, &t, u32::MAX - start as u32).0.value().to_scalar();
+            let l = self.loss(&tape, weights, &clean, &text, &t, u32::MAX - start as u32).0.value().to_scalar();
             total += l as f64 * idx.len() as f64;
         }
         (total / n.max(1) as f64) as f32

@@ -461,14 +461,31 @@ fn a_weight_average_is_the_sampled_model_and_resumes_exactly() {
     let _ = std::fs::remove_dir_all(&root);
     let data = root.join("data");
     model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
-    let with = |out: &std::path::Path, steps| model::train::TrainArgs { ema: 0.5, ..train_args(&data, out, steps) };
+    // Validation at step 4, where the checkpoint is written.
+    let plain_args = |out: &std::path::Path, steps| model::train::TrainArgs { val_every: 4, ..train_args(&data, out, steps) };
+    let with = |out: &std::path::Path, steps| model::train::TrainArgs { ema: 0.5, ..plain_args(out, steps) };
     let (run, plain) = (root.join("run"), root.join("plain"));
     model::train::run(with(&run, 4)).unwrap();
-    model::train::run(train_args(&data, &plain, 4)).unwrap();
+    model::train::run(plain_args(&plain, 4)).unwrap();
     let read = |p: std::path::PathBuf| engine::checkpoint::read_safetensors(&p).unwrap();
     let log = |dir: &std::path::Path| std::fs::read_to_string(dir.join("train-log.jsonl")).unwrap();
+    let entries = |dir: &std::path::Path, key: &str| -> Vec<f32> {
+        log(dir).lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()[key].as_f64()).map(|v| v as f32).collect()
+    };
     // The average does not change the training itself: the same losses, the same raw weights.
-    assert_eq!(log(&run), log(&plain));
+    assert_eq!(entries(&run, "loss"), entries(&plain, "loss"));
+    // The validation loss is of the weights each checkpoint's model holds: the average with it.
+    let val_loss_of = |ckpt: std::path::PathBuf| {
+        let dev = cpu();
+        let (m, _, _) = model::sample::load_model(&dev, &ckpt).unwrap();
+        let args = plain_args(&plain, 4);
+        let (_, val, _) = model::train::load_data(&data, None, Arch::Twin, &m.cfg, &args.labels, &model::train::default_text_model()).unwrap();
+        model::train::Trainer::new(m, args.seed).validation_loss(&val, args.batch)
+    };
+    for dir in [&run, &plain] {
+        assert_eq!(entries(dir, "val_loss"), vec![val_loss_of(dir.join("ckpt-4"))], "{}: the logged validation loss is not its model's", dir.display());
+    }
+    assert_ne!(entries(&run, "val_loss"), entries(&plain, "val_loss"));
     let (averaged, train, raw) = (read(run.join("ckpt-4/model.safetensors")), read(run.join("ckpt-4/train.safetensors")), read(plain.join("ckpt-4/model.safetensors")));
     assert_eq!(train.metadata.get("ema").map(String::as_str), Some("0.5"));
     let mut moved = 0.0f32;
