@@ -563,7 +563,7 @@ pub fn init_from(model: &Denoiser, path: &Path, norm: Option<&Norm>) -> Result<I
         // A person embedding may be added (it starts at zero).
         let ours_but_theirs_embedding = Config { person_embedding: cfg.person_embedding, ..model.cfg.clone() };
         if let Some((field, theirs, ours)) = first_difference(&cfg, &ours_but_theirs_embedding) {
-            bail!("--init {name}: a {arch} model of config {} whose {field} is {theirs}; this model's ({}) is {ours}", cfg.name, model.cfg.name);
+            bail!("--init {name}: a {arch} model of config {} whose {field} = {theirs}; this model's ({}) has {field} = {ours}", cfg.name, model.cfg.name);
         }
         let theirs: Option<Norm> = file.metadata.get("norm").and_then(|s| serde_json::from_str(s).ok());
         if let (Some(theirs), Some(ours)) = (theirs, norm) {
@@ -620,7 +620,7 @@ fn restore(tr: &mut Trainer, run: &Path, norm: &Norm) -> Result<(PathBuf, Metada
         bail!("--resume: {} was trained {how} a person embedding: {fix} --person-embedding", paths.model.display());
     }
     if cfg != tr.model.cfg || arch != tr.model.arch {
-        let field = first_difference(&cfg, &tr.model.cfg).map(|(f, theirs, ours)| format!("; its {f} is {theirs}, this run's {ours}")).unwrap_or_default();
+        let field = first_difference(&cfg, &tr.model.cfg).map(|(f, theirs, ours)| format!("; its {f} = {theirs}, this run's {f} = {ours}")).unwrap_or_default();
         bail!("--resume: {} is a {} {} model predicting {:?}, but --arch {} --config {} (predicting {:?}) was given{field}", paths.model.display(), arch, cfg.name, cfg.target, tr.model.arch, tr.model.cfg.name, tr.model.cfg.target);
     }
     // Training on with other statistics would feed the weights differently scaled data.

@@ -510,7 +510,7 @@ fn a_weight_average_is_the_sampled_model_and_resumes_exactly() {
     assert!(err.contains("--ema"), "{err}");
     // Another config is refused, naming the first field that differs.
     let err = format!("{:#}", model::train::run(model::train::TrainArgs { config: "small".into(), resume: true, ..with(&again, 5) }).unwrap_err());
-    assert!(err.contains("--config small") && err.contains("its blocks is 2, this run's 4"), "{err}");
+    assert!(err.contains("--config small") && err.contains("its blocks = 2, this run's blocks = 4"), "{err}");
     let err = model::train::run(model::train::TrainArgs { ema: 1.0, ..train_args(&data, &root.join("bad"), 1) }).unwrap_err().to_string();
     assert!(err.contains("--ema 1"), "{err}");
     // `sample` reads the average.
@@ -855,7 +855,7 @@ fn init_refuses_another_config_target_statistics_or_tensor_set() {
     let mut deeper = tiny_cfg.clone();
     deeper.blocks += 1;
     let e = err(&Denoiser::build(&dev, &deeper, Arch::Twin), &save_weights(&dir.join("a"), &solo, Some((&tiny_cfg, "h")), "", None), "h");
-    assert!(e.contains(&format!("blocks is {}", tiny_cfg.blocks)), "{e}");
+    assert!(e.contains(&format!("whose blocks = {}; this model's (tiny) has blocks = {}", tiny_cfg.blocks, deeper.blocks)), "{e}");
     // Another target.
     let mut eps = tiny_cfg.clone();
     eps.target = if tiny_cfg.target == Target::X0 { Target::Eps } else { Target::X0 };
