@@ -76,7 +76,11 @@ done
 # the 40 minutes of pretraining; without it the solo model is trained here.
 if [ -n "${DUET_DEFAULT_FROM:-}" ]; then
   INIT=$DUET_DEFAULT_FROM
-  START="the twin starts from \`$INIT\` (${DUET_DEFAULT_FROM_NOTE:-an earlier twin}), retrained with the labels above"
+  # The start's hash, taken once: the export below may overwrite the file it names
+  # (DUET_DEFAULT_FROM=weights/default/model.safetensors), and the card must say what it was.
+  if [ -f "$INIT" ] && [ ! -f "$OUT/init.sha256" ]; then sha256sum "$INIT" | cut -c1-16 > "$OUT/init.sha256"; fi
+  HASH=$(cat "$OUT/init.sha256" 2>/dev/null || true)
+  START="the twin starts from \`$INIT\`${HASH:+ as it was when this run began (sha256 $HASH…)} (${DUET_DEFAULT_FROM_NOTE:-an earlier twin}), retrained with the labels above"
 elif [ -f "$SOLO_WEIGHTS" ]; then
   INIT=$SOLO_WEIGHTS
 else
