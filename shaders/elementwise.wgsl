@@ -1,4 +1,4 @@
-// Element-wise ops. `unary`: fill, affine (a*x+b), GELU (exact-erf form), SiLU.
+// Element-wise ops. `unary`: fill, affine (a*x+b), GELU (exact-erf form), SiLU, sin, cos.
 // `unary_backward`: dx = dy * f'(x) for GELU and SiLU.
 // `binary`: add / sub / mul of two tensors with broadcasting (strides 0 on broadcast axes),
 // shapes collapsed on the host to at most 8 axes; op 3 copies b broadcast to the output shape.
@@ -42,7 +42,9 @@ fn unary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
         case 0u: { uy[i] = u.a; }
         case 1u: { uy[i] = u.a * ux[i] + u.b; }
         case 2u: { uy[i] = gelu(ux[i]); }
-        default: { uy[i] = silu(ux[i]); }
+        case 3u: { uy[i] = silu(ux[i]); }
+        case 4u: { uy[i] = sin(ux[i]); }
+        default: { uy[i] = cos(ux[i]); }
     }
 }
 

@@ -288,6 +288,18 @@ impl Tape {
         self.push(self.dev.silu(&x.value), &[x], move |d, g, _| vec![Some(d.silu_backward(&xv, g))])
     }
 
+    /// sin(x), whose gradient is cos(x).
+    pub fn sin(&self, x: &Var) -> Var {
+        let xv = x.value.clone();
+        self.push(self.dev.sin(&x.value), &[x], move |d, g, _| vec![Some(d.mul(g, &d.cos(&xv)))])
+    }
+
+    /// cos(x), whose gradient is -sin(x).
+    pub fn cos(&self, x: &Var) -> Var {
+        let xv = x.value.clone();
+        self.push(self.dev.cos(&x.value), &[x], move |d, g, _| vec![Some(d.scale(&d.mul(g, &d.sin(&xv)), -1.0))])
+    }
+
     /// SiLU(y · scale + shift) for y [S, L, D] with a scale and shift [S, 1, D] per sequence: the
     /// stylization of a sub-layer as one op.
     pub fn scale_shift_silu(&self, y: &Var, scale: &Var, shift: &Var) -> Var {

@@ -51,19 +51,33 @@ pub struct LossWeights {
     /// network's x_0 is what the last sampling steps return, and a per-frame error in it is
     /// jitter.
     pub velocity: f32,
+    /// The MSE of the root's path in metres (x_0 targets only): where the root is at each frame,
+    /// in the person's own starting frame, integrated from its yaw rate and ground velocity as
+    /// decoding does. The walk is the sum of ~80 per-frame velocities, so a shortfall of a tenth
+    /// in every frame, which the per-value MSE barely sees, moves the start of a pair by a
+    /// quarter of a metre.
+    pub path: f32,
+    /// Mean and std of the yaw-rate and ground-velocity channels (0, 1, 2), which turn their
+    /// normalised values back into radians and metres for the path.
+    pub root: [(f32, f32); 3],
 }
+
+/// Statistics that leave the root channels as they are (for weights without a path term).
+pub const ROOT_AS_IS: [(f32, f32); 3] = [(0.0, 1.0); 3];
 
 /// Per-element loss weights: each person's masked MSE over its valid frames' 263 values, plus
 /// `w.state` times the MSE of its 4 state values, plus `w.velocity` times the masked MSE of the
-/// change between consecutive valid frames; summed over the `persons` persons of a sample,
+/// change between consecutive valid frames, plus `w.path` times the MSE of the root's path
+/// (metres) over the valid frames; summed over the `persons` persons of a sample,
 /// averaged over samples. The state is weighed on its own: as 4 more values of a mean over
 /// ~263·F, the placement of the two persons had almost no part in the loss.
-fn loss_weights(dev: &Device, lengths: &[usize], persons: usize, frames: usize, w: LossWeights) -> (Tensor, Tensor, Tensor) {
+fn loss_weights(dev: &Device, lengths: &[usize], persons: usize, frames: usize, w: LossWeights) -> (Tensor, Tensor, Tensor, Tensor) {
     let b = lengths.len() / persons;
     let mut wm = vec![0f32; lengths.len() * frames];
     let mut ws = vec![0f32; lengths.len()];
     let steps = frames.saturating_sub(1);
     let mut wv = vec![0f32; lengths.len() * steps];
+    let mut wp = vec![0f32; lengths.len() * frames];
     for (s, &l) in lengths.iter().enumerate() {
         let l = l.min(frames);
         wm[s * frames..s * frames + l].fill((1.0 / (b as f64 * (l * MOTION_DIM) as f64)) as f32);
@@ -71,8 +85,27 @@ fn loss_weights(dev: &Device, lengths: &[usize], persons: usize, frames: usize, 
         if l > 1 {
             wv[s * steps..s * steps + l - 1].fill((w.velocity as f64 / (b as f64 * ((l - 1) * MOTION_DIM) as f64)) as f32);
         }
+        wp[s * frames..s * frames + l].fill((w.path as f64 / (b as f64 * (l * 2) as f64)) as f32);
     }
-    (dev.tensor(&[lengths.len(), frames], &wm), dev.tensor(&[lengths.len(), 1], &ws), dev.tensor(&[lengths.len(), steps], &wv))
+    (dev.tensor(&[lengths.len(), frames], &wm), dev.tensor(&[lengths.len(), 1], &ws), dev.tensor(&[lengths.len(), steps], &wv), dev.tensor(&[lengths.len(), frames], &wp))
+}
+
+/// The root's path as [S, F, 2] from motion [S, F, 263]: after frame f the root has moved by
+/// the sum over frames u <= f of its ground velocity turned by its heading then, the heading
+/// being -2 · (the sum of the yaw rates up to u), as `features::root_track` integrates them.
+fn root_path(tape: &Tape, motion: &Var, root: &[(f32, f32); 3]) -> Var {
+    let (s, f) = (motion.shape()[0], motion.shape()[1]);
+    let upper: Vec<f32> = (0..f * f).map(|i| if i / f <= i % f { 1.0 } else { 0.0 }).collect();
+    let upper = tape.constant(&tape.device().tensor(&[f, f], &upper));
+    // Running sums over frames as one product with a triangle of ones: [S, F] -> [S, F].
+    let running = |x: &Var| tape.matmul(x, &upper, false, false, None);
+    let channel = |c: usize, a: f32| tape.affine(&tape.reshape(&tape.slice(motion, 2, c, 1), &[s, f]), a * root[c].1, a * root[c].0);
+    let heading = running(&channel(0, -2.0));
+    let (cos, sin) = (tape.cos(&heading), tape.sin(&heading));
+    let (vx, vz) = (channel(1, 1.0), channel(2, 1.0));
+    let dx = tape.add(&tape.mul(&cos, &vx), &tape.mul(&sin, &vz));
+    let dz = tape.sub(&tape.mul(&cos, &vz), &tape.mul(&sin, &vx));
+    tape.concat(&[&tape.reshape(&running(&dx), &[s, f, 1]), &tape.reshape(&running(&dz), &[s, f, 1])], 2)
 }
 
 /// The noise of one training step, from the device RNG (streams 2·stream and 2·stream + 1).
@@ -105,17 +138,23 @@ pub fn loss(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[Var], prep: &P
     let dev = tape.device();
     let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
     let (pm, ps, want_m, want_s) = predict(model, diff, tape, v, prep, x0, t, noise, masks, text);
-    let (wm, ws, wv) = loss_weights(dev, &x0.lengths, model.arch.persons(), f, weights);
+    let (wm, ws, wv, wp) = loss_weights(dev, &x0.lengths, model.arch.persons(), f, weights);
     let want_m = tape.constant(want_m);
     let lm = tape.weighted_mse(&pm, &want_m, &tape.constant(&wm));
     let ps = tape.reshape(&ps, &[b2, 1, STATE_DIM]);
     let ls = tape.weighted_mse(&ps, &tape.constant(&want_s.reshape(&[b2, 1, STATE_DIM])), &tape.constant(&ws));
-    let loss = tape.add(&lm, &ls);
-    if weights.velocity == 0.0 || model.cfg.target != Target::X0 || f < 2 {
+    let mut loss = tape.add(&lm, &ls);
+    if model.cfg.target != Target::X0 {
         return loss;
     }
-    let change = |x: &Var| tape.sub(&tape.slice(x, 1, 1, f - 1), &tape.slice(x, 1, 0, f - 1));
-    tape.add(&loss, &tape.weighted_mse(&change(&pm), &change(&want_m), &tape.constant(&wv)))
+    if weights.velocity != 0.0 && f >= 2 {
+        let change = |x: &Var| tape.sub(&tape.slice(x, 1, 1, f - 1), &tape.slice(x, 1, 0, f - 1));
+        loss = tape.add(&loss, &tape.weighted_mse(&change(&pm), &change(&want_m), &tape.constant(&wv)));
+    }
+    if weights.path != 0.0 {
+        loss = tape.add(&loss, &tape.weighted_mse(&root_path(tape, &pm, &weights.root), &root_path(tape, &want_m, &weights.root), &tape.constant(&wp)));
+    }
+    loss
 }
 
 /// The terms of [`loss`] per interaction: a [B] variable whose sum is [`loss`] of the same
@@ -126,7 +165,7 @@ pub fn interaction_losses(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[
     let (b2, f) = (x0.motion.shape()[0], x0.motion.shape()[1]);
     let b = b2 / 2;
     let (pm, ps, want_m, want_s) = predict(model, diff, tape, v, prep, x0, t, noise, masks, text);
-    let (wm, ws, wv) = loss_weights(dev, &x0.lengths, 2, f, weights);
+    let (wm, ws, wv, wp) = loss_weights(dev, &x0.lengths, 2, f, weights);
     // Σ w·(pred − want)² over everything but the sequence axis: [2B].
     let per_sequence = |pred: &Var, want: &Var, w: &Tensor| {
         let d = tape.sub(pred, want);
@@ -139,6 +178,9 @@ pub fn interaction_losses(model: &Denoiser, diff: &Diffusion, tape: &Tape, v: &[
     if weights.velocity != 0.0 && model.cfg.target == Target::X0 && f >= 2 {
         let change = |x: &Var| tape.sub(&tape.slice(x, 1, 1, f - 1), &tape.slice(x, 1, 0, f - 1));
         seq = tape.add(&seq, &per_sequence(&change(&pm), &change(&want_m), &wv));
+    }
+    if weights.path != 0.0 && model.cfg.target == Target::X0 {
+        seq = tape.add(&seq, &per_sequence(&root_path(tape, &pm, &weights.root), &root_path(tape, &want_m, &weights.root), &wp));
     }
     // Person 1's sequences come first, then person 2's.
     tape.add(&tape.slice(&seq, 0, 0, b), &tape.slice(&seq, 0, b, b))

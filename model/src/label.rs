@@ -81,7 +81,7 @@ pub struct LabelArgs {
 /// frame, and a condition vector that learns "the person facing this way" splits every pair
 /// consistently without saying who acts: with the state in the loss, labels agreed with the
 /// true roles in 58% of pairs (README, "Role labels").
-pub const LABEL_WEIGHTS: LossWeights = LossWeights { state: 0.0, velocity: DEFAULT_WEIGHTS.velocity };
+pub const LABEL_WEIGHTS: LossWeights = LossWeights { state: 0.0, velocity: DEFAULT_WEIGHTS.velocity, path: 0.0, root: DEFAULT_WEIGHTS.root };
 
 /// The condition vectors are stored divided by this and multiplied back when used, so that
 /// Adam (whose step is the same for any gradient scale) moves them this many times faster than

@@ -41,7 +41,15 @@ pub fn check_format(meta: &Metadata, name: &str) -> Result<()> {
 const RAW_PREFIX: &str = "raw.";
 
 /// The defaults of `--state-weight` and `--velocity-weight` (README: "Departures from the paper").
-pub const DEFAULT_WEIGHTS: LossWeights = LossWeights { state: 1.0, velocity: 10.0 };
+/// The path term needs the data's statistics, so `Trainer::new` starts without it and `train`
+/// sets it from the data ([`loss_weights`]).
+pub const DEFAULT_WEIGHTS: LossWeights = LossWeights { state: 1.0, velocity: 10.0, path: 100.0, root: diffusion::ROOT_AS_IS };
+
+/// The loss weights of a run's flags, the path term in metres by the statistics of its data.
+pub fn loss_weights(args: &TrainArgs, norm: &Norm) -> LossWeights {
+    let root = std::array::from_fn(|c| (norm.feature_mean[c], norm.feature_std[c]));
+    LossWeights { state: args.state_weight, velocity: args.velocity_weight, path: args.path_weight, root }
+}
 
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {
@@ -78,6 +86,11 @@ pub struct TrainArgs {
     /// Weight of the loss on the frame-to-frame change of the predicted motion (x0 configs).
     #[arg(long, default_value_t = DEFAULT_WEIGHTS.velocity)]
     pub velocity_weight: f32,
+    /// Weight of the MSE of the root's path in metres (x_0 targets only): where each person's
+    /// root is at each frame, integrated from its yaw rate and ground velocity, which decides
+    /// how far each walks.
+    #[arg(long, default_value_t = DEFAULT_WEIGHTS.path)]
+    pub path_weight: f32,
     /// Continue the run in --out from its latest checkpoint.
     #[arg(long)]
     pub resume: bool,
@@ -378,7 +391,7 @@ pub struct Trainer {
     pub diff: Diffusion,
     pub seed: u64,
     pub step: u64,
-    /// `--state-weight` and `--velocity-weight`.
+    /// `--state-weight`, `--velocity-weight` and `--path-weight` (see [`loss_weights`]).
     pub weights: LossWeights,
     /// For a run started from --init: the tensors it did not load (they learn at the full rate).
     pub init_fresh: Option<Vec<String>>,
@@ -390,7 +403,7 @@ impl Trainer {
     pub fn new(model: Denoiser, seed: u64) -> Trainer {
         let dev = model.device().clone();
         let adam = AdamW::new(&dev, &model.params.tensors, AdamConfig { max_grad_norm: 0.5, ..Default::default() });
-        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, weights: DEFAULT_WEIGHTS, init_fresh: None, ema: None }
+        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, weights: LossWeights { path: 0.0, ..DEFAULT_WEIGHTS }, init_fresh: None, ema: None }
     }
 
     /// Every tensor but `fresh` (those --init did not load) learns at `scale` times the rate.
@@ -472,6 +485,7 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
         ("labels".to_string(), args.labels.clone()),
         ("state_weight".to_string(), args.state_weight.to_string()),
         ("velocity_weight".to_string(), args.velocity_weight.to_string()),
+        ("path_weight".to_string(), args.path_weight.to_string()),
         ("data".to_string(), args.data.display().to_string()),
     ]);
     if let Some(fresh) = &tr.init_fresh {
@@ -719,7 +733,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if !(0.0..1.0).contains(&args.cond_drop) {
         bail!("--cond-drop {} must be in [0, 1)", args.cond_drop);
     }
-    for (flag, w) in [("--state-weight", args.state_weight), ("--velocity-weight", args.velocity_weight)] {
+    for (flag, w) in [("--state-weight", args.state_weight), ("--velocity-weight", args.velocity_weight), ("--path-weight", args.path_weight)] {
         if !(w >= 0.0 && w.is_finite()) {
             bail!("{flag} {w} must be a number of at least 0");
         }
@@ -752,7 +766,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let text_len = set.sentences.iter().map(|s| s.len).max().unwrap_or(0);
     model.check_batch(&dev, args.batch, frames, text_len, "--batch")?;
     let mut tr = Trainer::new(model, args.seed);
-    tr.weights = LossWeights { state: args.state_weight, velocity: args.velocity_weight };
+    tr.weights = loss_weights(&args, &norm);
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut last = None;
     if let (Some(init), false) = (&args.init, args.resume) {
@@ -779,7 +793,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             None if args.init_lr_scale != 1.0 => bail!("--init-lr-scale: the run in {} was not started from --init", args.out.display()),
             None => {}
         }
-        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone()), ("state-weight", args.state_weight.to_string()), ("velocity-weight", args.velocity_weight.to_string()), ("init-lr-scale", args.init_lr_scale.to_string()), ("ema", args.ema.to_string())] {
+        for (key, now) in [("batch", args.batch.to_string()), ("lr", args.lr.to_string()), ("labels", args.labels.clone()), ("state-weight", args.state_weight.to_string()), ("velocity-weight", args.velocity_weight.to_string()), ("path-weight", args.path_weight.to_string()), ("init-lr-scale", args.init_lr_scale.to_string()), ("ema", args.ema.to_string())] {
             match meta.get(&key.replace('-', "_")) {
                 Some(was) if *was != now => eprintln!("warning: --{key} {now} differs from the run's {was}; the continuation is not the same as an uninterrupted run"),
                 _ => {}

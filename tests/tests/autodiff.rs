@@ -136,6 +136,8 @@ fn elementwise_gradients(dev: &Device) {
     grad_check(dev, "affine", &[(&[7, 3], 1.0)], &|t, x| t.affine(&x[0], -2.5, 1.0));
     grad_check(dev, "gelu", &[(&[65], 3.0)], &|t, x| t.gelu(&x[0]));
     grad_check(dev, "silu", &[(&[65], 4.0)], &|t, x| t.silu(&x[0]));
+    grad_check(dev, "sin", &[(&[65], 4.0)], &|t, x| t.sin(&x[0]));
+    grad_check(dev, "cos", &[(&[65], 4.0)], &|t, x| t.cos(&x[0]));
     grad_check(dev, "scale_shift_silu", &[(&[3, 5, 7], 2.0), (&[3, 1, 7], 1.0), (&[3, 1, 7], 1.0)], &|t, x| t.scale_shift_silu(&x[0], &x[1], &x[2]));
 }
 test_device!(elementwise_gradients, elementwise_gradients_cpu, elementwise_gradients_gpu);

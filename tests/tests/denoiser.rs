@@ -124,7 +124,7 @@ fn grads(dev: &Device, arch: Arch) -> (f32, Vec<(String, Vec<f32>)>) {
     let masks = m.masks(dev, &x.lengths, x.f);
     let clean = Clean { motion: dev.tensor(&[2 * x.b, x.f, MOTION_DIM], &x.motion), state: dev.tensor(&[2 * x.b, STATE_DIM], &x.state), lengths: x.lengths.clone() };
     let noise = diffusion::training_noise(dev, clean.motion.shape(), 3, 9);
-    let loss = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx, LossWeights { state: 1.5, velocity: 0.7 });
+    let loss = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx, LossWeights { state: 1.5, velocity: 0.7, path: 0.2, root: diffusion::ROOT_AS_IS });
     let g = tape.backward(&loss);
     let out = m.params.names.iter().zip(&v).map(|(n, var)| (n.clone(), g.get(var).unwrap_or_else(|| panic!("{arch}: no gradient for {n}")).to_vec())).collect();
     (loss.value().to_scalar(), out)
@@ -294,7 +294,8 @@ fn the_loss_is_the_masked_mse_of_the_target_with_the_state_weighed_apart() {
     // With a network that predicts 0 the loss is, per interaction, the sum over both persons of
     // the mean square of the target over the valid frames, plus state_weight times the mean
     // square of its state, plus velocity_weight times the mean square change between its
-    // consecutive valid frames (x0 only); the padded frames and t do not enter.
+    // consecutive valid frames, plus path_weight times the mean square running sum of the root's
+    // two ground-velocity channels (x0 only); the padded frames and t do not enter.
     let dev = cpu();
     let x = inputs(Arch::Twin, 2, 5, vec![5, 3, 2, 4], 8);
     let diff = Diffusion::new(&dev);
@@ -307,7 +308,7 @@ fn the_loss_is_the_masked_mse_of_the_target_with_the_state_weighed_apart() {
         let prep = m.prepare(&tape, &v);
         let ctx = m.encode_text(&tape, &v, &x.text(&dev));
         let masks = m.masks(&dev, &x.lengths, x.f);
-        let got = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &[999, 0], &noise, &masks, &ctx, LossWeights { state: 2.5, velocity: 0.5 }).value().to_scalar() as f64;
+        let got = diffusion::loss(&m, &diff, &tape, &v, &prep, &clean, &[999, 0], &noise, &masks, &ctx, LossWeights { state: 2.5, velocity: 0.5, path: 0.3, root: diffusion::ROOT_AS_IS }).value().to_scalar() as f64;
         let (wm, ws) = match target {
             Target::X0 => (x.motion.clone(), x.state.clone()),
             Target::Eps => (noise.0.to_vec(), noise.1.to_vec()),
@@ -322,7 +323,19 @@ fn the_loss_is_the_masked_mse_of_the_target_with_the_state_weighed_apart() {
                 Target::X0 if l > 1 => (0..(l - 1) * MOTION_DIM).map(|i| (wm[s * 5 * MOTION_DIM + MOTION_DIM + i] as f64 - wm[s * 5 * MOTION_DIM + i] as f64).powi(2)).sum::<f64>() / ((l - 1) * MOTION_DIM) as f64,
                 _ => 0.0,
             };
-            want += (motion + 2.5 * state + 0.5 * velocity) / 2.0;
+            // The root's path as decoding integrates it (from the origin, heading 0), at every
+            // frame after the first of the l valid ones.
+            let path = match target {
+                Target::X0 => {
+                    let frames: Vec<[f32; MOTION_DIM]> = (0..l).map(|u| std::array::from_fn(|c| wm[(s * 5 + u) * MOTION_DIM + c])).collect();
+                    let mut padded = frames.clone();
+                    padded.push([0.0; MOTION_DIM]);
+                    let track = model::motion::features::root_track(&padded, &[0.0, 0.0, 1.0, 0.0]);
+                    track[1..].iter().map(|(p, _)| p.x * p.x + p.z * p.z).sum::<f64>() / (2 * l) as f64
+                }
+                _ => 0.0,
+            };
+            want += (motion + 2.5 * state + 0.5 * velocity + 0.3 * path) / 2.0;
         }
         assert!((got - want).abs() < 1e-5 * want, "{target:?}: loss {got}, want {want}");
     }
@@ -479,8 +492,10 @@ fn a_weight_average_is_the_sampled_model_and_resumes_exactly() {
         let dev = cpu();
         let (m, _, _) = model::sample::load_model(&dev, &ckpt).unwrap();
         let args = plain_args(&plain, 4);
-        let (_, val, _) = model::train::load_data(&data, None, Arch::Twin, &m.cfg, &args.labels, &model::train::default_text_model()).unwrap();
-        model::train::Trainer::new(m, args.seed).validation_loss(&val, args.batch)
+        let (_, val, norm) = model::train::load_data(&data, None, Arch::Twin, &m.cfg, &args.labels, &model::train::default_text_model()).unwrap();
+        let mut tr = model::train::Trainer::new(m, args.seed);
+        tr.weights = model::train::loss_weights(&args, &norm);
+        tr.validation_loss(&val, args.batch)
     };
     for dir in [&run, &plain] {
         assert_eq!(entries(dir, "val_loss"), vec![val_loss_of(dir.join("ckpt-4"))], "{}: the logged validation loss is not its model's", dir.display());
@@ -892,7 +907,7 @@ fn gradients_match_finite_differences() {
             let prep = m.prepare(tape, &v);
             let ctx = m.encode_text(tape, &v, &x.text(&dev));
             let masks = m.masks(&dev, &x.lengths, x.f);
-            (diffusion::loss(&m, &diff, tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx, LossWeights { state: 1.5, velocity: 0.7 }), v)
+            (diffusion::loss(&m, &diff, tape, &v, &prep, &clean, &x.t, &noise, &masks, &ctx, LossWeights { state: 1.5, velocity: 0.7, path: 0.2, root: diffusion::ROOT_AS_IS }), v)
         };
         let tape = Tape::new(&dev);
         let (l, v) = loss(&tape);

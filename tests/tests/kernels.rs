@@ -30,6 +30,8 @@ fn unary_ops(dev: &Device) {
         let s: &[usize] = &[3, n];
         check(dev, "gelu", &[(s, 6.0)], |d, x| vec![d.gelu(&x[0])], |x| vec![oracle::map(&x[0], oracle::gelu)]);
         check(dev, "silu", &[(s, 8.0)], |d, x| vec![d.silu(&x[0])], |x| vec![oracle::map(&x[0], oracle::silu)]);
+        check(dev, "sin", &[(s, 4.0)], |d, x| vec![d.sin(&x[0])], |x| vec![oracle::map(&x[0], |v| (v as f64).sin())]);
+        check(dev, "cos", &[(s, 4.0)], |d, x| vec![d.cos(&x[0])], |x| vec![oracle::map(&x[0], |v| (v as f64).cos())]);
         check(dev, "affine", &[(&[n, 2], 3.0)], |d, x| vec![d.affine(&x[0], -1.5, 0.25)], |x| vec![oracle::map(&x[0], |v| -1.5 * v as f64 + 0.25)]);
         check(dev, "gelu_backward", &[(s, 6.0), (s, 1.0)], |d, x| vec![d.gelu_backward(&x[0], &x[1])], |x| vec![oracle::map_backward(&x[0], &x[1], oracle::gelu_grad)]);
         check(dev, "silu_backward", &[(s, 8.0), (s, 1.0)], |d, x| vec![d.silu_backward(&x[0], &x[1])], |x| vec![oracle::map_backward(&x[0], &x[1], oracle::silu_grad)]);

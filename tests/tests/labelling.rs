@@ -23,7 +23,7 @@ fn per_interaction_losses_add_up_to_the_training_loss(dev: &Device) {
     let diff = Diffusion::new(dev);
     let t = [10, 500, 990];
     let noise = diffusion::training_noise(dev, clean.motion.shape(), 4, 7);
-    let weights = LossWeights { state: 2.0, velocity: 3.0 };
+    let weights = LossWeights { state: 2.0, velocity: 3.0, path: 0.4, root: diffusion::ROOT_AS_IS };
     let tape = Tape::no_grad(dev);
     let v = model.params.bind(&tape);
     let prep = model.prepare(&tape, &v);

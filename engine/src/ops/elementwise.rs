@@ -1,4 +1,5 @@
-//! Element-wise ops: fill, affine, GELU (exact erf), SiLU, and add/sub/mul/min with broadcasting.
+//! Element-wise ops: fill, affine, GELU (exact erf), SiLU, sine, cosine, and add/sub/mul/min with
+//! broadcasting.
 
 use super::u;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
@@ -57,6 +58,8 @@ enum UnaryOp {
     Affine = 1,
     Gelu = 2,
     Silu = 3,
+    Sin = 4,
+    Cos = 5,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -90,7 +93,7 @@ pub fn gelu_ref(x: f32) -> f32 {
 
 impl Device {
     fn unary(&self, x: &Tensor, op: UnaryOp, a: f32, b: f32) -> Tensor {
-        let _t = crate::trace::op(["fill", "affine", "gelu", "silu"][op as usize]);
+        let _t = crate::trace::op(["fill", "affine", "gelu", "silu", "sin", "cos"][op as usize]);
         let y = self.empty(x.shape());
         match self {
             Device::Cpu(_) => {
@@ -119,6 +122,16 @@ impl Device {
     /// x * sigmoid(x).
     pub fn silu(&self, x: &Tensor) -> Tensor {
         self.unary(x, UnaryOp::Silu, 0.0, 0.0)
+    }
+
+    /// sin(x) element-wise (radians).
+    pub fn sin(&self, x: &Tensor) -> Tensor {
+        self.unary(x, UnaryOp::Sin, 0.0, 0.0)
+    }
+
+    /// cos(x) element-wise (radians).
+    pub fn cos(&self, x: &Tensor) -> Tensor {
+        self.unary(x, UnaryOp::Cos, 0.0, 0.0)
     }
 
     /// dy * gelu'(x).
@@ -236,6 +249,8 @@ vectorised! {
             UnaryOp::Affine => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = a * v + b),
             UnaryOp::Gelu => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = math::gelu(v)),
             UnaryOp::Silu => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = math::silu(v)),
+            UnaryOp::Sin => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.sin()),
+            UnaryOp::Cos => ys.iter_mut().zip(xs).for_each(|(o, &v)| *o = v.cos()),
         }
     }
 }
