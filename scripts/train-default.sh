@@ -29,6 +29,9 @@
 #   DUET_DEFAULT_EMA   a decay, e.g. 0.999: checkpoints hold the moving average of the weights
 #                      (`train --ema`; README "Motion quality": it holds the placement steady
 #                      from one checkpoint to the next); default 0, none
+#   DUET_DEFAULT_PATH  the weight of the root-path loss (`train --path-weight`; README "Motion
+#                      quality": 100 placed every class when continuing the shipped model);
+#                      default 0, none
 # The role labels and the evaluators are the ones committed with the repo (weights/roles.json,
 # weights/evaluators/: made by the commands below on this data set, weights/evaluators/README.md)
 # where present, else the Table 1 run's (runs/table1); so is the pretrained solo model
@@ -63,6 +66,7 @@ CPU=$( (lscpu 2>/dev/null || true) | sed -n "s/^Model name:[[:space:]]*//p" | he
 resume_flag() { [ -f "$1/latest" ] && echo --resume || true; }
 PERSON=(); [ "${DUET_DEFAULT_PERSON:-0}" = 1 ] && PERSON=(--person-embedding)
 EMA=${DUET_DEFAULT_EMA:-0}
+PATH_WEIGHT=${DUET_DEFAULT_PATH:-0}
 
 [ -f "$DATA/manifest.json" ] || "$CLI" data synth --out "$DATA" "${SYNTH[@]}"
 grep -q '"pair_frame": true' "$DATA/norm.json" || "$CLI" data normalize --data "$DATA"
@@ -97,13 +101,13 @@ figures() {
   python3 -c 'import json,sys; r=json.load(open(sys.argv[1]))["rows"][1]; print(sys.argv[2], *("%.4f" % r[k]["mean"] for k in ("accuracy","fid","mc","role_accuracy")), sep="\t")' "$1" "$2"
 }
 [ -f "$CURVE" ] || printf "step\taccuracy\tfid\tmc\trole_accuracy\n" > "$CURVE"
-echo "train-default: $CPU, $(nproc) cores; twin small from $INIT, lr $LR (the loaded tensors x $INIT_LR_SCALE)${PERSON:+, person embedding}$( [ "$EMA" != 0 ] && echo ", weight average $EMA"), batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
+echo "train-default: $CPU, $(nproc) cores; twin small from $INIT, lr $LR (the loaded tensors x $INIT_LR_SCALE)${PERSON:+, person embedding}$( [ "$EMA" != 0 ] && echo ", weight average $EMA")$( [ "$PATH_WEIGHT" != 0 ] && echo ", path weight $PATH_WEIGHT"), batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
 step=$EVERY
 while [ "$step" -le "$MAX" ]; do
   if ! grep -q "^$step	" "$CURVE"; then
     t0=$SECONDS
     "$CLI" train --data "$DATA" --arch twin --config small --labels "$ROLES" --init "$INIT" --lr "$LR" --init-lr-scale "$INIT_LR_SCALE" \
-      "${PERSON[@]}" --ema "$EMA" --cond-drop 0.1 --steps "$step" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/run" $(resume_flag "$OUT/run")
+      "${PERSON[@]}" --ema "$EMA" --path-weight "$PATH_WEIGHT" --cond-drop 0.1 --steps "$step" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/run" $(resume_flag "$OUT/run")
     echo "train to $step: $((SECONDS - t0)) s" >> "$OUT/times.txt"
     t0=$SECONDS
     "$CLI" eval --data "$DATA" --split val --evaluators "$EVALS" --checkpoint "$OUT/run/ckpt-$step" --runs 1 \
@@ -175,7 +179,7 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
   role pseudo-labels by PIT (\`engine-cli label\`, 5 annotated pairs per class).
 - Start: $START.
 - Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr $LR$( [ "$INIT_LR_SCALE" != 1 ] && echo " ($INIT_LR_SCALE x that for the tensors --init loaded)"),
-  --cond-drop 0.1, state weight 1, velocity weight 10$( [ ${#PERSON[@]} -gt 0 ] && echo ", a person embedding (\`--person-embedding\`)")$( [ "$EMA" != 0 ] && echo ", the moving average of the weights (\`--ema $EMA\`)"); $train_s s of training on $CPU ($(nproc) cores, CPU backend).
+  --cond-drop 0.1, state weight 1, velocity weight 10$( [ ${#PERSON[@]} -gt 0 ] && echo ", a person embedding (\`--person-embedding\`)")$( [ "$EMA" != 0 ] && echo ", the moving average of the weights (\`--ema $EMA\`)")$( [ "$PATH_WEIGHT" != 0 ] && echo ", the root-path loss (\`--path-weight $PATH_WEIGHT\`)"); $train_s s of training on $CPU ($(nproc) cores, CPU backend).
 - Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50, until
   $PATIENCE evaluations in a row improved neither FID nor MC (or $MAX steps$( [ -z "${STOPPED:-}" ] && [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there"));
   then the checkpoints with the curve's best FID and best MC scored again over $RESCORE runs, the one with

@@ -41,9 +41,9 @@ pub fn check_format(meta: &Metadata, name: &str) -> Result<()> {
 const RAW_PREFIX: &str = "raw.";
 
 /// The defaults of `--state-weight` and `--velocity-weight` (README: "Departures from the paper").
-/// The path term needs the data's statistics, so `Trainer::new` starts without it and `train`
-/// sets it from the data ([`loss_weights`]).
-pub const DEFAULT_WEIGHTS: LossWeights = LossWeights { state: 1.0, velocity: 10.0, path: 100.0, root: diffusion::ROOT_AS_IS };
+/// The path term is off by default (README: "Motion quality", the root-path loss); it needs the
+/// data's statistics, which `train` sets ([`loss_weights`]).
+pub const DEFAULT_WEIGHTS: LossWeights = LossWeights { state: 1.0, velocity: 10.0, path: 0.0, root: diffusion::ROOT_AS_IS };
 
 /// The loss weights of a run's flags, the path term in metres by the statistics of its data.
 pub fn loss_weights(args: &TrainArgs, norm: &Norm) -> LossWeights {
@@ -88,7 +88,7 @@ pub struct TrainArgs {
     pub velocity_weight: f32,
     /// Weight of the MSE of the root's path in metres (x_0 targets only): where each person's
     /// root is at each frame, integrated from its yaw rate and ground velocity, which decides
-    /// how far each walks.
+    /// how far each walks (e.g. 100 when continuing a trained model; 0: none).
     #[arg(long, default_value_t = DEFAULT_WEIGHTS.path)]
     pub path_weight: f32,
     /// Continue the run in --out from its latest checkpoint.
@@ -403,7 +403,7 @@ impl Trainer {
     pub fn new(model: Denoiser, seed: u64) -> Trainer {
         let dev = model.device().clone();
         let adam = AdamW::new(&dev, &model.params.tensors, AdamConfig { max_grad_norm: 0.5, ..Default::default() });
-        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, weights: LossWeights { path: 0.0, ..DEFAULT_WEIGHTS }, init_fresh: None, ema: None }
+        Trainer { diff: Diffusion::new(&dev), model, adam, seed, step: 0, weights: DEFAULT_WEIGHTS, init_fresh: None, ema: None }
     }
 
     /// Every tensor but `fresh` (those --init did not load) learns at `scale` times the rate.
