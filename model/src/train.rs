@@ -40,7 +40,8 @@ pub fn check_format(meta: &Metadata, name: &str) -> Result<()> {
 /// The raw weights' names in train.safetensors of a run with `--ema` (its model.safetensors holds the average).
 const RAW_PREFIX: &str = "raw.";
 
-/// The defaults of `--state-weight` and `--velocity-weight` (README: "Departures from the paper").
+/// The defaults of `--state-weight`, `--velocity-weight` and `--path-weight` (README: "Departures
+/// from the paper").
 /// The path term is off by default (README: "Motion quality", the root-path loss); it needs the
 /// data's statistics, which `train` sets ([`loss_weights`]).
 pub const DEFAULT_WEIGHTS: LossWeights = LossWeights { state: 1.0, velocity: 10.0, path: 0.0, root: diffusion::ROOT_AS_IS };
