@@ -25,6 +25,11 @@ if ! grep -q '"pair_frame": true' data/demo/norm.json; then
   "$CLI" data normalize --data data/demo
   rm -rf runs/demo
 fi
+# A run from before the twins' person embedding became the default would not resume: start over.
+if [ -f runs/demo/latest ] && grep -aq 'person_embedding[^,]*false' "runs/demo/$(cat runs/demo/latest)/model.safetensors"; then
+  echo "demo: runs/demo was trained without a person embedding (before it became the default); training it again"
+  rm -rf runs/demo
+fi
 resume=()
 [ -f runs/demo/latest ] && resume=(--resume)
 "$CLI" train --data data/demo --config small --out runs/demo --steps "$STEPS" --batch 16 \

@@ -19,6 +19,11 @@ if ! grep -q '"pair_frame": true' data/demo/norm.json; then
   "$CLI" data normalize --data data/demo
   rm -rf "$RUN"
 fi
+# A run from before the twins' person embedding became the default would not resume: start over.
+if [ -f "$RUN"/latest ] && grep -aq 'person_embedding[^,]*false' "$RUN/$(cat "$RUN"/latest)/model.safetensors"; then
+  echo "quality-run: $RUN was trained without a person embedding (before it became the default); training it again"
+  rm -rf "$RUN"
+fi
 resume=()
 [ -f "$RUN/latest" ] && resume=(--resume)
 "$CLI" train --data data/demo --config small --out "$RUN" --steps "$STEPS" --batch 16 --backend cpu \

@@ -77,8 +77,11 @@ fi
 [ -f "$OUT/roles.json" ] || part "label" "$CLI" label --data "$DATA" --out "$OUT/roles.json" --config "$CONFIG" \
   --steps "$LABEL_STEPS" $(resume_flag "$OUT/roles-run")
 
+# The variants as the paper has them and as the README's table was made: twins that share every
+# weight (`train` now gives the twins a person embedding by default).
+PAPER=(--no-person-embedding)
 for arch in single twin-no-cross twin; do
-  part "train $arch" "$CLI" train --data "$DATA" --arch "$arch" --config "$CONFIG" --labels "$OUT/roles.json" \
+  part "train $arch" "$CLI" train --data "$DATA" --arch "$arch" --config "$CONFIG" --labels "$OUT/roles.json" "${PAPER[@]}" \
     --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/$arch" $(resume_flag "$OUT/$arch")
 done
 
@@ -89,7 +92,7 @@ if [ "$PRETRAINED" = 1 ]; then
   [ -f "$SOLO_DATA/manifest.json" ] || part "data solo" "$CLI" data synth-solo --out "$SOLO_DATA" "${SOLO[@]}"
   part "train solo" "$CLI" train --data "$SOLO_DATA" --arch solo --norm "$DATA" --config "$CONFIG" \
     --steps "$SOLO_STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/solo" $(resume_flag "$OUT/solo")
-  part "train twin+pretrained" "$CLI" train --data "$DATA" --arch twin --config "$CONFIG" --labels "$OUT/roles.json" \
+  part "train twin+pretrained" "$CLI" train --data "$DATA" --arch twin --config "$CONFIG" --labels "$OUT/roles.json" "${PAPER[@]}" \
     --init "$OUT/solo" --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/twin+pretrained" \
     $(resume_flag "$OUT/twin+pretrained")
   CHECKPOINTS+=(--checkpoint "$OUT/twin+pretrained")

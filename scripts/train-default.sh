@@ -24,8 +24,9 @@
 #                      labels; the shipped model was made so, weights/default/README.md), and
 #                      DUET_DEFAULT_FROM_NOTE what it is, for the model card
 #   DUET_DEFAULT_INIT_LR_SCALE  learning rate of the tensors --init loads, times LR (default 1)
-#   DUET_DEFAULT_PERSON  1: the twins get a person embedding (`train --person-embedding`; the
-#                      shipped model has one, README "Motion quality" says why)
+#   DUET_DEFAULT_PERSON  1: the twins get a person embedding (`train`'s default; the shipped
+#                      model has one, README "Motion quality" says why); default 0, none
+#                      (`--no-person-embedding`, as the model it was retrained from)
 #   DUET_DEFAULT_EMA   a decay, e.g. 0.999: checkpoints hold the moving average of the weights
 #                      (`train --ema`; README "Motion quality": it holds the placement steady
 #                      from one checkpoint to the next); default 0, none
@@ -64,7 +65,8 @@ mkdir -p "$OUT/evals"
 CURVE="$OUT/curve-decoded.tsv"
 CPU=$( (lscpu 2>/dev/null || true) | sed -n "s/^Model name:[[:space:]]*//p" | head -1)
 resume_flag() { [ -f "$1/latest" ] && echo --resume || true; }
-PERSON=(); [ "${DUET_DEFAULT_PERSON:-0}" = 1 ] && PERSON=(--person-embedding)
+WITH_PERSON=${DUET_DEFAULT_PERSON:-0}
+PERSON=(--no-person-embedding); [ "$WITH_PERSON" = 1 ] && PERSON=()
 EMA=${DUET_DEFAULT_EMA:-0}
 PATH_WEIGHT=${DUET_DEFAULT_PATH:-0}
 
@@ -101,7 +103,7 @@ figures() {
   python3 -c 'import json,sys; r=json.load(open(sys.argv[1]))["rows"][1]; print(sys.argv[2], *("%.4f" % r[k]["mean"] for k in ("accuracy","fid","mc","role_accuracy")), sep="\t")' "$1" "$2"
 }
 [ -f "$CURVE" ] || printf "step\taccuracy\tfid\tmc\trole_accuracy\n" > "$CURVE"
-echo "train-default: $CPU, $(nproc) cores; twin small from $INIT, lr $LR (the loaded tensors x $INIT_LR_SCALE)${PERSON:+, person embedding}$( [ "$EMA" != 0 ] && echo ", weight average $EMA")$( [ "$PATH_WEIGHT" != 0 ] && echo ", path weight $PATH_WEIGHT"), batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
+echo "train-default: $CPU, $(nproc) cores; twin small from $INIT, lr $LR (the loaded tensors x $INIT_LR_SCALE)$( [ "$WITH_PERSON" = 1 ] && echo ", person embedding")$( [ "$EMA" != 0 ] && echo ", weight average $EMA")$( [ "$PATH_WEIGHT" != 0 ] && echo ", path weight $PATH_WEIGHT"), batch $BATCH, --cond-drop 0.1, val every $EVERY steps (DDIM 50, $SAMPLES items), at most $MAX steps"
 step=$EVERY
 while [ "$step" -le "$MAX" ]; do
   if ! grep -q "^$step	" "$CURVE"; then
@@ -179,7 +181,7 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
   role pseudo-labels by PIT (\`engine-cli label\`, 5 annotated pairs per class).
 - Start: $START.
 - Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr $LR$( [ "$INIT_LR_SCALE" != 1 ] && echo " ($INIT_LR_SCALE x that for the tensors --init loaded)"),
-  --cond-drop 0.1, state weight 1, velocity weight 10$( [ ${#PERSON[@]} -gt 0 ] && echo ", a person embedding (\`--person-embedding\`)")$( [ "$EMA" != 0 ] && echo ", the moving average of the weights (\`--ema $EMA\`)")$( [ "$PATH_WEIGHT" != 0 ] && echo ", the root-path loss (\`--path-weight $PATH_WEIGHT\`)"); $train_s s of training on $CPU ($(nproc) cores, CPU backend).
+  --cond-drop 0.1, state weight 1, velocity weight 10$( [ "$WITH_PERSON" = 1 ] && echo ", a person embedding (\`train\`'s default)")$( [ "$EMA" != 0 ] && echo ", the moving average of the weights (\`--ema $EMA\`)")$( [ "$PATH_WEIGHT" != 0 ] && echo ", the root-path loss (\`--path-weight $PATH_WEIGHT\`)"); $train_s s of training on $CPU ($(nproc) cores, CPU backend).
 - Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50, until
   $PATIENCE evaluations in a row improved neither FID nor MC (or $MAX steps$( [ -z "${STOPPED:-}" ] && [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there"));
   then the checkpoints with the curve's best FID and best MC scored again over $RESCORE runs, the one with

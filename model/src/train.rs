@@ -130,9 +130,10 @@ pub struct TrainArgs {
     /// read, and the raw weights beside the optimizer state for --resume.
     #[arg(long, default_value_t = 0.0)]
     pub ema: f32,
-    /// Give the twins (`twin`, `twin-no-cross`) a learned embedding of their person index, which
-    /// starts at zero (so an --init model without one starts unchanged).
-    #[arg(long)]
+    /// Leave out the twins' person embedding. By default the twins (`twin`, `twin-no-cross`) get
+    /// a learned embedding of their person index, which starts at zero (so an --init model
+    /// without one starts unchanged); the paper's twins share every weight and have none.
+    #[arg(long = "no-person-embedding", action = clap::ArgAction::SetFalse)]
     pub person_embedding: bool,
 }
 
@@ -631,8 +632,8 @@ fn restore(tr: &mut Trainer, run: &Path, norm: &Norm) -> Result<(PathBuf, Metada
     check_format(&mf.metadata, &paths.model.display().to_string()).context("--resume")?;
     let (cfg, arch) = Denoiser::check_meta(&mf.metadata).with_context(|| paths.model.display().to_string())?;
     if cfg.person_embedding != tr.model.cfg.person_embedding && arch == tr.model.arch && cfg.name == tr.model.cfg.name {
-        let (how, fix) = if cfg.person_embedding { ("with", "pass") } else { ("without", "leave out") };
-        bail!("--resume: {} was trained {how} a person embedding: {fix} --person-embedding", paths.model.display());
+        let (how, fix) = if cfg.person_embedding { ("with", "leave out") } else { ("without", "pass") };
+        bail!("--resume: {} was trained {how} a person embedding: {fix} --no-person-embedding", paths.model.display());
     }
     if cfg != tr.model.cfg || arch != tr.model.arch {
         let field = first_difference(&cfg, &tr.model.cfg).map(|(f, theirs, ours)| format!("; its {f} = {theirs}, this run's {f} = {ours}")).unwrap_or_default();
@@ -722,12 +723,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let backend: Backend = args.backend.parse().map_err(|e| anyhow!("--backend: {e}"))?;
     let mut cfg = Config::named(&args.config)?;
     let arch: Arch = args.arch.parse()?;
-    if args.person_embedding {
-        if !matches!(arch, Arch::Twin | Arch::TwinNoCross) {
-            bail!("--person-embedding is for the twins (--arch twin or twin-no-cross); {arch} has {}", if arch == Arch::Single { "one already" } else { "one person" });
-        }
-        cfg.person_embedding = true;
-    }
+    // Only the twins take one: `single` has its own person tokens, `solo` one person.
+    cfg.person_embedding = args.person_embedding && matches!(arch, Arch::Twin | Arch::TwinNoCross);
     if args.batch == 0 || args.steps == 0 || args.ckpt_every == 0 {
         bail!("--batch, --steps and --ckpt-every must be at least 1");
     }

@@ -444,27 +444,30 @@ fn a_person_embedding_trains_from_a_twin_resumes_and_samples() {
     let _ = std::fs::remove_dir_all(&root);
     let data = root.join("data");
     model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
+    // A twin made with --no-person-embedding (the paper's), then one from it with the default.
     let source = root.join("twin");
-    model::train::run(train_args(&data, &source, 2)).unwrap();
+    model::train::run(model::train::TrainArgs { person_embedding: false, ..train_args(&data, &source, 2) }).unwrap();
+    let plain = engine::checkpoint::read_safetensors(&source.join("ckpt-2").join("model.safetensors")).unwrap();
+    assert!(plain.tensors.iter().all(|(n, _, _)| n != "person") && plain.metadata["config"].contains("\"person_embedding\":false"), "{}", plain.metadata["config"]);
     let run = root.join("run");
-    let with = |steps| model::train::TrainArgs { person_embedding: true, init: Some(source.clone()), ..train_args(&data, &run, steps) };
+    let with = |steps| model::train::TrainArgs { init: Some(source.clone()), ..train_args(&data, &run, steps) };
+    assert!(with(2).person_embedding, "the twins get the embedding by default");
     model::train::run(with(2)).unwrap();
     let file = engine::checkpoint::read_safetensors(&run.join("ckpt-2").join("model.safetensors")).unwrap();
     assert!(file.tensors.iter().any(|(n, shape, _)| n == "person" && shape == &[2, Config::named("tiny").unwrap().d]), "the checkpoint holds the embedding");
     assert!(file.metadata["config"].contains("\"person_embedding\":true"), "{}", file.metadata["config"]);
-    // Resumed as it was started it goes on; without the flag it is refused, saying which.
+    // Resumed as it was started it goes on; with --no-person-embedding it is refused, saying which.
     model::train::run(model::train::TrainArgs { resume: true, init: None, ..with(3) }).unwrap();
-    let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, ..train_args(&data, &run, 4) }).unwrap_err());
-    assert!(err.contains("--person-embedding") && err.contains("with a person embedding"), "{err}");
+    let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, person_embedding: false, ..train_args(&data, &run, 4) }).unwrap_err());
+    assert!(err.contains("--no-person-embedding") && err.contains("with a person embedding"), "{err}");
     let out = root.join("sample");
     model::sample::run(sample_args(&run, &out)).unwrap();
     assert!(out.join("joints.npy").is_file());
-    // Only the twins take one.
-    for arch in ["single", "solo"] {
-        let args = model::train::TrainArgs { arch: arch.into(), person_embedding: true, ..train_args(&data, &root.join(arch), 1) };
-        let err = model::train::run(args).unwrap_err().to_string();
-        assert!(err.contains("--person-embedding") && err.contains("twin"), "{arch}: {err}");
-    }
+    // Only the twins take one: the default leaves `single` (its own person tokens) as it was.
+    let out = root.join("single");
+    model::train::run(model::train::TrainArgs { arch: "single".into(), ..train_args(&data, &out, 1) }).unwrap();
+    let file = engine::checkpoint::read_safetensors(&out.join("ckpt-1").join("model.safetensors")).unwrap();
+    assert!(file.metadata["config"].contains("\"person_embedding\":false"), "{}", file.metadata["config"]);
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -828,7 +831,7 @@ fn a_twin_initialised_from_solo_is_the_solo_model_applied_to_each_person() {
 
 #[test]
 fn a_person_embedding_starts_at_zero_from_init_and_then_tells_the_twins_apart() {
-    // `train --person-embedding --init TWIN`: the embedding is the one new tensor and starts at
+    // `train --init TWIN` (the embedding is on by default): the embedding is the one new tensor and starts at
     // zero, so the model starts as the twin it came from (which swaps its outputs exactly with
     // the persons); once trained (here: randomised) person 1 and person 2 differ, so the same
     // inputs swapped no longer give the outputs swapped.
