@@ -138,7 +138,8 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
     // generated row (noise shaped by a random network) far worse.
     let gen = d.join("gen");
     let mut t = model::train::TrainArgs::with_defaults(&data, &gen);
-    (t.config, t.steps, t.batch, t.val_every) = ("tiny".into(), 1, 2, 0);
+    // (The paper's twin, without the person embedding: the figures below are this seed's.)
+    (t.config, t.steps, t.batch, t.val_every, t.person_embedding) = ("tiny".into(), 1, 2, 0, false);
     model::train::run(t).unwrap();
     let args = EvalArgs {
         data: data.clone(),
