@@ -26,7 +26,7 @@ if ! grep -q '"pair_frame": true' data/demo/norm.json; then
   rm -rf runs/demo
 fi
 # A run from before the twins' person embedding became the default would not resume: start over.
-if [ -f runs/demo/latest ] && grep -aq 'person_embedding[^,]*false' "runs/demo/$(cat runs/demo/latest)/model.safetensors"; then
+if [ -f runs/demo/latest ] && "$CLI" info --checkpoint runs/demo | grep -qx 'config.person_embedding: false'; then
   echo "demo: runs/demo was trained without a person embedding (before it became the default); training it again"
   rm -rf runs/demo
 fi

@@ -20,7 +20,7 @@ if ! grep -q '"pair_frame": true' data/demo/norm.json; then
   rm -rf "$RUN"
 fi
 # A run from before the twins' person embedding became the default would not resume: start over.
-if [ -f "$RUN"/latest ] && grep -aq 'person_embedding[^,]*false' "$RUN/$(cat "$RUN"/latest)/model.safetensors"; then
+if [ -f "$RUN"/latest ] && "$CLI" info --checkpoint "$RUN" | grep -qx 'config.person_embedding: false'; then
   echo "quality-run: $RUN was trained without a person embedding (before it became the default); training it again"
   rm -rf "$RUN"
 fi

@@ -77,6 +77,23 @@ pub fn read_safetensors(path: &Path) -> Result<TensorFile, Error> {
     parse_safetensors(&std::fs::read(path).map_err(|e| file_err(path, e))?, path)
 }
 
+/// The metadata of a safetensors file, read from its header alone (not the tensors).
+pub fn read_metadata(path: &Path) -> Result<Metadata, Error> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).map_err(|e| file_err(path, e))?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(|e| file_err(path, format!("not a safetensors file ({e})")))?;
+    let len = u64::from_le_bytes(len);
+    if len > 100 << 20 {
+        return Err(file_err(path, format!("not a safetensors file (a header of {len} bytes)")));
+    }
+    let mut header = vec![0u8; len as usize];
+    f.read_exact(&mut header).map_err(|e| file_err(path, format!("not a valid safetensors file ({e}); it may be truncated")))?;
+    let header: serde_json::Value = serde_json::from_slice(&header).map_err(|e| file_err(path, format!("not a valid safetensors header ({e})")))?;
+    let meta = header.get("__metadata__").and_then(|m| m.as_object());
+    Ok(meta.map(|m| m.iter().filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string()))).collect()).unwrap_or_default())
+}
+
 /// [`read_safetensors`] of a file's contents (a browser fetches them); `path` names it in errors.
 pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<TensorFile, Error> {
     let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| file_err(path, format!("not a valid safetensors file ({e}); it may be truncated")))?;

@@ -3,6 +3,7 @@ pub mod denoiser;
 pub mod diffusion;
 pub mod eval;
 pub mod export;
+pub mod info;
 pub mod label;
 pub mod motion;
 pub mod quality;

@@ -449,6 +449,12 @@ fn a_person_embedding_trains_from_a_twin_resumes_and_samples() {
     model::train::run(model::train::TrainArgs { person_embedding: false, ..train_args(&data, &source, 2) }).unwrap();
     let plain = engine::checkpoint::read_safetensors(&source.join("ckpt-2").join("model.safetensors")).unwrap();
     assert!(plain.tensors.iter().all(|(n, _, _)| n != "person") && plain.metadata["config"].contains("\"person_embedding\":false"), "{}", plain.metadata["config"]);
+    // `info` tells the two apart from the headers (the scripts ask it before resuming).
+    let info_lines = |ckpt: &std::path::Path| model::info::lines(&model::info::read(&model::info::InfoArgs { checkpoint: ckpt.to_path_buf(), json: false }).unwrap());
+    let lines = info_lines(&source);
+    for want in ["config.person_embedding: false", "arch: twin", "step: 2", "config.name: tiny", "train.batch: 2"] {
+        assert!(lines.iter().any(|l| l == want), "no '{want}' in {lines:?}");
+    }
     let run = root.join("run");
     let with = |steps| model::train::TrainArgs { init: Some(source.clone()), ..train_args(&data, &run, steps) };
     assert!(with(2).person_embedding, "the twins get the embedding by default");
@@ -456,6 +462,7 @@ fn a_person_embedding_trains_from_a_twin_resumes_and_samples() {
     let file = engine::checkpoint::read_safetensors(&run.join("ckpt-2").join("model.safetensors")).unwrap();
     assert!(file.tensors.iter().any(|(n, shape, _)| n == "person" && shape == &[2, Config::named("tiny").unwrap().d]), "the checkpoint holds the embedding");
     assert!(file.metadata["config"].contains("\"person_embedding\":true"), "{}", file.metadata["config"]);
+    assert!(info_lines(&run).iter().any(|l| l == "config.person_embedding: true"));
     // Resumed as it was started it goes on; with --no-person-embedding it is refused, saying which.
     model::train::run(model::train::TrainArgs { resume: true, init: None, ..with(3) }).unwrap();
     let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, person_embedding: false, ..train_args(&data, &run, 4) }).unwrap_err());

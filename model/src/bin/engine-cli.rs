@@ -22,6 +22,8 @@ enum Cli {
     Sample(model::sample::SampleArgs),
     /// Write a checkpoint's model file alone (optionally as F16), for shipping.
     Export(model::export::ExportArgs),
+    /// What a checkpoint is (architecture, config, step) and how it was trained, from its headers.
+    Info(model::info::InfoArgs),
     /// Measure generated motion against the test split (acceleration, bones, placement, ...).
     Quality(model::quality::QualityArgs),
     /// Train an evaluator (recognition, consistency or role) on a data set's training split.
@@ -44,6 +46,7 @@ fn main() -> ExitCode {
         Cli::Label(args) => model::label::run(args),
         Cli::Sample(args) => model::sample::run(args),
         Cli::Export(args) => model::export::run(args),
+        Cli::Info(args) => model::info::run(args),
         Cli::Quality(args) => model::quality::run(args),
         Cli::TrainEvaluator(args) => model::eval::train::run(args),
         Cli::Eval(args) => model::eval::run::run(args),
