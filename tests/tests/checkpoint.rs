@@ -6,11 +6,8 @@ use engine::checkpoint::{read_safetensors, resolve_checkpoint, save_checkpoint, 
 use engine::optim::{AdamConfig, AdamW};
 use engine::{Device, Tensor};
 
-fn tmp(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("duet-ckpt-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmp(name: &str) -> ScratchDir {
+    ScratchDir::new(&format!("ckpt-{name}"))
 }
 
 fn named(dev: &Device) -> Vec<(String, Tensor)> {

@@ -3,7 +3,7 @@
 //! (the zero-initialised outputs included) is set to seeded random values first, so that no
 //! output layer makes a check pass trivially.
 
-use duet_tests::{assert_close, cpu, gpu, random, test_device};
+use duet_tests::{assert_close, cpu, gpu, random, test_device, ScratchDir};
 use engine::{Device, Tape};
 use model::denoiser::{Arch, Config, Denoiser, Target, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
 use model::diffusion::{self, Clean, Diffusion, LossWeights, Request, Sampler};
@@ -403,8 +403,7 @@ fn sample_args(ckpt: &std::path::Path, out: &std::path::Path) -> model::sample::
 
 #[test]
 fn init_lr_scale_slows_the_loaded_tensors_and_survives_resume() {
-    let root = std::env::temp_dir().join(format!("duet-denoiser-init-lr-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = ScratchDir::new("denoiser-init-lr");
     let data = root.join("data");
     model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
     let source = root.join("no-cross");
@@ -440,8 +439,7 @@ fn init_lr_scale_slows_the_loaded_tensors_and_survives_resume() {
 
 #[test]
 fn a_person_embedding_trains_from_a_twin_resumes_and_samples() {
-    let root = std::env::temp_dir().join(format!("duet-denoiser-person-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = ScratchDir::new("denoiser-person");
     let data = root.join("data");
     model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
     // A twin made with --no-person-embedding (the paper's), then one from it with the default.
@@ -475,13 +473,11 @@ fn a_person_embedding_trains_from_a_twin_resumes_and_samples() {
     model::train::run(model::train::TrainArgs { arch: "single".into(), ..train_args(&data, &out, 1) }).unwrap();
     let file = engine::checkpoint::read_safetensors(&out.join("ckpt-1").join("model.safetensors")).unwrap();
     assert!(file.metadata["config"].contains("\"person_embedding\":false"), "{}", file.metadata["config"]);
-    let _ = std::fs::remove_dir_all(&root);
 }
 
 #[test]
 fn a_weight_average_is_the_sampled_model_and_resumes_exactly() {
-    let root = std::env::temp_dir().join(format!("duet-denoiser-ema-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = ScratchDir::new("denoiser-ema");
     let data = root.join("data");
     model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
     // Validation at step 4, where the checkpoint is written.
@@ -542,13 +538,11 @@ fn a_weight_average_is_the_sampled_model_and_resumes_exactly() {
     let out = root.join("sample");
     model::sample::run(sample_args(&run, &out)).unwrap();
     assert!(out.join("joints.npy").is_file());
-    let _ = std::fs::remove_dir_all(&root);
 }
 
 #[test]
 fn train_then_sample_end_to_end() {
-    let root = std::env::temp_dir().join(format!("duet-denoiser-e2e-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = ScratchDir::new("denoiser-e2e");
     let data = root.join("data");
     model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
     let run = root.join("run");
@@ -669,13 +663,11 @@ fn train_then_sample_end_to_end() {
     // It has no person to hold fixed.
     let e = err(model::sample::SampleArgs { checkpoint: Some(single), actor: None, receiver: None, text: Some("two people shake hands".into()), ..given("x") });
     assert!(e.contains("`single`") && e.contains("--given"), "{e}");
-    let _ = std::fs::remove_dir_all(&root);
 }
 
 #[test]
 fn role_labels_and_nan_loss() {
-    let root = std::env::temp_dir().join(format!("duet-denoiser-roles-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = ScratchDir::new("denoiser-roles");
     let data = root.join("data");
     let manifest = model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 4 }, false).unwrap();
     // Labels for every asymmetric sample, the actor slot flipped: accepted.
@@ -704,7 +696,6 @@ fn role_labels_and_nan_loss() {
     let e = model::train::run(model::train::TrainArgs { lr: 1e30, ckpt_every: 1, ..train_args(&data, &run, 5) }).unwrap_err().to_string();
     assert!(e.contains("the last good checkpoint is") && e.contains("ckpt-1"), "{e}");
     assert_eq!(std::fs::read_to_string(run.join("latest")).unwrap().trim(), "ckpt-1");
-    let _ = std::fs::remove_dir_all(&root);
 }
 
 #[test]
@@ -795,7 +786,7 @@ fn a_twin_initialised_from_a_twin_without_cross_attention_starts_identical() {
     // keeps the start identical.
     let dev = cpu();
     let base = tiny(&dev, Arch::TwinNoCross);
-    let dir = std::env::temp_dir().join(format!("duet-denoiser-init-{}", std::process::id()));
+    let dir = ScratchDir::new("denoiser-init");
     let file = save_weights(&dir, &base, None, "", None);
     let twin = Denoiser::new(&dev, &Config::named("tiny").unwrap(), Arch::Twin, 3);
     let done = model::train::init_from(&twin, &file, None).unwrap();
@@ -805,7 +796,6 @@ fn a_twin_initialised_from_a_twin_without_cross_attention_starts_identical() {
     let (b, sb) = forward(&twin, &x);
     assert_close("motion eps", &b, &a, 1e-6, 1e-5);
     assert_close("state eps", &sb, &sa, 1e-6, 1e-5);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -816,7 +806,7 @@ fn a_twin_initialised_from_solo_is_the_solo_model_applied_to_each_person() {
     let dev = cpu();
     let cfg = Config::named("tiny").unwrap();
     let solo = tiny(&dev, Arch::Solo);
-    let dir = std::env::temp_dir().join(format!("duet-denoiser-init-solo-{}", std::process::id()));
+    let dir = ScratchDir::new("denoiser-init-solo");
     let file = save_weights(&dir, &solo, Some((&cfg, "data-a")), "", None);
     let twin = Denoiser::new(&dev, &cfg, Arch::Twin, 3);
     let done = model::train::init_from(&twin, &file, Some(&norm_of("data-a"))).unwrap();
@@ -833,7 +823,6 @@ fn a_twin_initialised_from_solo_is_the_solo_model_applied_to_each_person() {
     model::train::init_from(&twin, &file, Some(&norm_of("data-a"))).unwrap();
     let (c, _) = forward(&twin, &x);
     assert!(c.iter().zip(&a).any(|(c, a)| (c - a).abs() > 1e-3), "the motion cross-attention, when not zero, changes the output");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -845,7 +834,7 @@ fn a_person_embedding_starts_at_zero_from_init_and_then_tells_the_twins_apart() 
     let dev = cpu();
     let cfg = Config::named("tiny").unwrap();
     let base = tiny(&dev, Arch::Twin);
-    let dir = std::env::temp_dir().join(format!("duet-denoiser-init-person-{}", std::process::id()));
+    let dir = ScratchDir::new("denoiser-init-person");
     let file = save_weights(&dir, &base, Some((&cfg, "data-a")), "", None);
     let with = Config { person_embedding: true, ..cfg.clone() };
     let m = Denoiser::new(&dev, &with, Arch::Twin, 3);
@@ -865,7 +854,6 @@ fn a_person_embedding_starts_at_zero_from_init_and_then_tells_the_twins_apart() 
     let file = save_weights(&dir.join("with"), &m, Some((&with, "data-a")), "", None);
     let e = format!("{:#}", model::train::init_from(&base, &file, Some(&norm_of("data-a"))).err().expect("refused"));
     assert!(e.contains("person") && e.contains("not part of"), "{e}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -873,7 +861,7 @@ fn init_refuses_another_config_target_statistics_or_tensor_set() {
     let dev = cpu();
     let tiny_cfg = Config::named("tiny").unwrap();
     let solo = tiny(&dev, Arch::Solo);
-    let dir = std::env::temp_dir().join(format!("duet-denoiser-init-refused-{}", std::process::id()));
+    let dir = ScratchDir::new("denoiser-init-refused");
     let err = |m: &Denoiser, file: &std::path::Path, hash: &str| format!("{:#}", model::train::init_from(m, file, Some(&norm_of(hash))).err().expect("refused"));
     let twin = Denoiser::build(&dev, &tiny_cfg, Arch::Twin);
     // Another width or depth: the first differing field is named.
@@ -898,7 +886,6 @@ fn init_refuses_another_config_target_statistics_or_tensor_set() {
     let wrong = dev.zeros(&[3, 3]);
     let e = err(&twin, &save_weights(&dir.join("f"), &solo, None, "motion_out.bias", Some(("motion_out.bias", &wrong))), "h");
     assert!(e.contains("motion_out.bias") && e.contains("shape"), "{e}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

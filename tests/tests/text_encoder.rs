@@ -22,11 +22,8 @@ fn encoder(gpu_backend: bool) -> &'static TextEncoder {
     cell.get_or_init(|| TextEncoder::load(&model_dir(), &dev()).unwrap_or_else(|e| panic!("{e}")))
 }
 
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("duet-text-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn temp_dir(name: &str) -> ScratchDir {
+    ScratchDir::new(&format!("text-{name}"))
 }
 
 fn cos(a: &[f32], b: &[f32]) -> f32 {
@@ -137,7 +134,6 @@ fn a_corrupt_model_file_is_named_with_the_fix() {
     safetensors::serialize_to_file([("embeddings.LayerNorm.bias", view)], None, &weights).unwrap();
     let err = TextEncoder::load(&dir, &cpu()).err().expect("an incomplete model must fail").to_string();
     assert!(err.contains("embeddings.word_embeddings.weight") && err.contains("scripts/setup.sh"), "{err}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -170,5 +166,4 @@ fn the_feature_cache_is_computed_once_and_reused() {
     std::fs::write(&path, b"garbage").unwrap();
     let rebuilt = enc.cached_features(&path, &[PUSHES]).unwrap();
     assert_eq!((rebuilt.computed, &rebuilt.features[0]), (1, &first.features[0]));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
