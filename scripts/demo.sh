@@ -25,9 +25,10 @@ if ! grep -q '"pair_frame": true' data/demo/norm.json; then
   "$CLI" data normalize --data data/demo
   rm -rf runs/demo
 fi
-# A run from before the twins' person embedding became the default would not resume: start over.
-if [ -f runs/demo/latest ] && "$CLI" info --checkpoint runs/demo | grep -qx 'config.person_embedding: false'; then
-  echo "demo: runs/demo was trained without a person embedding (before it became the default); training it again"
+# A run from before today's training defaults (the twins' person embedding, the weight average)
+# would not resume: start over.
+if [ -f runs/demo/latest ] && ! "$CLI" info --checkpoint runs/demo | grep -q '^train.ema: '; then
+  echo "demo: runs/demo was trained with older defaults (no weight average); training it again"
   rm -rf runs/demo
 fi
 resume=()

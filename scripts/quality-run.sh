@@ -19,9 +19,10 @@ if ! grep -q '"pair_frame": true' data/demo/norm.json; then
   "$CLI" data normalize --data data/demo
   rm -rf "$RUN"
 fi
-# A run from before the twins' person embedding became the default would not resume: start over.
-if [ -f "$RUN"/latest ] && "$CLI" info --checkpoint "$RUN" | grep -qx 'config.person_embedding: false'; then
-  echo "quality-run: $RUN was trained without a person embedding (before it became the default); training it again"
+# A run from before today's training defaults (the twins' person embedding, the weight average)
+# would not resume: start over.
+if [ -f "$RUN"/latest ] && ! "$CLI" info --checkpoint "$RUN" | grep -q '^train.ema: '; then
+  echo "quality-run: $RUN was trained with older defaults (no weight average); training it again"
   rm -rf "$RUN"
 fi
 resume=()

@@ -78,8 +78,9 @@ fi
   --steps "$LABEL_STEPS" $(resume_flag "$OUT/roles-run")
 
 # The variants as the paper has them and as the README's table was made: twins that share every
-# weight (`train` now gives the twins a person embedding by default).
-PAPER=(--no-person-embedding)
+# weight, trained on the denoising loss alone and sampled from their last weights (`train` now
+# gives the twins a person embedding, a root-path loss and a weight average by default).
+PAPER=(--no-person-embedding --path-weight 0 --ema 0)
 for arch in single twin-no-cross twin; do
   part "train $arch" "$CLI" train --data "$DATA" --arch "$arch" --config "$CONFIG" --labels "$OUT/roles.json" "${PAPER[@]}" \
     --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/$arch" $(resume_flag "$OUT/$arch")
@@ -90,7 +91,7 @@ if [ "$PRETRAINED" = 1 ]; then
   # The solo model reads the interaction set's statistics (--norm), so its weights carry over to
   # the twin in the same units; --init is ignored when the twin's run resumes.
   [ -f "$SOLO_DATA/manifest.json" ] || part "data solo" "$CLI" data synth-solo --out "$SOLO_DATA" "${SOLO[@]}"
-  part "train solo" "$CLI" train --data "$SOLO_DATA" --arch solo --norm "$DATA" --config "$CONFIG" \
+  part "train solo" "$CLI" train --data "$SOLO_DATA" --arch solo --norm "$DATA" --config "$CONFIG" --path-weight 0 --ema 0 \
     --steps "$SOLO_STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/solo" $(resume_flag "$OUT/solo")
   part "train twin+pretrained" "$CLI" train --data "$DATA" --arch twin --config "$CONFIG" --labels "$OUT/roles.json" "${PAPER[@]}" \
     --init "$OUT/solo" --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/twin+pretrained" \

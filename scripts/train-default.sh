@@ -29,10 +29,11 @@
 #                      (`--no-person-embedding`, as the model it was retrained from)
 #   DUET_DEFAULT_EMA   a decay, e.g. 0.999: checkpoints hold the moving average of the weights
 #                      (`train --ema`; README "Motion quality": it holds the placement steady
-#                      from one checkpoint to the next); default 0, none
+#                      from one checkpoint to the next; `train`'s default is 0.999); default 0,
+#                      none, as the shipped model was trained
 #   DUET_DEFAULT_PATH  the weight of the root-path loss (`train --path-weight`; README "Motion
-#                      quality": 100 placed every class when continuing the shipped model);
-#                      default 0, none
+#                      quality": 100 placed every class when continuing the shipped model;
+#                      `train`'s default is 10); default 0, none, as the shipped model
 # The role labels and the evaluators are the ones committed with the repo (weights/roles.json,
 # weights/evaluators/: made by the commands below on this data set, weights/evaluators/README.md)
 # where present, else the Table 1 run's (runs/table1); so is the pretrained solo model
@@ -181,7 +182,7 @@ The twin denoiser (\`small\` config, x_0 prediction) that \`engine-cli sample\` 
   role pseudo-labels by PIT (\`engine-cli label\`, 5 annotated pairs per class).
 - Start: $START.
 - Training: \`scripts/train-default.sh\`: $chosen steps of batch $BATCH (of $last run), Adam lr $LR$( [ "$INIT_LR_SCALE" != 1 ] && echo " ($INIT_LR_SCALE x that for the tensors --init loaded)"),
-  --cond-drop 0.1, state weight 1, velocity weight 10$( [ "$WITH_PERSON" = 1 ] && echo ", a person embedding (\`train\`'s default)")$( [ "$EMA" != 0 ] && echo ", the moving average of the weights (\`--ema $EMA\`)")$( [ "$PATH_WEIGHT" != 0 ] && echo ", the root-path loss (\`--path-weight $PATH_WEIGHT\`)"); $train_s s of training on $CPU ($(nproc) cores, CPU backend).
+  --cond-drop 0.1, state weight 1, velocity weight 10$( [ "$WITH_PERSON" = 1 ] && echo ", a person embedding (\`train\`'s default)")$( [ "$EMA" != 0 ] && echo ", the moving average of the weights (\`--ema $EMA\`)" || echo ", its last weights (\`--ema 0\`)")$( [ "$PATH_WEIGHT" != 0 ] && echo ", the root-path loss (\`--path-weight $PATH_WEIGHT\`)" || echo ", no root-path loss (\`--path-weight 0\`)"); $train_s s of training on $CPU ($(nproc) cores, CPU backend).
 - Chosen on the val split (never test): every $EVERY steps, 1 run of $SAMPLES items, DDIM 50, until
   $PATIENCE evaluations in a row improved neither FID nor MC (or $MAX steps$( [ -z "${STOPPED:-}" ] && [ "$MAX" -lt 30000 ] && echo ": this run was cut at $MAX (DUET_DEFAULT_MAX) and resumes from there"));
   then the checkpoints with the curve's best FID and best MC scored again over $RESCORE runs, the one with

@@ -40,11 +40,18 @@ pub fn check_format(meta: &Metadata, name: &str) -> Result<()> {
 /// The raw weights' names in train.safetensors of a run with `--ema` (its model.safetensors holds the average).
 const RAW_PREFIX: &str = "raw.";
 
-/// The defaults of `--state-weight`, `--velocity-weight` and `--path-weight` (README: "Departures
-/// from the paper").
-/// The path term is off by default (README: "Motion quality", the root-path loss); it needs the
-/// data's statistics, which `train` sets ([`loss_weights`]).
+/// The defaults of `--state-weight` and `--velocity-weight` (README: "Departures from the
+/// paper"), and a trainer's weights until `train` sets them from its flags: the path term needs
+/// the data's statistics ([`loss_weights`]), so it is off here and `--path-weight` has its own
+/// default.
 pub const DEFAULT_WEIGHTS: LossWeights = LossWeights { state: 1.0, velocity: 10.0, path: 0.0, root: diffusion::ROOT_AS_IS };
+/// `--path-weight`'s default: from scratch at the demo's settings, with the weight average, it
+/// placed 23 of 26 classes within 0.2 m at 1500 steps against 17 without (README: "Motion
+/// quality").
+pub const DEFAULT_PATH_WEIGHT: f32 = 10.0;
+/// `--ema`'s default: the weight average held the placement that single checkpoints swing
+/// around (README: "Motion quality").
+pub const DEFAULT_EMA: f32 = 0.999;
 
 /// The loss weights of a run's flags, the path term in metres by the statistics of its data.
 pub fn loss_weights(args: &TrainArgs, norm: &Norm) -> LossWeights {
@@ -90,7 +97,7 @@ pub struct TrainArgs {
     /// Weight of the MSE of the root's path in metres (x_0 targets only): where each person's
     /// root is at each frame, integrated from its yaw rate and ground velocity, which decides
     /// how far each walks (e.g. 100 when continuing a trained model; 0: none).
-    #[arg(long, default_value_t = DEFAULT_WEIGHTS.path)]
+    #[arg(long, default_value_t = DEFAULT_PATH_WEIGHT)]
     pub path_weight: f32,
     /// Continue the run in --out from its latest checkpoint.
     #[arg(long)]
@@ -124,11 +131,11 @@ pub struct TrainArgs {
     /// on, so that its weights carry over in the same units.
     #[arg(long)]
     pub norm: Option<PathBuf>,
-    /// Keep an exponential moving average of the weights with this decay per step (e.g. 0.999;
-    /// 0: none), warmed up as (1 + step) / (10 + step) while that is smaller. Checkpoints then
-    /// hold the average in model.safetensors, which `sample`, `eval`, `quality` and `--init`
-    /// read, and the raw weights beside the optimizer state for --resume.
-    #[arg(long, default_value_t = 0.0)]
+    /// Keep an exponential moving average of the weights with this decay per step (0: none),
+    /// warmed up as (1 + step) / (10 + step) while that is smaller. Checkpoints hold the average
+    /// in model.safetensors, which `sample`, `eval`, `quality` and `--init` read, and the raw
+    /// weights beside the optimizer state for --resume.
+    #[arg(long, default_value_t = DEFAULT_EMA)]
     pub ema: f32,
     /// Leave out the twins' person embedding. By default the twins (`twin`, `twin-no-cross`) get
     /// a learned embedding of their person index, which starts at zero (so an --init model
@@ -654,8 +661,8 @@ fn restore(tr: &mut Trainer, run: &Path, norm: &Norm) -> Result<(PathBuf, Metada
             load_with_moments(&dev, &paths, &mf, tf, &averaged, &mut tr.adam, &raw)?
         }
         None if !has_ema => load_with_moments(&dev, &paths, &mf, tf, &named, &mut tr.adam, &[])?,
-        Some(_) => bail!("--resume: {} keeps no weight average: leave out --ema", paths.dir.display()),
-        None => bail!("--resume: {} keeps a weight average: pass --ema as the run was started", paths.dir.display()),
+        Some(_) => bail!("--resume: {} keeps no weight average (started with --ema 0, or before the average became the default): pass --ema 0", paths.dir.display()),
+        None => bail!("--resume: {} keeps a weight average: pass its --ema (the default is {DEFAULT_EMA}), not --ema 0", paths.dir.display()),
     };
     tr.step = step;
     tr.seed = meta.get("seed").ok_or_else(|| anyhow!("{}: metadata has no 'seed'", paths.train.display()))?.parse().with_context(|| format!("{}: bad seed", paths.train.display()))?;

@@ -481,7 +481,9 @@ fn a_weight_average_is_the_sampled_model_and_resumes_exactly() {
     let data = root.join("data");
     model::motion::synth::write_dataset(&data, &model::motion::synth::SynthConfig { counts: [6, 2, 0], seed: 3 }, false).unwrap();
     // Validation at step 4, where the checkpoint is written.
-    let plain_args = |out: &std::path::Path, steps| model::train::TrainArgs { val_every: 4, ..train_args(&data, out, steps) };
+    let plain_args = |out: &std::path::Path, steps| model::train::TrainArgs { val_every: 4, ema: 0.0, ..train_args(&data, out, steps) };
+    let defaults = model::train::TrainArgs::with_defaults(&data, &root);
+    assert_eq!((defaults.ema, defaults.path_weight), (0.999, 10.0), "train keeps the average and the path term by default");
     let with = |out: &std::path::Path, steps| model::train::TrainArgs { ema: 0.5, ..plain_args(out, steps) };
     let (run, plain) = (root.join("run"), root.join("plain"));
     model::train::run(with(&run, 4)).unwrap();
@@ -525,10 +527,10 @@ fn a_weight_average_is_the_sampled_model_and_resumes_exactly() {
     assert_eq!(log(&again), log(&run), "the resumed run's loss curve differs");
     assert_eq!(read(again.join("ckpt-4/model.safetensors")).tensors, averaged.tensors, "the resumed average differs");
     // Resuming with or without the average as the run was not started is refused, naming it.
-    let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, ..train_args(&data, &again, 5) }).unwrap_err());
-    assert!(err.contains("--ema"), "{err}");
+    let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, ..plain_args(&again, 5) }).unwrap_err());
+    assert!(err.contains("keeps a weight average") && err.contains("--ema"), "{err}");
     let err = format!("{:#}", model::train::run(model::train::TrainArgs { resume: true, ..with(&plain, 5) }).unwrap_err());
-    assert!(err.contains("--ema"), "{err}");
+    assert!(err.contains("keeps no weight average") && err.contains("--ema 0"), "{err}");
     // Another config is refused, naming the first field that differs.
     let err = format!("{:#}", model::train::run(model::train::TrainArgs { config: "small".into(), resume: true, ..with(&again, 5) }).unwrap_err());
     assert!(err.contains("--config small") && err.contains("its blocks = 2, this run's blocks = 4"), "{err}");
