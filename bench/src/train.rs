@@ -1,7 +1,9 @@
 //! `bench train-step`'s second part: milliseconds per training step of the whole denoiser (forward,
 //! backward, AdamW) on the GPU and the CPU, with the PyTorch peer's workload: B interactions
-//! (2B person sequences) of 60 valid frames and 20 text tokens each.
+//! (2B person sequences) of 60 valid frames and 20 text tokens each: the paper's loss, as the peer
+//! trains, then with `train`'s default root-path term and weight average on top.
 
+use engine::optim::Ema;
 use engine::{Device, Tape, Tensor};
 use model::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
 use model::diffusion::{self, Clean};
@@ -48,6 +50,9 @@ fn step(tr: &mut Trainer, clean: &Clean, text: &TextBatch, t: &[u32], k: u32) ->
     dev.sync();
     let t2 = Instant::now();
     tr.adam.update(&dev, &g, 2e-4);
+    if let Some(ema) = &tr.ema {
+        ema.update(&dev, &tr.model.params.tensors, k as u64);
+    }
     dev.sync();
     let t3 = Instant::now();
     [t1 - t0, t2 - t1, t3 - t2].map(|d| d.as_secs_f64() * 1e3)
@@ -79,9 +84,12 @@ pub fn run(args: &Args, profile: bool) -> Result<(), String> {
         let text = TextBatch { tokens: dev.tensor(&[texts, l, TEXT_IN], &values(texts * l * TEXT_IN, 3)), lengths: vec![l; texts] };
         let t: Vec<u32> = (0..b as u32).map(|i| (i * 31) % diffusion::STEPS as u32).collect();
         step(&mut tr, &clean, &text, &t, 0);
-        let mut times: Vec<[f64; 3]> = (1..=args.steps as u32).map(|k| step(&mut tr, &clean, &text, &t, k)).collect();
-        times.sort_by(|x, y| x.iter().sum::<f64>().total_cmp(&y.iter().sum::<f64>()));
-        let m = times[times.len() / 2];
+        let median = |tr: &mut Trainer| {
+            let mut times: Vec<[f64; 3]> = (1..=args.steps as u32).map(|k| step(tr, &clean, &text, &t, k)).collect();
+            times.sort_by(|x, y| x.iter().sum::<f64>().total_cmp(&y.iter().sum::<f64>()));
+            times[times.len() / 2]
+        };
+        let m = median(&mut tr);
         let total: f64 = m.iter().sum();
         if profile {
             engine::trace::start_ops();
@@ -96,6 +104,24 @@ pub fn run(args: &Args, profile: bool) -> Result<(), String> {
             }
         }
         println!("{:<5} {:>8.1} ms/step  (forward {:.1}, backward {:.1}, AdamW {:.1})  on {}", format!("{backend:?}"), total, m[0], m[1], m[2], dev.describe());
+        // What `train` runs by default costs more than the peer's workload: the path term in
+        // the loss, the average updated after AdamW.
+        tr.weights.path = model::train::DEFAULT_PATH_WEIGHT;
+        tr.ema = Some(Ema::new(&dev, &tr.model.params.tensors, model::train::DEFAULT_EMA));
+        step(&mut tr, &clean, &text, &t, 0);
+        let d = median(&mut tr);
+        let with_defaults: f64 = d.iter().sum();
+        println!(
+            "{:<5} {:>8.1} ms/step  with train's defaults (--path-weight {}, --ema {}): {:+.1}% (forward {:.1}, backward {:.1}, AdamW and average {:.1})",
+            format!("{backend:?}"),
+            with_defaults,
+            model::train::DEFAULT_PATH_WEIGHT,
+            model::train::DEFAULT_EMA,
+            100.0 * (with_defaults / total - 1.0),
+            d[0],
+            d[1],
+            d[2]
+        );
         results.push((backend, total));
     }
     if let [(_, g), (_, c)] = results[..] {
