@@ -104,8 +104,8 @@ pub fn run(args: &Args, profile: bool) -> Result<(), String> {
             }
         }
         println!("{:<5} {:>8.1} ms/step  (forward {:.1}, backward {:.1}, AdamW {:.1})  on {}", format!("{backend:?}"), total, m[0], m[1], m[2], dev.describe());
-        // What `train` runs by default costs more than the peer's workload: the path term in
-        // the loss, the average updated after AdamW.
+        // What `train` runs by default on top of the peer's workload: the path term in the
+        // loss, the average updated after AdamW.
         tr.weights.path = model::train::DEFAULT_PATH_WEIGHT;
         tr.ema = Some(Ema::new(&dev, &tr.model.params.tensors, model::train::DEFAULT_EMA));
         step(&mut tr, &clean, &text, &t, 0);
