@@ -514,9 +514,12 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
     }
 }
 
+/// Tensors under their names, as checkpoints store them.
+pub type NamedTensors = Vec<(String, Tensor)>;
+
 /// For a run with `--ema`: the average under the parameters' names (its model) and the raw
 /// weights under [`RAW_PREFIX`]ed ones (kept with the optimizer state).
-fn averaged_and_raw(named: &[(String, Tensor)], ema: &Ema) -> (Vec<(String, Tensor)>, Vec<(String, Tensor)>) {
+pub fn averaged_and_raw(named: &[(String, Tensor)], ema: &Ema) -> (NamedTensors, NamedTensors) {
     let averaged = named.iter().map(|(n, _)| n.clone()).zip(ema.avg.iter().cloned()).collect();
     let raw = named.iter().map(|(n, t)| (format!("{RAW_PREFIX}{n}"), t.clone())).collect();
     (averaged, raw)

@@ -91,7 +91,7 @@ fn tiny_set(dir: &Path, per_class: [usize; 3]) -> dataset::Manifest {
 }
 
 fn train_args(data: &Path, out: &Path, kind: &str, steps: u64) -> TrainEvaluatorArgs {
-    TrainEvaluatorArgs { data: data.into(), kind: kind.into(), out: out.into(), config: "tiny".into(), steps, batch: 16, lr: 3e-3, seed: 1, resume: false, backend: "cpu".into() }
+    TrainEvaluatorArgs { data: data.into(), kind: kind.into(), out: out.into(), config: "tiny".into(), steps, batch: 16, lr: 3e-3, seed: 1, ema: etrain::DEFAULT_EMA, resume: false, backend: "cpu".into() }
 }
 
 #[test]
@@ -230,9 +230,11 @@ fn evaluator_configs_and_kinds_are_named() {
 }
 
 #[test]
-fn a_mismatch_as_close_as_the_true_partner_is_not_made() {
+fn a_mismatch_as_close_as_a_real_pair_is_not_made() {
     // Two persons who stand still, shifted in time against each other, are the true pair: no
-    // negative is made of them. The same pair moving gives shifted negatives.
+    // negative is made of them. Nor when only one of them stands still: the other, shifted, is
+    // where it was as the still one sees it, whichever slot it is in. The pair moving gives
+    // shifted negatives.
     let walk = model::motion::classes::CLASSES.iter().position(|c| c.name == "walking apart").unwrap();
     // A long one: shifts of up to 2.5 s leave at least 1 s.
     let moving = (0..).map(|k| synth::make_sample(3, 0, walk + k * model::motion::classes::NUM_CLASSES).unwrap()).find(|s| s.arrays.features[0].len() >= 72).unwrap();
@@ -245,15 +247,29 @@ fn a_mismatch_as_close_as_the_true_partner_is_not_made() {
         frame[193..259].fill(0.0);
         still.features[p] = vec![frame; pair.features[p].len()];
     }
+    let mut one_still = pair.clone();
+    one_still.features[0] = still.features[0].clone();
     assert_eq!(etrain::partner_gap(&pair, &pair), 0.0);
-    let made = |p: &Generated| {
-        let examples = vec![etrain::Example { pair: p.clone(), class: walk, symmetric: true, actor_slot: None }];
+    let made = |pairs: &[&Generated], kind: etrain::Mismatch| {
+        let examples: Vec<etrain::Example> = pairs.iter().map(|&p| etrain::Example { pair: p.clone(), class: walk, symmetric: true, actor_slot: None }).collect();
         let by_class = etrain::by_class(&examples);
         let mut r = model::denoiser::SplitMix::new(9);
-        (0..40).filter(|_| etrain::mismatch(&examples, &by_class, 0, etrain::Mismatch::TimeShifted, &mut r).is_some()).count()
+        (0..40).filter(|_| etrain::mismatch(&examples, &by_class, 0, kind, &mut r).is_some()).count()
     };
-    assert_eq!(made(&still), 0, "persons standing still, shifted in time, made negatives");
-    assert_eq!(made(&pair), 40, "persons walking apart, shifted by 1-2.5 s, did not always make a negative");
+    let shifted = etrain::Mismatch::TimeShifted;
+    assert_eq!(made(&[&still], shifted), 0, "persons standing still, shifted in time, made negatives");
+    assert_eq!(made(&[&one_still], shifted), 0, "a person walking away from one who stands still, shifted in time, made negatives");
+    assert_eq!(made(&[&pair], shifted), 40, "persons walking apart, shifted by 1-2.5 s, did not always make a negative");
+    // A same-class pair that differs from this one only in where person 2 stands: person 1
+    // with that pair's person 2 is that real pair, though from person 1 its partner stands
+    // a metre from the true one. (Walking apart, the two persons move alike, so a person beside
+    // a copy of itself is as close to a real pair.)
+    let moved = etrain::replaced(&pair, (0.0, 1.0), 0.0);
+    assert!(etrain::partner_gap(&pair, &etrain::partner_from(&pair, &moved)) > 2.0 * etrain::MIN_PARTNER_GAP);
+    assert_eq!(made(&[&pair, &moved], etrain::Mismatch::SameClassPartner), 0, "a real pair made a same-class negative");
+    // Another motion altogether beside person 1 is far from both real pairs.
+    let other = crate::pair(model::motion::classes::CLASSES.iter().position(|c| c.name == "kick").unwrap(), 3);
+    assert!(made(&[&pair, &other], etrain::Mismatch::SameClassPartner) > 30, "partners from another pair made few negatives");
 }
 
 /// The hash of the default set (`engine-cli data synth --train 4000 --val 600 --test 600 --seed 1`),
@@ -269,7 +285,7 @@ fn the_committed_evaluators_are_the_default_sets_and_judge_its_val_pairs() {
     let shipped = Evaluator::load(&dev, &weights.join("default/role-evaluator.safetensors"), DEFAULT_SET);
     assert!(shipped.is_ok(), "the default model's role evaluator is of another data set: {:?}", shipped.err());
     // The set's first 156 val pairs (6 per class), made again in memory: what the evaluators
-    // reported on the whole val split at the end of their training (92.5%, 91.3%, 99.7%), less
+    // reported on the whole val split at the end of their training (92.5%, 96.8%, 99.7%), less
     // a margin for the smaller sample.
     let val: Vec<etrain::Example> = (0..156)
         .map(|i| {
@@ -282,4 +298,25 @@ fn the_committed_evaluators_are_the_default_sets_and_judge_its_val_pairs() {
         println!("{}: {:.1}% of {} val items", ev.kind.name(), 100.0 * v.accuracy, v.items);
         assert!(v.accuracy > floor, "{}: {:.1}% of {} val items of the default set, below {:.0}%", ev.kind.name(), 100.0 * v.accuracy, v.items, 100.0 * floor);
     }
+}
+
+#[test]
+fn the_committed_consistency_evaluator_judges_the_default_sets_real_test_pairs_true() {
+    // The benchmark's headroom: MC's ground-truth row at 95% or more. On the AMD EPYC that
+    // trained it, the committed evaluator judged 570 of the 600 real test pairs true (95.0%);
+    // the floor leaves three pairs to rounding that differs between CPUs' matmul kernels. The
+    // evaluator before it judged 89.8% true.
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights");
+    let dev = engine::Device::cpu();
+    let evals = run::Evaluators::load(&dev, &weights.join("evaluators"), DEFAULT_SET).unwrap();
+    let test: Vec<Generated> = (0..600)
+        .map(|i| {
+            let s = synth::make_sample(1, 2, i).unwrap();
+            Generated { features: s.arrays.features, state: s.arrays.state }
+        })
+        .collect();
+    let refs: Vec<&Generated> = test.iter().collect();
+    let judged_true = etrain::true_probability(&evals.consistency, &evals.norm, &refs).iter().filter(|&&p| p > 0.5).count();
+    println!("{judged_true} of {} real test pairs judged true", test.len());
+    assert!(judged_true >= 567, "{judged_true} of {} real test pairs of the default set judged true, below 94.5%", test.len());
 }

@@ -15,7 +15,7 @@ use std::time::Instant;
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
 use engine::checkpoint::{self, Metadata};
-use engine::optim::{AdamConfig, AdamW, LrSchedule};
+use engine::optim::{AdamConfig, AdamW, Ema, LrSchedule};
 use engine::{Backend, Device, Tape};
 use glam::{DQuat, DVec3};
 use serde::Serialize;
@@ -51,6 +51,11 @@ pub struct TrainEvaluatorArgs {
     pub lr: f32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Decay of the weight average the evaluator is saved and validated as (0: the last
+    /// weights). The last weights of a run swing: a consistency evaluator's share of real test
+    /// pairs judged true went 82.7, 85.2, 93.0, 89.5, 80.7% at steps 600 to 3000 of one run.
+    #[arg(long, default_value_t = DEFAULT_EMA)]
+    pub ema: f32,
     /// Continue the run in --out from its latest checkpoint.
     #[arg(long)]
     pub resume: bool,
@@ -58,6 +63,9 @@ pub struct TrainEvaluatorArgs {
     #[arg(long, default_value = "cpu", value_parser = engine::Backend::NAMES)]
     pub backend: String,
 }
+
+/// `--ema`'s default.
+pub const DEFAULT_EMA: f32 = 0.999;
 
 /// One interaction of the data, in world units, with what the evaluators learn from it.
 pub struct Example {
@@ -176,24 +184,30 @@ pub fn partner_gap(truth: &Generated, mismatched: &Generated) -> f64 {
     total / (n * crate::motion::skeleton::NUM_JOINTS).max(1) as f64
 }
 
-/// The least [`partner_gap`] of a mismatch: closer than this, the "mismatched" partner is the
-/// true one within a tenth of a metre per joint (a receiver who stands still, shifted in time;
-/// a same-class partner who did the same; two persons facing each other squarely, their
-/// placements swapped), and calling it false would teach the evaluator to doubt true pairs. Measured on the default set's training split,
-/// the median shift gap is 0.03-0.06 m for point finger, take a photo, shoot with gun, touch
-/// pocket and pat on back, and 0.1-1.2 m elsewhere; same-class partners are 0.16 m apart or more
-/// in 90% of draws.
-pub const MIN_PARTNER_GAP: f64 = 0.1;
+/// The least distance between a mismatch and the real pairs it was made from. A mismatch keeps
+/// one person's motion and replaces or shifts the other's, so it lies near two real pairs: the
+/// one whose person 1 it keeps (the partner seen from person 1, [`partner_gap`]) and the one
+/// whose person 2 it keeps (person 1 seen from the partner). Closer than this to either, it
+/// could be real: a pointing actor shifted in time against a receiver who stands still is the
+/// receiver's own pair as the actor sees it, though the receiver sees the arm rise at another
+/// time; a same-class partner beside a person 1 who moved as that partner's own did is that
+/// partner's pair. Calling those false taught the evaluator to doubt true pairs. A quarter of a
+/// metre per joint is about what it resolves: the evaluator trained with 0.1 m judged true 76%
+/// of real partners moved by 0.1 m and 42% of those moved by 0.2 m, and accepted 92.5% and
+/// 91.5% of the default set's real test pairs (seeds 1 and 2) against 95.0% and 96.3% with
+/// 0.25 m (README, "Evaluation").
+pub const MIN_PARTNER_GAP: f64 = 0.25;
 
 /// The mismatch `kind` made from example `i` (with random choices from `r`); None when that
 /// kind does not apply (a pair too short to shift, a symmetric class for a placement swap, a
-/// class with no other sample, a partner closer than [`MIN_PARTNER_GAP`] to the true one).
+/// class with no other sample, a mismatch closer than [`MIN_PARTNER_GAP`] to a real pair).
 pub fn mismatch(examples: &[Example], by_class: &[Vec<usize>], i: usize, kind: Mismatch, r: &mut SplitMix) -> Option<Generated> {
     let e = &examples[i];
     // Which person plays "person 2" is drawn, so both slots get mismatched.
     let pair = if r.unit() < 0.5 { swapped(&e.pair) } else { e.pair.clone() };
-    // The mismatch, and the true pair over the same frames of person 1.
-    let (made, truth) = match kind {
+    // The mismatch, the real pair over the same frames of person 1, and (shifts and same-class
+    // partners) the real pair over the same frames of person 2.
+    let (made, truth, other_truth) = match kind {
         Mismatch::SameClassPartner => {
             let others = &by_class[e.class];
             if others.len() < 2 {
@@ -205,16 +219,17 @@ pub fn mismatch(examples: &[Example], by_class: &[Vec<usize>], i: usize, kind: M
             }
             let other = if r.unit() < 0.5 { swapped(&examples[j].pair) } else { examples[j].pair.clone() };
             let made = partner_from(&pair, &other);
-            let truth = cut(&pair, 0, made.features[0].len());
-            (made, truth)
+            let f = made.features[0].len();
+            (made, cut(&pair, 0, f), Some(cut(&other, 0, f)))
         }
         Mismatch::TimeShifted => {
             // 1 to 2.5 s: shorter shifts of a steady motion (walking side by side) look true.
             let s = 20 + r.below(31) as isize;
             let shift = if r.unit() < 0.5 { s } else { -s };
             let made = time_shifted(&pair, shift)?;
-            let truth = cut(&pair, if shift >= 0 { 0 } else { s as usize }, made.features[0].len());
-            (made, truth)
+            let (f, s) = (made.features[0].len(), s as usize);
+            let (first, second) = if shift >= 0 { (0, s) } else { (s, 0) };
+            (made, cut(&pair, first, f), Some(cut(&pair, second, f)))
         }
         Mismatch::Replaced => {
             let (mut offset, mut turn) = ((0.0, 0.0), 0.0);
@@ -232,10 +247,11 @@ pub fn mismatch(examples: &[Example], by_class: &[Vec<usize>], i: usize, kind: M
         }
         // Two persons facing each other squarely swap into the same pair, turned about: the
         // gap below leaves those out.
-        Mismatch::PlacementSwapped if !e.symmetric => (placement_swapped(&pair), pair),
+        Mismatch::PlacementSwapped if !e.symmetric => (placement_swapped(&pair), pair, None),
         Mismatch::PlacementSwapped => return None,
     };
-    (partner_gap(&truth, &made) >= MIN_PARTNER_GAP).then_some(made)
+    let seen_from_partner = other_truth.map_or(f64::INFINITY, |o| partner_gap(&swapped(&o), &swapped(&made)));
+    (partner_gap(&truth, &made).min(seen_from_partner) >= MIN_PARTNER_GAP).then_some(made)
 }
 
 /// A true pair as the consistency evaluator is shown it: slots in random order, and half the
@@ -249,6 +265,9 @@ fn true_pair(e: &Example, r: &mut SplitMix) -> Generated {
     }
     pair
 }
+
+/// Draws of a mismatch kind before falling back to a moved or turned partner.
+const MISMATCH_DRAWS: usize = 16;
 
 /// What one batch shows the evaluator and the classes it should answer.
 pub struct Shown {
@@ -288,10 +307,15 @@ pub fn show(kind: Kind, examples: &[Example], by_class: &[Vec<usize>], idx: &[us
                 s.mismatch.push(None);
             }
             Kind::Consistency => {
-                // Draw kinds until one applies (placement swap and shifts do not apply to all).
-                let first = r.below(Mismatch::ALL.len());
-                let made = (0..Mismatch::ALL.len()).map(|k| Mismatch::ALL[(first + k) % Mismatch::ALL.len()]).find_map(|m| mismatch(examples, by_class, i, m, r).map(|p| (m, p)));
-                let (m, p) = made.expect("a moved or turned partner can always be made");
+                // Draw kinds until one applies, each draw uniform over all kinds, so that every
+                // kind that applies to this pair is as likely (placement swaps and shifts do not
+                // apply to all). A moved or turned partner always applies.
+                let (m, p) = (0..MISMATCH_DRAWS)
+                    .find_map(|_| {
+                        let m = Mismatch::ALL[r.below(Mismatch::ALL.len())];
+                        mismatch(examples, by_class, i, m, r).map(|p| (m, p))
+                    })
+                    .unwrap_or_else(|| (Mismatch::Replaced, mismatch(examples, by_class, i, Mismatch::Replaced, r).expect("a moved or turned partner can always be made")));
                 s.pairs.push(p);
                 s.labels.push(0);
                 s.mismatch.push(Some(m));
@@ -355,12 +379,26 @@ pub struct EvalTrainer {
     pub adam: AdamW,
     pub seed: u64,
     pub step: u64,
+    /// The average of the weights (`--ema`), updated after every step.
+    pub ema: Option<Ema>,
 }
 
 impl EvalTrainer {
-    pub fn new(ev: Evaluator, seed: u64) -> EvalTrainer {
+    /// A trainer of `ev`; with `ema` > 0 it keeps a weight average of that decay.
+    pub fn new(ev: Evaluator, seed: u64, ema: f32) -> EvalTrainer {
         let adam = AdamW::new(ev.device(), &ev.params.tensors, AdamConfig { weight_decay: 0.01, max_grad_norm: 1.0, ..Default::default() });
-        EvalTrainer { ev, adam, seed, step: 0 }
+        let ema = (ema > 0.0).then(|| Ema::new(ev.device(), &ev.params.tensors, ema));
+        EvalTrainer { ev, adam, seed, step: 0, ema }
+    }
+
+    /// Runs `f` on the evaluator as it is saved: with the weight average in place of the
+    /// weights when there is one.
+    pub fn with_saved_weights<T>(&mut self, f: impl FnOnce(&Evaluator) -> T) -> T {
+        let Some(ema) = self.ema.as_mut() else { return f(&self.ev) };
+        std::mem::swap(&mut self.ev.params.tensors, &mut ema.avg);
+        let out = f(&self.ev);
+        std::mem::swap(&mut self.ev.params.tensors, &mut self.ema.as_mut().expect("the average is still here").avg);
+        out
     }
 
     /// One step on a batch drawn from (seed, step); returns its mean cross-entropy.
@@ -376,6 +414,9 @@ impl EvalTrainer {
         let losses = tape.cross_entropy(&logits, &dev.ids(&shown.labels));
         let mean = tape.affine(&tape.sum_all(&losses), 1.0 / idx.len() as f32, 0.0);
         let value = train::apply_step(&dev, &mut self.adam, &tape, &mean, &v, lr, self.step)?;
+        if let Some(ema) = &self.ema {
+            ema.update(&dev, &self.ev.params.tensors, self.step);
+        }
         self.step += 1;
         Ok(value)
     }
@@ -394,7 +435,16 @@ fn save(tr: &EvalTrainer, run: &Path, dataset: &str, norm: &Norm, args: &TrainEv
         ("lr".to_string(), args.lr.to_string()),
         ("steps".to_string(), args.steps.to_string()),
     ]);
-    train::save_with_moments(run, tr.step, &tr.ev.params.named(), &tr.adam, &meta, &train_meta, &[])
+    match &tr.ema {
+        // The average is the evaluator; the raw weights go with the optimizer state.
+        Some(ema) => {
+            let mut train_meta = train_meta;
+            train_meta.insert("ema".to_string(), ema.decay.to_string());
+            let (averaged, raw) = train::averaged_and_raw(&tr.ev.params.named(), ema);
+            train::save_with_moments(run, tr.step, &averaged, &tr.adam, &meta, &train_meta, &raw)
+        }
+        None => train::save_with_moments(run, tr.step, &tr.ev.params.named(), &tr.adam, &meta, &train_meta, &[]),
+    }
 }
 
 fn restore(tr: &mut EvalTrainer, run: &Path, dataset: &str) -> Result<PathBuf> {
@@ -409,7 +459,17 @@ fn restore(tr: &mut EvalTrainer, run: &Path, dataset: &str) -> Result<PathBuf> {
         bail!("--resume: {name} was trained on another data set");
     }
     let dev = tr.ev.device().clone();
-    tr.step = train::load_with_moments(&dev, &paths, &mf, checkpoint::read_safetensors(&paths.train)?, &tr.ev.params.named(), &mut tr.adam, &[])?.0;
+    let tf = checkpoint::read_safetensors(&paths.train)?;
+    let named = tr.ev.params.named();
+    tr.step = match (&tr.ema, tf.metadata.contains_key("ema")) {
+        (Some(ema), true) => {
+            let (averaged, raw) = train::averaged_and_raw(&named, ema);
+            train::load_with_moments(&dev, &paths, &mf, tf, &averaged, &mut tr.adam, &raw)?.0
+        }
+        (None, false) => train::load_with_moments(&dev, &paths, &mf, tf, &named, &mut tr.adam, &[])?.0,
+        (Some(_), false) => bail!("--resume: {} keeps no weight average: pass --ema 0", paths.dir.display()),
+        (None, true) => bail!("--resume: {} keeps a weight average: pass its --ema (the default is {DEFAULT_EMA}), not --ema 0", paths.dir.display()),
+    };
     Ok(paths.dir)
 }
 
@@ -423,6 +483,9 @@ pub fn run(args: TrainEvaluatorArgs) -> Result<()> {
     }
     if !(args.lr > 0.0 && args.lr.is_finite()) {
         bail!("--lr {} must be a positive number", args.lr);
+    }
+    if !(0.0..1.0).contains(&args.ema) {
+        bail!("--ema {} must be at least 0 and below 1", args.ema);
     }
     let manifest = dataset::read_manifest(&args.data)?;
     let norm = normalize::read(&args.data)?;
@@ -444,7 +507,7 @@ pub fn run(args: TrainEvaluatorArgs) -> Result<()> {
     }
     let classes = by_class(&train_set);
     let dev = Device::open(backend)?;
-    let mut tr = EvalTrainer::new(Evaluator::new(&dev, kind, &cfg, args.seed), args.seed);
+    let mut tr = EvalTrainer::new(Evaluator::new(&dev, kind, &cfg, args.seed), args.seed, args.ema);
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     if args.resume {
         let dir = restore(&mut tr, &args.out, &manifest.hash)?;
@@ -474,7 +537,7 @@ pub fn run(args: TrainEvaluatorArgs) -> Result<()> {
         writeln!(log, "{}", serde_json::json!({"step": tr.step, "loss": loss})).with_context(|| format!("cannot write {}", log_path.display()))?;
         let interrupted = stop.load(Ordering::SeqCst);
         if tr.step.is_multiple_of(every) || tr.step == args.steps || interrupted {
-            let val = (tr.step == args.steps && !val_set.is_empty()).then(|| validate(&tr.ev, &norm, &val_set, args.seed));
+            let val = (tr.step == args.steps && !val_set.is_empty()).then(|| tr.with_saved_weights(|ev| validate(ev, &norm, &val_set, args.seed)));
             let dir = save(&tr, &args.out, &manifest.hash, &norm, &args, val.as_ref())?;
             if interrupted {
                 bar.abandon();
