@@ -501,28 +501,49 @@ fn save(tr: &Trainer, run: &Path, norm: &Norm, args: &TrainArgs) -> Result<PathB
         train_meta.insert("init_lr_scale".to_string(), args.init_lr_scale.to_string());
         train_meta.insert("init_fresh".to_string(), fresh.join(","));
     }
-    let named = tr.model.params.named();
     let model_meta = model_metadata(&tr.model, norm, args.cond_drop, tr.step)?;
-    match &tr.ema {
-        // The average is the model; the raw weights go with the optimizer state.
-        Some(ema) => {
-            train_meta.insert("ema".to_string(), ema.decay.to_string());
-            let (averaged, raw) = averaged_and_raw(&named, ema);
-            save_with_moments(run, tr.step, &averaged, &tr.adam, &model_meta, &train_meta, &raw)
-        }
-        None => save_with_moments(run, tr.step, &named, &tr.adam, &model_meta, &train_meta, &[]),
-    }
+    save_with_average(run, tr.step, &tr.model.params.named(), &tr.adam, tr.ema.as_ref(), &model_meta, train_meta)
 }
 
 /// Tensors under their names, as checkpoints store them.
-pub type NamedTensors = Vec<(String, Tensor)>;
+type NamedTensors = Vec<(String, Tensor)>;
 
 /// For a run with `--ema`: the average under the parameters' names (its model) and the raw
 /// weights under [`RAW_PREFIX`]ed ones (kept with the optimizer state).
-pub fn averaged_and_raw(named: &[(String, Tensor)], ema: &Ema) -> (NamedTensors, NamedTensors) {
+fn averaged_and_raw(named: &[(String, Tensor)], ema: &Ema) -> (NamedTensors, NamedTensors) {
     let averaged = named.iter().map(|(n, _)| n.clone()).zip(ema.avg.iter().cloned()).collect();
     let raw = named.iter().map(|(n, t)| (format!("{RAW_PREFIX}{n}"), t.clone())).collect();
     (averaged, raw)
+}
+
+/// [`save_with_moments`] for a run that may keep a weight average: with `ema`, the average is
+/// the model and the raw weights go with the optimizer state (train metadata `ema`).
+pub fn save_with_average(run: &Path, step: u64, named: &[(String, Tensor)], adam: &AdamW, ema: Option<&Ema>, model_meta: &Metadata, mut train_meta: Metadata) -> Result<PathBuf> {
+    match ema {
+        Some(ema) => {
+            train_meta.insert("ema".to_string(), ema.decay.to_string());
+            let (averaged, raw) = averaged_and_raw(named, ema);
+            save_with_moments(run, step, &averaged, adam, model_meta, &train_meta, &raw)
+        }
+        None => save_with_moments(run, step, named, adam, model_meta, &train_meta, &[]),
+    }
+}
+
+/// [`load_with_moments`] of a checkpoint [`save_with_average`] wrote, into the weights `named`
+/// and, with `ema`, the average; refuses a run that keeps an average when `ema` is None and the
+/// other way round.
+pub fn load_with_average(dev: &Device, paths: &checkpoint::CheckpointPaths, model: &checkpoint::TensorFile, tf: checkpoint::TensorFile, named: &[(String, Tensor)], adam: &mut AdamW, ema: Option<&Ema>) -> Result<(u64, Metadata)> {
+    let kept = tf.metadata.get("ema").cloned();
+    match (ema, kept) {
+        // model.safetensors holds the average; the raw weights are in train.safetensors.
+        (Some(ema), Some(_)) => {
+            let (averaged, raw) = averaged_and_raw(named, ema);
+            load_with_moments(dev, paths, model, tf, &averaged, adam, &raw)
+        }
+        (None, None) => load_with_moments(dev, paths, model, tf, named, adam, &[]),
+        (Some(_), None) => bail!("--resume: {} keeps no weight average (started with --ema 0, or before the average became the default): pass --ema 0", paths.dir.display()),
+        (None, Some(decay)) => bail!("--resume: {} keeps a weight average: pass its --ema ({decay}), not --ema 0", paths.dir.display()),
+    }
 }
 
 /// Saves parameters `named` (model.safetensors) and their AdamW moments (train.safetensors,
@@ -654,19 +675,8 @@ fn restore(tr: &mut Trainer, run: &Path, norm: &Norm) -> Result<(PathBuf, Metada
     if was.as_ref() != Some(norm) {
         bail!("--resume: {} was trained with other normalisation statistics than the data set's norm.json (another data set, or states in the world frame from before the pair frame); start a new run", paths.model.display());
     }
-    let named = tr.model.params.named();
     let tf = checkpoint::read_safetensors(&paths.train)?;
-    let has_ema = tf.metadata.contains_key("ema");
-    let (step, meta) = match &tr.ema {
-        Some(ema) if has_ema => {
-            // model.safetensors holds the average; the raw weights are in train.safetensors.
-            let (averaged, raw) = averaged_and_raw(&named, ema);
-            load_with_moments(&dev, &paths, &mf, tf, &averaged, &mut tr.adam, &raw)?
-        }
-        None if !has_ema => load_with_moments(&dev, &paths, &mf, tf, &named, &mut tr.adam, &[])?,
-        Some(_) => bail!("--resume: {} keeps no weight average (started with --ema 0, or before the average became the default): pass --ema 0", paths.dir.display()),
-        None => bail!("--resume: {} keeps a weight average: pass its --ema (the default is {DEFAULT_EMA}), not --ema 0", paths.dir.display()),
-    };
+    let (step, meta) = load_with_average(&dev, &paths, &mf, tf, &tr.model.params.named(), &mut tr.adam, tr.ema.as_ref())?;
     tr.step = step;
     tr.seed = meta.get("seed").ok_or_else(|| anyhow!("{}: metadata has no 'seed'", paths.train.display()))?.parse().with_context(|| format!("{}: bad seed", paths.train.display()))?;
     Ok((paths.dir, meta))

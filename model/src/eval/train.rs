@@ -192,8 +192,8 @@ pub fn partner_gap(truth: &Generated, mismatched: &Generated) -> f64 {
 /// receiver's own pair as the actor sees it, though the receiver sees the arm rise at another
 /// time; a same-class partner beside a person 1 who moved as that partner's own did is that
 /// partner's pair. Calling those false taught the evaluator to doubt true pairs. A quarter of a
-/// metre per joint is about what it resolves: the evaluator trained with 0.1 m judged true 76%
-/// of real partners moved by 0.1 m and 42% of those moved by 0.2 m, and accepted 92.5% and
+/// metre per joint is about what it resolves: the evaluator trained with 0.1 m judged true 72%
+/// of real partners moved by 0.1 m and 43% of those moved by 0.2 m, and accepted 92.5% and
 /// 91.5% of the default set's real test pairs (seeds 1 and 2) against 95.0% and 96.3% with
 /// 0.25 m (README, "Evaluation").
 pub const MIN_PARTNER_GAP: f64 = 0.25;
@@ -435,16 +435,7 @@ fn save(tr: &EvalTrainer, run: &Path, dataset: &str, norm: &Norm, args: &TrainEv
         ("lr".to_string(), args.lr.to_string()),
         ("steps".to_string(), args.steps.to_string()),
     ]);
-    match &tr.ema {
-        // The average is the evaluator; the raw weights go with the optimizer state.
-        Some(ema) => {
-            let mut train_meta = train_meta;
-            train_meta.insert("ema".to_string(), ema.decay.to_string());
-            let (averaged, raw) = train::averaged_and_raw(&tr.ev.params.named(), ema);
-            train::save_with_moments(run, tr.step, &averaged, &tr.adam, &meta, &train_meta, &raw)
-        }
-        None => train::save_with_moments(run, tr.step, &tr.ev.params.named(), &tr.adam, &meta, &train_meta, &[]),
-    }
+    train::save_with_average(run, tr.step, &tr.ev.params.named(), &tr.adam, tr.ema.as_ref(), &meta, train_meta)
 }
 
 fn restore(tr: &mut EvalTrainer, run: &Path, dataset: &str) -> Result<PathBuf> {
@@ -460,16 +451,7 @@ fn restore(tr: &mut EvalTrainer, run: &Path, dataset: &str) -> Result<PathBuf> {
     }
     let dev = tr.ev.device().clone();
     let tf = checkpoint::read_safetensors(&paths.train)?;
-    let named = tr.ev.params.named();
-    tr.step = match (&tr.ema, tf.metadata.contains_key("ema")) {
-        (Some(ema), true) => {
-            let (averaged, raw) = train::averaged_and_raw(&named, ema);
-            train::load_with_moments(&dev, &paths, &mf, tf, &averaged, &mut tr.adam, &raw)?.0
-        }
-        (None, false) => train::load_with_moments(&dev, &paths, &mf, tf, &named, &mut tr.adam, &[])?.0,
-        (Some(_), false) => bail!("--resume: {} keeps no weight average: pass --ema 0", paths.dir.display()),
-        (None, true) => bail!("--resume: {} keeps a weight average: pass its --ema (the default is {DEFAULT_EMA}), not --ema 0", paths.dir.display()),
-    };
+    tr.step = train::load_with_average(&dev, &paths, &mf, tf, &tr.ev.params.named(), &mut tr.adam, tr.ema.as_ref())?.0;
     Ok(paths.dir)
 }
 
