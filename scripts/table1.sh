@@ -9,6 +9,8 @@
 #                                single-person set (`data synth-solo`), then the twin initialised
 #                                from it (`train --init`) and trained exactly like `twin`
 #   --out DIR                    where everything goes (default runs/table1 or runs/table1-quick)
+#   --labels FILE                role labels made earlier (e.g. weights/roles.json) instead of `label`
+#   --evaluators DIR             evaluators made earlier (e.g. weights/evaluators) instead of training them
 # The table is written to DIR/table1.md (and .json); DIR/times.txt holds each part's time.
 # DUET_CLI names the engine-cli binary to use (default target/release/engine-cli, built if missing).
 # Run scripts/setup.sh first.
@@ -17,12 +19,16 @@ cd "$(dirname "$0")/.."
 QUICK=0
 PRETRAINED=0
 OUT=""
+LABELS=""
+EVALS=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --quick) QUICK=1 ;;
     --pretrained) PRETRAINED=1 ;;
     --out) OUT="$2"; shift ;;
-    *) echo "table1: unknown argument '$1' (use --quick, --pretrained and --out DIR)" >&2; exit 2 ;;
+    --labels) LABELS="$2"; shift ;;
+    --evaluators) EVALS="$2"; shift ;;
+    *) echo "table1: unknown argument '$1' (use --quick, --pretrained, --out DIR, --labels FILE and --evaluators DIR)" >&2; exit 2 ;;
   esac
   shift
 done
@@ -43,6 +49,8 @@ else
   SOLO_DATA=data/synth-solo; SOLO=(--train 3000 --val 300 --test 300 --seed 1); SOLO_STEPS=6000
 fi
 mkdir -p "$OUT"
+[ -z "$LABELS" ] || [ -f "$LABELS" ] || { echo "table1: --labels $LABELS: no such file" >&2; exit 2; }
+[ -z "$EVALS" ] || [ -d "$EVALS" ] || { echo "table1: --evaluators $EVALS: no such folder" >&2; exit 2; }
 TIMES="$OUT/times.txt"
 CPU=$( (lscpu 2>/dev/null || true) | sed -n "s/^Model name:[[:space:]]*//p" | head -1)
 echo "table1: $CPU, $(nproc) cores; data $DATA (${SYNTH[*]}), config $CONFIG, label $LABEL_STEPS steps," \
@@ -74,7 +82,10 @@ if ! grep -q '"pair_frame": true' "$DATA/norm.json"; then
   rm -rf "$OUT"/{single,twin-no-cross,twin,solo,twin+pretrained,table1.md,table1.json}
 fi
 
-[ -f "$OUT/roles.json" ] || part "label" "$CLI" label --data "$DATA" --out "$OUT/roles.json" --config "$CONFIG" \
+[ -n "$LABELS" ] && echo "table1: labels $LABELS (given), not made again" | tee -a "$TIMES"
+[ -n "$EVALS" ] && echo "table1: evaluators $EVALS (given), not trained again" | tee -a "$TIMES"
+LABELS=${LABELS:-$OUT/roles.json}
+[ -f "$LABELS" ] || part "label" "$CLI" label --data "$DATA" --out "$OUT/roles.json" --config "$CONFIG" \
   --steps "$LABEL_STEPS" $(resume_flag "$OUT/roles-run")
 
 # The variants as the paper has them and as the README's table was made: twins that share every
@@ -82,7 +93,7 @@ fi
 # gives the twins a person embedding, a root-path loss and a weight average by default).
 PAPER=(--no-person-embedding --path-weight 0 --ema 0)
 for arch in single twin-no-cross twin; do
-  part "train $arch" "$CLI" train --data "$DATA" --arch "$arch" --config "$CONFIG" --labels "$OUT/roles.json" "${PAPER[@]}" \
+  part "train $arch" "$CLI" train --data "$DATA" --arch "$arch" --config "$CONFIG" --labels "$LABELS" "${PAPER[@]}" \
     --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/$arch" $(resume_flag "$OUT/$arch")
 done
 
@@ -93,17 +104,18 @@ if [ "$PRETRAINED" = 1 ]; then
   [ -f "$SOLO_DATA/manifest.json" ] || part "data solo" "$CLI" data synth-solo --out "$SOLO_DATA" "${SOLO[@]}"
   part "train solo" "$CLI" train --data "$SOLO_DATA" --arch solo --norm "$DATA" --config "$CONFIG" --path-weight 0 --ema 0 \
     --steps "$SOLO_STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/solo" $(resume_flag "$OUT/solo")
-  part "train twin+pretrained" "$CLI" train --data "$DATA" --arch twin --config "$CONFIG" --labels "$OUT/roles.json" "${PAPER[@]}" \
+  part "train twin+pretrained" "$CLI" train --data "$DATA" --arch twin --config "$CONFIG" --labels "$LABELS" "${PAPER[@]}" \
     --init "$OUT/solo" --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/twin+pretrained" \
     $(resume_flag "$OUT/twin+pretrained")
   CHECKPOINTS+=(--checkpoint "$OUT/twin+pretrained")
 fi
 
 for kind in recognition consistency role; do
+  [ -z "$EVALS" ] || break
   part "evaluator $kind" "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config "$EVAL_CONFIG" \
     --steps "$EVAL_STEPS" --out "$OUT/evals/$kind" $(resume_flag "$OUT/evals/$kind")
 done
 
-part "eval" "$CLI" eval --data "$DATA" --evaluators "$OUT/evals" --runs "$RUNS" --samples "$SAMPLES" \
+part "eval" "$CLI" eval --data "$DATA" --evaluators "${EVALS:-$OUT/evals}" --runs "$RUNS" --samples "$SAMPLES" \
   --sampler ddim --steps "$DDIM" "${CHECKPOINTS[@]}" --out "$OUT/table1"
 echo "table1: done; the table is $OUT/table1.md, the times $TIMES"
