@@ -82,11 +82,13 @@ if ! grep -q '"pair_frame": true' "$DATA/norm.json"; then
   rm -rf "$OUT"/{single,twin-no-cross,twin,solo,twin+pretrained,table1.md,table1.json}
 fi
 
-[ -n "$LABELS" ] && echo "table1: labels $LABELS (given), not made again" | tee -a "$TIMES"
-[ -n "$EVALS" ] && echo "table1: evaluators $EVALS (given), not trained again" | tee -a "$TIMES"
-LABELS=${LABELS:-$OUT/roles.json}
-[ -f "$LABELS" ] || part "label" "$CLI" label --data "$DATA" --out "$OUT/roles.json" --config "$CONFIG" \
-  --steps "$LABEL_STEPS" $(resume_flag "$OUT/roles-run")
+if [ -n "$LABELS" ]; then
+  echo "table1: labels $LABELS (given), not made again" | tee -a "$TIMES"
+else
+  LABELS=$OUT/roles.json
+  [ -f "$LABELS" ] || part "label" "$CLI" label --data "$DATA" --out "$LABELS" --config "$CONFIG" \
+    --steps "$LABEL_STEPS" $(resume_flag "$OUT/roles-run")
+fi
 
 # The variants as the paper has them and as the README's table was made: twins that share every
 # weight, trained on the denoising loss alone and sampled from their last weights (`train` now
@@ -110,12 +112,16 @@ if [ "$PRETRAINED" = 1 ]; then
   CHECKPOINTS+=(--checkpoint "$OUT/twin+pretrained")
 fi
 
-for kind in recognition consistency role; do
-  [ -z "$EVALS" ] || break
-  part "evaluator $kind" "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config "$EVAL_CONFIG" \
-    --steps "$EVAL_STEPS" --out "$OUT/evals/$kind" $(resume_flag "$OUT/evals/$kind")
-done
+if [ -n "$EVALS" ]; then
+  echo "table1: evaluators $EVALS (given), not trained again" | tee -a "$TIMES"
+else
+  EVALS=$OUT/evals
+  for kind in recognition consistency role; do
+    part "evaluator $kind" "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config "$EVAL_CONFIG" \
+      --steps "$EVAL_STEPS" --out "$EVALS/$kind" $(resume_flag "$EVALS/$kind")
+  done
+fi
 
-part "eval" "$CLI" eval --data "$DATA" --evaluators "${EVALS:-$OUT/evals}" --runs "$RUNS" --samples "$SAMPLES" \
+part "eval" "$CLI" eval --data "$DATA" --evaluators "$EVALS" --runs "$RUNS" --samples "$SAMPLES" \
   --sampler ddim --steps "$DDIM" "${CHECKPOINTS[@]}" --out "$OUT/table1"
 echo "table1: done; the table is $OUT/table1.md, the times $TIMES"
