@@ -219,6 +219,24 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
     }
     check::run(check).unwrap();
     assert!(std::fs::read_to_string(d.join("check.json")).unwrap().contains("\"judged_true\""));
+
+    // A second consistency evaluator (another seed) beside the first makes a committee: MC
+    // reads the mean of the two probabilities. A second recognition evaluator is refused.
+    etrain::run(TrainEvaluatorArgs { seed: 2, ..train_args(&data, &evals.join("consistency-seed2"), "consistency", 200) }).unwrap();
+    let dev = engine::Device::cpu();
+    let committee = run::Evaluators::load(&dev, &evals, &m.hash).unwrap();
+    assert_eq!(committee.consistency.len(), 2);
+    let (one, two) = (etrain::true_probability(&consistency, &norm, &long), etrain::true_probability(&load("consistency-seed2"), &norm, &long));
+    let mean = committee.true_probability(&long);
+    assert!(one.iter().zip(&two).any(|(a, b)| (a - b).abs() > 1e-3), "the two seeds judge alike; the committee test shows nothing");
+    for ((a, b), m) in one.iter().zip(&two).zip(&mean) {
+        assert!((m - 0.5 * (a + b)).abs() < 1e-9, "committee {m} against members {a} and {b}");
+    }
+    let copy = evals.join("recognition-copy");
+    std::fs::create_dir_all(&copy).unwrap();
+    std::fs::copy(engine::checkpoint::resolve_checkpoint(&evals.join("recognition")).unwrap().model, copy.join(engine::checkpoint::MODEL_FILE)).unwrap();
+    let err = run::Evaluators::load(&dev, &evals, &m.hash).err().unwrap();
+    assert!(format!("{err:#}").contains("two recognition evaluators"), "{err:#}");
     let _ = std::fs::remove_dir_all(&d);
 }
 
@@ -293,7 +311,8 @@ fn the_committed_evaluators_are_the_default_sets_and_judge_its_val_pairs() {
             etrain::Example { pair: Generated { features: s.arrays.features, state: s.arrays.state }, class: s.entry.class_id, symmetric: s.entry.symmetric, actor_slot: s.entry.actor_slot }
         })
         .collect();
-    for (ev, floor) in [(&evals.recognition, 0.85), (&evals.consistency, 0.85), (evals.role.as_ref().unwrap(), 0.95)] {
+    let consistency = evals.consistency.iter().map(|c| (c, 0.85));
+    for (ev, floor) in [(&evals.recognition, 0.85), (evals.role.as_ref().unwrap(), 0.95)].into_iter().chain(consistency) {
         let v = etrain::validate(ev, &evals.norm, &val, 1);
         println!("{}: {:.1}% of {} val items", ev.kind.name(), 100.0 * v.accuracy, v.items);
         assert!(v.accuracy > floor, "{}: {:.1}% of {} val items of the default set, below {:.0}%", ev.kind.name(), 100.0 * v.accuracy, v.items, 100.0 * floor);
@@ -316,7 +335,7 @@ fn the_committed_consistency_evaluator_judges_the_default_sets_real_test_pairs_t
         })
         .collect();
     let refs: Vec<&Generated> = test.iter().collect();
-    let judged_true = etrain::true_probability(&evals.consistency, &evals.norm, &refs).iter().filter(|&&p| p > 0.5).count();
+    let judged_true = evals.true_probability(&refs).iter().filter(|&&p| p > 0.5).count();
     println!("{judged_true} of {} real test pairs judged true", test.len());
     assert!(judged_true >= 567, "{judged_true} of {} real test pairs of the default set judged true, below 94.5%", test.len());
 }

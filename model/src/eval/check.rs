@@ -19,7 +19,7 @@ use engine::{checkpoint, Device};
 use serde::Serialize;
 
 use super::run::{actor_slots, generate_items, Evaluators, Item};
-use super::train::{load_examples, replaced, time_shifted, true_probability};
+use super::train::{load_examples, replaced, time_shifted};
 use crate::denoiser::SplitMix;
 use crate::diffusion::Diffusion;
 use crate::motion::dataset;
@@ -86,7 +86,7 @@ pub fn report(args: &ConsistencyCheckArgs) -> Result<Vec<CheckRow>> {
     let evals = Evaluators::load(&dev, &args.evaluators, &manifest.hash)?;
     let mut rows = Vec::new();
     let mut judge = |name: String, pairs: &[&Generated]| {
-        let p = true_probability(&evals.consistency, &evals.norm, pairs);
+        let p = evals.true_probability(pairs);
         let shown = p.len().max(1) as f64;
         rows.push(CheckRow { pairs: name, shown: p.len(), judged_true: p.iter().filter(|&&x| x > 0.5).count() as f64 / shown, mean_probability: p.iter().sum::<f64>() / shown });
     };

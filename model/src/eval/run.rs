@@ -8,7 +8,8 @@
 //!   A itself), in the standard form;
 //! - Diversity: the mean distance between two random subsets of min(300, |A|) of the set's
 //!   features;
-//! - MC (MutualConsistency): the share of pairs the consistency evaluator calls true;
+//! - MC (MutualConsistency): the share of pairs the consistency evaluator calls true (with
+//!   several consistency evaluators, a committee, the mean of their probabilities above 0.5);
 //! - Role accuracy: the share of asymmetric pairs whose actor, by the role evaluator, is the
 //!   person given the active sentence (ground truth: the data's actor).
 //!
@@ -53,7 +54,8 @@ pub struct EvalArgs {
     #[arg(long, required = true)]
     pub checkpoint: Vec<PathBuf>,
     /// Folder of the evaluators (each in its own subfolder, from `engine-cli train-evaluator`):
-    /// recognition and consistency are needed, role gives the role-accuracy column.
+    /// recognition and consistency are needed (several consistency folders make a committee:
+    /// MC takes the mean of their probabilities), role gives the role-accuracy column.
     #[arg(long)]
     pub evaluators: PathBuf,
     /// Repetitions with different seeds and halves.
@@ -174,32 +176,49 @@ pub struct Report {
 /// The evaluators of a folder, by kind.
 pub struct Evaluators {
     pub recognition: Evaluator,
-    pub consistency: Evaluator,
+    /// One or more (a committee of training seeds, whose mean probability MC reads).
+    pub consistency: Vec<Evaluator>,
     pub role: Option<Evaluator>,
     pub norm: Norm,
 }
 
 impl Evaluators {
-    /// Loads every evaluator under `dir` (one per subfolder) trained on data set `dataset`.
+    /// Loads every evaluator under `dir` (one per subfolder) trained on data set `dataset`:
+    /// one recognition, one or more consistency, at most one role evaluator.
     pub fn load(dev: &Device, dir: &Path, dataset: &str) -> Result<Evaluators> {
         let entries = std::fs::read_dir(dir).with_context(|| format!("--evaluators: cannot read {}", dir.display()))?;
-        let mut found: HashMap<Kind, (Evaluator, Norm, PathBuf)> = HashMap::new();
+        let mut found: HashMap<Kind, Vec<(Evaluator, Norm, PathBuf)>> = HashMap::new();
         // A run folder (`latest`) or an exported model (`model.safetensors`) per evaluator.
         let mut subdirs: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join(checkpoint::LATEST).is_file() || p.join(checkpoint::MODEL_FILE).is_file()).collect();
         subdirs.sort();
         for path in subdirs {
             let (ev, norm, _) = Evaluator::load(dev, &path, dataset).with_context(|| format!("--evaluators {}", dir.display()))?;
-            if let Some((_, _, other)) = found.get(&ev.kind) {
+            let same = found.entry(ev.kind).or_default();
+            if let Some((_, _, other)) = same.first().filter(|_| ev.kind != Kind::Consistency) {
                 bail!("--evaluators {}: two {} evaluators ({} and {}); keep one", dir.display(), ev.kind.name(), other.display(), path.display());
             }
-            found.insert(ev.kind, (ev, norm, path));
+            same.push((ev, norm, path));
         }
-        let mut take = |k: Kind| found.remove(&k).map(|(e, n, _)| (e, n));
+        let mut take = |k: Kind| found.remove(&k).unwrap_or_default();
         let missing = |k: Kind| anyhow!("--evaluators {}: no {} evaluator (train one with `engine-cli train-evaluator --kind {} --data DIR --out {}/{}`)", dir.display(), k.name(), k.name(), dir.display(), k.name());
-        let (recognition, norm) = take(Kind::Recognition).ok_or_else(|| missing(Kind::Recognition))?;
-        let (consistency, _) = take(Kind::Consistency).ok_or_else(|| missing(Kind::Consistency))?;
-        let role = take(Kind::Role).map(|(e, _)| e);
+        let (recognition, norm, _) = take(Kind::Recognition).pop().ok_or_else(|| missing(Kind::Recognition))?;
+        let consistency: Vec<Evaluator> = take(Kind::Consistency).into_iter().map(|(e, _, _)| e).collect();
+        if consistency.is_empty() {
+            return Err(missing(Kind::Consistency));
+        }
+        let role = take(Kind::Role).pop().map(|(e, _, _)| e);
         Ok(Evaluators { recognition, consistency, role, norm })
+    }
+
+    /// Probability that each pair is a true pair: the consistency evaluators' mean.
+    pub fn true_probability(&self, pairs: &[&Generated]) -> Vec<f64> {
+        let mut mean = vec![0.0; pairs.len()];
+        for ev in &self.consistency {
+            for (m, p) in mean.iter_mut().zip(true_probability(ev, &self.norm, pairs)) {
+                *m += p / self.consistency.len() as f64;
+            }
+        }
+        mean
     }
 
     /// The figures of `pairs` (interaction k meant as class `classes[k]`, with the actor in slot
@@ -210,7 +229,7 @@ impl Evaluators {
         let accuracy = metrics::accuracy(&predicted, classes);
         let fid = metrics::fid_of(&feats, reference);
         let (diversity, _) = metrics::diversity(&feats, DIVERSITY_SET, seed);
-        let true_prob = true_probability(&self.consistency, &self.norm, pairs);
+        let true_prob = self.true_probability(pairs);
         let mc = true_prob.iter().filter(|&&p| p > 0.5).count() as f64 / pairs.len().max(1) as f64;
         let mut counts = vec![ClassCounts::default(); NUM_CLASSES];
         for ((&c, &p), &t) in classes.iter().zip(&predicted).zip(&true_prob) {
