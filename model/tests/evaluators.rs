@@ -241,6 +241,13 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
 }
 
 #[test]
+fn eval_out_keeps_a_dotted_name_whole() {
+    assert_eq!(run::out_file(Path::new("runs/ema0.25"), "md"), Path::new("runs/ema0.25.md"));
+    assert_eq!(run::out_file(Path::new("runs/table"), "json"), Path::new("runs/table.json"));
+    assert_eq!(run::out_file(Path::new("runs/table.md"), "json"), Path::new("runs/table.json"));
+}
+
+#[test]
 fn evaluator_configs_and_kinds_are_named() {
     assert!(EvalConfig::named("huge").is_err());
     assert_eq!("consistency".parse::<Kind>().unwrap(), Kind::Consistency);

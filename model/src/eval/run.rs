@@ -441,12 +441,25 @@ pub fn markdown(r: &Report) -> String {
     s
 }
 
+/// `--out`'s file with extension `ext`: FILE.md or FILE.json replaced, any other name kept
+/// whole (`--out runs/ema0.25` writes `runs/ema0.25.md`, not `runs/ema0.md`).
+pub fn out_file(out: &Path, ext: &str) -> PathBuf {
+    match out.extension().and_then(|e| e.to_str()) {
+        Some("md" | "json") => out.with_extension(ext),
+        _ => {
+            let mut name = out.as_os_str().to_owned();
+            name.push(format!(".{ext}"));
+            name.into()
+        }
+    }
+}
+
 pub fn run(args: EvalArgs) -> Result<()> {
     let r = report(&args)?;
     let table = markdown(&r);
     print!("{table}");
     if let Some(out) = &args.out {
-        let (md, json) = (out.with_extension("md"), out.with_extension("json"));
+        let (md, json) = (out_file(out, "md"), out_file(out, "json"));
         checkpoint::write_atomic(&md, table.as_bytes()).with_context(|| format!("cannot write {}", md.display()))?;
         checkpoint::write_atomic(&json, serde_json::to_string_pretty(&r)?.as_bytes()).with_context(|| format!("cannot write {}", json.display()))?;
         println!("wrote {} and {}", md.display(), json.display());
