@@ -120,6 +120,11 @@ else
     part "evaluator $kind" "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config "$EVAL_CONFIG" \
       --steps "$EVAL_STEPS" --out "$EVALS/$kind" $(resume_flag "$EVALS/$kind")
   done
+  # MC reads a committee of three consistency evaluators, training seeds 1 to 3 (README: "Evaluation").
+  for seed in 2 3; do
+    part "evaluator consistency seed $seed" "$CLI" train-evaluator --data "$DATA" --kind consistency --seed "$seed" \
+      --config "$EVAL_CONFIG" --steps "$EVAL_STEPS" --out "$EVALS/consistency-seed$seed" $(resume_flag "$EVALS/consistency-seed$seed")
+  done
 fi
 
 part "eval" "$CLI" eval --data "$DATA" --evaluators "$EVALS" --runs "$RUNS" --samples "$SAMPLES" \

@@ -310,8 +310,9 @@ fn the_committed_evaluators_are_the_default_sets_and_judge_its_val_pairs() {
     let shipped = Evaluator::load(&dev, &weights.join("default/role-evaluator.safetensors"), DEFAULT_SET);
     assert!(shipped.is_ok(), "the default model's role evaluator is of another data set: {:?}", shipped.err());
     // The set's first 156 val pairs (6 per class), made again in memory: what the evaluators
-    // reported on the whole val split at the end of their training (92.5%, 96.8%, 99.7%), less
-    // a margin for the smaller sample.
+    // reported on the whole val split at the end of their training (recognition 92.5%, role
+    // 99.7%, the three consistency seeds 96.8%, 97.1%, 96.2%), less a margin for the smaller
+    // sample.
     let val: Vec<etrain::Example> = (0..156)
         .map(|i| {
             let s = synth::make_sample(1, 1, i).unwrap();
@@ -327,11 +328,11 @@ fn the_committed_evaluators_are_the_default_sets_and_judge_its_val_pairs() {
 }
 
 #[test]
-fn the_committed_consistency_evaluator_judges_the_default_sets_real_test_pairs_true() {
+fn the_committed_consistency_committee_judges_the_default_sets_real_test_pairs_true() {
     // The benchmark's headroom: MC's ground-truth row at 95% or more. On the AMD EPYC that
-    // trained it, the committed evaluator judged 570 of the 600 real test pairs true (95.0%);
-    // the floor leaves three pairs to rounding that differs between CPUs' matmul kernels. The
-    // evaluator before it judged 89.8% true.
+    // trained them, the committee of three seeds judged 577 of the 600 real test pairs true
+    // (96.2%; seed 1 alone 95.0%, the evaluator before it 89.8%); the floor leaves three pairs
+    // to rounding that differs between CPUs' matmul kernels.
     let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights");
     let dev = engine::Device::cpu();
     let evals = run::Evaluators::load(&dev, &weights.join("evaluators"), DEFAULT_SET).unwrap();
@@ -342,7 +343,8 @@ fn the_committed_consistency_evaluator_judges_the_default_sets_real_test_pairs_t
         })
         .collect();
     let refs: Vec<&Generated> = test.iter().collect();
+    assert_eq!(evals.consistency.len(), 3, "weights/evaluators holds a committee of three consistency evaluators");
     let judged_true = evals.true_probability(&refs).iter().filter(|&&p| p > 0.5).count();
     println!("{judged_true} of {} real test pairs judged true", test.len());
-    assert!(judged_true >= 567, "{judged_true} of {} real test pairs of the default set judged true, below 94.5%", test.len());
+    assert!(judged_true >= 574, "{judged_true} of {} real test pairs of the default set judged true, below 95.7%", test.len());
 }
