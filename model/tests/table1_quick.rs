@@ -1,6 +1,6 @@
 //! `scripts/table1.sh --quick --pretrained`: the whole reproduction (labels, three variants, the
-//! solo pretraining and the twin started from it, three evaluators, eval) on a tiny set, and its
-//! resumption (a second run trains nothing again).
+//! solo pretraining and the twin started from it, the evaluators with a committee of three
+//! consistency seeds, eval) on a tiny set, and its resumption (a second run trains nothing again).
 
 use std::process::Command;
 
@@ -24,10 +24,10 @@ fn table1_quick_with_pretraining_makes_the_table_and_resumes_without_training_ag
         assert_eq!(line.matches('±').count(), 5, "{line}");
     }
     let times = std::fs::read_to_string(out.join("times.txt")).unwrap();
-    for part in ["data:", "label:", "train single:", "train twin:", "data solo:", "train solo:", "train twin+pretrained:", "evaluator consistency:", "eval:"] {
+    for part in ["data:", "label:", "train single:", "train twin:", "data solo:", "train solo:", "train twin+pretrained:", "evaluator consistency:", "evaluator consistency seed 3:", "eval:"] {
         assert!(times.contains(part), "times.txt lacks '{part}':\n{times}");
     }
     let again = run();
-    assert_eq!(again.matches("nothing to do").count(), 8, "every variant, the solo model and every evaluator should be finished already:\n{again}");
+    assert_eq!(again.matches("nothing to do").count(), 10, "every variant, the solo model and every evaluator should be finished already:\n{again}");
     let _ = std::fs::remove_dir_all(&out);
 }
