@@ -11,6 +11,8 @@
 #   --out DIR                    where everything goes (default runs/table1 or runs/table1-quick)
 #   --labels FILE                role labels made earlier (e.g. weights/roles.json) instead of `label`
 #   --evaluators DIR             evaluators made earlier (e.g. weights/evaluators) instead of training them
+#   --ema DECAY                  every generator sampled from its weight average of that decay
+#                                (default 0: the last weights, as the paper; README "Table 1": 0.999)
 # The table is written to DIR/table1.md (and .json); DIR/times.txt holds each part's time.
 # DUET_CLI names the engine-cli binary to use (default target/release/engine-cli, built if missing).
 # Run scripts/setup.sh first.
@@ -21,6 +23,7 @@ PRETRAINED=0
 OUT=""
 LABELS=""
 EVALS=""
+EMA=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --quick) QUICK=1 ;;
@@ -28,7 +31,8 @@ while [ $# -gt 0 ]; do
     --out) OUT="$2"; shift ;;
     --labels) LABELS="$2"; shift ;;
     --evaluators) EVALS="$2"; shift ;;
-    *) echo "table1: unknown argument '$1' (use --quick, --pretrained, --out DIR, --labels FILE and --evaluators DIR)" >&2; exit 2 ;;
+    --ema) EMA="$2"; shift ;;
+    *) echo "table1: unknown argument '$1' (use --quick, --pretrained, --out DIR, --labels FILE, --evaluators DIR and --ema DECAY)" >&2; exit 2 ;;
   esac
   shift
 done
@@ -54,7 +58,7 @@ mkdir -p "$OUT"
 TIMES="$OUT/times.txt"
 CPU=$( (lscpu 2>/dev/null || true) | sed -n "s/^Model name:[[:space:]]*//p" | head -1)
 echo "table1: $CPU, $(nproc) cores; data $DATA (${SYNTH[*]}), config $CONFIG, label $LABEL_STEPS steps," \
-  "variants $STEPS steps at batch $BATCH, evaluators $EVAL_CONFIG $EVAL_STEPS steps, eval $RUNS runs x $SAMPLES items, DDIM $DDIM" | tee -a "$TIMES"
+  "variants $STEPS steps at batch $BATCH, weight average $EMA, evaluators $EVAL_CONFIG $EVAL_STEPS steps, eval $RUNS runs x $SAMPLES items, DDIM $DDIM" | tee -a "$TIMES"
 [ "$PRETRAINED" = 1 ] && echo "table1: twin+pretrained: solo pretraining $SOLO_STEPS steps at batch $BATCH on $SOLO_DATA (${SOLO[*]}), then the twin's $STEPS steps" | tee -a "$TIMES"
 
 # Runs `$2...` as part `$1`, recording its time.
@@ -90,10 +94,10 @@ else
     --steps "$LABEL_STEPS" $(resume_flag "$OUT/roles-run")
 fi
 
-# The variants as the paper has them and as the README's table was made: twins that share every
-# weight, trained on the denoising loss alone and sampled from their last weights (`train` now
-# gives the twins a person embedding, a root-path loss and a weight average by default).
-PAPER=(--no-person-embedding --path-weight 0 --ema 0)
+# The variants as the paper has them: twins that share every weight, trained on the denoising
+# loss alone and sampled from their last weights, or with --ema from their weight average
+# (`train` gives the twins a person embedding, a root-path loss and a weight average by default).
+PAPER=(--no-person-embedding --path-weight 0 --ema "$EMA")
 for arch in single twin-no-cross twin; do
   part "train $arch" "$CLI" train --data "$DATA" --arch "$arch" --config "$CONFIG" --labels "$LABELS" "${PAPER[@]}" \
     --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/$arch" $(resume_flag "$OUT/$arch")
@@ -104,7 +108,7 @@ if [ "$PRETRAINED" = 1 ]; then
   # The solo model reads the interaction set's statistics (--norm), so its weights carry over to
   # the twin in the same units; --init is ignored when the twin's run resumes.
   [ -f "$SOLO_DATA/manifest.json" ] || part "data solo" "$CLI" data synth-solo --out "$SOLO_DATA" "${SOLO[@]}"
-  part "train solo" "$CLI" train --data "$SOLO_DATA" --arch solo --norm "$DATA" --config "$CONFIG" --path-weight 0 --ema 0 \
+  part "train solo" "$CLI" train --data "$SOLO_DATA" --arch solo --norm "$DATA" --config "$CONFIG" --path-weight 0 --ema "$EMA" \
     --steps "$SOLO_STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/solo" $(resume_flag "$OUT/solo")
   part "train twin+pretrained" "$CLI" train --data "$DATA" --arch twin --config "$CONFIG" --labels "$LABELS" "${PAPER[@]}" \
     --init "$OUT/solo" --steps "$STEPS" --batch "$BATCH" --val-every 0 --ckpt-every 500 --out "$OUT/twin+pretrained" \
