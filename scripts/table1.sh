@@ -12,7 +12,7 @@
 #   --labels FILE                role labels made earlier (e.g. weights/roles.json) instead of `label`
 #   --evaluators DIR             evaluators made earlier (e.g. weights/evaluators) instead of training them
 #   --ema DECAY                  every generator sampled from its weight average of that decay
-#                                (default 0: the last weights, as the paper; README "Table 1": 0.999)
+#                                (default 0.999, `train`'s; 0: the last weights, as the paper samples)
 # The table is written to DIR/table1.md (and .json); DIR/times.txt holds each part's time.
 # DUET_CLI names the engine-cli binary to use (default target/release/engine-cli, built if missing).
 # Run scripts/setup.sh first.
@@ -23,7 +23,7 @@ PRETRAINED=0
 OUT=""
 LABELS=""
 EVALS=""
-EMA=0
+EMA=0.999
 while [ $# -gt 0 ]; do
   case "$1" in
     --quick) QUICK=1 ;;
@@ -95,8 +95,9 @@ else
 fi
 
 # The variants as the paper has them: twins that share every weight, trained on the denoising
-# loss alone and sampled from their last weights, or with --ema from their weight average
-# (`train` gives the twins a person embedding, a root-path loss and a weight average by default).
+# loss alone (`train` gives the twins a person embedding and a root-path loss by default), and
+# sampled from their weight average (`--ema 0`: from their last weights, as the paper samples;
+# the shape of Table 1 appeared only with the average, README "Table 1").
 PAPER=(--no-person-embedding --path-weight 0 --ema "$EMA")
 for arch in single twin-no-cross twin; do
   part "train $arch" "$CLI" train --data "$DATA" --arch "$arch" --config "$CONFIG" --labels "$LABELS" "${PAPER[@]}" \

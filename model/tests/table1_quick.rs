@@ -24,6 +24,7 @@ fn table1_quick_with_pretraining_makes_the_table_and_resumes_without_training_ag
         assert_eq!(line.matches('±').count(), 5, "{line}");
     }
     let times = std::fs::read_to_string(out.join("times.txt")).unwrap();
+    assert!(times.contains("weight average 0.999"), "the variants are sampled from their weight average by default:\n{times}");
     for part in ["data:", "label:", "train single:", "train twin:", "data solo:", "train solo:", "train twin+pretrained:", "evaluator consistency:", "evaluator consistency seed 3:", "eval:"] {
         assert!(times.contains(part), "times.txt lacks '{part}':\n{times}");
     }
