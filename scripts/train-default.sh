@@ -74,10 +74,14 @@ PATH_WEIGHT=${DUET_DEFAULT_PATH:-0}
 [ -f "$DATA/manifest.json" ] || "$CLI" data synth --out "$DATA" "${SYNTH[@]}"
 grep -q '"pair_frame": true' "$DATA/norm.json" || "$CLI" data normalize --data "$DATA"
 [ -f "$ROLES" ] || "$CLI" label --data "$DATA" --out "$ROLES" --config small --steps 2000 $(resume_flag runs/table1/roles-run)
+for kind in recognition consistency role; do
+  [ -f "$EVALS/$kind/model.safetensors" ] || "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config small --steps 3000 \
+    --out "$EVALS/$kind" $(resume_flag "$EVALS/$kind")
+done
 # MC reads a committee of three consistency evaluators, training seeds 1 to 3 (README: "Evaluation").
-for made in recognition:1:recognition consistency:1:consistency role:1:role consistency:2:consistency-seed2 consistency:3:consistency-seed3; do
-  IFS=: read -r kind seed name <<< "$made"
-  [ -f "$EVALS/$name/model.safetensors" ] || "$CLI" train-evaluator --data "$DATA" --kind "$kind" --seed "$seed" --config small \
+for seed in 2 3; do
+  name=consistency-seed$seed
+  [ -f "$EVALS/$name/model.safetensors" ] || "$CLI" train-evaluator --data "$DATA" --kind consistency --seed "$seed" --config small \
     --steps 3000 --out "$EVALS/$name" $(resume_flag "$EVALS/$name")
 done
 # The solo model reads the interaction set's statistics (--norm), so its weights carry over.

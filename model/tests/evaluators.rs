@@ -226,10 +226,10 @@ fn evaluators_trained_briefly_beat_chance_and_reject_shifted_and_replaced_partne
     let dev = engine::Device::cpu();
     let committee = run::Evaluators::load(&dev, &evals, &m.hash).unwrap();
     assert_eq!(committee.consistency.len(), 2);
-    let (one, two) = (etrain::true_probability(&consistency, &norm, &long), etrain::true_probability(&load("consistency-seed2"), &norm, &long));
+    let two = etrain::true_probability(&load("consistency-seed2"), &norm, &long);
     let mean = committee.true_probability(&long);
-    assert!(one.iter().zip(&two).any(|(a, b)| (a - b).abs() > 1e-3), "the two seeds judge alike; the committee test shows nothing");
-    for ((a, b), m) in one.iter().zip(&two).zip(&mean) {
+    assert!(p_true.iter().zip(&two).any(|(a, b)| (a - b).abs() > 1e-3), "the two seeds judge alike; the committee test shows nothing");
+    for ((a, b), m) in p_true.iter().zip(&two).zip(&mean) {
         assert!((m - 0.5 * (a + b)).abs() < 1e-9, "committee {m} against members {a} and {b}");
     }
     let copy = evals.join("recognition-copy");
