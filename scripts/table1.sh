@@ -122,7 +122,7 @@ if [ -n "$EVALS" ]; then
 else
   EVALS=$OUT/evals
   for kind in recognition consistency role; do
-    part "evaluator $kind" "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config "$EVAL_CONFIG" \
+    part "evaluator $kind" "$CLI" train-evaluator --data "$DATA" --kind "$kind" --seed 1 --config "$EVAL_CONFIG" \
       --steps "$EVAL_STEPS" --out "$EVALS/$kind" $(resume_flag "$EVALS/$kind")
   done
   # MC reads a committee of three consistency evaluators, training seeds 1 to 3 (README: "Evaluation").

@@ -75,7 +75,7 @@ PATH_WEIGHT=${DUET_DEFAULT_PATH:-0}
 grep -q '"pair_frame": true' "$DATA/norm.json" || "$CLI" data normalize --data "$DATA"
 [ -f "$ROLES" ] || "$CLI" label --data "$DATA" --out "$ROLES" --config small --steps 2000 $(resume_flag runs/table1/roles-run)
 for kind in recognition consistency role; do
-  [ -f "$EVALS/$kind/model.safetensors" ] || "$CLI" train-evaluator --data "$DATA" --kind "$kind" --config small --steps 3000 \
+  [ -f "$EVALS/$kind/model.safetensors" ] || "$CLI" train-evaluator --data "$DATA" --kind "$kind" --seed 1 --config small --steps 3000 \
     --out "$EVALS/$kind" $(resume_flag "$EVALS/$kind")
 done
 # MC reads a committee of three consistency evaluators, training seeds 1 to 3 (README: "Evaluation").
