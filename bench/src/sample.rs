@@ -5,6 +5,8 @@
 use engine::Device;
 use model::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, TEXT_IN};
 use model::diffusion::{self, Diffusion, Request, Sampler, STEPS};
+use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::time::Instant;
 
 #[derive(clap::Args)]
@@ -44,6 +46,54 @@ pub struct Args {
     /// falls on both sides of the ratio alike.
     #[arg(long, default_value_t = 5)]
     rounds: usize,
+    /// After each round, time the PyTorch peer (`DIR/bench.py`, e.g. ../shared/peer) on the
+    /// same workload and print duet / peer for that round: the two run back to back, so the
+    /// machine's drift falls on both alike. The peer's python is `PEER_PYTHON`, else the venv
+    /// that the peer's `run.sh` makes (~/.cache/duet-peer/venv).
+    #[arg(long, value_name = "DIR")]
+    peer: Option<PathBuf>,
+}
+
+/// The python that runs the peer: `PEER_PYTHON`, else the venv of the peer's `run.sh`.
+fn peer_python() -> PathBuf {
+    if let Some(p) = std::env::var_os("PEER_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let venv = std::env::var_os("PEER_VENV").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache/duet-peer/venv"));
+    venv.join("bin/python")
+}
+
+/// Checks that the peer can run this workload, before anything is timed.
+fn check_peer(dir: &Path, args: &Args, arch: Arch) -> Result<PathBuf, String> {
+    if arch != Arch::Twin || args.guidance.is_some() || args.steps < STEPS || !["small", "paper"].contains(&args.config.as_str()) {
+        return Err("--peer: the peer samples the twin model (small or paper) by DDPM T=1000 without guidance; drop --guidance, --arch and --steps".into());
+    }
+    if !dir.join("bench.py").is_file() {
+        return Err(format!("--peer {}: no bench.py there (the peer is ../shared/peer)", dir.display()));
+    }
+    let python = peer_python();
+    if !python.is_file() {
+        return Err(format!("--peer: no python at {} (run {}/run.sh once to make the peer's venv, or set PEER_PYTHON)", python.display(), dir.display()));
+    }
+    Ok(python)
+}
+
+/// Seconds per T=1000 run of the peer (its `s_T1000`, extrapolated from 50 DDPM steps).
+fn time_peer(python: &Path, dir: &Path, args: &Args) -> Result<f64, String> {
+    let out = Command::new(python)
+        .arg(dir.join("bench.py"))
+        .args(["--config", &args.config, "--B", &args.count.to_string(), "--F", &args.frames.to_string()])
+        .output()
+        .map_err(|e| format!("--peer: could not run {}: {e}", python.display()))?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    if !out.status.success() {
+        return Err(format!("--peer: {}/bench.py failed ({}): {}", dir.display(), out.status, String::from_utf8_lossy(&out.stderr).trim()));
+    }
+    stdout
+        .lines()
+        .rev()
+        .find_map(|line| serde_json::from_str::<serde_json::Value>(line).ok()?.get("s_T1000")?.as_f64())
+        .ok_or_else(|| format!("--peer: no s_T1000 in the output of {}/bench.py: {}", dir.display(), stdout.trim()))
 }
 
 /// Multiply-adds ×2 of one denoiser pass: every Linear and both attention products (text
@@ -72,6 +122,10 @@ pub fn run(args: &Args) -> Result<(), String> {
     let cfg = Config::named(&args.config).map_err(|e| e.to_string())?;
     let arch = args.arch.parse::<Arch>().map_err(|e| e.to_string())?;
     let backends = crate::backends(&args.backend);
+    let peer = match &args.peer {
+        Some(dir) => Some((check_peer(dir, args, arch)?, dir.as_path())),
+        None => None,
+    };
     let sampler = if args.steps >= STEPS { Sampler::Ddpm } else { Sampler::Ddim { steps: args.steps } };
     let total = diffusion::timesteps(sampler).len();
     let measure = if args.measure == 0 { total } else { args.measure.min(total) };
@@ -123,6 +177,7 @@ pub fn run(args: &Args) -> Result<(), String> {
             mm_flop * reps as f64 / start.elapsed().as_secs_f64() / 1e9
         };
         let (mut steps_s, mut mm_rates, mut shares) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut peer_s, mut ratios) = (Vec::new(), Vec::new());
         let mut dispatches = None;
         for round in 0..args.rounds.max(1) {
             let d0 = dev.as_gpu().map(|g| g.stats().dispatches);
@@ -146,8 +201,16 @@ pub fn run(args: &Args) -> Result<(), String> {
             steps_s.push(per_step);
             mm_rates.push(mm);
             shares.push(flops / per_step / 1e9 / mm);
-            if args.rounds > 1 {
-                println!("      round {}: {:.2} ms/step, matmul {mm:.1} GFLOP/s, {:.0}%", round + 1, per_step * 1e3, 100.0 * shares[round]);
+            let mut against = String::new();
+            if let Some((python, dir)) = &peer {
+                let p = time_peer(python, dir, args)?;
+                let ratio = per_step * total as f64 / p;
+                against = format!("; peer {p:.2} s per run, duet / peer {ratio:.2}");
+                peer_s.push(p);
+                ratios.push(ratio);
+            }
+            if args.rounds > 1 || peer.is_some() {
+                println!("      round {}: {:.2} ms/step, matmul {mm:.1} GFLOP/s, {:.0}%{against}", round + 1, per_step * 1e3, 100.0 * shares[round]);
             }
         }
         if args.profile {
@@ -167,6 +230,10 @@ pub fn run(args: &Args) -> Result<(), String> {
             dev.describe()
         );
         println!("      matmul [{rows}, {}] x [{}, {}]: {mm:.2} GFLOP/s; the sampler reaches {:.0}% of it", cfg.d, cfg.d, 2 * cfg.ff, 100.0 * share);
+        if let Some((_, dir)) = &peer {
+            let each: Vec<String> = ratios.iter().map(|r| format!("{r:.2}")).collect();
+            println!("      peer ({}/bench.py): {:.2} s per run; duet / peer {:.2} (median of the rounds' own ratios: {})", dir.display(), median(&mut peer_s), median(&mut ratios), each.join(", "));
+        }
         results.push(per_step);
     }
     if let [g, c] = results[..] {
