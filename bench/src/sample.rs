@@ -122,10 +122,7 @@ pub fn run(args: &Args) -> Result<(), String> {
     let cfg = Config::named(&args.config).map_err(|e| e.to_string())?;
     let arch = args.arch.parse::<Arch>().map_err(|e| e.to_string())?;
     let backends = crate::backends(&args.backend);
-    let peer = match &args.peer {
-        Some(dir) => Some((check_peer(dir, args, arch)?, dir.as_path())),
-        None => None,
-    };
+    let peer = args.peer.as_deref().map(|dir| Ok::<_, String>((check_peer(dir, args, arch)?, dir))).transpose()?;
     let sampler = if args.steps >= STEPS { Sampler::Ddpm } else { Sampler::Ddim { steps: args.steps } };
     let total = diffusion::timesteps(sampler).len();
     let measure = if args.measure == 0 { total } else { args.measure.min(total) };
