@@ -65,8 +65,9 @@ fn peer_python() -> PathBuf {
 
 /// Checks that the peer can run this workload, before anything is timed.
 fn check_peer(dir: &Path, args: &Args, arch: Arch) -> Result<PathBuf, String> {
-    if arch != Arch::Twin || args.guidance.is_some() || args.steps < STEPS || !["small", "paper"].contains(&args.config.as_str()) {
-        return Err("--peer: the peer samples the twin model (small or paper) by DDPM T=1000 without guidance; drop --guidance, --arch and --steps".into());
+    // The peer's text has 20 tokens per person (twin.py's LTXT).
+    if arch != Arch::Twin || args.guidance.is_some() || args.steps < STEPS || args.tokens != 20 || !["small", "paper"].contains(&args.config.as_str()) {
+        return Err("--peer: the peer samples the twin model (small or paper) by DDPM T=1000 without guidance, 20 text tokens; drop --guidance, --arch, --steps and --tokens".into());
     }
     if !dir.join("bench.py").is_file() {
         return Err(format!("--peer {}: no bench.py there (the peer is ../shared/peer)", dir.display()));
