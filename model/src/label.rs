@@ -206,8 +206,14 @@ impl Labeller {
     /// batch is drawn from them, and they train under their known assignment.
     pub fn step(&mut self, items: &[Item], classes: &[usize], known: &[Option<u8>], batch: usize, anchor_share: f32, lr: f32) -> Result<f32> {
         let dev = self.model.device().clone();
-        let mut d = train::draw(self.seed, self.step, items.len(), batch, 2, 0.0);
-        let anchors: Vec<usize> = (0..items.len()).filter(|&i| known[i].is_some()).collect();
+        let lengths: Vec<usize> = items.iter().map(|it| it.frames).collect();
+        let mut d = train::draw(self.seed, self.step, &lengths, batch, 2, 0.0);
+        // Anchors within the batch's lengths where there are any, so that they keep its padding small.
+        let (lo, hi) = d.idx.iter().fold((usize::MAX, 0), |(lo, hi), &i| (lo.min(lengths[i]), hi.max(lengths[i])));
+        let mut anchors: Vec<usize> = (0..items.len()).filter(|&i| known[i].is_some() && (lo..=hi).contains(&lengths[i])).collect();
+        if anchors.is_empty() {
+            anchors = (0..items.len()).filter(|&i| known[i].is_some()).collect();
+        }
         if !anchors.is_empty() {
             let mut r = SplitMix::derive(self.seed, 41, self.step);
             let n = ((anchor_share * batch as f32).round() as usize).min(batch);

@@ -347,29 +347,49 @@ pub fn text_batch(dev: &Device, texts: &[Option<&SentenceFeatures>]) -> TextBatc
     TextBatch { tokens: dev.tensor(&[texts.len(), l, TEXT_IN], &tokens), lengths }
 }
 
-/// What one step draws from (seed, step): the samples (shuffled epochs), t per interaction and
-/// which texts are dropped (both texts of an interaction together, as sampling's unconditional
-/// branch masks both).
+/// What one step draws from (seed, step): the samples (shuffled epochs, in batches of similar
+/// lengths), t per interaction and which texts are dropped (both texts of an interaction
+/// together, as sampling's unconditional branch masks both).
 pub struct StepDraw {
     pub idx: Vec<usize>,
     pub t: Vec<u32>,
     pub drop: Vec<bool>,
 }
 
-pub fn draw(seed: u64, step: u64, n: usize, batch: usize, texts: usize, cond_drop: f32) -> StepDraw {
-    let mut idx = Vec::with_capacity(batch);
+/// Steps that share one pool of samples: the pool's batches are taken from the shuffled epochs
+/// together, sorted by length and dealt out in a shuffled order. A batch is padded to its longest
+/// item, so on the default set (40 to 100 frames) random batches of 32 pad to about 98 frames for
+/// a mean of 76; batches from a sorted pool of 256 pad to about their own mean (README,
+/// "Training": the time this saves). A pool holds at most the whole set, so that a small set's
+/// batch does not repeat one item.
+pub const POOL_STEPS: usize = 8;
+
+/// The draw of step `step` over items of `lengths` frames (`lengths.len()` items; every item
+/// comes once per epoch of the shuffled order, as a pool's positions are consecutive).
+pub fn draw(seed: u64, step: u64, lengths: &[usize], batch: usize, texts: usize, cond_drop: f32) -> StepDraw {
+    let n = lengths.len() as u64;
+    let pool_steps = (lengths.len() / batch.max(1)).clamp(1, POOL_STEPS) as u64;
+    let pool = step / pool_steps;
+    let first = pool * pool_steps * batch as u64;
     let mut perm_epoch = u64::MAX;
     let mut perm: Vec<usize> = Vec::new();
-    for j in 0..batch as u64 {
-        let p = step * batch as u64 + j;
-        let epoch = p / n as u64;
-        if epoch != perm_epoch {
-            perm = (0..n).collect();
-            SplitMix::derive(seed, 1, epoch).shuffle(&mut perm);
-            perm_epoch = epoch;
-        }
-        idx.push(perm[(p % n as u64) as usize]);
-    }
+    let mut items: Vec<usize> = (first..first + pool_steps * batch as u64)
+        .map(|p| {
+            let epoch = p / n;
+            if epoch != perm_epoch {
+                perm = (0..lengths.len()).collect();
+                SplitMix::derive(seed, 1, epoch).shuffle(&mut perm);
+                perm_epoch = epoch;
+            }
+            perm[(p % n) as usize]
+        })
+        .collect();
+    // Stable: items of one length keep their shuffled order.
+    items.sort_by_key(|&i| lengths[i]);
+    let mut order: Vec<usize> = (0..pool_steps as usize).collect();
+    SplitMix::derive(seed, 6, pool).shuffle(&mut order);
+    let k = order[(step % pool_steps) as usize];
+    let idx = items[k * batch..(k + 1) * batch].to_vec();
     let mut r = SplitMix::derive(seed, 2, step);
     let t = (0..batch).map(|_| r.below(STEPS) as u32).collect();
     let mut r = SplitMix::derive(seed, 3, step);
@@ -428,7 +448,8 @@ impl Trainer {
     pub fn step(&mut self, set: &TrainSet, batch: usize, lr: f32, cond_drop: f32) -> Result<f32> {
         let dev = self.model.device().clone();
         let texts = self.model.arch.texts_per_pair();
-        let d = draw(self.seed, self.step, set.items.len(), batch, texts, cond_drop);
+        let lengths: Vec<usize> = set.items.iter().map(|it| it.frames).collect();
+        let d = draw(self.seed, self.step, &lengths, batch, texts, cond_drop);
         let (clean, text) = make_batch(&dev, set, &d.idx, &d.drop);
         let tape = Tape::new(&dev);
         let (loss, v) = self.loss(&tape, &self.model.params.tensors, &clean, &text, &d.t, self.step as u32);

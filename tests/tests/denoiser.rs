@@ -962,7 +962,7 @@ fn checkpoints_of_an_older_format_are_refused() {
 fn condition_drop_takes_both_texts_of_an_interaction_at_the_rate_asked() {
     let (mut pairs, mut dropped) = (0, 0);
     for step in 0..400 {
-        let d = model::train::draw(1, step, 100, 16, 2, 0.1);
+        let d = model::train::draw(1, step, &[60; 100], 16, 2, 0.1);
         for j in 0..16 {
             assert_eq!(d.drop[j], d.drop[16 + j], "step {step}: one text of interaction {j} dropped alone");
             pairs += 1;
@@ -972,4 +972,40 @@ fn condition_drop_takes_both_texts_of_an_interaction_at_the_rate_asked() {
     let rate = dropped as f64 / pairs as f64;
     // 6400 draws: the standard error of the rate is 0.004.
     assert!((rate - 0.1).abs() < 0.015, "pairs dropped at rate {rate}, asked 0.1");
+}
+
+#[test]
+fn batches_are_of_similar_lengths_and_every_item_comes_once_per_epoch() {
+    use model::denoiser::SplitMix;
+    let mut r = SplitMix::derive(9, 0, 0);
+    let lengths: Vec<usize> = (0..4000).map(|_| 40 + r.below(61)).collect();
+    // 1000 steps of 32 are 8 epochs of 4000, and whole pools (8 steps each).
+    let mut seen = vec![0usize; lengths.len()];
+    let (mut padded, mut used) = (0usize, 0usize);
+    for step in 0..1000 {
+        let d = model::train::draw(5, step, &lengths, 32, 2, 0.0);
+        assert_eq!(d.idx.len(), 32);
+        let longest = d.idx.iter().map(|&i| lengths[i]).max().unwrap();
+        padded += 32 * longest;
+        used += d.idx.iter().map(|&i| lengths[i]).sum::<usize>();
+        d.idx.iter().for_each(|&i| seen[i] += 1);
+        assert_eq!(d.idx, model::train::draw(5, step, &lengths, 32, 2, 0.0).idx, "step {step} drawn twice differs");
+    }
+    assert!(seen.iter().all(|&c| c == 8), "items seen {:?} to {:?} times in 8 epochs", seen.iter().min(), seen.iter().max());
+    // Random batches of 32 from 40..=100 pad to about 98 frames, 30% more than they hold.
+    let waste = padded as f64 / used as f64 - 1.0;
+    assert!(waste < 0.08, "batches pad {:.1}% more frames than they hold", 100.0 * waste);
+    // The pools' batches come in a shuffled order, not shortest first.
+    let firsts: Vec<usize> = (0..8).map(|s| lengths[model::train::draw(5, s, &lengths, 32, 2, 0.0).idx[0]]).collect();
+    assert!(firsts.windows(2).any(|w| w[0] > w[1]), "pool batches in length order: {firsts:?}");
+}
+
+#[test]
+fn a_set_smaller_than_a_pool_still_draws_each_item_once_per_batch() {
+    let lengths = [40, 90, 55, 70, 61, 45, 99, 80];
+    for step in 0..20 {
+        let mut idx = model::train::draw(2, step, &lengths, 8, 1, 0.0).idx;
+        idx.sort();
+        assert_eq!(idx, (0..8).collect::<Vec<_>>(), "step {step}");
+    }
 }

@@ -404,7 +404,8 @@ impl EvalTrainer {
     /// One step on a batch drawn from (seed, step); returns its mean cross-entropy.
     pub fn step(&mut self, examples: &[Example], usable: &[usize], classes: &[Vec<usize>], norm: &Norm, batch: usize, lr: f32) -> Result<f32> {
         let dev = self.ev.device().clone();
-        let idx: Vec<usize> = train::draw(self.seed, self.step, usable.len(), batch, 0, 0.0).idx.iter().map(|&k| usable[k]).collect();
+        let lengths: Vec<usize> = usable.iter().map(|&k| examples[k].pair.features.iter().map(Vec::len).min().unwrap_or(0)).collect();
+        let idx: Vec<usize> = train::draw(self.seed, self.step, &lengths, batch, 0, 0.0).idx.iter().map(|&k| usable[k]).collect();
         let mut r = SplitMix::derive(self.seed, 71, self.step);
         let shown = show(self.ev.kind, examples, classes, &idx, &mut r);
         let refs: Vec<&Generated> = shown.pairs.iter().collect();
