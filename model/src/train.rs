@@ -358,9 +358,9 @@ pub struct StepDraw {
 
 /// Steps that share one pool of samples: the pool's batches are taken from the shuffled epochs
 /// together, sorted by length and dealt out in a shuffled order. A batch is padded to its longest
-/// item, so on the default set (40 to 100 frames) random batches of 32 pad to about 98 frames for
+/// item, so on the default set (40 to 100 frames) random batches of 32 pad to about 100 frames for
 /// a mean of 76; batches from a sorted pool of 256 pad to about their own mean (README,
-/// "Training": the time this saves). A pool holds at most the whole set, so that a small set's
+/// "Departures": the time this saves). A pool holds at most the whole set, so that a small set's
 /// batch does not repeat one item.
 pub const POOL_STEPS: usize = 8;
 
