@@ -149,7 +149,7 @@ pub fn run(args: &Args) -> Result<(), String> {
         let diff = Diffusion::new(&dev);
         let run = |steps: usize| {
             let lengths = vec![f; b];
-            let req = Request { lengths: &lengths, seed: 1, first: 0, sampler, text: &text, guidance: args.guidance, stop_after: Some(steps), given: None };
+            let req = Request { lengths: &lengths, seed: 1, indices: &(0..b as u64).collect::<Vec<_>>(), sampler, text: &text, guidance: args.guidance, stop_after: Some(steps), given: None };
             let (m, _) = diffusion::sample(&model, &diff, &req, |_, _| {});
             let _ = m.to_vec();
         };

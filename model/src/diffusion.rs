@@ -215,9 +215,9 @@ pub struct Request<'a> {
     /// Feature frames of each interaction.
     pub lengths: &'a [usize],
     pub seed: u64,
-    /// Index of the first interaction in the whole request, when a large request is sampled in
-    /// batches: interaction k's noise depends only on (seed, first + k), never on the batch.
-    pub first: u64,
+    /// Each interaction's index in the whole request, when a large request is sampled in
+    /// batches: interaction k's noise depends only on (seed, indices[k]), never on the batch.
+    pub indices: &'a [u64],
     pub sampler: Sampler,
     /// Texts as the architecture wants them (2·count, or count for `single`).
     pub text: &'a TextBatch,
@@ -369,7 +369,8 @@ pub fn sample(model: &Denoiser, diff: &Diffusion, req: &Request, progress: impl 
         let (m, s) = model.forward_styled(&tape, &v, &prep, &tape.constant(&branch_rows(xm)), &tape.constant(&branch_rows(xs)), &style, &masks, &text);
         (m.value().clone(), s.value().clone())
     };
-    let seeds: Vec<u64> = (0..persons as u64).flat_map(|p| (0..count as u64).map(move |k| noise_seed(req.seed, req.first + k, p))).collect();
+    assert_eq!(req.indices.len(), count, "sample: {} noise indices for {count} interactions", req.indices.len());
+    let seeds: Vec<u64> = (0..persons as u64).flat_map(|p| req.indices.iter().map(move |&i| noise_seed(req.seed, i, p))).collect();
     run_sampler(dev, diff, &seeds, persons, frames, req.sampler, model.cfg.target, req.guidance, req.stop_after, req.given, predict, progress)
 }
 

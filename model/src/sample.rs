@@ -277,6 +277,7 @@ pub fn run(args: SampleArgs) -> Result<()> {
 
 /// One interaction to generate: its texts as the architecture wants them (person 1's, person
 /// 2's; one for `single`), its feature frames, and a person to hold fixed, if any.
+#[derive(Clone)]
 pub struct Wanted<'a> {
     pub texts: Vec<&'a SentenceFeatures>,
     pub frames: usize,
@@ -439,18 +440,31 @@ pub fn generate(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted
     run_batches(model, diff, norm, items, opts, |run, motion, state| run.finish(motion, state, norm))
 }
 
-/// [`generate`]'s batching and progress, each sampler run read back and turned into results by `finish`.
+/// The batches [`generate`] samples: the items' indices in order of length, cut into runs of
+/// `batch`, so that a batch pads its shorter interactions to little more than their own length
+/// (each keeps its own noise, [`diffusion::noise_seed`] of its index, so the order changes no
+/// result beyond float rounding).
+pub fn batches_by_length(frames: &[usize], batch: usize) -> Vec<Vec<usize>> {
+    let mut order: Vec<usize> = (0..frames.len()).collect();
+    order.sort_by_key(|&i| frames[i]);
+    order.chunks(batch.max(1)).map(<[usize]>::to_vec).collect()
+}
+
+/// [`generate`]'s batching and progress, each sampler run read back and turned into results by
+/// `finish`; the results in the items' order.
 fn run_batches<T>(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Wanted], opts: &Options, finish: impl Fn(Pending, &[f32], &[f32]) -> Result<Vec<T>>) -> Result<Vec<T>> {
     let steps = diffusion::timesteps(opts.sampler).len();
-    let batches = items.len().div_ceil(opts.batch.max(1));
-    let bar = indicatif::ProgressBar::new((steps * batches) as u64);
+    let batches = batches_by_length(&items.iter().map(|w| w.frames).collect::<Vec<_>>(), opts.batch);
+    let bar = indicatif::ProgressBar::new((steps * batches.len()) as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("sample {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
-    let mut out = Vec::with_capacity(items.len());
-    for (bi, chunk) in items.chunks(opts.batch.max(1)).enumerate() {
-        let run = start(model, diff, norm, chunk, bi * opts.batch.max(1), opts, |done, _| bar.set_position((bi * steps + done) as u64))?;
+    let mut out: Vec<Option<T>> = (0..items.len()).map(|_| None).collect();
+    for (bi, which) in batches.iter().enumerate() {
+        let chunk: Vec<Wanted> = which.iter().map(|&i| items[i].clone()).collect();
+        let indices: Vec<u64> = which.iter().map(|&i| i as u64).collect();
+        let run = start(model, diff, norm, &chunk, &indices, opts, |done, _| bar.set_position((bi * steps + done) as u64))?;
         let (motion, state) = (run.motion.to_vec(), run.state.to_vec());
         match finish(run, &motion, &state) {
-            Ok(g) => out.extend(g),
+            Ok(g) => which.iter().zip(g).for_each(|(&i, g)| out[i] = Some(g)),
             Err(e) => {
                 bar.abandon();
                 return Err(e);
@@ -458,13 +472,14 @@ fn run_batches<T>(model: &Denoiser, diff: &Diffusion, norm: &Norm, items: &[Want
         }
     }
     bar.finish_and_clear();
-    Ok(out)
+    Ok(out.into_iter().map(|g| g.expect("every item is in one batch")).collect())
 }
 
-/// One sampler run over interactions `first..` recorded on the device, not yet read back.
+/// One sampler run over some interactions of a request recorded on the device, not yet read back.
 pub struct Pending<'a, 'b> {
     chunk: &'b [Wanted<'a>],
-    first: usize,
+    /// The interactions' indices in the whole request.
+    indices: &'b [u64],
     frames: usize,
     /// The run's normalised x_0, read back by the caller ([`Tensor::to_vec`], or
     /// [`Tensor::to_vec_async`] in a browser) and handed to [`Pending::finish`].
@@ -472,9 +487,9 @@ pub struct Pending<'a, 'b> {
     pub state: Tensor,
 }
 
-/// Records one sampler run of `chunk` (interactions `first`.. of the whole request); `progress`
+/// Records one sampler run of `chunk` (interactions `indices` of the whole request); `progress`
 /// hears of each step as it is recorded.
-pub fn start<'a, 'b>(model: &Denoiser, diff: &Diffusion, norm: &Norm, chunk: &'b [Wanted<'a>], first: usize, opts: &Options, progress: impl FnMut(usize, usize)) -> Result<Pending<'a, 'b>> {
+pub fn start<'a, 'b>(model: &Denoiser, diff: &Diffusion, norm: &Norm, chunk: &'b [Wanted<'a>], indices: &'b [u64], opts: &Options, progress: impl FnMut(usize, usize)) -> Result<Pending<'a, 'b>> {
     let dev = model.device();
     let per = model.arch.texts_per_pair();
     assert!(chunk.iter().all(|w| w.texts.len() == per), "generate: each interaction needs {per} texts");
@@ -483,9 +498,9 @@ pub fn start<'a, 'b>(model: &Denoiser, diff: &Diffusion, norm: &Norm, chunk: &'b
     let text = text_batch(dev, &per_seq);
     let lengths: Vec<usize> = chunk.iter().map(|w| w.frames).collect();
     let inpaint = held_rows(model, norm, chunk, opts.passes)?;
-    let req = Request { lengths: &lengths, seed: opts.seed, first: first as u64, sampler: opts.sampler, text: &text, guidance: opts.guidance, stop_after: None, given: inpaint.as_ref() };
+    let req = Request { lengths: &lengths, seed: opts.seed, indices, sampler: opts.sampler, text: &text, guidance: opts.guidance, stop_after: None, given: inpaint.as_ref() };
     let (motion, state) = diffusion::sample(model, diff, &req, progress);
-    Ok(Pending { chunk, first, frames: req.frames(), motion, state })
+    Ok(Pending { chunk, indices, frames: req.frames(), motion, state })
 }
 
 impl Pending<'_, '_> {
@@ -496,7 +511,7 @@ impl Pending<'_, '_> {
         for (k, w) in self.chunk.iter().enumerate() {
             let ((f1, s1), (f2, s2)) = (denormalise(motion, state, norm, k, f, w.frames), denormalise(motion, state, norm, n + k, f, w.frames));
             if f1.iter().chain(&f2).flatten().chain(&s1).chain(&s2).any(|v| !v.is_finite()) {
-                bail!("interaction {} of the sample contains NaN or infinite values: the checkpoint is probably broken", self.first + k);
+                bail!("interaction {} of the sample contains NaN or infinite values: the checkpoint is probably broken", self.indices[k]);
             }
             let mut g = Generated { features: [f1, f2], state: [s1, s2] };
             if let Some(held) = &w.given {
@@ -517,7 +532,7 @@ impl Pending<'_, '_> {
             .map(|k| {
                 let (frames, st) = denormalise(motion, state, norm, k, f, self.chunk[k].frames);
                 if frames.iter().flatten().chain(&st).any(|v| !v.is_finite()) {
-                    bail!("sample {} contains NaN or infinite values: the checkpoint is probably broken", self.first + k);
+                    bail!("sample {} contains NaN or infinite values: the checkpoint is probably broken", self.indices[k]);
                 }
                 Ok((frames, st))
             })

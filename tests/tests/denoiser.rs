@@ -225,7 +225,7 @@ fn sample_steps(dev: &Device, sampler: Sampler, steps: usize, guidance: bool) ->
     let x = inputs(Arch::Twin, 2, 6, vec![6; 4], 51);
     let text = x.text(dev);
     let diff = Diffusion::new(dev);
-    let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler, text: &text, guidance: guidance.then_some(2.5), stop_after: Some(steps), given: None };
+    let req = Request { lengths: &[6, 6], seed: 5, indices: &[0, 1], sampler, text: &text, guidance: guidance.then_some(2.5), stop_after: Some(steps), given: None };
     let (xm, xs) = diffusion::sample(&m, &diff, &req, |_, _| {});
     (xm.to_vec(), xs.to_vec())
 }
@@ -252,7 +252,7 @@ fn guidance_as_one_batch_is_the_mix_of_two_passes(dev: &Device) {
         let masked = TextBatch { tokens: dev.zeros(text.tokens.shape()), lengths: vec![0; text.lengths.len()] };
         let diff = Diffusion::new(dev);
         let (sampler, scale) = (Sampler::Ddim { steps: 20 }, 2.5f32);
-        let req = Request { lengths: &lengths, seed: 3, first: 0, sampler, text: &text, guidance: Some(scale), stop_after: Some(3), given: None };
+        let req = Request { lengths: &lengths, seed: 3, indices: &(0..lengths.len() as u64).collect::<Vec<_>>(), sampler, text: &text, guidance: Some(scale), stop_after: Some(3), given: None };
         let (gm, gs) = diffusion::sample(&m, &diff, &req, |_, _| {});
 
         let tape = Tape::no_grad(dev);
@@ -743,7 +743,7 @@ fn sampling_reads_nothing_back_and_allocates_nothing_once_warm_on_gpu() {
     let held = diffusion::Inpaint::new(&dev, dev.tensor(&[4, 6, MOTION_DIM], &random(4 * 6 * MOTION_DIM, 52, 1.0)), &[true, false, false, true], &[6; 4], 2);
     for given in [None, Some(&held)] {
         let run = |steps: usize| {
-            let req = Request { lengths: &[6, 6], seed: 5, first: 0, sampler: Sampler::Ddpm, text: &text, guidance: None, stop_after: Some(steps), given };
+            let req = Request { lengths: &[6, 6], seed: 5, indices: &[0, 1], sampler: Sampler::Ddpm, text: &text, guidance: None, stop_after: Some(steps), given };
             diffusion::sample(&m, &diff, &req, |_, _| {}).0.to_vec()
         };
         run(3);

@@ -33,7 +33,7 @@ fn sample(m: &Denoiser, lengths: &[usize], sampler: Sampler, stop: Option<usize>
     let dev = m.device();
     let diff = Diffusion::new(dev);
     let text = texts(dev, lengths.len());
-    let req = Request { lengths, seed: 4, first: 0, sampler, text: &text, guidance: None, stop_after: stop, given };
+    let req = Request { lengths, seed: 4, indices: &(0..lengths.len() as u64).collect::<Vec<_>>(), sampler, text: &text, guidance: None, stop_after: stop, given };
     let (xm, xs) = diffusion::sample(m, &diff, &req, |_, _| {});
     (xm.to_vec(), xs.to_vec())
 }

@@ -1,12 +1,15 @@
 //! Sampling interactions of their own lengths: the noise of interaction k depends only on
 //! (seed, k) and the frame, so a batch gives the same interactions as sampling them one by one,
-//! and the padding of a short interaction never changes a longer one.
+//! and the padding of a short interaction never changes a longer one; `generate` batches items
+//! of similar lengths and returns each its own.
 
 use duet_tests::*;
 use engine::ops::rng::row_seeds;
 use engine::Device;
 use model::denoiser::{Arch, Config, Denoiser, TextBatch, MOTION_DIM, STATE_DIM, TEXT_IN};
 use model::diffusion::{self, Diffusion, Request, Sampler};
+use model::sample::{self, Options, Wanted};
+use model::text::SentenceFeatures;
 
 /// Texts of `lengths.len()` interactions (2 per interaction, person 1 of each first).
 fn texts(dev: &Device, which: &[usize]) -> TextBatch {
@@ -21,7 +24,7 @@ fn texts(dev: &Device, which: &[usize]) -> TextBatch {
 fn run(dev: &Device, m: &Denoiser, lengths: &[usize], which: &[usize], first: u64, sampler: Sampler, stop: Option<usize>) -> Vec<(Vec<f32>, Vec<f32>)> {
     let diff = Diffusion::new(dev);
     let text = texts(dev, which);
-    let req = Request { lengths, seed: 3, first, sampler, text: &text, guidance: None, stop_after: stop, given: None };
+    let req = Request { lengths, seed: 3, indices: &(first..first + lengths.len() as u64).collect::<Vec<_>>(), sampler, text: &text, guidance: None, stop_after: stop, given: None };
     let (xm, xs) = diffusion::sample(m, &diff, &req, |_, _| {});
     let (xm, xs) = (xm.to_vec(), xs.to_vec());
     let (n, f) = (lengths.len(), req.frames());
@@ -75,3 +78,42 @@ fn rows_of_noise_are_independent(dev: &Device) {
 }
 
 test_device!(rows_of_noise_are_independent, rows_of_noise_are_independent_cpu, rows_of_noise_are_independent_gpu);
+
+#[test]
+fn batches_are_cut_from_the_items_in_order_of_length() {
+    assert_eq!(sample::batches_by_length(&[30, 12, 40, 12, 25], 2), vec![vec![1, 3], vec![4, 0], vec![2]]);
+    assert_eq!(sample::batches_by_length(&[5, 3], 16), vec![vec![1, 0]]);
+    assert!(sample::batches_by_length(&[], 4).is_empty());
+}
+
+/// `generate` samples its items in batches of similar lengths, each interaction with the noise of
+/// its own index: in batches of 2 (sorted, so not in the items' order) and one by one it returns,
+/// in the items' order, what one sampler run of item k alone with noise index k gives.
+fn generate_in_length_batches_returns_each_items_own_interaction(dev: &Device) {
+    let path = sample::default_model().unwrap_or_else(|e| panic!("{e}"));
+    let (m, norm, _) = sample::load_model(dev, &path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+    let feats: Vec<SentenceFeatures> = (0..2).map(|i| SentenceFeatures { tokens: random(4 * TEXT_IN, 70 + i, 1.0), len: 4, pooled: random(TEXT_IN, 80 + i, 0.05) }).collect();
+    let frames = [30, 12, 40, 12, 25];
+    let wanted: Vec<Wanted> = frames.iter().map(|&f| Wanted { texts: vec![&feats[0], &feats[1]], frames: f, given: None }).collect();
+    let opts = |batch| Options { seed: 2, sampler: Sampler::Ddim { steps: 4 }, guidance: None, batch, passes: 1 };
+    let diff = Diffusion::new(dev);
+    let (batched, one_by_one) = (sample::generate(&m, &diff, &norm, &wanted, &opts(2)).unwrap(), sample::generate(&m, &diff, &norm, &wanted, &opts(1)).unwrap());
+    for k in 0..frames.len() {
+        let index = [k as u64];
+        let run = sample::start(&m, &diff, &norm, &wanted[k..k + 1], &index, &opts(1), |_, _| {}).unwrap();
+        let (motion, state) = (run.motion.to_vec(), run.state.to_vec());
+        let alone = run.finish(&motion, &state, &norm).unwrap().remove(0);
+        for (how, g) in [("in batches of 2", &batched[k]), ("one by one", &one_by_one[k])] {
+            for p in 0..2 {
+                assert_eq!(g.features[p].len(), frames[k], "item {k} {how}: {} frames for person {}, not its {}", g.features[p].len(), p + 1, frames[k]);
+                let name = format!("{} item {k} ({} frames) {how}, person {}", dev.describe(), frames[k], p + 1);
+                assert_close(&format!("{name} features"), &g.features[p].concat(), &alone.features[p].concat(), 1e-4, 1e-3);
+                assert_close(&format!("{name} state"), &g.state[p], &alone.state[p], 1e-4, 1e-3);
+            }
+        }
+    }
+    // The two items of 12 frames share texts and length: only their noise tells them apart.
+    assert!(batched[1].features[0].concat().iter().zip(batched[3].features[0].concat()).any(|(x, y)| (x - y).abs() > 1e-3), "items 1 and 3 drew the same noise");
+}
+
+test_device!(generate_in_length_batches_returns_each_items_own_interaction, generate_in_length_batches_returns_each_items_own_interaction_cpu, generate_in_length_batches_returns_each_items_own_interaction_gpu);

@@ -96,7 +96,7 @@ impl Inner {
         let opts = Options { seed, sampler, guidance: None, batch: 1, passes: 1 };
         self.done.store(0, Ordering::Relaxed);
         self.total.store(diffusion::timesteps(sampler).len(), Ordering::Relaxed);
-        let run = sample::start(&self.model, &self.diff, &self.norm, &items, 0, &opts, |done, total| {
+        let run = sample::start(&self.model, &self.diff, &self.norm, &items, &[0], &opts, |done, total| {
             // At the sampler's own submits (and the last step), so that progress adds none.
             if done % diffusion::STEPS_PER_SUBMIT == 0 || done == total {
                 let counter = self.done.clone();
