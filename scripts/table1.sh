@@ -61,13 +61,15 @@ echo "table1: $CPU, $(nproc) cores; data $DATA (${SYNTH[*]}), config $CONFIG, la
   "variants $STEPS steps at batch $BATCH, weight average $EMA, evaluators $EVAL_CONFIG $EVAL_STEPS steps, eval $RUNS runs x $SAMPLES items, DDIM $DDIM" | tee -a "$TIMES"
 [ "$PRETRAINED" = 1 ] && echo "table1: twin+pretrained: solo pretraining $SOLO_STEPS steps at batch $BATCH on $SOLO_DATA (${SOLO[*]}), then the twin's $STEPS steps" | tee -a "$TIMES"
 
-# Runs `$2...` as part `$1`, recording its time.
+# Runs `$2...` as part `$1`, recording its time (marked "resumed" where it went on from a
+# checkpoint, so that only the rest of it, or nothing for a finished run, was timed).
 part() {
   local name=$1; shift
-  local t0=$SECONDS
+  local t0=$SECONDS resumed=""
+  [[ " $* " == *" --resume "* ]] && resumed=" (resumed)"
   echo "table1: $name"
   "$@"
-  echo "$name: $((SECONDS - t0)) s" | tee -a "$TIMES"
+  echo "$name: $((SECONDS - t0)) s$resumed" | tee -a "$TIMES"
 }
 # --resume where a run folder already has a checkpoint; nothing where it is finished is handled
 # by the commands themselves (a finished run resumes to nothing).

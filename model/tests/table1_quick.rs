@@ -30,5 +30,8 @@ fn table1_quick_with_pretraining_makes_the_table_and_resumes_without_training_ag
     }
     let again = run();
     assert_eq!(again.matches("nothing to do").count(), 10, "every variant, the solo model and every evaluator should be finished already:\n{again}");
+    // Their lines in times.txt say they were resumed (their few seconds are not a training's time).
+    let times = std::fs::read_to_string(out.join("times.txt")).unwrap();
+    assert_eq!(times.lines().filter(|l| l.ends_with(" s (resumed)")).count(), 10, "the second run's parts are not marked as resumed:\n{times}");
     let _ = std::fs::remove_dir_all(&out);
 }
