@@ -89,7 +89,9 @@ pub mod plain {
     functions!();
 }
 
-/// Multiply-adds in one rounding: only for code compiled with FMA.
+/// Multiply-adds in one rounding: only for code compiled with FMA (so unused off x86-64, e.g. in
+/// the web page's wasm build).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub mod fused {
     #[inline(always)]
     fn madd(a: f32, b: f32, c: f32) -> f32 {
