@@ -11,9 +11,12 @@ pub struct Cpu {
     matmul_parts: usize,
 }
 
-/// The cores this process may use: the CPU backend's thread count.
+/// The cores this process may use: the CPU backend's thread count. Asked once: on Linux
+/// `available_parallelism` reads the cgroup's CPU quota files, 49 us per call on the AMD EPYC,
+/// and the reductions ask for every op.
 pub(crate) fn cores() -> usize {
-    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *CORES.get_or_init(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
 }
 
 impl Cpu {
