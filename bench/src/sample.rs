@@ -52,6 +52,14 @@ pub struct Args {
     /// that the peer's `run.sh` makes (~/.cache/duet-peer/venv).
     #[arg(long, value_name = "DIR")]
     peer: Option<PathBuf>,
+    /// Instead of the figures above, compare two code paths in one process: each round times
+    /// the steps with the environment variable VAR set to 1 and with it unset, in swapped order
+    /// every other round, and the median of the rounds' ratios (set / unset) is printed. For an
+    /// experiment that reads VAR: on these machines whole runs of one build differ by up to 2x
+    /// within minutes, while the two sides of a round see the same machine. With nothing
+    /// reading VAR it shows the method's own spread (0.997-1.003 over 30 rounds of 64 steps).
+    #[arg(long, value_name = "VAR", conflicts_with_all = ["peer", "profile"])]
+    ab: Option<String>,
 }
 
 /// The python that runs the peer: `PEER_PYTHON`, else the venv of the peer's `run.sh`.
@@ -155,6 +163,10 @@ pub fn run(args: &Args) -> Result<(), String> {
         };
         // Warm-up: pipelines compile and the buffer pool fills.
         run(1);
+        if let Some(var) = &args.ab {
+            ab_rounds(var, args.rounds.max(1), measure, &run);
+            continue;
+        }
         // The matmul bench's figure at this model's main shape, measured beside the sampler.
         let rows = arch.persons() * branches * b * (f + 1);
         let a = dev.tensor(&[rows, cfg.d], &vec![0.5; rows * cfg.d]);
@@ -238,6 +250,31 @@ pub fn run(args: &Args) -> Result<(), String> {
         println!("gpu/cpu time ratio {:.2}", g / c);
     }
     Ok(())
+}
+
+/// `--ab`: per round, the ms per step with `var` unset and set (the order swapped every other
+/// round); prints each round and the median ratio.
+fn ab_rounds(var: &str, rounds: usize, measure: usize, run: &dyn Fn(usize)) {
+    let mut ratios = Vec::new();
+    for round in 0..rounds {
+        let mut per_step = [0.0; 2];
+        for set in [round % 2 == 1, round % 2 == 0] {
+            // Between rounds no other thread reads the environment (the workers are idle).
+            if set {
+                std::env::set_var(var, "1");
+            } else {
+                std::env::remove_var(var);
+            }
+            let start = Instant::now();
+            run(measure);
+            per_step[set as usize] = start.elapsed().as_secs_f64() / measure as f64;
+        }
+        std::env::remove_var(var);
+        ratios.push(per_step[1] / per_step[0]);
+        println!("      round {}: {var} unset {:.3} ms/step, set {:.3} ms/step, set / unset {:.3}", round + 1, per_step[0] * 1e3, per_step[1] * 1e3, per_step[1] / per_step[0]);
+    }
+    let each: Vec<String> = ratios.iter().map(|r| format!("{r:.3}")).collect();
+    println!("      {var} set / unset: median {:.3} over {rounds} rounds of {measure} steps ({})", median(&mut ratios), each.join(", "));
 }
 
 /// The middle value (the mean of the two middle ones for an even count).
