@@ -1,6 +1,8 @@
 //! The CPU backend: the fast path on machines without a GPU (the tests check it, as they do the
 //! GPU kernels, against a plain f64 oracle).
 
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod attention;
 pub(crate) mod math;
 mod team;
 

@@ -227,7 +227,8 @@ unsafe fn small_gemm(m: usize, n: usize, k: usize, c: (*mut f32, isize, isize), 
     unsafe { gemm::gemm(m, n, k, c.0, c.1, c.2, false, a.0, a.1, a.2, b.0, b.1, b.2, 0.0, alpha, false, false, false, gemm::Parallelism::None) }
 }
 
-/// Scores and weighted sums through gemm (strided views of each head), the batch in parallel.
+/// The batch in parallel; per head the AVX2 kernel (`cpu::attention`) where it applies, else
+/// scores and weighted sums through gemm (strided views of each head).
 fn attention_cpu(d: &Dims, x: &AttentionInputs, valid: &[u32], out: &Tensor, lse: &Tensor) {
     let (lq, lk, width, dh) = (d.lq, d.lk, d.width, d.dh);
     let ([q_rs, k_rs, v_rs], [q_off, k_off, v_off]) = (d.strides, d.offsets);
@@ -241,6 +242,29 @@ fn attention_cpu(d: &Dims, x: &AttentionInputs, valid: &[u32], out: &Tensor, lse
             return;
         }
         let kb = d.key_entry(bi);
+        #[cfg(target_arch = "x86_64")]
+        if dh.is_multiple_of(8) && nk <= crate::cpu::attention::MAX_KEYS && crate::cpu::simd_level() >= 1 {
+            use crate::cpu::attention as kernel;
+            let mut scratch = kernel::Scratch::default();
+            for h in 0..d.heads {
+                let head = kernel::Head {
+                    q: qs[bi * lq * q_rs + q_off + h * dh..].as_ptr(),
+                    q_rs,
+                    k: ks[kb * lk * k_rs + k_off + h * dh..].as_ptr(),
+                    k_rs,
+                    v: vs[kb * lk * v_rs + v_off + h * dh..].as_ptr(),
+                    v_rs,
+                    lq,
+                    nk,
+                    dh,
+                    scale: d.scale,
+                };
+                // Safety: AVX2 and FMA are present, dh is a multiple of 8, 1 <= nk <= 64, the
+                // head's rows lie inside q, k and v, o holds this entry's lq rows of width values.
+                unsafe { kernel::head(&head, &mut scratch, o[h * dh..].as_mut_ptr(), width, &mut l[h * lq..(h + 1) * lq]) };
+            }
+            return;
+        }
         let mut scores = vec![0f32; lq * nk];
         for h in 0..d.heads {
             let qp = qs[bi * lq * q_rs + q_off + h * dh..].as_ptr();
