@@ -243,36 +243,25 @@ fn attention_cpu(d: &Dims, x: &AttentionInputs, valid: &[u32], out: &Tensor, lse
         }
         let kb = d.key_entry(bi);
         #[cfg(target_arch = "x86_64")]
-        if dh.is_multiple_of(8) && nk <= crate::cpu::attention::MAX_KEYS && crate::cpu::simd_level() >= 1 {
-            use crate::cpu::attention as kernel;
-            let mut scratch = kernel::Scratch::default();
-            for h in 0..d.heads {
-                let head = kernel::Head {
-                    q: qs[bi * lq * q_rs + q_off + h * dh..].as_ptr(),
-                    q_rs,
-                    k: ks[kb * lk * k_rs + k_off + h * dh..].as_ptr(),
-                    k_rs,
-                    v: vs[kb * lk * v_rs + v_off + h * dh..].as_ptr(),
-                    v_rs,
-                    lq,
-                    nk,
-                    dh,
-                    scale: d.scale,
-                };
-                // Safety: AVX2 and FMA are present, dh is a multiple of 8, 1 <= nk <= 64, the
-                // head's rows lie inside q, k and v, o holds this entry's lq rows of width values.
-                unsafe { kernel::head(&head, &mut scratch, o[h * dh..].as_mut_ptr(), width, &mut l[h * lq..(h + 1) * lq]) };
-            }
-            return;
-        }
-        let mut scores = vec![0f32; lq * nk];
+        let mut kernel = (dh.is_multiple_of(8) && nk <= crate::cpu::attention::MAX_KEYS && crate::cpu::simd_level() >= 1).then(crate::cpu::attention::Scratch::default);
+        let mut scores = Vec::new();
         for h in 0..d.heads {
             let qp = qs[bi * lq * q_rs + q_off + h * dh..].as_ptr();
             let (kp, vp) = (ks[kb * lk * k_rs + k_off + h * dh..].as_ptr(), vs[kb * lk * v_rs + v_off + h * dh..].as_ptr());
+            let (oh, lh) = (o[h * dh..].as_mut_ptr(), &mut l[h * lq..(h + 1) * lq]);
+            #[cfg(target_arch = "x86_64")]
+            if let Some(scratch) = &mut kernel {
+                let head = crate::cpu::attention::Head { q: qp, q_rs, k: kp, k_rs, v: vp, v_rs, lq, nk, dh, scale: d.scale };
+                // Safety: AVX2 and FMA are present, dh is a multiple of 8, 1 <= nk <= 64, the
+                // head's rows lie inside q, k and v, and o holds this entry's lq rows of width values.
+                unsafe { crate::cpu::attention::head(&head, scratch, oh, width, lh) };
+                continue;
+            }
+            scores.resize(lq * nk, 0.0);
             // Safety: each view is a [rows, dh] block of this sequence's head, or the scores.
             unsafe { small_gemm(lq, nk, dh, (scores.as_mut_ptr(), 1, nk as isize), (qp, 1, q_rs as isize), (kp, k_rs as isize, 1), d.scale) };
-            softmax_rows(&mut scores, nk, &mut l[h * lq..(h + 1) * lq]);
-            unsafe { small_gemm(lq, dh, nk, (o[h * dh..].as_mut_ptr(), 1, width as isize), (scores.as_ptr(), 1, nk as isize), (vp, 1, v_rs as isize), 1.0) };
+            softmax_rows(&mut scores, nk, lh);
+            unsafe { small_gemm(lq, dh, nk, (oh, 1, width as isize), (scores.as_ptr(), 1, nk as isize), (vp, 1, v_rs as isize), 1.0) };
         }
     });
 }
