@@ -42,10 +42,25 @@ const PART_BITS: u32 = 20;
 const PART_MASK: u64 = (1 << PART_BITS) - 1;
 pub(crate) const MAX_PARTS: usize = PART_MASK as usize;
 
+/// A value alone on its pair of cache lines (the adjacent-line prefetcher pulls lines in pairs).
+#[repr(align(128))]
+struct Padded<T>(T);
+
+impl<T> std::ops::Deref for Padded<T> {
+    type Target = T;
+    fn deref(&self) -> &T {
+        &self.0
+    }
+}
+
+/// The claim word and the count of finished parts have lines of their own: the caller writes
+/// the ticket and spins on `done` while the worker claims parts and counts them done, and on
+/// one shared line each of those accesses pulled it across cores (an empty two-part job took
+/// 1.26 us, 0.52 us apart, on the AMD EPYC; README "Sampling").
 struct Shared {
-    ticket: AtomicU64,
+    ticket: Padded<AtomicU64>,
     /// Parts of the current job that have finished.
-    done: AtomicUsize,
+    done: Padded<AtomicUsize>,
     /// Written by the caller before it publishes a ticket; read by a worker only after it
     /// claimed a part of that ticket (the caller then waits for that part).
     job: UnsafeCell<Option<Job>>,
@@ -164,8 +179,8 @@ impl Team {
     /// before they sleep.
     fn new(threads: usize, spin: Duration) -> Team {
         let shared = Arc::new(Shared {
-            ticket: AtomicU64::new(0),
-            done: AtomicUsize::new(0),
+            ticket: Padded(AtomicU64::new(0)),
+            done: Padded(AtomicUsize::new(0)),
             job: UnsafeCell::new(None),
             panicked: AtomicBool::new(false),
             sleepers: Mutex::new(0),
