@@ -1,15 +1,18 @@
-//! Attention's forward on AVX2 + FMA for one head of one batch entry with up to 64 keys, in
-//! three passes over a [lq, keys] block of scores that stays in L1: the scores of 2 queries ×
-//! 32 keys at a time in 8 accumulators (the keys transposed once per head), the softmax of 4
-//! rows at a time with a vector exp and ln, then the weighted sums of 2 queries × 32 value
-//! columns in 8 accumulators (the values put side by side once per head: rows 3D apart fall
-//! into few L1 sets and evict each other). At the sampler's sizes (61 queries, 61 or 20 keys,
-//! dh 32) it takes about 80% of the time of gemm's two products per head with the softmax
-//! between them (see README "Sampling").
+//! Attention's forward for one head of one batch entry with up to 64 keys, on AVX2 + FMA (8
+//! lanes) or AVX-512 (16 lanes), in three passes over a [lq, keys] block of scores that stays in
+//! L1: the scores of R queries × up to 4 vectors of keys at a time in registers (the keys
+//! transposed once per head), the softmax of 4 rows at a time with a vector exp and ln, then the
+//! weighted sums of RW queries × up to 4 vectors of value columns (the values put side by side
+//! once per head: rows 3D apart fall into few L1 sets and evict each other). One body serves
+//! both widths through [`Simd`]; the tiles fit each one's registers (16 on AVX2: R = RW = 2; 32
+//! on AVX-512: R = 4, RW = 8; 6 query rows of scores spilled and ran slower). At the sampler's
+//! sizes (61 queries, 61 or 20 keys, dh 32) the AVX2 copy takes about 80% of the time of gemm's
+//! two products per head with the softmax between them, and the AVX-512 copy about two thirds of
+//! the AVX2 copy's (see README "Sampling").
 
 use std::arch::x86_64::*;
 
-/// Most keys the register path holds: 8 vectors.
+/// Most keys the register path holds: 8 vectors of AVX2, 4 of AVX-512.
 pub(crate) const MAX_KEYS: usize = 64;
 
 /// One head: its rows of q, k and v start at the pointers, `*_rs` values apart.
@@ -38,15 +41,51 @@ pub(crate) struct Scratch {
     sum: Vec<f32>,
 }
 
-/// out[i·o_rs + c] = Σ_j softmax_j(scale · q_i·k_j) v_j[c] and lse[i] = the log-sum-exp of row i.
+/// The widest kernel this CPU runs for heads `dh` wide: 16 lanes where AVX-512 is present and
+/// dh is a multiple of 16, else 8 where AVX2 and FMA are and dh is a multiple of 8.
+pub(crate) fn lanes_for(dh: usize) -> Option<usize> {
+    match crate::cpu::simd_level() {
+        2 if dh.is_multiple_of(16) => Some(16),
+        1.. if dh.is_multiple_of(8) => Some(8),
+        _ => None,
+    }
+}
+
+/// out[i·o_rs + c] = Σ_j softmax_j(scale · q_i·k_j) v_j[c] and lse[i] = the log-sum-exp of row
+/// i, by the kernel `lanes` wide ([`lanes_for`]).
 ///
-/// Safety: AVX2 and FMA must be present, dh a multiple of 8, 1 <= nk <= [`MAX_KEYS`], the
-/// head's pointers valid for its rows, `out` for lq rows of dh values and `lse` for lq values.
+/// Safety: `lanes` must be 16 with AVX-512 present and dh a multiple of 16, or 8 with AVX2 and
+/// FMA present and dh a multiple of 8 (as [`lanes_for`] chooses); 1 <= nk <= [`MAX_KEYS`], the head's
+/// pointers valid for its rows, `out` for lq rows of dh values and `lse` for lq values.
+pub(crate) unsafe fn head(lanes: usize, h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
+    debug_assert!(lanes == 8 || lanes == 16);
+    // Safety: the features each copy was compiled for are present (the caller's contract).
+    unsafe {
+        if lanes == 16 {
+            head_avx512(h, s, out, o_rs, lse)
+        } else {
+            head_avx2(h, s, out, o_rs, lse)
+        }
+    }
+}
+
 #[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn head(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
-    let blocks = h.nk.div_ceil(8);
-    let stride = 8 * blocks;
-    debug_assert!(h.dh.is_multiple_of(8) && (1..=MAX_KEYS).contains(&h.nk) && lse.len() >= h.lq);
+unsafe fn head_avx2(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
+    unsafe { head_with::<Avx2, 2, 2>(h, s, out, o_rs, lse) }
+}
+
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn head_avx512(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
+    unsafe { head_with::<Avx512, 4, 8>(h, s, out, o_rs, lse) }
+}
+
+/// The kernel over vectors of `S`, R query rows per register tile.
+#[inline(always)]
+unsafe fn head_with<S: Simd, const R: usize, const RW: usize>(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
+    let l = S::LANES;
+    let blocks = h.nk.div_ceil(l);
+    let stride = l * blocks;
+    debug_assert!(h.dh.is_multiple_of(l) && (1..=MAX_KEYS).contains(&h.nk) && lse.len() >= h.lq);
     s.kt.clear();
     s.kt.resize(h.dh * stride, 0.0);
     let kt = s.kt.as_mut_ptr();
@@ -62,23 +101,23 @@ pub(crate) unsafe fn head(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize,
     // Phase 1 writes the scaled scores here, phase 2 turns them into probabilities in place.
     s.p.resize(h.lq * stride, 0.0);
     // Whole vectors of rows for the log-sum-exps.
-    let lq8 = h.lq.next_multiple_of(8);
-    s.max.resize(lq8, 0.0);
+    let lq_whole = h.lq.next_multiple_of(l);
+    s.max.resize(lq_whole, 0.0);
     s.sum.clear();
-    s.sum.resize(lq8, 1.0);
+    s.sum.resize(lq_whole, 1.0);
     let (kt, v, p) = (s.kt.as_ptr(), s.v.as_ptr(), s.p.as_mut_ptr());
-    for i0 in (0..h.lq).step_by(2) {
-        let rows = (h.lq - i0).min(2);
-        // A missing second row repeats the first and is not stored.
-        let q = [0, 1].map(|r| unsafe { h.q.add((i0 + r.min(rows - 1)) * h.q_rs) });
+    for i0 in (0..h.lq).step_by(R) {
+        let rows = (h.lq - i0).min(R);
+        // Missing rows repeat the last one and are not stored.
+        let q: [*const f32; R] = std::array::from_fn(|r| unsafe { h.q.add((i0 + r.min(rows - 1)) * h.q_rs) });
         let mut j0 = 0;
         while j0 < stride {
             let (k, o) = unsafe { (kt.add(j0), p.add(i0 * stride + j0)) };
-            j0 += match (stride - j0) / 8 {
-                1 => unsafe { score_tile::<1>(q, k, stride, h.dh, h.scale, o, stride, rows) },
-                2 => unsafe { score_tile::<2>(q, k, stride, h.dh, h.scale, o, stride, rows) },
-                3 => unsafe { score_tile::<3>(q, k, stride, h.dh, h.scale, o, stride, rows) },
-                _ => unsafe { score_tile::<4>(q, k, stride, h.dh, h.scale, o, stride, rows) },
+            j0 += match (stride - j0) / l {
+                1 => unsafe { score_tile::<S, R, 1>(q, k, stride, h.dh, h.scale, o, stride, rows) },
+                2 => unsafe { score_tile::<S, R, 2>(q, k, stride, h.dh, h.scale, o, stride, rows) },
+                3 => unsafe { score_tile::<S, R, 3>(q, k, stride, h.dh, h.scale, o, stride, rows) },
+                _ => unsafe { score_tile::<S, R, 4>(q, k, stride, h.dh, h.scale, o, stride, rows) },
             };
         }
     }
@@ -86,59 +125,61 @@ pub(crate) unsafe fn head(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize,
     while i < h.lq {
         let row = unsafe { p.add(i * stride) };
         let n = if h.lq - i >= SOFTMAX_ROWS { SOFTMAX_ROWS } else { 1 };
-        let (m, sum) = if n == 1 { unsafe { softmax_rows::<1>(row, stride, h.nk) } } else { unsafe { softmax_rows::<SOFTMAX_ROWS>(row, stride, h.nk) } };
+        let (m, sum) = if n == 1 { unsafe { softmax_rows::<S, 1>(row, stride, h.nk) } } else { unsafe { softmax_rows::<S, SOFTMAX_ROWS>(row, stride, h.nk) } };
         s.max[i..i + n].copy_from_slice(&m[..n]);
         s.sum[i..i + n].copy_from_slice(&sum[..n]);
         i += n;
     }
-    for i0 in (0..h.lq).step_by(2) {
-        let rows = (h.lq - i0).min(2);
-        let pr = unsafe { p.add(i0 * stride) };
+    for i0 in (0..h.lq).step_by(RW) {
+        let rows = (h.lq - i0).min(RW);
+        let pr: [*const f32; RW] = std::array::from_fn(|r| unsafe { p.add((i0 + r.min(rows - 1)) * stride) as *const f32 });
         let mut c0 = 0;
         while c0 < h.dh {
             let o = unsafe { out.add(i0 * o_rs + c0) };
-            let p_rs = if rows == 2 { stride } else { 0 };
-            c0 += match (h.dh - c0) / 8 {
-                1 => unsafe { weighted_sums::<1>(pr, p_rs, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
-                2 => unsafe { weighted_sums::<2>(pr, p_rs, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
-                3 => unsafe { weighted_sums::<3>(pr, p_rs, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
-                _ => unsafe { weighted_sums::<4>(pr, p_rs, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
+            c0 += match (h.dh - c0) / l {
+                1 => unsafe { weighted_sums::<S, RW, 1>(pr, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
+                2 => unsafe { weighted_sums::<S, RW, 2>(pr, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
+                3 => unsafe { weighted_sums::<S, RW, 3>(pr, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
+                _ => unsafe { weighted_sums::<S, RW, 4>(pr, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
             };
         }
     }
-    for i0 in (0..lq8).step_by(8) {
-        let l = unsafe { _mm256_add_ps(_mm256_loadu_ps(s.max.as_ptr().add(i0)), ln(_mm256_loadu_ps(s.sum.as_ptr().add(i0)))) };
-        let mut lanes = [0f32; 8];
-        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), l) };
-        let n = (h.lq - i0).min(8);
+    for i0 in (0..lq_whole).step_by(l) {
+        let lse_v = unsafe { S::add(S::load(s.max.as_ptr().add(i0)), ln::<S>(S::load(s.sum.as_ptr().add(i0)))) };
+        let mut lanes = [0f32; 16];
+        unsafe { S::store(lanes.as_mut_ptr(), lse_v) };
+        let n = (h.lq - i0).min(l);
         lse[i0..i0 + n].copy_from_slice(&lanes[..n]);
     }
 }
 
-/// Two query rows × 8·KB keys of scaled scores; stores the first `rows` rows. Returns the keys done.
-#[target_feature(enable = "avx2,fma")]
+/// R query rows × KB vectors of keys of scaled scores; stores the first `rows` rows. Returns the
+/// keys done.
+#[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn score_tile<const KB: usize>(q: [*const f32; 2], kt: *const f32, kt_rs: usize, dh: usize, scale: f32, out: *mut f32, out_rs: usize, rows: usize) -> usize {
-    let mut acc = [[_mm256_setzero_ps(); KB]; 2];
-    for c in 0..dh {
-        let mut k = [_mm256_setzero_ps(); KB];
-        for (b, k) in k.iter_mut().enumerate() {
-            *k = unsafe { _mm256_loadu_ps(kt.add(c * kt_rs + 8 * b)) };
-        }
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let x = unsafe { _mm256_broadcast_ss(&*q[r].add(c)) };
-            for b in 0..KB {
-                acc[b] = _mm256_fmadd_ps(x, k[b], acc[b]);
+unsafe fn score_tile<S: Simd, const R: usize, const KB: usize>(q: [*const f32; R], kt: *const f32, kt_rs: usize, dh: usize, scale: f32, out: *mut f32, out_rs: usize, rows: usize) -> usize {
+    unsafe {
+        let mut acc = [[S::zero(); KB]; R];
+        for c in 0..dh {
+            let mut k = [S::zero(); KB];
+            for (b, k) in k.iter_mut().enumerate() {
+                *k = S::load(kt.add(c * kt_rs + S::LANES * b));
+            }
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = S::set1(*q[r].add(c));
+                for b in 0..KB {
+                    acc[b] = S::fma(x, k[b], acc[b]);
+                }
             }
         }
-    }
-    let sv = _mm256_set1_ps(scale);
-    for (r, acc) in acc.iter().enumerate().take(rows) {
-        for (b, &a) in acc.iter().enumerate() {
-            unsafe { _mm256_storeu_ps(out.add(r * out_rs + 8 * b), _mm256_mul_ps(a, sv)) };
+        let sv = S::set1(scale);
+        for (r, acc) in acc.iter().enumerate().take(rows) {
+            for (b, &a) in acc.iter().enumerate() {
+                S::store(out.add(r * out_rs + S::LANES * b), S::mul(a, sv));
+            }
         }
+        S::LANES * KB
     }
-    8 * KB
 }
 
 /// Rows whose softmax runs interleaved: one row's chain of max, exp, sum and division leaves
@@ -147,136 +188,365 @@ const SOFTMAX_ROWS: usize = 4;
 
 /// Softmax in place over the first nk of R rows (`stride` apart, whole vectors) of scores (those
 /// past nk become zero); returns each row's largest score and sum of exponentials (the first R).
-#[target_feature(enable = "avx2,fma")]
-unsafe fn softmax_rows<const R: usize>(row: *mut f32, stride: usize, nk: usize) -> ([f32; SOFTMAX_ROWS], [f32; SOFTMAX_ROWS]) {
-    let blocks = stride / 8;
-    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let last = _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_set1_epi32((nk - 8 * (blocks - 1)) as i32), lane));
-    let at = |r: usize, b: usize| unsafe { row.add(r * stride + 8 * b) };
-    let mut m = [_mm256_set1_ps(f32::NEG_INFINITY); R];
-    for r in 0..R {
-        // The keys past nk at -inf.
-        unsafe { _mm256_storeu_ps(at(r, blocks - 1), _mm256_blendv_ps(_mm256_set1_ps(f32::NEG_INFINITY), _mm256_loadu_ps(at(r, blocks - 1)), last)) };
-    }
-    for b in 0..blocks {
-        for (r, m) in m.iter_mut().enumerate() {
-            *m = _mm256_max_ps(*m, unsafe { _mm256_loadu_ps(at(r, b)) });
-        }
-    }
-    for m in m.iter_mut() {
-        *m = max_lanes(*m);
-    }
-    let mut sum = [_mm256_setzero_ps(); R];
-    for b in 0..blocks {
+#[inline(always)]
+unsafe fn softmax_rows<S: Simd, const R: usize>(row: *mut f32, stride: usize, nk: usize) -> ([f32; SOFTMAX_ROWS], [f32; SOFTMAX_ROWS]) {
+    let blocks = stride / S::LANES;
+    let tail = nk - S::LANES * (blocks - 1);
+    let at = |r: usize, b: usize| unsafe { row.add(r * stride + S::LANES * b) };
+    unsafe {
+        let mut m = [S::set1(f32::NEG_INFINITY); R];
         for r in 0..R {
-            let e = exp(_mm256_sub_ps(unsafe { _mm256_loadu_ps(at(r, b)) }, m[r]));
-            sum[r] = _mm256_add_ps(sum[r], e);
-            unsafe { _mm256_storeu_ps(at(r, b), e) };
+            // The keys past nk at -inf.
+            S::store(at(r, blocks - 1), S::first(S::load(at(r, blocks - 1)), tail, f32::NEG_INFINITY));
         }
-    }
-    let mut inv = [_mm256_setzero_ps(); R];
-    for (sum, inv) in sum.iter_mut().zip(inv.iter_mut()) {
-        *sum = sum_lanes(*sum);
-        *inv = _mm256_div_ps(_mm256_set1_ps(1.0), *sum);
-    }
-    for b in 0..blocks {
-        for (r, &inv) in inv.iter().enumerate() {
-            // exp(-inf) comes out near 1e-38: the padding keys get exactly zero.
-            let p = _mm256_mul_ps(unsafe { _mm256_loadu_ps(at(r, b)) }, inv);
-            let p = if b == blocks - 1 { _mm256_and_ps(p, last) } else { p };
-            unsafe { _mm256_storeu_ps(at(r, b), p) };
+        for b in 0..blocks {
+            for (r, m) in m.iter_mut().enumerate() {
+                *m = S::max(*m, S::load(at(r, b)));
+            }
         }
+        // Loops rather than array maps: a closure is not compiled for the caller's features.
+        let mut largest = [0f32; R];
+        for r in 0..R {
+            largest[r] = S::max_lanes(m[r]);
+            m[r] = S::set1(largest[r]);
+        }
+        let mut sum = [S::zero(); R];
+        for b in 0..blocks {
+            for r in 0..R {
+                let e = exp::<S>(S::sub(S::load(at(r, b)), m[r]));
+                sum[r] = S::add(sum[r], e);
+                S::store(at(r, b), e);
+            }
+        }
+        let (mut sums, mut inv) = ([1f32; SOFTMAX_ROWS], [S::zero(); R]);
+        for r in 0..R {
+            sums[r] = S::sum_lanes(sum[r]);
+            inv[r] = S::set1(1.0 / sums[r]);
+        }
+        for b in 0..blocks {
+            for (r, &inv) in inv.iter().enumerate() {
+                let p = S::mul(S::load(at(r, b)), inv);
+                // exp(-inf) comes out near 1e-38: the padding keys get exactly zero.
+                let p = if b == blocks - 1 { S::first(p, tail, 0.0) } else { p };
+                S::store(at(r, b), p);
+            }
+        }
+        let mut ms = [0f32; SOFTMAX_ROWS];
+        ms[..R].copy_from_slice(&largest);
+        (ms, sums)
     }
-    let (mut ms, mut sums) = ([0f32; SOFTMAX_ROWS], [1f32; SOFTMAX_ROWS]);
-    for r in 0..R {
-        ms[r] = _mm256_cvtss_f32(m[r]);
-        sums[r] = _mm256_cvtss_f32(sum[r]);
+}
+
+/// R rows × D vectors of value columns: out rows i0.. (the first `rows`) = P rows · V over nk
+/// keys. Returns the columns done.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn weighted_sums<S: Simd, const R: usize, const D: usize>(p: [*const f32; R], v: *const f32, v_rs: usize, nk: usize, out: *mut f32, o_rs: usize, rows: usize) -> usize {
+    unsafe {
+        let mut acc = [[S::zero(); D]; R];
+        for j in 0..nk {
+            let mut x = [S::zero(); D];
+            for (b, x) in x.iter_mut().enumerate() {
+                *x = S::load(v.add(j * v_rs + S::LANES * b));
+            }
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let w = S::set1(*p[r].add(j));
+                for b in 0..D {
+                    acc[b] = S::fma(w, x[b], acc[b]);
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate().take(rows) {
+            for (b, &a) in acc.iter().enumerate() {
+                S::store(out.add(r * o_rs + S::LANES * b), a);
+            }
+        }
+        S::LANES * D
     }
-    (ms, sums)
 }
 
-/// The largest of the 8 lanes of x, in every lane.
-#[target_feature(enable = "avx2,fma")]
-fn max_lanes(x: __m256) -> __m256 {
-    let x = _mm256_max_ps(x, _mm256_permute2f128_ps::<1>(x, x));
-    let x = _mm256_max_ps(x, _mm256_permute_ps::<0b01_00_11_10>(x));
-    _mm256_max_ps(x, _mm256_permute_ps::<0b10_11_00_01>(x))
-}
-
-/// The sum of the 8 lanes of x, in every lane.
-#[target_feature(enable = "avx2,fma")]
-fn sum_lanes(x: __m256) -> __m256 {
-    let x = _mm256_add_ps(x, _mm256_permute2f128_ps::<1>(x, x));
-    let x = _mm256_add_ps(x, _mm256_permute_ps::<0b01_00_11_10>(x));
-    _mm256_add_ps(x, _mm256_permute_ps::<0b10_11_00_01>(x))
-}
-
-/// e^x lane by lane: math::exp's steps (the fused copy) in intrinsics, the same values.
-#[target_feature(enable = "avx2,fma")]
-fn exp(x: __m256) -> __m256 {
+/// e^x lane by lane: math::exp's steps (the fused copy) in vectors, the same values.
+#[inline(always)]
+unsafe fn exp<S: Simd>(x: S::V) -> S::V {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
-    const ROUND: f32 = 12_582_912.0;
-    let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.0)), _mm256_set1_ps(88.0));
-    let t = _mm256_fmadd_ps(x, _mm256_set1_ps(LOG2E), _mm256_set1_ps(ROUND));
-    let n = _mm256_sub_ps(t, _mm256_set1_ps(ROUND));
-    let r = _mm256_fmadd_ps(n, _mm256_set1_ps(-LN2_LO), _mm256_fmadd_ps(n, _mm256_set1_ps(-LN2_HI), x));
-    let mut p = _mm256_set1_ps(1.0 / 5040.0);
-    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+    unsafe {
+        let x = S::min(S::max(x, S::set1(-87.0)), S::set1(88.0));
+        let t = S::fma(x, S::set1(LOG2E), S::set1(ROUND));
+        let n = S::sub(t, S::set1(ROUND));
+        let r = S::fma(n, S::set1(-LN2_LO), S::fma(n, S::set1(-LN2_HI), x));
+        let mut p = S::set1(1.0 / 5040.0);
+        for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = S::fma(p, r, S::set1(c));
+        }
+        S::mul(p, S::pow2_rounded(t))
     }
-    let bits = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(ROUND.to_bits() as i32)), _mm256_set1_epi32(127)));
-    _mm256_mul_ps(p, _mm256_castsi256_ps(bits))
 }
+
+/// Added to x·log2(e), rounds it to a whole number held in the low mantissa bits (exp's 2^n).
+const ROUND: f32 = 12_582_912.0;
 
 /// ln x lane by lane for positive normal x (Cephes' logf: x = 2^e · m with m in [√½, √2),
 /// a degree-9 polynomial in m - 1; within about 1 ulp). Called per row, the libm logf with its
 /// switch out of AVX took a fifth of a head's time.
-#[target_feature(enable = "avx2,fma")]
-fn ln(x: __m256) -> __m256 {
-    let bits = _mm256_castps_si256(x);
-    let mut e = _mm256_sub_epi32(_mm256_srli_epi32::<23>(bits), _mm256_set1_epi32(127));
-    let mut m = _mm256_castsi256_ps(_mm256_or_si256(_mm256_and_si256(bits, _mm256_set1_epi32(0x007f_ffff)), _mm256_set1_epi32(0x3f80_0000)));
-    // m in [1, 2): halve those above √2 (one more in the exponent).
-    let big = _mm256_cmp_ps::<_CMP_GT_OQ>(m, _mm256_set1_ps(std::f32::consts::SQRT_2));
-    m = _mm256_blendv_ps(m, _mm256_mul_ps(m, _mm256_set1_ps(0.5)), big);
-    e = _mm256_sub_epi32(e, _mm256_castps_si256(big));
-    let ef = _mm256_cvtepi32_ps(e);
-    let f = _mm256_sub_ps(m, _mm256_set1_ps(1.0));
-    let z = _mm256_mul_ps(f, f);
-    let mut poly = _mm256_set1_ps(7.037_683_6e-2);
-    for c in [-1.151_461e-1, 1.167_699_9e-1, -1.242_014_1e-1, 1.424_932_3e-1, -1.666_805_8e-1, 2.000_071_4e-1, -2.499_999_4e-1, 3.333_333e-1] {
-        poly = _mm256_fmadd_ps(poly, f, _mm256_set1_ps(c));
+#[inline(always)]
+unsafe fn ln<S: Simd>(x: S::V) -> S::V {
+    unsafe {
+        let (ef, m) = S::exponent_mantissa(x);
+        let f = S::sub(m, S::set1(1.0));
+        let z = S::mul(f, f);
+        let mut poly = S::set1(7.037_683_6e-2);
+        for c in [-1.151_461e-1, 1.167_699_9e-1, -1.242_014_1e-1, 1.424_932_3e-1, -1.666_805_8e-1, 2.000_071_4e-1, -2.499_999_4e-1, 3.333_333e-1] {
+            poly = S::fma(poly, f, S::set1(c));
+        }
+        let mut y = S::mul(S::mul(f, z), poly);
+        y = S::fma(ef, S::set1(-2.121_944_4e-4), y);
+        y = S::fma(z, S::set1(-0.5), y);
+        S::fma(ef, S::set1(0.693_359_4), S::add(f, y))
     }
-    let mut y = _mm256_mul_ps(_mm256_mul_ps(f, z), poly);
-    y = _mm256_fmadd_ps(ef, _mm256_set1_ps(-2.121_944_4e-4), y);
-    y = _mm256_fmadd_ps(z, _mm256_set1_ps(-0.5), y);
-    _mm256_fmadd_ps(ef, _mm256_set1_ps(0.693_359_4), _mm256_add_ps(f, y))
 }
 
-/// Two rows × 8·D value columns: out rows i0, i0 + 1 (the first `rows`) = P rows · V over nk keys.
-/// Returns the columns done.
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn weighted_sums<const D: usize>(p: *const f32, p_rs: usize, v: *const f32, v_rs: usize, nk: usize, out: *mut f32, o_rs: usize, rows: usize) -> usize {
-    let mut acc = [[_mm256_setzero_ps(); D]; 2];
-    for j in 0..nk {
-        let mut x = [_mm256_setzero_ps(); D];
-        for (b, x) in x.iter_mut().enumerate() {
-            *x = unsafe { _mm256_loadu_ps(v.add(j * v_rs + 8 * b)) };
+/// The vector operations of the kernel. Each is inlined into the copy compiled for its
+/// features (`head_avx2`, `head_avx512`); called elsewhere they would not be.
+trait Simd {
+    type V: Copy;
+    const LANES: usize;
+    unsafe fn zero() -> Self::V;
+    unsafe fn set1(x: f32) -> Self::V;
+    unsafe fn load(p: *const f32) -> Self::V;
+    unsafe fn store(p: *mut f32, x: Self::V);
+    /// a·b + c.
+    unsafe fn fma(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+    unsafe fn mul(a: Self::V, b: Self::V) -> Self::V;
+    unsafe fn add(a: Self::V, b: Self::V) -> Self::V;
+    unsafe fn sub(a: Self::V, b: Self::V) -> Self::V;
+    unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
+    unsafe fn min(a: Self::V, b: Self::V) -> Self::V;
+    /// The first n lanes of x, the rest `fill`.
+    unsafe fn first(x: Self::V, n: usize, fill: f32) -> Self::V;
+    unsafe fn max_lanes(x: Self::V) -> f32;
+    unsafe fn sum_lanes(x: Self::V) -> f32;
+    /// 2^n for t = n + [`ROUND`] (n whole, -127 < n < 128): n's bits moved into the exponent.
+    unsafe fn pow2_rounded(t: Self::V) -> Self::V;
+    /// x = 2^e · m with m in [√½, √2), for positive normal x: (e as a float, m).
+    unsafe fn exponent_mantissa(x: Self::V) -> (Self::V, Self::V);
+}
+
+struct Avx2;
+
+impl Simd for Avx2 {
+    type V = __m256;
+    const LANES: usize = 8;
+    #[inline(always)]
+    unsafe fn zero() -> __m256 {
+        unsafe { _mm256_setzero_ps() }
+    }
+    #[inline(always)]
+    unsafe fn set1(x: f32) -> __m256 {
+        unsafe { _mm256_set1_ps(x) }
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> __m256 {
+        unsafe { _mm256_loadu_ps(p) }
+    }
+    #[inline(always)]
+    unsafe fn store(p: *mut f32, x: __m256) {
+        unsafe { _mm256_storeu_ps(p, x) }
+    }
+    #[inline(always)]
+    unsafe fn fma(a: __m256, b: __m256, c: __m256) -> __m256 {
+        unsafe { _mm256_fmadd_ps(a, b, c) }
+    }
+    #[inline(always)]
+    unsafe fn mul(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_mul_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn add(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_add_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn sub(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_sub_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn max(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_max_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn min(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_min_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn first(x: __m256, n: usize, fill: f32) -> __m256 {
+        unsafe {
+            let keep = _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+            _mm256_blendv_ps(_mm256_set1_ps(fill), x, _mm256_castsi256_ps(keep))
         }
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let w = unsafe { _mm256_broadcast_ss(&*p.add(r * p_rs + j)) };
-            for b in 0..D {
-                acc[b] = _mm256_fmadd_ps(w, x[b], acc[b]);
+    }
+    #[inline(always)]
+    unsafe fn max_lanes(x: __m256) -> f32 {
+        unsafe {
+            let x = _mm256_max_ps(x, _mm256_permute2f128_ps::<1>(x, x));
+            let x = _mm256_max_ps(x, _mm256_permute_ps::<0b01_00_11_10>(x));
+            _mm256_cvtss_f32(_mm256_max_ps(x, _mm256_permute_ps::<0b10_11_00_01>(x)))
+        }
+    }
+    #[inline(always)]
+    unsafe fn sum_lanes(x: __m256) -> f32 {
+        unsafe {
+            let x = _mm256_add_ps(x, _mm256_permute2f128_ps::<1>(x, x));
+            let x = _mm256_add_ps(x, _mm256_permute_ps::<0b01_00_11_10>(x));
+            _mm256_cvtss_f32(_mm256_add_ps(x, _mm256_permute_ps::<0b10_11_00_01>(x)))
+        }
+    }
+    #[inline(always)]
+    unsafe fn pow2_rounded(t: __m256) -> __m256 {
+        unsafe {
+            let n = _mm256_sub_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(ROUND.to_bits() as i32));
+            _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n, _mm256_set1_epi32(127))))
+        }
+    }
+    #[inline(always)]
+    unsafe fn exponent_mantissa(x: __m256) -> (__m256, __m256) {
+        unsafe {
+            let bits = _mm256_castps_si256(x);
+            let e = _mm256_sub_epi32(_mm256_srli_epi32::<23>(bits), _mm256_set1_epi32(127));
+            let m = _mm256_castsi256_ps(_mm256_or_si256(_mm256_and_si256(bits, _mm256_set1_epi32(0x007f_ffff)), _mm256_set1_epi32(0x3f80_0000)));
+            // m in [1, 2): halve those above √2 (one more in the exponent; the mask is -1).
+            let big = _mm256_cmp_ps::<_CMP_GT_OQ>(m, _mm256_set1_ps(std::f32::consts::SQRT_2));
+            let m = _mm256_blendv_ps(m, _mm256_mul_ps(m, _mm256_set1_ps(0.5)), big);
+            (_mm256_cvtepi32_ps(_mm256_sub_epi32(e, _mm256_castps_si256(big))), m)
+        }
+    }
+}
+
+struct Avx512;
+
+impl Simd for Avx512 {
+    type V = __m512;
+    const LANES: usize = 16;
+    #[inline(always)]
+    unsafe fn zero() -> __m512 {
+        unsafe { _mm512_setzero_ps() }
+    }
+    #[inline(always)]
+    unsafe fn set1(x: f32) -> __m512 {
+        unsafe { _mm512_set1_ps(x) }
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> __m512 {
+        unsafe { _mm512_loadu_ps(p) }
+    }
+    #[inline(always)]
+    unsafe fn store(p: *mut f32, x: __m512) {
+        unsafe { _mm512_storeu_ps(p, x) }
+    }
+    #[inline(always)]
+    unsafe fn fma(a: __m512, b: __m512, c: __m512) -> __m512 {
+        unsafe { _mm512_fmadd_ps(a, b, c) }
+    }
+    #[inline(always)]
+    unsafe fn mul(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_mul_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn add(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_add_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn sub(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_sub_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn max(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_max_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn min(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_min_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn first(x: __m512, n: usize, fill: f32) -> __m512 {
+        unsafe { _mm512_mask_blend_ps(((1u32 << n.min(16)) - 1) as u16, _mm512_set1_ps(fill), x) }
+    }
+    #[inline(always)]
+    unsafe fn max_lanes(x: __m512) -> f32 {
+        unsafe { _mm512_reduce_max_ps(x) }
+    }
+    #[inline(always)]
+    unsafe fn sum_lanes(x: __m512) -> f32 {
+        unsafe { _mm512_reduce_add_ps(x) }
+    }
+    #[inline(always)]
+    unsafe fn pow2_rounded(t: __m512) -> __m512 {
+        unsafe {
+            let n = _mm512_sub_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(ROUND.to_bits() as i32));
+            _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n, _mm512_set1_epi32(127))))
+        }
+    }
+    #[inline(always)]
+    unsafe fn exponent_mantissa(x: __m512) -> (__m512, __m512) {
+        unsafe {
+            let bits = _mm512_castps_si512(x);
+            let e = _mm512_sub_epi32(_mm512_srli_epi32::<23>(bits), _mm512_set1_epi32(127));
+            let m = _mm512_castsi512_ps(_mm512_or_si512(_mm512_and_si512(bits, _mm512_set1_epi32(0x007f_ffff)), _mm512_set1_epi32(0x3f80_0000)));
+            // m in [1, 2): halve those above √2 (one more in the exponent).
+            let big = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(m, _mm512_set1_ps(std::f32::consts::SQRT_2));
+            let m = _mm512_mask_mul_ps(m, big, m, _mm512_set1_ps(0.5));
+            (_mm512_cvtepi32_ps(_mm512_mask_add_epi32(e, big, e, _mm512_set1_epi32(1))), m)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Plain f64 attention of one head laid out as the kernel reads it (rows `w` apart).
+    fn reference(q: &[f32], k: &[f32], v: &[f32], w: usize, lq: usize, nk: usize, dh: usize, scale: f32) -> (Vec<f64>, Vec<f64>) {
+        let (mut out, mut lse) = (vec![0f64; lq * dh], vec![0f64; lq]);
+        for i in 0..lq {
+            let s: Vec<f64> = (0..nk).map(|j| scale as f64 * (0..dh).map(|c| q[i * w + c] as f64 * k[j * w + c] as f64).sum::<f64>()).collect();
+            let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let z: f64 = s.iter().map(|x| (x - m).exp()).sum();
+            lse[i] = m + z.ln();
+            for c in 0..dh {
+                out[i * dh + c] = (0..nk).map(|j| (s[j] - m).exp() / z * v[j * w + c] as f64).sum();
+            }
+        }
+        (out, lse)
+    }
+
+    /// Both widths (where this CPU has them) against the f64 reference, at the sampler's sizes
+    /// and the edges of the tiles: one key, keys past whole vectors, 64 keys, odd query counts.
+    #[test]
+    fn each_width_matches_the_reference() {
+        let widths: Vec<usize> = [8, 16].into_iter().filter(|&l| crate::cpu::simd_level() >= if l == 16 { 2 } else { 1 }).collect();
+        assert!(!widths.is_empty(), "this CPU has neither AVX2 with FMA nor AVX-512: the kernel cannot be tested here");
+        let mut seed = 1u64;
+        let mut rand = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 4.0
+        };
+        for &lanes in &widths {
+            for (lq, nk, dh) in [(61usize, 61usize, 32usize), (61, 20, 32), (7, 1, 16), (5, 17, 48), (3, 64, 64), (1, 33, 32), (62, 64, 16)] {
+                if !dh.is_multiple_of(lanes) {
+                    continue;
+                }
+                // Rows wider than one head, as the fused q/k/v products lay them out.
+                let w = dh + 8;
+                let (q, k, v): (Vec<f32>, Vec<f32>, Vec<f32>) = ((0..lq * w).map(|_| rand()).collect(), (0..nk * w).map(|_| rand()).collect(), (0..nk * w).map(|_| rand()).collect());
+                let scale = 1.0 / (dh as f32).sqrt();
+                let head = Head { q: q.as_ptr(), q_rs: w, k: k.as_ptr(), k_rs: w, v: v.as_ptr(), v_rs: w, lq, nk, dh, scale };
+                let (mut out, mut lse) = (vec![f32::NAN; lq * dh], vec![f32::NAN; lq]);
+                // Safety: the width comes from this CPU's features, the rows lie in q, k and v.
+                unsafe { super::head(lanes, &head, &mut Scratch::default(), out.as_mut_ptr(), dh, &mut lse) };
+                let (want, want_lse) = reference(&q, &k, &v, w, lq, nk, dh, scale);
+                let worst = out.iter().zip(&want).chain(lse.iter().zip(&want_lse)).map(|(&g, &w)| (g as f64 - w).abs() / (1.0 + w.abs())).fold(0f64, f64::max);
+                assert!(worst < 1e-5, "{lanes} lanes, lq {lq} nk {nk} dh {dh}: relative error {worst:e}");
             }
         }
     }
-    for (r, acc) in acc.iter().enumerate().take(rows) {
-        for (b, &a) in acc.iter().enumerate() {
-            unsafe { _mm256_storeu_ps(out.add(r * o_rs + 8 * b), a) };
-        }
-    }
-    8 * D
 }

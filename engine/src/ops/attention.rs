@@ -227,7 +227,7 @@ unsafe fn small_gemm(m: usize, n: usize, k: usize, c: (*mut f32, isize, isize), 
     unsafe { gemm::gemm(m, n, k, c.0, c.1, c.2, false, a.0, a.1, a.2, b.0, b.1, b.2, 0.0, alpha, false, false, false, gemm::Parallelism::None) }
 }
 
-/// The batch in parallel; per head the AVX2 kernel (`cpu::attention`) where it applies, else
+/// The batch in parallel; per head the AVX2 or AVX-512 kernel (`cpu::attention`) where it applies, else
 /// scores and weighted sums through gemm (strided views of each head).
 fn attention_cpu(d: &Dims, x: &AttentionInputs, valid: &[u32], out: &Tensor, lse: &Tensor) {
     let (lq, lk, width, dh) = (d.lq, d.lk, d.width, d.dh);
@@ -243,18 +243,18 @@ fn attention_cpu(d: &Dims, x: &AttentionInputs, valid: &[u32], out: &Tensor, lse
         }
         let kb = d.key_entry(bi);
         #[cfg(target_arch = "x86_64")]
-        let mut kernel = (dh.is_multiple_of(8) && nk <= crate::cpu::attention::MAX_KEYS && crate::cpu::simd_level() >= 1).then(crate::cpu::attention::Scratch::default);
+        let mut kernel = (nk <= crate::cpu::attention::MAX_KEYS).then(|| crate::cpu::attention::lanes_for(dh)).flatten().map(|lanes| (lanes, crate::cpu::attention::Scratch::default()));
         let mut scores = Vec::new();
         for h in 0..d.heads {
             let qp = qs[bi * lq * q_rs + q_off + h * dh..].as_ptr();
             let (kp, vp) = (ks[kb * lk * k_rs + k_off + h * dh..].as_ptr(), vs[kb * lk * v_rs + v_off + h * dh..].as_ptr());
             let (oh, lh) = (o[h * dh..].as_mut_ptr(), &mut l[h * lq..(h + 1) * lq]);
             #[cfg(target_arch = "x86_64")]
-            if let Some(scratch) = &mut kernel {
+            if let Some((lanes, scratch)) = &mut kernel {
                 let head = crate::cpu::attention::Head { q: qp, q_rs, k: kp, k_rs, v: vp, v_rs, lq, nk, dh, scale: d.scale };
-                // Safety: AVX2 and FMA are present, dh is a multiple of 8, 1 <= nk <= 64, the
+                // Safety: `lanes_for` chose the width for this CPU and dh, 1 <= nk <= 64, the
                 // head's rows lie inside q, k and v, and o holds this entry's lq rows of width values.
-                unsafe { crate::cpu::attention::head(&head, scratch, oh, width, lh) };
+                unsafe { crate::cpu::attention::head(*lanes, &head, scratch, oh, width, lh) };
                 continue;
             }
             scores.resize(lq * nk, 0.0);
