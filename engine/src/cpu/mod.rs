@@ -93,15 +93,23 @@ pub(crate) fn for_chunks3(a: &mut [f32], ca: usize, b: &mut [f32], cb: usize, c:
 
 /// Runs `f(first_unit, chunk)` over `out` cut into chunks of whole units (rows of `unit`
 /// values), in parallel when there are more than `min_chunk` values ([`MIN_CHUNK`] or
-/// [`MIN_CHUNK_SLOW`]).
+/// [`MIN_CHUNK_SLOW`]): one run of units per core, so that each core keeps the rows it had
+/// (see [`units_per_core`]).
 pub(crate) fn par_units(out: &mut [f32], unit: usize, min_chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
     let unit = unit.max(1);
-    let units_per_chunk = min_chunk.div_ceil(unit).max(1);
-    if out.len() <= units_per_chunk * unit {
+    if out.len() <= min_chunk.div_ceil(unit).max(1) * unit {
         f(0, out);
         return;
     }
-    for_chunks(out, units_per_chunk * unit, |c, chunk| f(c * units_per_chunk, chunk));
+    let per = units_per_core(out.len() / unit);
+    for_chunks(out, per * unit, |c, chunk| f(c * per, chunk));
+}
+
+/// Units (rows, sequences) per part when `units` are split over the cores in one run each:
+/// part i runs on thread i (`team`), so consecutive ops split alike leave each row on the core
+/// that wrote it.
+pub(crate) fn units_per_core(units: usize) -> usize {
+    units.div_ceil(cores()).max(1)
 }
 
 /// 2 with AVX-512, 1 with AVX2 and FMA, 0 otherwise.
@@ -218,12 +226,12 @@ pub(crate) fn sum(a: &[f32]) -> f32 {
 /// in rows of `unit_b` (e.g. normalised rows and their statistics).
 pub(crate) fn par_units2(a: &mut [f32], unit_a: usize, b: &mut [f32], unit_b: usize, min_chunk: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) {
     let (unit_a, unit_b) = (unit_a.max(1), unit_b.max(1));
-    let units_per_chunk = min_chunk.div_ceil(unit_a).max(1);
-    if a.len() <= units_per_chunk * unit_a {
+    if a.len() <= min_chunk.div_ceil(unit_a).max(1) * unit_a {
         f(0, a, b);
         return;
     }
-    for_chunks2(a, units_per_chunk * unit_a, b, units_per_chunk * unit_b, |c, x, y| f(c * units_per_chunk, x, y));
+    let per = units_per_core(a.len() / unit_a);
+    for_chunks2(a, per * unit_a, b, per * unit_b, |c, x, y| f(c * per, x, y));
 }
 
 /// Recycled CPU tensor storage: a step frees and allocates the same sizes again, and taking a

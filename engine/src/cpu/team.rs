@@ -40,7 +40,14 @@ type Job = *const (dyn Fn(usize) + Sync);
 /// One word, so that a worker's claim can never mix two jobs.
 const PART_BITS: u32 = 20;
 const PART_MASK: u64 = (1 << PART_BITS) - 1;
-pub(crate) const MAX_PARTS: usize = PART_MASK as usize;
+/// `next` of a job with a part per thread at most, part i on thread i (the caller 0, worker w
+/// w + 1), so that an op's rows stay on the core that wrote them in the op before: on the AMD
+/// EPYC with AVX-512, reading rows another core had just written made attention after its
+/// product 1.3x slower on two cores than alone, and pinned parts took 0.81-0.99x the time of
+/// claimed ones sampling 16 interactions, depending on the hour (README "Sampling"). No part
+/// can be claimed past it.
+const PINNED: usize = PART_MASK as usize;
+pub(crate) const MAX_PARTS: usize = PINNED - 1;
 
 /// A value alone on its pair of cache lines (the adjacent-line prefetcher pulls lines in pairs).
 #[repr(align(128))]
@@ -93,8 +100,7 @@ fn fields(t: u64) -> (u64, usize, usize) {
 }
 
 impl Shared {
-    /// Claims and runs parts of the job of `epoch` until none is left (a panicking part is
-    /// caught, so that the caller always waits for every part before its job goes away).
+    /// Claims and runs parts of the job of `epoch` until none is left.
     fn work(&self, epoch: u64) {
         loop {
             let t = self.ticket.load(Ordering::Acquire);
@@ -106,17 +112,25 @@ impl Shared {
                 continue;
             }
             // Safety: the part is claimed, so the caller is still waiting on this job.
-            let job = unsafe { (*self.job.get()).unwrap() };
-            let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| unsafe { (*job)(next) })).is_ok();
-            if !ok {
-                self.panicked.store(true, Ordering::Relaxed);
-            }
-            // SeqCst with the caller's `caller_asleep` store and `done` load: either it sees this
-            // part done, or this sees it asleep and wakes it (taking the lock it waits under).
-            if self.done.fetch_add(1, Ordering::SeqCst) + 1 == parts && self.caller_asleep.load(Ordering::SeqCst) {
-                let _sleepers = self.sleepers.lock().unwrap();
-                self.finished.notify_one();
-            }
+            unsafe { self.run_part(next, parts) };
+        }
+    }
+
+    /// Runs part `i` of the current job of `parts` parts and counts it done (a panicking part
+    /// is caught, so that the caller always waits for every part before its job goes away).
+    ///
+    /// Safety: the part must be this thread's (claimed, or pinned to it) and not yet done.
+    unsafe fn run_part(&self, i: usize, parts: usize) {
+        let job = unsafe { (*self.job.get()).unwrap() };
+        let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| unsafe { (*job)(i) })).is_ok();
+        if !ok {
+            self.panicked.store(true, Ordering::Relaxed);
+        }
+        // SeqCst with the caller's `caller_asleep` store and `done` load: either it sees this
+        // part done, or this sees it asleep and wakes it (taking the lock it waits under).
+        if self.done.fetch_add(1, Ordering::SeqCst) + 1 == parts && self.caller_asleep.load(Ordering::SeqCst) {
+            let _sleepers = self.sleepers.lock().unwrap();
+            self.finished.notify_one();
         }
     }
 
@@ -144,15 +158,16 @@ impl Shared {
         }
     }
 
-    fn worker(&self) {
+    /// Worker `index`'s loop (thread index + 1 of the team).
+    fn worker(&self, index: usize) {
         let mut seen = 0;
         loop {
             let start = Instant::now();
             let mut spins = 0u32;
-            let epoch = loop {
-                let (e, _, _) = fields(self.ticket.load(Ordering::Acquire));
-                if e != seen {
-                    break e;
+            let (epoch, parts, next) = loop {
+                let t = fields(self.ticket.load(Ordering::Acquire));
+                if t.0 != seen {
+                    break t;
                 }
                 spins += 1;
                 if !spins.is_multiple_of(SPIN_ROUNDS) {
@@ -169,7 +184,14 @@ impl Shared {
                 }
             };
             seen = epoch;
-            self.work(epoch);
+            if next == PINNED {
+                if index + 1 < parts {
+                    // Safety: the part is pinned to this thread, and the caller waits for it.
+                    unsafe { self.run_part(index + 1, parts) };
+                }
+            } else {
+                self.work(epoch);
+            }
         }
     }
 }
@@ -192,14 +214,15 @@ impl Team {
         let workers = threads.saturating_sub(1);
         for i in 0..workers {
             let s = shared.clone();
-            std::thread::Builder::new().name(format!("duet-cpu-{i}")).spawn(move || s.worker()).expect("cannot start a CPU worker thread");
+            std::thread::Builder::new().name(format!("duet-cpu-{i}")).spawn(move || s.worker(i)).expect("cannot start a CPU worker thread");
         }
         Team { shared, busy: Mutex::new(()), workers }
     }
 
-    /// Runs `f(0..parts)` over the workers and the calling thread, returning when all are done.
-    /// A call made while the team is busy (from inside a part, or from another thread) runs its
-    /// parts on the calling thread.
+    /// Runs `f(0..parts)` over the workers and the calling thread, returning when all are done:
+    /// with at most one part per thread, part i on thread i; with more, claimed by whoever is
+    /// free. A call made while the team is busy (from inside a part, or from another thread)
+    /// runs its parts on the calling thread.
     pub(crate) fn run(&self, parts: usize, f: &(dyn Fn(usize) + Sync)) {
         assert!(parts <= MAX_PARTS, "{parts} parallel parts");
         let guard = match self.busy.try_lock() {
@@ -215,11 +238,17 @@ impl Team {
         // and the pointer is only used until this call returns.
         unsafe { *s.job.get() = Some(std::mem::transmute::<&(dyn Fn(usize) + Sync), Job>(f)) };
         s.done.store(0, Ordering::Relaxed);
-        s.ticket.store(ticket(epoch, parts, 0), Ordering::Release);
+        let pinned = parts <= self.workers + 1;
+        s.ticket.store(ticket(epoch, parts, if pinned { PINNED } else { 0 }), Ordering::Release);
         if *s.sleepers.lock().unwrap() > 0 {
             s.wake.notify_all();
         }
-        s.work(epoch);
+        if pinned {
+            // Safety: part 0 of a pinned job is the caller's.
+            unsafe { s.run_part(0, parts) };
+        } else {
+            s.work(epoch);
+        }
         s.wait_done(parts);
         drop(guard);
         if s.panicked.swap(false, Ordering::Relaxed) {
@@ -342,6 +371,41 @@ mod tests {
             assert!(!s.caller_asleep.load(Ordering::SeqCst));
         }
         finished.store(true, Ordering::Relaxed);
+    }
+
+    #[test]
+    fn with_a_part_per_thread_part_i_runs_on_thread_i() {
+        let team = Team::new(3, DEFAULT_SPIN);
+        let caller = std::thread::current().id();
+        for parts in [2, 3] {
+            for _ in 0..200 {
+                let names: Vec<Mutex<Option<(std::thread::ThreadId, String)>>> = (0..parts).map(|_| Mutex::new(None)).collect();
+                team.run(parts, &|i| {
+                    let t = std::thread::current();
+                    *names[i].lock().unwrap() = Some((t.id(), t.name().unwrap_or("").to_string()));
+                });
+                let names: Vec<_> = names.into_iter().map(|n| n.into_inner().unwrap().unwrap()).collect();
+                assert_eq!(names[0].0, caller, "part 0 of {parts} ran off the calling thread");
+                for (i, (_, name)) in names.iter().enumerate().skip(1) {
+                    assert_eq!(name, &format!("duet-cpu-{}", i - 1), "part {i} of {parts}");
+                }
+            }
+        }
+        // A pinned part that panics: the caller panics after the others ran, and the team goes on.
+        let ran = AtomicUsize::new(0);
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            team.run(3, &|i| {
+                ran.fetch_add(1, Ordering::Relaxed);
+                assert!(i != 1, "part 1 fails");
+            })
+        }));
+        assert!(r.is_err());
+        assert_eq!(ran.load(Ordering::Relaxed), 3);
+        let n = AtomicUsize::new(0);
+        team.run(3, &|_| {
+            n.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(n.load(Ordering::Relaxed), 3);
     }
 
     #[test]

@@ -234,34 +234,41 @@ fn attention_cpu(d: &Dims, x: &AttentionInputs, valid: &[u32], out: &Tensor, lse
     let ([q_rs, k_rs, v_rs], [q_off, k_off, v_off]) = (d.strides, d.offsets);
     let (qs, ks, vs) = (x.q.cpu(), x.k.cpu(), x.v.cpu());
     let (mut os, mut ls) = (out.cpu_mut(), lse.cpu_mut());
-    for_chunks2(&mut os, lq * width, &mut ls, d.heads * lq, |bi, o, l| {
-        let nk = (valid[bi] as usize).min(lk);
-        if nk == 0 {
-            o.fill(0.0);
-            l.fill(0.0);
-            return;
-        }
-        let kb = d.key_entry(bi);
+    // One run of batch entries per core, the rows the products before wrote on it.
+    let per = crate::cpu::units_per_core(d.b);
+    for_chunks2(&mut os, per * lq * width, &mut ls, per * d.heads * lq, |c, os, ls| {
         #[cfg(target_arch = "x86_64")]
-        let mut kernel = (nk <= crate::cpu::attention::MAX_KEYS).then(|| crate::cpu::attention::lanes_for(dh)).flatten().map(|lanes| (lanes, crate::cpu::attention::Scratch::default()));
+        let mut scratch = crate::cpu::attention::Scratch::default();
         let mut scores = Vec::new();
-        for h in 0..d.heads {
-            let qp = qs[bi * lq * q_rs + q_off + h * dh..].as_ptr();
-            let (kp, vp) = (ks[kb * lk * k_rs + k_off + h * dh..].as_ptr(), vs[kb * lk * v_rs + v_off + h * dh..].as_ptr());
-            let (oh, lh) = (o[h * dh..].as_mut_ptr(), &mut l[h * lq..(h + 1) * lq]);
-            #[cfg(target_arch = "x86_64")]
-            if let Some((lanes, scratch)) = &mut kernel {
-                let head = crate::cpu::attention::Head { q: qp, q_rs, k: kp, k_rs, v: vp, v_rs, lq, nk, dh, scale: d.scale };
-                // Safety: `lanes_for` chose the width for this CPU and dh, 1 <= nk <= 64, the
-                // head's rows lie inside q, k and v, and o holds this entry's lq rows of width values.
-                unsafe { crate::cpu::attention::head(*lanes, &head, scratch, oh, width, lh) };
+        for (k, (o, l)) in os.chunks_mut((lq * width).max(1)).zip(ls.chunks_mut((d.heads * lq).max(1))).enumerate() {
+            let bi = c * per + k;
+            let nk = (valid[bi] as usize).min(lk);
+            if nk == 0 {
+                o.fill(0.0);
+                l.fill(0.0);
                 continue;
             }
-            scores.resize(lq * nk, 0.0);
-            // Safety: each view is a [rows, dh] block of this sequence's head, or the scores.
-            unsafe { small_gemm(lq, nk, dh, (scores.as_mut_ptr(), 1, nk as isize), (qp, 1, q_rs as isize), (kp, k_rs as isize, 1), d.scale) };
-            softmax_rows(&mut scores, nk, lh);
-            unsafe { small_gemm(lq, dh, nk, (oh, 1, width as isize), (scores.as_ptr(), 1, nk as isize), (vp, 1, v_rs as isize), 1.0) };
+            let kb = d.key_entry(bi);
+            #[cfg(target_arch = "x86_64")]
+            let lanes = (nk <= crate::cpu::attention::MAX_KEYS).then(|| crate::cpu::attention::lanes_for(dh)).flatten();
+            for h in 0..d.heads {
+                let qp = qs[bi * lq * q_rs + q_off + h * dh..].as_ptr();
+                let (kp, vp) = (ks[kb * lk * k_rs + k_off + h * dh..].as_ptr(), vs[kb * lk * v_rs + v_off + h * dh..].as_ptr());
+                let (oh, lh) = (o[h * dh..].as_mut_ptr(), &mut l[h * lq..(h + 1) * lq]);
+                #[cfg(target_arch = "x86_64")]
+                if let Some(lanes) = lanes {
+                    let head = crate::cpu::attention::Head { q: qp, q_rs, k: kp, k_rs, v: vp, v_rs, lq, nk, dh, scale: d.scale };
+                    // Safety: `lanes_for` chose the width for this CPU and dh, 1 <= nk <= 64, the
+                    // head's rows lie inside q, k and v, and o holds this entry's lq rows of width values.
+                    unsafe { crate::cpu::attention::head(lanes, &head, &mut scratch, oh, width, lh) };
+                    continue;
+                }
+                scores.resize(lq * nk, 0.0);
+                // Safety: each view is a [rows, dh] block of this sequence's head, or the scores.
+                unsafe { small_gemm(lq, nk, dh, (scores.as_mut_ptr(), 1, nk as isize), (qp, 1, q_rs as isize), (kp, k_rs as isize, 1), d.scale) };
+                softmax_rows(&mut scores, nk, lh);
+                unsafe { small_gemm(lq, dh, nk, (oh, 1, width as isize), (scores.as_ptr(), 1, nk as isize), (vp, 1, v_rs as isize), 1.0) };
+            }
         }
     });
 }
