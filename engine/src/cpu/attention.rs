@@ -504,8 +504,9 @@ impl Simd for Avx512 {
 mod tests {
     use super::*;
 
-    /// Plain f64 attention of one head laid out as the kernel reads it (rows `w` apart).
-    fn reference(q: &[f32], k: &[f32], v: &[f32], w: usize, lq: usize, nk: usize, dh: usize, scale: f32) -> (Vec<f64>, Vec<f64>) {
+    /// Plain f64 attention of the head `h` describes over q, k and v (rows h.q_rs apart in all three).
+    fn reference(q: &[f32], k: &[f32], v: &[f32], h: &Head) -> (Vec<f64>, Vec<f64>) {
+        let (w, lq, nk, dh, scale) = (h.q_rs, h.lq, h.nk, h.dh, h.scale);
         let (mut out, mut lse) = (vec![0f64; lq * dh], vec![0f64; lq]);
         for i in 0..lq {
             let s: Vec<f64> = (0..nk).map(|j| scale as f64 * (0..dh).map(|c| q[i * w + c] as f64 * k[j * w + c] as f64).sum::<f64>()).collect();
@@ -543,7 +544,7 @@ mod tests {
                 let (mut out, mut lse) = (vec![f32::NAN; lq * dh], vec![f32::NAN; lq]);
                 // Safety: the width comes from this CPU's features, the rows lie in q, k and v.
                 unsafe { super::head(lanes, &head, &mut Scratch::default(), out.as_mut_ptr(), dh, &mut lse) };
-                let (want, want_lse) = reference(&q, &k, &v, w, lq, nk, dh, scale);
+                let (want, want_lse) = reference(&q, &k, &v, &head);
                 let worst = out.iter().zip(&want).chain(lse.iter().zip(&want_lse)).map(|(&g, &w)| (g as f64 - w).abs() / (1.0 + w.abs())).fold(0f64, f64::max);
                 assert!(worst < 1e-5, "{lanes} lanes, lq {lq} nk {nk} dh {dh}: relative error {worst:e}");
             }

@@ -69,7 +69,8 @@ struct Shared {
     /// Parts of the current job that have finished.
     done: Padded<AtomicUsize>,
     /// Written by the caller before it publishes a ticket; read by a worker only after it
-    /// claimed a part of that ticket (the caller then waits for that part).
+    /// claimed a part of that ticket or found one pinned to it (the caller then waits for that
+    /// part).
     job: UnsafeCell<Option<Job>>,
     panicked: AtomicBool,
     sleepers: Mutex<usize>,
@@ -391,40 +392,28 @@ mod tests {
                 }
             }
         }
-        // A pinned part that panics: the caller panics after the others ran, and the team goes on.
-        let ran = AtomicUsize::new(0);
-        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            team.run(3, &|i| {
-                ran.fetch_add(1, Ordering::Relaxed);
-                assert!(i != 1, "part 1 fails");
-            })
-        }));
-        assert!(r.is_err());
-        assert_eq!(ran.load(Ordering::Relaxed), 3);
-        let n = AtomicUsize::new(0);
-        team.run(3, &|_| {
-            n.fetch_add(1, Ordering::Relaxed);
-        });
-        assert_eq!(n.load(Ordering::Relaxed), 3);
     }
 
     #[test]
     fn a_panicking_part_panics_the_caller_after_all_parts_end() {
-        let team = Team::new(2, DEFAULT_SPIN);
-        let ran = AtomicUsize::new(0);
-        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            team.run(8, &|i| {
-                ran.fetch_add(1, Ordering::Relaxed);
-                assert!(i != 3, "part 3 fails");
-            })
-        }));
-        assert!(r.is_err());
-        assert_eq!(ran.load(Ordering::Relaxed), 8);
-        // The team still works afterwards.
-        let n = AtomicUsize::new(0);
-        team.run(4, &|_| {
-            n.fetch_add(1, Ordering::Relaxed);
-        });
-        assert_eq!(n.load(Ordering::Relaxed), 4);
+        // Claimed parts (8 on 3 threads) and parts pinned to the workers (3 on 3).
+        let team = Team::new(3, DEFAULT_SPIN);
+        for (parts, failing) in [(8, 3), (3, 1), (3, 2)] {
+            let ran = AtomicUsize::new(0);
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                team.run(parts, &|i| {
+                    ran.fetch_add(1, Ordering::Relaxed);
+                    assert!(i != failing, "part {failing} fails");
+                })
+            }));
+            assert!(r.is_err(), "{parts} parts");
+            assert_eq!(ran.load(Ordering::Relaxed), parts);
+            // The team still works afterwards.
+            let n = AtomicUsize::new(0);
+            team.run(4, &|_| {
+                n.fetch_add(1, Ordering::Relaxed);
+            });
+            assert_eq!(n.load(Ordering::Relaxed), 4);
+        }
     }
 }
