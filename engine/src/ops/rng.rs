@@ -29,20 +29,29 @@ const RAND_U32: KernelDef = KernelDef { name: "rand_u32", files: &["rng.wgsl"], 
 const RANDN: KernelDef = KernelDef { name: "randn", files: &["rng.wgsl"], entry: "randn", buffers: &[Access::Read, Access::ReadWrite], params: size_of::<RowsParams>() };
 pub(crate) const KERNELS: &[&KernelDef] = &[&RAND_U32, &RANDN];
 
-/// pcg4d of Jarzynski & Olano (2020), the same arithmetic as rng.wgsl.
+/// pcg4d of Jarzynski & Olano (2020), the same arithmetic as rng.wgsl. Plain statements, no
+/// closures or array maps: those are not compiled for a `vectorised!` caller's features, and
+/// the sampler's noise loop ran scalar through them.
 #[inline(always)]
 pub fn pcg4d(v: [u32; 4]) -> [u32; 4] {
-    let mut v = v.map(|x| x.wrapping_mul(1664525).wrapping_add(1013904223));
-    let mix = |v: &mut [u32; 4]| {
-        v[0] = v[0].wrapping_add(v[1].wrapping_mul(v[3]));
-        v[1] = v[1].wrapping_add(v[2].wrapping_mul(v[0]));
-        v[2] = v[2].wrapping_add(v[0].wrapping_mul(v[1]));
-        v[3] = v[3].wrapping_add(v[1].wrapping_mul(v[2]));
-    };
-    mix(&mut v);
-    v = v.map(|x| x ^ (x >> 16));
-    mix(&mut v);
-    v
+    let [mut a, mut b, mut c, mut d] = v;
+    a = a.wrapping_mul(1664525).wrapping_add(1013904223);
+    b = b.wrapping_mul(1664525).wrapping_add(1013904223);
+    c = c.wrapping_mul(1664525).wrapping_add(1013904223);
+    d = d.wrapping_mul(1664525).wrapping_add(1013904223);
+    (a, b, c, d) = pcg4d_mix(a, b, c, d);
+    (a, b, c, d) = (a ^ (a >> 16), b ^ (b >> 16), c ^ (c >> 16), d ^ (d >> 16));
+    (a, b, c, d) = pcg4d_mix(a, b, c, d);
+    [a, b, c, d]
+}
+
+#[inline(always)]
+fn pcg4d_mix(mut a: u32, mut b: u32, mut c: u32, mut d: u32) -> (u32, u32, u32, u32) {
+    a = a.wrapping_add(b.wrapping_mul(d));
+    b = b.wrapping_add(c.wrapping_mul(a));
+    c = c.wrapping_add(a.wrapping_mul(b));
+    d = d.wrapping_add(b.wrapping_mul(c));
+    (a, b, c, d)
 }
 
 /// ln(x) for normal x > 0, the same f32 polynomial as rng.wgsl's `ln_poly`.
@@ -65,23 +74,32 @@ fn ln_poly(x: f32) -> f32 {
 #[inline(always)]
 fn cos_turns(u: f32) -> f32 {
     let q4 = u * 4.0;
-    // floor, written as a truncation (the same for u >= 0) so that it needs no libm call.
-    let q = q4 as i32;
-    let x = (q4 - q as f32) * 1.5707964;
+    // The quadrant, kept a float: a float-to-int `as` (saturating) kept the noise loop scalar.
+    let q = floor_non_negative(q4);
+    let x = (q4 - q) * 1.5707964;
     let x2 = x * x;
     let c = 1.0 - x2 * 0.5 * (1.0 - x2 * 0.083333336 * (1.0 - x2 * 0.033333335 * (1.0 - x2 * 0.017857144 * (1.0 - x2 * 0.011111111 * (1.0 - x2 * 0.0075757574)))));
     let s = x * (1.0 - x2 * 0.16666667 * (1.0 - x2 * 0.05 * (1.0 - x2 * 0.023809524 * (1.0 - x2 * 0.013888889 * (1.0 - x2 * 0.009090909)))));
     // Quadrants 0..3 give c, -s, -c, s: selects rather than branches, so loops vectorise.
-    let v = if q & 1 == 0 { c } else { s };
-    if q == 1 || q == 2 { -v } else { v }
+    let v = if q == 0.0 || q == 2.0 { c } else { s };
+    if q == 1.0 || q == 2.0 { -v } else { v }
+}
+
+/// floor(x) for 0 <= x < 2²²: adding and subtracting 2²³ rounds to the nearest whole number
+/// (ties to even), one less where that rounded up. No libm call, no conversion to int.
+#[inline(always)]
+fn floor_non_negative(x: f32) -> f32 {
+    let r = (x + 8_388_608.0) - 8_388_608.0;
+    if r > x { r - 1.0 } else { r }
 }
 
 /// The standard normal for counter `i` of `stream` under `seed` (Box-Muller).
 #[inline(always)]
 pub fn normal_at(i: u32, stream: u32, seed: u64) -> f32 {
     let r = pcg4d([i, stream, seed as u32, (seed >> 32) as u32]);
-    let u1 = ((r[0] >> 8) as f32 + 1.0) * (1.0 / 16777216.0);
-    let u2 = (r[1] >> 8) as f32 * (1.0 / 16777216.0);
+    // Through i32 (exact below 2²⁴): AVX2 has no unsigned conversion.
+    let u1 = (((r[0] >> 8) as i32) as f32 + 1.0) * (1.0 / 16777216.0);
+    let u2 = ((r[1] >> 8) as i32) as f32 * (1.0 / 16777216.0);
     (-2.0 * ln_poly(u1)).sqrt() * cos_turns(u2)
 }
 
