@@ -1,14 +1,15 @@
 //! Attention's forward for one head of one batch entry with up to 64 keys, on AVX2 + FMA (8
-//! lanes) or AVX-512 (16 lanes), in three passes over a [lq, keys] block of scores that stays in
-//! L1: the scores of R queries × up to 4 vectors of keys at a time in registers (the keys
-//! transposed once per head), the softmax of 4 rows at a time with a vector exp and ln, then the
-//! weighted sums of RW queries × up to 4 vectors of value columns (the values put side by side
-//! once per head: rows 3D apart fall into few L1 sets and evict each other). One body serves
-//! both widths through [`Simd`]; the tiles fit each one's registers (16 on AVX2: R = RW = 2; 32
-//! on AVX-512: R = 4, RW = 8; 6 query rows of scores spilled and ran slower). At the sampler's
-//! sizes (61 queries, 61 or 20 keys, dh 32) the AVX2 copy takes about 80% of the time of gemm's
-//! two products per head with the softmax between them, and the AVX-512 copy about two thirds of
-//! the AVX2 copy's (see README "Sampling").
+//! lanes) or AVX-512 (16 lanes), over a [lq, keys] block of scores that stays in L1: the scores
+//! of R queries × up to 4 vectors of keys at a time in registers (the keys transposed once per
+//! head by gathers), their softmax with a vector exp and ln, then the weighted sums of RW
+//! queries × up to 4 vectors of value columns (the values put side by side once per head: rows
+//! 3D apart fall into few L1 sets and evict each other). Where a row's keys fit one tile (always
+//! on AVX-512, up to 32 keys on AVX2) the softmax runs on the tile in registers; else in a pass
+//! of its own, 4 rows at a time. One body serves both widths through [`Simd`]; the tiles fit
+//! each one's registers (16 on AVX2: R = RW = 2; 32 on AVX-512: R = 4, RW = 8; 6 query rows of
+//! scores spilled and ran slower). At the sampler's sizes (61 queries, 61 or 20 keys, dh 32) the
+//! AVX-512 copy takes about 5.5 us per head of 61 keys on the AMD EPYC, against 8 before the
+//! gathers and the softmax in registers (see README "Sampling").
 
 use std::arch::x86_64::*;
 
@@ -89,14 +90,23 @@ unsafe fn head_with<S: Simd, const R: usize, const RW: usize>(h: &Head, s: &mut 
     s.kt.clear();
     s.kt.resize(h.dh * stride, 0.0);
     let kt = s.kt.as_mut_ptr();
-    s.v.clear();
-    for j in 0..h.nk {
-        // Safety: key and value row j lie in k and v; c < dh and j < stride index inside kt.
-        let (krow, vrow) = unsafe { (h.k.add(j * h.k_rs), std::slice::from_raw_parts(h.v.add(j * h.v_rs), h.dh)) };
+    // The keys transposed a vector of them at a time, each column a gather (the padding keys
+    // repeat the last one; their scores are masked): scalar stores a row apart took as long as
+    // the scores themselves.
+    for b in 0..blocks {
+        // Safety: the gathered rows are keys below nk, c < dh, and b·l + lanes <= stride.
+        let rows = unsafe { S::row_offsets(b * l, h.nk - 1, h.k_rs) };
         for c in 0..h.dh {
-            unsafe { *kt.add(c * stride + j) = *krow.add(c) };
+            unsafe { S::store(kt.add(c * stride + b * l), S::gather(h.k.add(c), rows)) };
         }
-        s.v.extend_from_slice(vrow);
+    }
+    s.v.resize(h.nk * h.dh, 0.0);
+    let vs = s.v.as_mut_ptr();
+    for j in 0..h.nk {
+        for c in (0..h.dh).step_by(l) {
+            // Safety: value row j lies in v; the copy's row j in s.v.
+            unsafe { S::store(vs.add(j * h.dh + c), S::load(h.v.add(j * h.v_rs + c))) };
+        }
     }
     // Phase 1 writes the scaled scores here, phase 2 turns them into probabilities in place.
     s.p.resize(h.lq * stride, 0.0);
@@ -106,10 +116,25 @@ unsafe fn head_with<S: Simd, const R: usize, const RW: usize>(h: &Head, s: &mut 
     s.sum.clear();
     s.sum.resize(lq_whole, 1.0);
     let (kt, v, p) = (s.kt.as_ptr(), s.v.as_ptr(), s.p.as_mut_ptr());
+    // Where a row's keys fit one register tile, its softmax runs on the tile in registers.
+    let whole_rows = blocks <= 4;
     for i0 in (0..h.lq).step_by(R) {
         let rows = (h.lq - i0).min(R);
         // Missing rows repeat the last one and are not stored.
         let q: [*const f32; R] = std::array::from_fn(|r| unsafe { h.q.add((i0 + r.min(rows - 1)) * h.q_rs) });
+        if whole_rows {
+            let o = unsafe { p.add(i0 * stride) };
+            // (A function pointer here would not be compiled for the caller's features.)
+            let (m, sum) = match blocks {
+                1 => unsafe { score_softmax_tile::<S, R, 1>(q, kt, h.dh, h.nk, h.scale, o, rows) },
+                2 => unsafe { score_softmax_tile::<S, R, 2>(q, kt, h.dh, h.nk, h.scale, o, rows) },
+                3 => unsafe { score_softmax_tile::<S, R, 3>(q, kt, h.dh, h.nk, h.scale, o, rows) },
+                _ => unsafe { score_softmax_tile::<S, R, 4>(q, kt, h.dh, h.nk, h.scale, o, rows) },
+            };
+            s.max[i0..i0 + rows].copy_from_slice(&m[..rows]);
+            s.sum[i0..i0 + rows].copy_from_slice(&sum[..rows]);
+            continue;
+        }
         let mut j0 = 0;
         while j0 < stride {
             let (k, o) = unsafe { (kt.add(j0), p.add(i0 * stride + j0)) };
@@ -121,7 +146,7 @@ unsafe fn head_with<S: Simd, const R: usize, const RW: usize>(h: &Head, s: &mut 
             };
         }
     }
-    let mut i = 0;
+    let mut i = if whole_rows { h.lq } else { 0 };
     while i < h.lq {
         let row = unsafe { p.add(i * stride) };
         let n = if h.lq - i >= SOFTMAX_ROWS { SOFTMAX_ROWS } else { 1 };
@@ -179,6 +204,65 @@ unsafe fn score_tile<S: Simd, const R: usize, const KB: usize>(q: [*const f32; R
             }
         }
         S::LANES * KB
+    }
+}
+
+/// [`score_tile`] over all of the rows' keys (nk <= KB vectors of them, the transposed keys'
+/// rows KB vectors apart) followed by their softmax in registers, as [`softmax_rows`] computes
+/// it: stores the first `rows` rows of probabilities (KB vectors apart) and returns each row's
+/// largest score and sum of exponentials.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn score_softmax_tile<S: Simd, const R: usize, const KB: usize>(q: [*const f32; R], kt: *const f32, dh: usize, nk: usize, scale: f32, out: *mut f32, rows: usize) -> ([f32; R], [f32; R]) {
+    let kt_rs = S::LANES * KB;
+    unsafe {
+        let mut acc = [[S::zero(); KB]; R];
+        for c in 0..dh {
+            let mut k = [S::zero(); KB];
+            for (b, k) in k.iter_mut().enumerate() {
+                *k = S::load(kt.add(c * kt_rs + S::LANES * b));
+            }
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = S::set1(*q[r].add(c));
+                for b in 0..KB {
+                    acc[b] = S::fma(x, k[b], acc[b]);
+                }
+            }
+        }
+        let tail = nk - S::LANES * (KB - 1);
+        let sv = S::set1(scale);
+        let (mut largest, mut sums) = ([0f32; R], [0f32; R]);
+        for r in 0..R {
+            for b in 0..KB {
+                acc[r][b] = S::mul(acc[r][b], sv);
+            }
+            // The keys past nk at -inf.
+            acc[r][KB - 1] = S::first(acc[r][KB - 1], tail, f32::NEG_INFINITY);
+            let mut m = acc[r][0];
+            for b in 1..KB {
+                m = S::max(m, acc[r][b]);
+            }
+            largest[r] = S::max_lanes(m);
+        }
+        for r in 0..R {
+            let m = S::set1(largest[r]);
+            let mut sum = S::zero();
+            for b in 0..KB {
+                acc[r][b] = exp::<S>(S::sub(acc[r][b], m));
+                sum = S::add(sum, acc[r][b]);
+            }
+            sums[r] = S::sum_lanes(sum);
+        }
+        for r in 0..rows {
+            let inv = S::set1(1.0 / sums[r]);
+            for b in 0..KB {
+                let p = S::mul(acc[r][b], inv);
+                // exp(-inf) comes out near 1e-38: the padding keys get exactly zero.
+                let p = if b == KB - 1 { S::first(p, tail, 0.0) } else { p };
+                S::store(out.add(r * kt_rs + S::LANES * b), p);
+            }
+        }
+        (largest, sums)
     }
 }
 
@@ -311,6 +395,8 @@ unsafe fn ln<S: Simd>(x: S::V) -> S::V {
 /// features (`head_avx2`, `head_avx512`); called elsewhere they would not be.
 trait Simd {
     type V: Copy;
+    /// A vector of i32 offsets.
+    type I: Copy;
     const LANES: usize;
     unsafe fn zero() -> Self::V;
     unsafe fn set1(x: f32) -> Self::V;
@@ -323,6 +409,10 @@ trait Simd {
     unsafe fn sub(a: Self::V, b: Self::V) -> Self::V;
     unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
     unsafe fn min(a: Self::V, b: Self::V) -> Self::V;
+    /// Offsets min(j0 + i, last) · stride for the lanes i.
+    unsafe fn row_offsets(j0: usize, last: usize, stride: usize) -> Self::I;
+    /// Lane i = p[offsets_i].
+    unsafe fn gather(p: *const f32, offsets: Self::I) -> Self::V;
     /// The first n lanes of x, the rest `fill`.
     unsafe fn first(x: Self::V, n: usize, fill: f32) -> Self::V;
     unsafe fn max_lanes(x: Self::V) -> f32;
@@ -337,7 +427,20 @@ struct Avx2;
 
 impl Simd for Avx2 {
     type V = __m256;
+    type I = __m256i;
     const LANES: usize = 8;
+    #[inline(always)]
+    unsafe fn row_offsets(j0: usize, last: usize, stride: usize) -> __m256i {
+        let mut at = [0i32; 8];
+        for (i, a) in at.iter_mut().enumerate() {
+            *a = ((j0 + i).min(last) * stride) as i32;
+        }
+        unsafe { _mm256_loadu_si256(at.as_ptr() as *const __m256i) }
+    }
+    #[inline(always)]
+    unsafe fn gather(p: *const f32, offsets: __m256i) -> __m256 {
+        unsafe { _mm256_i32gather_ps::<4>(p, offsets) }
+    }
     #[inline(always)]
     unsafe fn zero() -> __m256 {
         unsafe { _mm256_setzero_ps() }
@@ -426,7 +529,20 @@ struct Avx512;
 
 impl Simd for Avx512 {
     type V = __m512;
+    type I = __m512i;
     const LANES: usize = 16;
+    #[inline(always)]
+    unsafe fn row_offsets(j0: usize, last: usize, stride: usize) -> __m512i {
+        let mut at = [0i32; 16];
+        for (i, a) in at.iter_mut().enumerate() {
+            *a = ((j0 + i).min(last) * stride) as i32;
+        }
+        unsafe { _mm512_loadu_si512(at.as_ptr() as *const _) }
+    }
+    #[inline(always)]
+    unsafe fn gather(p: *const f32, offsets: __m512i) -> __m512 {
+        unsafe { _mm512_i32gather_ps::<4>(offsets, p) }
+    }
     #[inline(always)]
     unsafe fn zero() -> __m512 {
         unsafe { _mm512_setzero_ps() }
