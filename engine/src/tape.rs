@@ -4,7 +4,7 @@
 //! A no-grad tape records nothing (sampling).
 
 use crate::ops::attention::AttentionInputs;
-use crate::ops::matmul::Matmul;
+use crate::ops::matmul::{Matmul, Norm};
 use crate::{Device, Ids, Tensor};
 use std::cell::RefCell;
 
@@ -220,6 +220,27 @@ impl Tape {
         let mut shape = x.shape().to_vec();
         *shape.last_mut().unwrap() = w.value.dim(-1);
         Var { id: NOT_RECORDED, value: y.reshape(&shape) }
+    }
+
+    /// LN(x)·W + b (+ residual r), where LN is layer norm over the last axis with its optional
+    /// (gain, bias), followed with `style` = (scale, shift) ([S, 1, D] for x [S, L, D]) by the
+    /// stylization SiLU(LN(x)·scale + shift). On a no-grad tape one product whose parts
+    /// normalise their own rows ([`Device::norm_matmul`]); recording, the separate ops.
+    #[allow(clippy::too_many_arguments)]
+    pub fn norm_linear(&self, x: &Var, affine: Option<(&Var, &Var)>, eps: f32, style: Option<(&Var, &Var)>, w: &Var, b: Option<&Var>, residual: Option<&Var>) -> Var {
+        if self.record {
+            let normed = match style {
+                Some((scale, shift)) => self.layer_norm_scale_shift_silu(x, affine, eps, scale, shift),
+                None => self.layer_norm(x, affine, eps),
+            };
+            return match residual {
+                Some(r) => self.linear_add(r, &normed, w, b),
+                None => self.linear(&normed, w, b),
+            };
+        }
+        let norm = Norm { affine: affine.map(|(g, b)| (&g.value, &b.value)), eps, style: style.map(|(a, b)| (&a.value, &b.value)) };
+        let opt = Matmul { ta: false, tb: false, bias: b.map(|v| &v.value), residual: residual.map(|r| &r.value) };
+        Var { id: NOT_RECORDED, value: self.dev.norm_matmul(&x.value, norm, &w.value, opt) }
     }
 
     /// r + x·W + b (r of the output's shape): a residual connection folded into the product.

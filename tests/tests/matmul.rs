@@ -3,7 +3,7 @@
 //! transposes, awkward shapes, batching, a B shared across the batch, and bias.
 
 use duet_tests::*;
-use engine::ops::matmul::{cpu_plan, force_register_tile, CpuPlan, CpuSplit, Matmul};
+use engine::ops::matmul::{cpu_plan, force_register_tile, CpuPlan, CpuSplit, Matmul, Norm};
 use engine::{Device, MatmulVariant};
 use std::sync::Mutex;
 
@@ -190,6 +190,45 @@ fn gelu_inside_equals_gelu_after(dev: &Device, shape: Shape, seed: u64) {
         let inside = dev.matmul_gelu(&a, &b, opt).to_vec();
         let after = dev.gelu(&dev.matmul(&a, &b, opt)).to_vec();
         assert!(inside == after, "{}: A{sa:?} B{sb:?} (bias {}, residual {}): GELU inside the product differs from GELU after", dev.describe(), bias.is_some(), residual.is_some());
+    }
+}
+
+/// The sampler's product of normalised rows ([`Device::norm_matmul`]) against the layer norm (or
+/// the layer norm and stylization) followed by the product, with and without the norm's affine,
+/// a bias and a residual; at 2 parts the shape (3, 41, ..) has a part end inside a sequence.
+fn norm_matmul_equals_norm_then_product(dev: &Device) {
+    for (ci, &(s, l, k, n)) in [(3usize, 5usize, 37usize, 29usize), (3, 41, 128, 64), (2, 61, 128, 384)].iter().enumerate() {
+        let seed = 100 * ci as u64;
+        let x = dev.tensor(&[s, l, k], &random(s * l * k, seed + 1, 3.0));
+        let (gain, shift_ln) = (dev.tensor(&[k], &random(k, seed + 2, 1.0)), dev.tensor(&[k], &random(k, seed + 3, 1.0)));
+        let (scale, shift) = (dev.tensor(&[s, 1, k], &random(s * k, seed + 4, 1.5)), dev.tensor(&[s, 1, k], &random(s * k, seed + 5, 1.0)));
+        let w = dev.tensor(&[k, n], &random(k * n, seed + 6, 0.2));
+        let (bias, residual) = (dev.tensor(&[n], &random(n, seed + 7, 1.0)), dev.tensor(&[s, l, n], &random(s * l * n, seed + 8, 1.0)));
+        for style in [None, Some((&scale, &shift))] {
+            for affine in [None, Some((&gain, &shift_ln))] {
+                for (bias, residual) in [(None, None), (Some(&bias), Some(&residual))] {
+                    let opt = Matmul { ta: false, tb: false, bias, residual };
+                    let fused = dev.norm_matmul(&x, Norm { affine, eps: 1e-5, style }, &w, opt);
+                    assert_eq!(fused.shape(), [s, l, n]);
+                    let normed = match style {
+                        Some((a, c)) => dev.layer_norm_scale_shift_silu(&x, affine, 1e-5, a, c),
+                        None => dev.layer_norm(&x, affine, 1e-5),
+                    };
+                    let want = dev.matmul(&normed.reshape(&[s * l, k]), &w, opt).to_vec();
+                    let name = format!("{}: norm_matmul [{s}, {l}, {k}]·[{k}, {n}] (style {}, affine {}, bias and residual {})", dev.describe(), style.is_some(), affine.is_some(), bias.is_some());
+                    assert_close(&name, &fused.to_vec(), &want, 1e-5, 1e-5);
+                }
+            }
+        }
+    }
+}
+test_device!(norm_matmul_equals_norm_then_product, norm_matmul_equals_norm_then_product_cpu, norm_matmul_equals_norm_then_product_gpu);
+
+/// The same in 1 part and in more parts than threads.
+#[test]
+fn norm_matmul_equals_norm_then_product_in_1_and_3_parts_cpu() {
+    for parts in [1, 3] {
+        norm_matmul_equals_norm_then_product(&Device::cpu_with_matmul_parts(parts));
     }
 }
 

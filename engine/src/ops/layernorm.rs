@@ -138,7 +138,7 @@ pub(crate) fn mean_rstd(row: &[f32], eps: f32) -> (f32, f32) {
 
 vectorised! {
     /// Normalised rows of `xs` into `out` and their (mean, 1/std) into `stats`.
-    fn layer_norm_rows(xs: &[f32], affine: Option<(&[f32], &[f32])>, eps: f32, out: &mut [f32], stats: &mut [f32]) {
+    pub(crate) fn layer_norm_rows(xs: &[f32], affine: Option<(&[f32], &[f32])>, eps: f32, out: &mut [f32], stats: &mut [f32]) {
         let width = out.len() / (stats.len() / 2).max(1);
         for (r, (o, pair)) in out.chunks_mut(width.max(1)).zip(stats.chunks_mut(2)).enumerate() {
             let row = &xs[r * width..(r + 1) * width];

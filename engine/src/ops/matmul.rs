@@ -107,6 +107,25 @@ pub struct Matmul<'a> {
     pub residual: Option<&'a Tensor>,
 }
 
+/// The row work of [`Device::norm_matmul`] on A before its product: layer norm over K with its
+/// optional affine, then optionally the stylization SiLU(· scale + shift).
+#[derive(Clone, Copy)]
+pub struct Norm<'a> {
+    /// (gain, bias), each [K].
+    pub affine: Option<(&'a Tensor, &'a Tensor)>,
+    pub eps: f32,
+    /// (scale, shift), each [S, 1, K] for A [S, L, K]: one pair per sequence.
+    pub style: Option<(&'a Tensor, &'a Tensor)>,
+}
+
+/// [`Norm`] on the CPU: slices, and the rows per sequence that pick each row's style.
+struct RowNorm<'a> {
+    affine: Option<(&'a [f32], &'a [f32])>,
+    eps: f32,
+    style: Option<(&'a [f32], &'a [f32])>,
+    seq_rows: usize,
+}
+
 /// Shapes and element strides of one product.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Geometry {
@@ -159,6 +178,60 @@ impl Device {
         }
     }
 
+    /// LN(x)·B (+ bias) (+ residual), or SiLU(LN(x)·scale + shift)·B with `norm.style`, for a
+    /// forward pass that keeps neither the normalised rows nor their statistics (sampling): on
+    /// the CPU the product is split by rows and each part normalises its own rows of x just
+    /// before it multiplies them, one job instead of two with the rows in its cache, with the
+    /// values of [`Device::layer_norm`] or [`Device::layer_norm_scale_shift_silu`] then
+    /// [`Device::matmul`]; on a GPU those ops. x is [S, L, K] (or [rows, K] without a style),
+    /// B is [K, N] and C has x's shape with N last.
+    pub fn norm_matmul(&self, x: &Tensor, norm: Norm, b: &Tensor, opt: Matmul) -> Tensor {
+        assert!(!opt.ta && !opt.tb && b.rank() == 2, "norm_matmul: A·B with B [K, N], got B {:?} (transposes {} {})", b.shape(), opt.ta, opt.tb);
+        let k = x.dim(-1);
+        assert!(k > 0, "norm_matmul: layer norm over rows of x {:?} with no values", x.shape());
+        let rows = x.numel() / k;
+        let mut shape = x.shape().to_vec();
+        *shape.last_mut().unwrap() = b.dim(-1);
+        let Device::Cpu(cpu) = self else {
+            let normed = match norm.style {
+                Some((scale, shift)) => self.layer_norm_scale_shift_silu(x, norm.affine, norm.eps, scale, shift),
+                None => self.layer_norm(x, norm.affine, norm.eps),
+            };
+            return self.matmul(&normed.reshape(&[rows, k]), b, opt).reshape(&shape);
+        };
+        let _t = crate::trace::op("norm_matmul");
+        let g = Geometry::new(&[rows, k], b.shape(), false, false);
+        crate::trace::record_matmul(&[rows, k], b.shape(), false, false, opt.bias.is_some());
+        if let Some((gain, bias)) = norm.affine {
+            assert!(gain.numel() == k && bias.numel() == k, "norm_matmul: layer norm over {k}: gain {:?}, bias {:?}", gain.shape(), bias.shape());
+        }
+        let seq_rows = match norm.style {
+            Some((scale, shift)) => {
+                assert!(x.rank() == 3 && scale.numel() == x.shape()[0] * k && shift.numel() == scale.numel(), "norm_matmul: x {:?} needs a scale and shift of [{}, 1, {k}], got {:?} and {:?}", x.shape(), x.shape()[0], scale.shape(), shift.shape());
+                x.shape()[1]
+            }
+            None => rows,
+        };
+        if let Some(bias) = opt.bias {
+            assert_eq!(bias.numel(), g.n, "norm_matmul bias {:?} for {} columns", bias.shape(), g.n);
+        }
+        if let Some(r) = opt.residual {
+            assert_eq!(r.numel(), rows * g.n, "norm_matmul residual {:?} for an output {shape:?}", r.shape());
+        }
+        let c = self.empty(&shape);
+        let (bias, residual) = (opt.bias.map(|t| t.cpu()), opt.residual.map(|t| t.cpu()));
+        let affine = norm.affine.map(|(g, b)| (g.cpu(), b.cpu()));
+        let style = norm.style.map(|(a, b)| (a.cpu(), b.cpu()));
+        let row_norm = RowNorm {
+            affine: affine.as_ref().map(|(g, b)| (&g[..], &b[..])),
+            eps: norm.eps,
+            style: style.as_ref().map(|(a, b)| (&a[..], &b[..])),
+            seq_rows: seq_rows.max(1),
+        };
+        matmul_cpu(cpu, &g, &x.cpu(), &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), false, Some(&row_norm), &mut c.cpu_mut());
+        c
+    }
+
     fn matmul_then(&self, a: &Tensor, b: &Tensor, opt: Matmul, gelu: bool) -> Tensor {
         let _t = crate::trace::op("matmul");
         let g = Geometry::new(a.shape(), b.shape(), opt.ta, opt.tb);
@@ -174,7 +247,7 @@ impl Device {
         match self {
             Device::Cpu(cpu) => {
                 let (bias, residual) = (opt.bias.map(|t| t.cpu()), opt.residual.map(|t| t.cpu()));
-                matmul_cpu(cpu, &g, &a.cpu(), &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), gelu, &mut c.cpu_mut())
+                matmul_cpu(cpu, &g, &a.cpu(), &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), gelu, None, &mut c.cpu_mut())
             }
             Device::Gpu(gpu) => matmul_gpu(gpu, &g, a.buf(), b.buf(), opt.bias.map(|t| t.buf()), opt.residual.map(|t| t.buf()), c.buf()),
         }
@@ -309,10 +382,22 @@ fn plan_cpu(g: &Geometry, parts: usize) -> CpuPlan {
     CpuPlan { split, parts: len.div_ceil(per), per }
 }
 
-/// C = A·B (+ bias) (+ residual), then GELU of C with `gelu`.
+/// The plan of a product whose parts normalise their rows of A: one run of rows per part.
+fn plan_rows(g: &Geometry, parts: usize) -> CpuPlan {
+    assert_eq!(g.batch, 1, "a row-normalised product takes a 2-d A");
+    let parts = if g.m * g.n * g.k >= 1 << 18 { parts } else { 1 };
+    let per = g.m.div_ceil(parts).max(1);
+    CpuPlan { split: CpuSplit::Rows, parts: g.m.div_ceil(per), per }
+}
+
+/// C = A·B (+ bias) (+ residual), then GELU of C with `gelu`; A's rows first normalised with
+/// `norm` (by the part that multiplies them).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, c: &mut [f32]) {
-    let plan = plan_cpu(g, cpu.matmul_parts());
+fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
+    let plan = match norm {
+        Some(_) => plan_rows(g, cpu.matmul_parts()),
+        None => plan_cpu(g, cpu.matmul_parts()),
+    };
     let per = plan.per;
     // The bias and the residual go into C first and the product is added to them, in gemm's
     // own pass over C (split K adds its partial products to C in the same way). Parts that own
@@ -376,6 +461,17 @@ pub(crate) fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], b
                     if plan.split == CpuSplit::Rows {
                         fill_own(bi * g.m + r0, bi * g.m + r1);
                     }
+                    if let Some(norm) = norm {
+                        // Rows r0..r1 of A normalised into this part's scratch, which the product reads.
+                        let mut normed = crate::cpu::pool::take((r1 - r0) * g.k);
+                        normalise_rows(&a[r0 * g.k..r1 * g.k], g.k, r0, norm, &mut normed);
+                        let dense = Geometry { a_rs: g.k, a_cs: 1, ..*g };
+                        // Safety: as below, with A the scratch of r1 - r0 dense rows.
+                        unsafe { gemm_view(&dense, r1 - r0, g.n, g.k, normed.as_ptr(), pb as *const f32, (pc as *mut f32).add(r0 * g.n), accumulate, none) };
+                        crate::cpu::pool::give(normed);
+                        gelu_own(r0, r1);
+                        return;
+                    }
                     // Safety: as above, for the rows (or columns) r0..r1 of C, which this part alone writes.
                     unsafe {
                         if plan.split == CpuSplit::Rows {
@@ -413,6 +509,30 @@ unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b
         );
     }
 }
+
+/// Rows of `width` values of A (the first of them row `r0` of the whole A) normalised by `norm`
+/// into `out`, with the ops' own row functions: the separate layer norm's (and stylization's)
+/// values.
+fn normalise_rows(a: &[f32], width: usize, r0: usize, norm: &RowNorm, out: &mut [f32]) {
+    match norm.style {
+        None => {
+            let mut stats = vec![0f32; 2 * (a.len() / width)];
+            super::layernorm::layer_norm_rows(a, norm.affine, norm.eps, out, &mut stats);
+        }
+        Some((scale, shift)) => {
+            // Runs of rows within one sequence share its scale and shift.
+            let (rows, mut r) = (a.len() / width, 0);
+            while r < rows {
+                let seq = (r0 + r) / norm.seq_rows;
+                let end = ((seq + 1) * norm.seq_rows - r0).min(rows);
+                let pair = seq * width..(seq + 1) * width;
+                super::modulate::normalised_forward_seq(&a[r * width..end * width], norm.affine, norm.eps, &scale[pair.clone()], &shift[pair], &mut out[r * width..end * width]);
+                r = end;
+            }
+        }
+    }
+}
+
 crate::cpu::vectorised! {
     /// GELU in place, as [`Device::gelu`] computes it.
     fn gelu_rows(c: &mut [f32]) {

@@ -140,7 +140,7 @@ vectorised! {
 vectorised! {
     /// One sequence: rows of D values of x layer-normed (as layernorm.rs's rows, the same
     /// operations in the same order, so the same values) and stylised into rows of `out`.
-    fn normalised_forward_seq(x: &[f32], affine: Option<(&[f32], &[f32])>, eps: f32, scale: &[f32], shift: &[f32], out: &mut [f32]) {
+    pub(crate) fn normalised_forward_seq(x: &[f32], affine: Option<(&[f32], &[f32])>, eps: f32, scale: &[f32], shift: &[f32], out: &mut [f32]) {
         let d = scale.len().max(1);
         for (o, row) in out.chunks_mut(d).zip(x.chunks(d)) {
             let (mean, rstd) = mean_rstd(row, eps);

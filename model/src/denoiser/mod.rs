@@ -274,6 +274,12 @@ impl Denoiser {
         tape.linear(x, &v[l.w], Some(&v[l.b]))
     }
 
+    /// LN(x)·W + b in one product on a no-grad tape ([`Tape::norm_linear`]).
+    #[allow(clippy::too_many_arguments)]
+    fn norm_lin(&self, tape: &Tape, v: &[Var], n: &Norm, x: &Var, w: &Var, b: &Var) -> Var {
+        tape.norm_linear(x, Some((&v[n.g], &v[n.b])), LN_EPS, None, w, Some(b), None)
+    }
+
     fn norm(&self, tape: &Tape, v: &[Var], n: &Norm, x: &Var) -> Var {
         tape.layer_norm(x, Some((&v[n.g], &v[n.b])), LN_EPS)
     }
@@ -430,31 +436,29 @@ impl Denoiser {
             let shift = tape.reshape(&tape.slice(part, 1, at + d, d), &[rows, 1, d]);
             slot += 1;
             let n = &s.norm;
-            let modulated = tape.layer_norm_scale_shift_silu(y, Some((&v[n.g], &v[n.b])), LN_EPS, &scale1, &shift);
-            tape.linear_add(h, &modulated, &v[s.out.w], Some(&v[s.out.b]))
+            tape.norm_linear(y, Some((&v[n.g], &v[n.b])), LN_EPS, Some((&scale1, &shift)), &v[s.out.w], Some(&v[s.out.b]), Some(h))
         };
         for (i, blk) in self.blocks.iter().enumerate() {
             let heads = self.cfg.heads;
             let a = &blk.self_attn;
-            let x = self.norm(tape, v, &a.norm, &h);
             let (w, bias) = &prep.qkv[i];
-            let qkv = tape.linear(&x, w, Some(bias));
+            let qkv = self.norm_lin(tape, v, &a.norm, &h, w, bias);
             let y = tape.attention_fused_qkv(&qkv, valid, heads);
             h = styled(tape, &a.style, &h, &y);
 
             let a = &blk.text_attn;
-            let x = self.norm(tape, v, &a.norm, &h);
             let (k, val) = &text.kv[i];
-            let y = tape.attention(&self.lin(tape, v, &a.q, &x), k, val, &text.valid, heads);
+            let q = self.norm_lin(tape, v, &a.norm, &h, &v[a.q.w], &v[a.q.b]);
+            let y = tape.attention(&q, k, val, &text.valid, heads);
             h = styled(tape, &a.style, &h, &y);
 
             if let Some(a) = &blk.motion_attn {
                 // Keys and values from the other person's rows: those of every row, read from
                 // the other half of the batch (the norm and the Linears act row by row).
-                let x = self.norm(tape, v, &a.norm, &h);
                 let (w, bias) = prep.cross_kv[i].as_ref().unwrap();
-                let kv = tape.linear(&self.norm(tape, v, a.kv_norm.as_ref().unwrap(), &h), w, Some(bias));
-                let y = tape.attention_fused_kv(&self.lin(tape, v, &a.q, &x), &kv, true, masks.other_valid.as_ref().unwrap(), heads);
+                let kv = self.norm_lin(tape, v, a.kv_norm.as_ref().unwrap(), &h, w, bias);
+                let q = self.norm_lin(tape, v, &a.norm, &h, &v[a.q.w], &v[a.q.b]);
+                let y = tape.attention_fused_kv(&q, &kv, true, masks.other_valid.as_ref().unwrap(), heads);
                 h = styled(tape, &a.style, &h, &y);
             }
 
