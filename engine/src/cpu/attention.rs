@@ -11,7 +11,7 @@
 //! AVX-512 copy takes about 5.5 us per head of 61 keys on the AMD EPYC, against 8 before the
 //! gathers and the softmax in registers (see README "Sampling").
 
-use std::arch::x86_64::*;
+use super::simd::{Avx2, Avx512, Simd, ROUND};
 
 /// Most keys the register path holds: 8 vectors of AVX2, 4 of AVX-512.
 pub(crate) const MAX_KEYS: usize = 64;
@@ -232,31 +232,31 @@ unsafe fn score_softmax_tile<S: Simd, const R: usize, const KB: usize>(q: [*cons
         let tail = nk - S::LANES * (KB - 1);
         let sv = S::set1(scale);
         let (mut largest, mut sums) = ([0f32; R], [0f32; R]);
-        for r in 0..R {
-            for b in 0..KB {
-                acc[r][b] = S::mul(acc[r][b], sv);
+        for (row, largest) in acc.iter_mut().zip(largest.iter_mut()) {
+            for x in row.iter_mut() {
+                *x = S::mul(*x, sv);
             }
             // The keys past nk at -inf.
-            acc[r][KB - 1] = S::first(acc[r][KB - 1], tail, f32::NEG_INFINITY);
-            let mut m = acc[r][0];
-            for b in 1..KB {
-                m = S::max(m, acc[r][b]);
+            row[KB - 1] = S::first(row[KB - 1], tail, f32::NEG_INFINITY);
+            let mut m = row[0];
+            for &x in &row[1..] {
+                m = S::max(m, x);
             }
-            largest[r] = S::max_lanes(m);
+            *largest = S::max_lanes(m);
         }
-        for r in 0..R {
-            let m = S::set1(largest[r]);
+        for ((row, &largest), total) in acc.iter_mut().zip(&largest).zip(sums.iter_mut()) {
+            let m = S::set1(largest);
             let mut sum = S::zero();
-            for b in 0..KB {
-                acc[r][b] = exp::<S>(S::sub(acc[r][b], m));
-                sum = S::add(sum, acc[r][b]);
+            for x in row.iter_mut() {
+                *x = exp::<S>(S::sub(*x, m));
+                sum = S::add(sum, *x);
             }
-            sums[r] = S::sum_lanes(sum);
+            *total = S::sum_lanes(sum);
         }
-        for r in 0..rows {
-            let inv = S::set1(1.0 / sums[r]);
-            for b in 0..KB {
-                let p = S::mul(acc[r][b], inv);
+        for (r, (row, &total)) in acc.iter().zip(&sums).enumerate().take(rows) {
+            let inv = S::set1(1.0 / total);
+            for (b, &x) in row.iter().enumerate() {
+                let p = S::mul(x, inv);
                 // exp(-inf) comes out near 1e-38: the padding keys get exactly zero.
                 let p = if b == KB - 1 { S::first(p, tail, 0.0) } else { p };
                 S::store(out.add(r * kt_rs + S::LANES * b), p);
@@ -368,8 +368,6 @@ unsafe fn exp<S: Simd>(x: S::V) -> S::V {
     }
 }
 
-/// Added to x·log2(e), rounds it to a whole number held in the low mantissa bits (exp's 2^n).
-const ROUND: f32 = 12_582_912.0;
 
 /// ln x lane by lane for positive normal x (Cephes' logf: x = 2^e · m with m in [√½, √2),
 /// a degree-9 polynomial in m - 1; within about 1 ulp). Called per row, the libm logf with its
@@ -388,231 +386,6 @@ unsafe fn ln<S: Simd>(x: S::V) -> S::V {
         y = S::fma(ef, S::set1(-2.121_944_4e-4), y);
         y = S::fma(z, S::set1(-0.5), y);
         S::fma(ef, S::set1(0.693_359_4), S::add(f, y))
-    }
-}
-
-/// The vector operations of the kernel. Each is inlined into the copy compiled for its
-/// features (`head_avx2`, `head_avx512`); called elsewhere they would not be.
-trait Simd {
-    type V: Copy;
-    /// A vector of i32 offsets.
-    type I: Copy;
-    const LANES: usize;
-    unsafe fn zero() -> Self::V;
-    unsafe fn set1(x: f32) -> Self::V;
-    unsafe fn load(p: *const f32) -> Self::V;
-    unsafe fn store(p: *mut f32, x: Self::V);
-    /// a·b + c.
-    unsafe fn fma(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
-    unsafe fn mul(a: Self::V, b: Self::V) -> Self::V;
-    unsafe fn add(a: Self::V, b: Self::V) -> Self::V;
-    unsafe fn sub(a: Self::V, b: Self::V) -> Self::V;
-    unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
-    unsafe fn min(a: Self::V, b: Self::V) -> Self::V;
-    /// Offsets min(j0 + i, last) · stride for the lanes i.
-    unsafe fn row_offsets(j0: usize, last: usize, stride: usize) -> Self::I;
-    /// Lane i = p[offsets_i].
-    unsafe fn gather(p: *const f32, offsets: Self::I) -> Self::V;
-    /// The first n lanes of x, the rest `fill`.
-    unsafe fn first(x: Self::V, n: usize, fill: f32) -> Self::V;
-    unsafe fn max_lanes(x: Self::V) -> f32;
-    unsafe fn sum_lanes(x: Self::V) -> f32;
-    /// 2^n for t = n + [`ROUND`] (n whole, -127 < n < 128): n's bits moved into the exponent.
-    unsafe fn pow2_rounded(t: Self::V) -> Self::V;
-    /// x = 2^e · m with m in [√½, √2), for positive normal x: (e as a float, m).
-    unsafe fn exponent_mantissa(x: Self::V) -> (Self::V, Self::V);
-}
-
-struct Avx2;
-
-impl Simd for Avx2 {
-    type V = __m256;
-    type I = __m256i;
-    const LANES: usize = 8;
-    #[inline(always)]
-    unsafe fn row_offsets(j0: usize, last: usize, stride: usize) -> __m256i {
-        let mut at = [0i32; 8];
-        for (i, a) in at.iter_mut().enumerate() {
-            *a = ((j0 + i).min(last) * stride) as i32;
-        }
-        unsafe { _mm256_loadu_si256(at.as_ptr() as *const __m256i) }
-    }
-    #[inline(always)]
-    unsafe fn gather(p: *const f32, offsets: __m256i) -> __m256 {
-        unsafe { _mm256_i32gather_ps::<4>(p, offsets) }
-    }
-    #[inline(always)]
-    unsafe fn zero() -> __m256 {
-        unsafe { _mm256_setzero_ps() }
-    }
-    #[inline(always)]
-    unsafe fn set1(x: f32) -> __m256 {
-        unsafe { _mm256_set1_ps(x) }
-    }
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> __m256 {
-        unsafe { _mm256_loadu_ps(p) }
-    }
-    #[inline(always)]
-    unsafe fn store(p: *mut f32, x: __m256) {
-        unsafe { _mm256_storeu_ps(p, x) }
-    }
-    #[inline(always)]
-    unsafe fn fma(a: __m256, b: __m256, c: __m256) -> __m256 {
-        unsafe { _mm256_fmadd_ps(a, b, c) }
-    }
-    #[inline(always)]
-    unsafe fn mul(a: __m256, b: __m256) -> __m256 {
-        unsafe { _mm256_mul_ps(a, b) }
-    }
-    #[inline(always)]
-    unsafe fn add(a: __m256, b: __m256) -> __m256 {
-        unsafe { _mm256_add_ps(a, b) }
-    }
-    #[inline(always)]
-    unsafe fn sub(a: __m256, b: __m256) -> __m256 {
-        unsafe { _mm256_sub_ps(a, b) }
-    }
-    #[inline(always)]
-    unsafe fn max(a: __m256, b: __m256) -> __m256 {
-        unsafe { _mm256_max_ps(a, b) }
-    }
-    #[inline(always)]
-    unsafe fn min(a: __m256, b: __m256) -> __m256 {
-        unsafe { _mm256_min_ps(a, b) }
-    }
-    #[inline(always)]
-    unsafe fn first(x: __m256, n: usize, fill: f32) -> __m256 {
-        unsafe {
-            let keep = _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
-            _mm256_blendv_ps(_mm256_set1_ps(fill), x, _mm256_castsi256_ps(keep))
-        }
-    }
-    #[inline(always)]
-    unsafe fn max_lanes(x: __m256) -> f32 {
-        unsafe {
-            let x = _mm256_max_ps(x, _mm256_permute2f128_ps::<1>(x, x));
-            let x = _mm256_max_ps(x, _mm256_permute_ps::<0b01_00_11_10>(x));
-            _mm256_cvtss_f32(_mm256_max_ps(x, _mm256_permute_ps::<0b10_11_00_01>(x)))
-        }
-    }
-    #[inline(always)]
-    unsafe fn sum_lanes(x: __m256) -> f32 {
-        unsafe {
-            let x = _mm256_add_ps(x, _mm256_permute2f128_ps::<1>(x, x));
-            let x = _mm256_add_ps(x, _mm256_permute_ps::<0b01_00_11_10>(x));
-            _mm256_cvtss_f32(_mm256_add_ps(x, _mm256_permute_ps::<0b10_11_00_01>(x)))
-        }
-    }
-    #[inline(always)]
-    unsafe fn pow2_rounded(t: __m256) -> __m256 {
-        unsafe {
-            let n = _mm256_sub_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(ROUND.to_bits() as i32));
-            _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n, _mm256_set1_epi32(127))))
-        }
-    }
-    #[inline(always)]
-    unsafe fn exponent_mantissa(x: __m256) -> (__m256, __m256) {
-        unsafe {
-            let bits = _mm256_castps_si256(x);
-            let e = _mm256_sub_epi32(_mm256_srli_epi32::<23>(bits), _mm256_set1_epi32(127));
-            let m = _mm256_castsi256_ps(_mm256_or_si256(_mm256_and_si256(bits, _mm256_set1_epi32(0x007f_ffff)), _mm256_set1_epi32(0x3f80_0000)));
-            // m in [1, 2): halve those above √2 (one more in the exponent; the mask is -1).
-            let big = _mm256_cmp_ps::<_CMP_GT_OQ>(m, _mm256_set1_ps(std::f32::consts::SQRT_2));
-            let m = _mm256_blendv_ps(m, _mm256_mul_ps(m, _mm256_set1_ps(0.5)), big);
-            (_mm256_cvtepi32_ps(_mm256_sub_epi32(e, _mm256_castps_si256(big))), m)
-        }
-    }
-}
-
-struct Avx512;
-
-impl Simd for Avx512 {
-    type V = __m512;
-    type I = __m512i;
-    const LANES: usize = 16;
-    #[inline(always)]
-    unsafe fn row_offsets(j0: usize, last: usize, stride: usize) -> __m512i {
-        let mut at = [0i32; 16];
-        for (i, a) in at.iter_mut().enumerate() {
-            *a = ((j0 + i).min(last) * stride) as i32;
-        }
-        unsafe { _mm512_loadu_si512(at.as_ptr() as *const _) }
-    }
-    #[inline(always)]
-    unsafe fn gather(p: *const f32, offsets: __m512i) -> __m512 {
-        unsafe { _mm512_i32gather_ps::<4>(offsets, p) }
-    }
-    #[inline(always)]
-    unsafe fn zero() -> __m512 {
-        unsafe { _mm512_setzero_ps() }
-    }
-    #[inline(always)]
-    unsafe fn set1(x: f32) -> __m512 {
-        unsafe { _mm512_set1_ps(x) }
-    }
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> __m512 {
-        unsafe { _mm512_loadu_ps(p) }
-    }
-    #[inline(always)]
-    unsafe fn store(p: *mut f32, x: __m512) {
-        unsafe { _mm512_storeu_ps(p, x) }
-    }
-    #[inline(always)]
-    unsafe fn fma(a: __m512, b: __m512, c: __m512) -> __m512 {
-        unsafe { _mm512_fmadd_ps(a, b, c) }
-    }
-    #[inline(always)]
-    unsafe fn mul(a: __m512, b: __m512) -> __m512 {
-        unsafe { _mm512_mul_ps(a, b) }
-    }
-    #[inline(always)]
-    unsafe fn add(a: __m512, b: __m512) -> __m512 {
-        unsafe { _mm512_add_ps(a, b) }
-    }
-    #[inline(always)]
-    unsafe fn sub(a: __m512, b: __m512) -> __m512 {
-        unsafe { _mm512_sub_ps(a, b) }
-    }
-    #[inline(always)]
-    unsafe fn max(a: __m512, b: __m512) -> __m512 {
-        unsafe { _mm512_max_ps(a, b) }
-    }
-    #[inline(always)]
-    unsafe fn min(a: __m512, b: __m512) -> __m512 {
-        unsafe { _mm512_min_ps(a, b) }
-    }
-    #[inline(always)]
-    unsafe fn first(x: __m512, n: usize, fill: f32) -> __m512 {
-        unsafe { _mm512_mask_blend_ps(((1u32 << n.min(16)) - 1) as u16, _mm512_set1_ps(fill), x) }
-    }
-    #[inline(always)]
-    unsafe fn max_lanes(x: __m512) -> f32 {
-        unsafe { _mm512_reduce_max_ps(x) }
-    }
-    #[inline(always)]
-    unsafe fn sum_lanes(x: __m512) -> f32 {
-        unsafe { _mm512_reduce_add_ps(x) }
-    }
-    #[inline(always)]
-    unsafe fn pow2_rounded(t: __m512) -> __m512 {
-        unsafe {
-            let n = _mm512_sub_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(ROUND.to_bits() as i32));
-            _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n, _mm512_set1_epi32(127))))
-        }
-    }
-    #[inline(always)]
-    unsafe fn exponent_mantissa(x: __m512) -> (__m512, __m512) {
-        unsafe {
-            let bits = _mm512_castps_si512(x);
-            let e = _mm512_sub_epi32(_mm512_srli_epi32::<23>(bits), _mm512_set1_epi32(127));
-            let m = _mm512_castsi512_ps(_mm512_or_si512(_mm512_and_si512(bits, _mm512_set1_epi32(0x007f_ffff)), _mm512_set1_epi32(0x3f80_0000)));
-            // m in [1, 2): halve those above √2 (one more in the exponent).
-            let big = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(m, _mm512_set1_ps(std::f32::consts::SQRT_2));
-            let m = _mm512_mask_mul_ps(m, big, m, _mm512_set1_ps(0.5));
-            (_mm512_cvtepi32_ps(_mm512_mask_add_epi32(e, big, e, _mm512_set1_epi32(1))), m)
-        }
     }
 }
 
