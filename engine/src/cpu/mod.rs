@@ -4,6 +4,10 @@
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod attention;
 pub(crate) mod math;
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod product;
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod simd;
 mod team;
 
 use team::Chunks;

@@ -1,5 +1,6 @@
 //! Matrix products: C[b] = A[b]·B[b] (+ bias) (+ residual) with optional transposes and batching.
-//! The CPU side runs the gemm crate on all cores. The GPU side has two variants (see
+//! The CPU side runs on all cores, through the hand-written kernel of cpu/product.rs for the
+//! row-major products it takes (the forward passes) and the gemm crate for the rest. The GPU side has two variants (see
 //! shaders/matmul.wgsl), picked by adapter type: register-blocked for CPU adapters (lavapipe),
 //! which reads A^T and B as dense vec4 rows and so first copies operands stored otherwise
 //! (a transpose of a row-major A is one cheap pass), and shared-memory tiled for real GPUs,
@@ -376,18 +377,27 @@ fn plan_cpu(g: &Geometry, parts: usize) -> CpuPlan {
     if g.batch >= parts {
         return CpuPlan { split: CpuSplit::Batch, parts: g.batch, per: 1 };
     }
-    // Rows of C (or columns, when there are few rows) in one block per part.
-    let (split, len) = if g.m >= g.n || g.m >= 64 * parts { (CpuSplit::Rows, g.m) } else { (CpuSplit::Columns, g.n) };
-    let per = len.div_ceil(parts).next_multiple_of(16).min(len).max(1);
-    CpuPlan { split, parts: len.div_ceil(per), per }
+    // Rows of C in one run per part, as the row-wise ops around the product split them, so that
+    // each core multiplies the rows it wrote (sampling one interaction, 61 rows per core ran 6%
+    // faster than half the columns each, --ab 0.938); columns when there are few rows.
+    if g.m >= g.n || g.m >= 32 * parts {
+        return rows_plan(g.m, parts);
+    }
+    let per = g.n.div_ceil(parts).next_multiple_of(16).min(g.n).max(1);
+    CpuPlan { split: CpuSplit::Columns, parts: g.n.div_ceil(per), per }
 }
 
-/// The plan of a product whose parts normalise their rows of A: one run of rows per part.
-fn plan_rows(g: &Geometry, parts: usize) -> CpuPlan {
+/// `m` rows in one run per part.
+fn rows_plan(m: usize, parts: usize) -> CpuPlan {
+    let per = m.div_ceil(parts).max(1);
+    CpuPlan { split: CpuSplit::Rows, parts: m.div_ceil(per), per }
+}
+
+/// The plan of a product whose parts normalise their rows of A: one run of rows per part
+/// whatever the shape (split otherwise, a part would normalise rows another part has too).
+fn plan_normalised(g: &Geometry, parts: usize) -> CpuPlan {
     assert_eq!(g.batch, 1, "a row-normalised product takes a 2-d A");
-    let parts = if g.m * g.n * g.k >= 1 << 18 { parts } else { 1 };
-    let per = g.m.div_ceil(parts).max(1);
-    CpuPlan { split: CpuSplit::Rows, parts: g.m.div_ceil(per), per }
+    rows_plan(g.m, if g.m * g.n * g.k >= 1 << 18 { parts } else { 1 })
 }
 
 /// C = A·B (+ bias) (+ residual), then GELU of C with `gelu`; A's rows first normalised with
@@ -395,7 +405,7 @@ fn plan_rows(g: &Geometry, parts: usize) -> CpuPlan {
 #[allow(clippy::too_many_arguments)]
 fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
     let plan = match norm {
-        Some(_) => plan_rows(g, cpu.matmul_parts()),
+        Some(_) => plan_normalised(g, cpu.matmul_parts()),
         None => plan_cpu(g, cpu.matmul_parts()),
     };
     let per = plan.per;
@@ -494,11 +504,22 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
 }
 
 /// C = A·B (C += A·B with `accumulate`) over an [m, k] piece of A, a [k, n] piece of B and the
-/// [m, n] piece of C they make, with the strides of `g` (C's rows are g.n apart).
+/// [m, n] piece of C they make, with the strides of `g` (C's rows are g.n apart): by the
+/// hand-written kernel (`cpu::product`) where it applies (A and B stored by rows, n a multiple
+/// of the vector width, k up to 1024; the sampler's forward products), else by gemm's.
 ///
 /// Safety: the pointers must start pieces that lie inside their buffers.
 #[allow(clippy::too_many_arguments)]
 unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b: *const f32, c: *mut f32, accumulate: bool, par: gemm::Parallelism) {
+    #[cfg(target_arch = "x86_64")]
+    if g.a_cs == 1 && g.b_cs == 1 {
+        if let Some(lanes) = crate::cpu::product::lanes_for(n, k) {
+            let p = crate::cpu::product::Product { a, a_rs: g.a_rs, b, b_rs: g.b_rs, c, c_rs: g.n, m, n, k, accumulate };
+            // Safety: the caller's pieces lie inside their buffers; lanes_for chose the width.
+            unsafe { crate::cpu::product::product(lanes, &p) };
+            return;
+        }
+    }
     unsafe {
         gemm::gemm(
             m, n, k,
@@ -550,3 +571,4 @@ crate::cpu::vectorised! {
         }
     }
 }
+

@@ -1,0 +1,181 @@
+//! The products of row-major A [m, k] and B [k, n] for the sampler's shapes (k up to 1024,
+//! n a multiple of the vector width), on AVX2 + FMA or AVX-512, in place of gemm's. Tiles of 6
+//! rows × up to 4 vectors of columns (24 accumulators of AVX-512's 32 registers; AVX2 takes 2
+//! vectors, 12 of 16), over k with one vector load of each of B's columns and one broadcast of
+//! each row's A value per step. B is read where it lies, a panel of columns at a time for all
+//! row tiles (k · 4 vectors: 32 KiB at k = 128, in L1 and L2): gemm's copy of B into its own
+//! layout costs each call as much again at these sizes. One body serves both widths through
+//! [`Simd`].
+
+use super::simd::{Avx2, Avx512, Simd};
+
+/// Rows of a full tile.
+const ROWS: usize = 6;
+/// Longest inner dimension this kernel takes (a panel of B stays in L2).
+const MAX_K: usize = 1024;
+
+/// C[m, n] (+)= A[m, k]·B[k, n]; rows `*_rs` values apart, columns adjacent.
+pub(crate) struct Product {
+    pub a: *const f32,
+    pub a_rs: usize,
+    pub b: *const f32,
+    pub b_rs: usize,
+    pub c: *mut f32,
+    pub c_rs: usize,
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    /// Add to C instead of overwriting it.
+    pub accumulate: bool,
+}
+
+/// The widest kernel this CPU runs for products of `n` columns over `k`: 16 lanes where
+/// AVX-512 is present and n is a multiple of 16, else 8 where AVX2 and FMA are and n is a
+/// multiple of 8; none past [`MAX_K`] or for an empty product.
+pub(crate) fn lanes_for(n: usize, k: usize) -> Option<usize> {
+    if n == 0 || k == 0 || k > MAX_K {
+        return None;
+    }
+    match super::simd_level() {
+        2 if n.is_multiple_of(16) => Some(16),
+        1.. if n.is_multiple_of(8) => Some(8),
+        _ => None,
+    }
+}
+
+/// Runs the product with the kernel `lanes` wide.
+///
+/// Safety: `lanes` must come from [`lanes_for`] for this n and k, and the views must lie inside
+/// their buffers.
+pub(crate) unsafe fn product(lanes: usize, p: &Product) {
+    debug_assert!(lanes == 8 || lanes == 16);
+    // Safety: the features each copy was compiled for are present (the caller's contract).
+    unsafe {
+        if lanes == 16 {
+            product_avx512(p)
+        } else {
+            product_avx2(p)
+        }
+    }
+}
+
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn product_avx512(p: &Product) {
+    unsafe { product_with::<Avx512, 4>(p) }
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn product_avx2(p: &Product) {
+    unsafe { product_with::<Avx2, 2>(p) }
+}
+
+/// Panels of up to W vectors of columns; in each, tiles of [`ROWS`] rows, then single rows.
+#[inline(always)]
+unsafe fn product_with<S: Simd, const W: usize>(p: &Product) {
+    let l = S::LANES;
+    let mut j0 = 0;
+    while j0 < p.n {
+        let vecs = ((p.n - j0) / l).min(W);
+        let (b, c) = unsafe { (p.b.add(j0), p.c.add(j0)) };
+        let mut i = 0;
+        while i < p.m {
+            let full = p.m - i >= ROWS;
+            let (a, c) = unsafe { (p.a.add(i * p.a_rs), c.add(i * p.c_rs)) };
+            // (Called through a match, not a function pointer: that would not be compiled
+            // for the caller's features.)
+            unsafe {
+                match (full, vecs) {
+                    (true, 1) => tile::<S, ROWS, 1>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
+                    (true, 2) => tile::<S, ROWS, 2>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
+                    (true, 3) => tile::<S, ROWS, 3>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
+                    (true, _) => tile::<S, ROWS, 4>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
+                    (false, 1) => tile::<S, 1, 1>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
+                    (false, 2) => tile::<S, 1, 2>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
+                    (false, 3) => tile::<S, 1, 3>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
+                    (false, _) => tile::<S, 1, 4>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
+                }
+            }
+            i += if full { ROWS } else { 1 };
+        }
+        j0 += vecs * l;
+    }
+}
+
+/// R rows × V vectors of C from R rows of A and V vectors of B's columns over k.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile<S: Simd, const R: usize, const V: usize>(a: *const f32, a_rs: usize, b: *const f32, b_rs: usize, k: usize, c: *mut f32, c_rs: usize, accumulate: bool) {
+    unsafe {
+        let mut acc = [[S::zero(); V]; R];
+        if accumulate {
+            for (r, acc) in acc.iter_mut().enumerate() {
+                for (v, acc) in acc.iter_mut().enumerate() {
+                    *acc = S::load(c.add(r * c_rs + v * S::LANES));
+                }
+            }
+        }
+        for p in 0..k {
+            let mut bv = [S::zero(); V];
+            for (v, bv) in bv.iter_mut().enumerate() {
+                *bv = S::load(b.add(p * b_rs + v * S::LANES));
+            }
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = S::set1(*a.add(r * a_rs + p));
+                for v in 0..V {
+                    acc[v] = S::fma(x, bv[v], acc[v]);
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            for (v, &acc) in acc.iter().enumerate() {
+                S::store(c.add(r * c_rs + v * S::LANES), acc);
+            }
+        }
+    }
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each width this CPU has against f64 sums, over row counts around the tile's 6, panels of
+    /// 1 to 4 vectors and a ragged last panel, strided rows, and accumulating into C.
+    #[test]
+    fn each_width_matches_f64() {
+        let widths: Vec<usize> = [8, 16].into_iter().filter(|&l| crate::cpu::simd_level() >= if l == 16 { 2 } else { 1 }).collect();
+        assert!(!widths.is_empty(), "this CPU has neither AVX2 with FMA nor AVX-512: the kernel cannot be tested here");
+        let mut seed = 7u64;
+        let mut rand = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 4.0
+        };
+        for &lanes in &widths {
+            for &(m, k, n) in &[(1, 1, lanes), (5, 3, 2 * lanes), (6, 128, 4 * lanes), (7, 37, 5 * lanes), (13, 128, 9 * lanes), (61, 256, 8 * lanes)] {
+                for accumulate in [false, true] {
+                    // Rows of A and C a few values longer than they are used.
+                    let (a_rs, c_rs) = (k + 3, n + 5);
+                    let a: Vec<f32> = (0..m * a_rs).map(|_| rand()).collect();
+                    let b: Vec<f32> = (0..k * n).map(|_| rand()).collect();
+                    let c0: Vec<f32> = (0..m * c_rs).map(|_| rand()).collect();
+                    let mut c = c0.clone();
+                    let p = Product { a: a.as_ptr(), a_rs, b: b.as_ptr(), b_rs: n, c: c.as_mut_ptr(), c_rs, m, n, k, accumulate };
+                    assert_eq!(lanes_for(n, k).map(|l| l >= lanes), Some(true));
+                    // Safety: this CPU has the width, and the views lie inside the vectors.
+                    unsafe { product(lanes, &p) };
+                    for i in 0..m {
+                        for j in 0..c_rs {
+                            let want = if j >= n {
+                                c0[i * c_rs + j] as f64
+                            } else {
+                                (0..k).map(|p| a[i * a_rs + p] as f64 * b[p * n + j] as f64).sum::<f64>() + if accumulate { c0[i * c_rs + j] as f64 } else { 0.0 }
+                            };
+                            let got = c[i * c_rs + j] as f64;
+                            assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "{lanes} lanes, [{m}, {k}]·[{k}, {n}], accumulate {accumulate}: C[{i}, {j}] = {got}, want {want}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
