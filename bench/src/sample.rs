@@ -173,8 +173,10 @@ pub fn run(args: &Args) -> Result<(), String> {
         let w = dev.tensor(&[cfg.d, 2 * cfg.ff], &vec![0.25; cfg.d * 2 * cfg.ff]);
         let mm_flop = 2.0 * (rows * cfg.d * 2 * cfg.ff) as f64;
         let _ = dev.matmul(&a, &w, Default::default()).to_vec();
-        // GFLOP/s of the reference product over about `secs` seconds.
-        let reference = |secs: f64| {
+        // GFLOP/s of the reference product over about `secs` seconds (through the gemm crate
+        // with `gemm`, the yardstick before the backend had its own kernel).
+        let reference = |secs: f64, gemm: bool| {
+            engine::ops::matmul::force_gemm(gemm);
             let (start, mut reps) = (Instant::now(), 0);
             while reps < 20 || start.elapsed().as_secs_f64() < secs {
                 drop(dev.matmul(&a, &w, Default::default()));
@@ -184,9 +186,13 @@ pub fn run(args: &Args) -> Result<(), String> {
                 }
             }
             dev.sync();
+            engine::ops::matmul::force_gemm(false);
             mm_flop * reps as f64 / start.elapsed().as_secs_f64() / 1e9
         };
+        // Only the CPU backend has the two.
+        let cpu = dev.as_gpu().is_none();
         let (mut steps_s, mut mm_rates, mut shares) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut gemm_rates, mut gemm_shares) = (Vec::new(), Vec::new());
         let (mut peer_s, mut ratios) = (Vec::new(), Vec::new());
         let mut dispatches = None;
         for round in 0..args.rounds.max(1) {
@@ -206,8 +212,15 @@ pub fn run(args: &Args) -> Result<(), String> {
                 }
             }
             dispatches = dev.as_gpu().map(|g| (g.stats().dispatches - d0.unwrap()) as f64 / measure as f64);
-            let mm = reference(secs);
             let per_step = secs / measure as f64;
+            let mut against_gemm = String::new();
+            if cpu {
+                let gemm = reference(secs / 2.0, true);
+                gemm_rates.push(gemm);
+                gemm_shares.push(flops / per_step / 1e9 / gemm);
+                against_gemm = format!(" (gemm crate {gemm:.1} GFLOP/s, {:.0}%)", 100.0 * flops / per_step / 1e9 / gemm);
+            }
+            let mm = reference(if cpu { secs / 2.0 } else { secs }, false);
             steps_s.push(per_step);
             mm_rates.push(mm);
             shares.push(flops / per_step / 1e9 / mm);
@@ -220,7 +233,7 @@ pub fn run(args: &Args) -> Result<(), String> {
                 ratios.push(ratio);
             }
             if args.rounds > 1 || peer.is_some() {
-                println!("      round {}: {:.2} ms/step, matmul {mm:.1} GFLOP/s, {:.0}%{against}", round + 1, per_step * 1e3, 100.0 * shares[round]);
+                println!("      round {}: {:.2} ms/step, matmul {mm:.1} GFLOP/s, {:.0}%{against_gemm}{against}", round + 1, per_step * 1e3, 100.0 * shares[round]);
             }
         }
         if args.profile {
@@ -240,6 +253,9 @@ pub fn run(args: &Args) -> Result<(), String> {
             dev.describe()
         );
         println!("      matmul [{rows}, {}] x [{}, {}]: {mm:.2} GFLOP/s; the sampler reaches {:.0}% of it", cfg.d, cfg.d, 2 * cfg.ff, 100.0 * share);
+        if cpu {
+            println!("      the same through the gemm crate (the yardstick before the backend's own kernel): {:.2} GFLOP/s; the sampler reaches {:.0}% of it", median(&mut gemm_rates), 100.0 * median(&mut gemm_shares));
+        }
         if let Some((_, dir)) = &peer {
             let each: Vec<String> = ratios.iter().map(|r| format!("{r:.2}")).collect();
             println!("      peer ({}/bench.py): {:.2} s per run; duet / peer {:.2} (median of the rounds' own ratios: {})", dir.display(), median(&mut peer_s), median(&mut ratios), each.join(", "));

@@ -9,7 +9,7 @@
 use super::u;
 use crate::gpu::{fold_groups, groups_for, Access, GpuBuf, KernelDef, MatmulVariant, WG};
 use crate::{Device, Gpu, Tensor};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 /// matmul.wgsl's `PackParams`: a strided [batch, rows, cols] matrix copied to dense rows of vec4s.
 #[repr(C)]
@@ -297,6 +297,13 @@ fn matmul_gpu(gpu: &Gpu, g: &Geometry, a: &GpuBuf, b: &GpuBuf, bias: Option<&Gpu
 }
 
 static FORCED_TILE: AtomicUsize = AtomicUsize::new(0);
+static GEMM_ONLY: AtomicBool = AtomicBool::new(false);
+
+/// Makes the CPU backend's products run through the gemm crate even where its own kernel
+/// applies (`on`), or not: lets a benchmark time the gemm crate's rate beside the kernel's.
+pub fn force_gemm(on: bool) {
+    GEMM_ONLY.store(on, Ordering::Relaxed);
+}
 
 /// Makes the register-blocked variant use tiles of `rows` (16, 8 or 4) rows for every product,
 /// or (None) pick per product again: lets tests and benchmarks cover each tile on one adapter.
@@ -512,7 +519,7 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
 #[allow(clippy::too_many_arguments)]
 unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b: *const f32, c: *mut f32, accumulate: bool, par: gemm::Parallelism) {
     #[cfg(target_arch = "x86_64")]
-    if g.a_cs == 1 && g.b_cs == 1 {
+    if g.a_cs == 1 && g.b_cs == 1 && !GEMM_ONLY.load(Ordering::Relaxed) {
         if let Some(lanes) = crate::cpu::product::lanes_for(n, k) {
             let p = crate::cpu::product::Product { a, a_rs: g.a_rs, b, b_rs: g.b_rs, c, c_rs: g.n, m, n, k, accumulate };
             // Safety: the caller's pieces lie inside their buffers; lanes_for chose the width.
