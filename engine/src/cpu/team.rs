@@ -41,13 +41,16 @@ type Job = *const (dyn Fn(usize) + Sync);
 const PART_BITS: u32 = 20;
 const PART_MASK: u64 = (1 << PART_BITS) - 1;
 /// `next` of a job with a part per thread at most, part i on thread i (the caller 0, worker w
-/// w + 1), so that an op's rows stay on the core that wrote them in the op before: on the AMD
-/// EPYC with AVX-512, reading rows another core had just written made attention after its
-/// product 1.3x slower on two cores than alone, and pinned parts took 0.81-0.99x the time of
-/// claimed ones sampling 16 interactions, depending on the hour (README "Sampling"). No part
-/// can be claimed past it.
+/// w + 1) unless the caller takes it first (`Shared::taken`), so that an op's rows stay on the
+/// core that wrote them in the op before: on the AMD EPYC with AVX-512, reading rows another
+/// core had just written made attention after its product 1.3x slower on two cores than alone,
+/// and pinned parts took 0.81-0.99x the time of claimed ones sampling 16 interactions,
+/// depending on the hour (README "Sampling"). No part can be claimed past it.
 const PINNED: usize = PART_MASK as usize;
 pub(crate) const MAX_PARTS: usize = PINNED - 1;
+/// A pinned job's `taken` word: its epoch above bit 40, a bit per part below (so pinned jobs
+/// have at most 40 parts).
+const TAKEN_BITS: u32 = 40;
 
 /// A value alone on its pair of cache lines (the adjacent-line prefetcher pulls lines in pairs).
 #[repr(align(128))]
@@ -68,6 +71,12 @@ struct Shared {
     ticket: Padded<AtomicU64>,
     /// Parts of the current job that have finished.
     done: Padded<AtomicUsize>,
+    /// The parts of the current pinned job that a thread has taken (see [`TAKEN_BITS`]): a
+    /// worker runs its part only if it takes it first, and the caller, its own part done, takes
+    /// and runs any still left, so that a worker the host has not scheduled costs the job no
+    /// more than the caller running that part itself. Tagged with the epoch so that a worker
+    /// still holding an older job's ticket cannot take a part of this one.
+    taken: Padded<AtomicU64>,
     /// Written by the caller before it publishes a ticket; read by a worker only after it
     /// claimed a part of that ticket or found one pinned to it (the caller then waits for that
     /// part).
@@ -117,10 +126,25 @@ impl Shared {
         }
     }
 
+    /// Takes part `i` of the pinned job of `epoch` for this thread, unless another thread has
+    /// (or that job is over).
+    fn take(&self, epoch: u64, i: usize) -> bool {
+        let mut t = self.taken.load(Ordering::Acquire);
+        loop {
+            if t >> TAKEN_BITS != epoch || t & (1 << i) != 0 {
+                return false;
+            }
+            match self.taken.compare_exchange_weak(t, t | (1 << i), Ordering::AcqRel, Ordering::Acquire) {
+                Ok(_) => return true,
+                Err(now) => t = now,
+            }
+        }
+    }
+
     /// Runs part `i` of the current job of `parts` parts and counts it done (a panicking part
     /// is caught, so that the caller always waits for every part before its job goes away).
     ///
-    /// Safety: the part must be this thread's (claimed, or pinned to it) and not yet done.
+    /// Safety: the part must be this thread's (claimed, or taken) and not yet done.
     unsafe fn run_part(&self, i: usize, parts: usize) {
         let job = unsafe { (*self.job.get()).unwrap() };
         let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| unsafe { (*job)(i) })).is_ok();
@@ -186,8 +210,8 @@ impl Shared {
             };
             seen = epoch;
             if next == PINNED {
-                if index + 1 < parts {
-                    // Safety: the part is pinned to this thread, and the caller waits for it.
+                if index + 1 < parts && self.take(epoch, index + 1) {
+                    // Safety: this thread took the part, and the caller waits for it.
                     unsafe { self.run_part(index + 1, parts) };
                 }
             } else {
@@ -204,6 +228,7 @@ impl Team {
         let shared = Arc::new(Shared {
             ticket: Padded(AtomicU64::new(0)),
             done: Padded(AtomicUsize::new(0)),
+            taken: Padded(AtomicU64::new(0)),
             job: UnsafeCell::new(None),
             panicked: AtomicBool::new(false),
             sleepers: Mutex::new(0),
@@ -221,8 +246,8 @@ impl Team {
     }
 
     /// Runs `f(0..parts)` over the workers and the calling thread, returning when all are done:
-    /// with at most one part per thread, part i on thread i; with more, claimed by whoever is
-    /// free. A call made while the team is busy (from inside a part, or from another thread)
+    /// with at most one part per thread, part i on thread i, or on the caller where its own part
+    /// ended before that thread took part i; with more, claimed by whoever is free. A call made while the team is busy (from inside a part, or from another thread)
     /// runs its parts on the calling thread.
     pub(crate) fn run(&self, parts: usize, f: &(dyn Fn(usize) + Sync)) {
         assert!(parts <= MAX_PARTS, "{parts} parallel parts");
@@ -239,14 +264,23 @@ impl Team {
         // and the pointer is only used until this call returns.
         unsafe { *s.job.get() = Some(std::mem::transmute::<&(dyn Fn(usize) + Sync), Job>(f)) };
         s.done.store(0, Ordering::Relaxed);
-        let pinned = parts <= self.workers + 1;
+        let pinned = parts <= self.workers + 1 && parts <= TAKEN_BITS as usize;
+        if pinned {
+            // Part 0 is the caller's.
+            s.taken.store(epoch << TAKEN_BITS | 1, Ordering::Relaxed);
+        }
         s.ticket.store(ticket(epoch, parts, if pinned { PINNED } else { 0 }), Ordering::Release);
         if *s.sleepers.lock().unwrap() > 0 {
             s.wake.notify_all();
         }
         if pinned {
-            // Safety: part 0 of a pinned job is the caller's.
+            // Safety: part 0 of a pinned job is the caller's, and so is any part it takes.
             unsafe { s.run_part(0, parts) };
+            for i in 1..parts {
+                if s.take(epoch, i) {
+                    unsafe { s.run_part(i, parts) };
+                }
+            }
         } else {
             s.work(epoch);
         }
@@ -381,9 +415,15 @@ mod tests {
         for parts in [2, 3] {
             for _ in 0..200 {
                 let names: Vec<Mutex<Option<(std::thread::ThreadId, String)>>> = (0..parts).map(|_| Mutex::new(None)).collect();
+                let started = AtomicUsize::new(0);
                 team.run(parts, &|i| {
                     let t = std::thread::current();
                     *names[i].lock().unwrap() = Some((t.id(), t.name().unwrap_or("").to_string()));
+                    started.fetch_add(1, Ordering::SeqCst);
+                    // The caller's part outlasts the workers' start (else it takes their parts).
+                    if i == 0 {
+                        wait_for("every part starts", || started.load(Ordering::SeqCst) == parts);
+                    }
                 });
                 let names: Vec<_> = names.into_iter().map(|n| n.into_inner().unwrap().unwrap()).collect();
                 assert_eq!(names[0].0, caller, "part 0 of {parts} ran off the calling thread");
@@ -392,6 +432,28 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Workers that sleep at once (spin 0) wake too late for parts that take no time: the
+    /// caller, its part done, takes theirs. Every part still runs once, and some on the caller.
+    #[test]
+    fn the_caller_takes_the_parts_no_worker_has_taken() {
+        let team = Team::new(3, Duration::ZERO);
+        let caller = std::thread::current().id();
+        let on_caller = AtomicUsize::new(0);
+        for parts in [2, 3] {
+            for _ in 0..300 {
+                let hits: Vec<AtomicUsize> = (0..parts).map(|_| AtomicUsize::new(0)).collect();
+                team.run(parts, &|i| {
+                    hits[i].fetch_add(1, Ordering::Relaxed);
+                    if i > 0 && std::thread::current().id() == caller {
+                        on_caller.fetch_add(1, Ordering::Relaxed);
+                    }
+                });
+                assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1), "{parts} parts: {hits:?}");
+            }
+        }
+        assert!(on_caller.load(Ordering::Relaxed) > 0, "the caller never took a sleeping worker's part");
     }
 
     #[test]
