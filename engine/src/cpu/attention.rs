@@ -178,25 +178,35 @@ unsafe fn head_with<S: Simd, const R: usize, const RW: usize>(h: &Head, s: &mut 
     }
 }
 
+/// The dot products of R query rows with KB vectors of keys (transposed, rows `kt_rs` apart),
+/// in registers.
+#[inline(always)]
+unsafe fn dots<S: Simd, const R: usize, const KB: usize>(q: [*const f32; R], kt: *const f32, kt_rs: usize, dh: usize) -> [[S::V; KB]; R] {
+    let mut acc = [[unsafe { S::zero() }; KB]; R];
+    for c in 0..dh {
+        let mut k = [unsafe { S::zero() }; KB];
+        for (b, k) in k.iter_mut().enumerate() {
+            // Safety: the caller's keys hold dh rows of KB vectors.
+            *k = unsafe { S::load(kt.add(c * kt_rs + S::LANES * b)) };
+        }
+        for (r, acc) in acc.iter_mut().enumerate() {
+            // Safety: the caller's query rows hold dh values.
+            let x = unsafe { S::set1(*q[r].add(c)) };
+            for b in 0..KB {
+                acc[b] = unsafe { S::fma(x, k[b], acc[b]) };
+            }
+        }
+    }
+    acc
+}
+
 /// R query rows × KB vectors of keys of scaled scores; stores the first `rows` rows. Returns the
 /// keys done.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn score_tile<S: Simd, const R: usize, const KB: usize>(q: [*const f32; R], kt: *const f32, kt_rs: usize, dh: usize, scale: f32, out: *mut f32, out_rs: usize, rows: usize) -> usize {
     unsafe {
-        let mut acc = [[S::zero(); KB]; R];
-        for c in 0..dh {
-            let mut k = [S::zero(); KB];
-            for (b, k) in k.iter_mut().enumerate() {
-                *k = S::load(kt.add(c * kt_rs + S::LANES * b));
-            }
-            for (r, acc) in acc.iter_mut().enumerate() {
-                let x = S::set1(*q[r].add(c));
-                for b in 0..KB {
-                    acc[b] = S::fma(x, k[b], acc[b]);
-                }
-            }
-        }
+        let acc = dots::<S, R, KB>(q, kt, kt_rs, dh);
         let sv = S::set1(scale);
         for (r, acc) in acc.iter().enumerate().take(rows) {
             for (b, &a) in acc.iter().enumerate() {
@@ -216,19 +226,7 @@ unsafe fn score_tile<S: Simd, const R: usize, const KB: usize>(q: [*const f32; R
 unsafe fn score_softmax_tile<S: Simd, const R: usize, const KB: usize>(q: [*const f32; R], kt: *const f32, dh: usize, nk: usize, scale: f32, out: *mut f32, rows: usize) -> ([f32; R], [f32; R]) {
     let kt_rs = S::LANES * KB;
     unsafe {
-        let mut acc = [[S::zero(); KB]; R];
-        for c in 0..dh {
-            let mut k = [S::zero(); KB];
-            for (b, k) in k.iter_mut().enumerate() {
-                *k = S::load(kt.add(c * kt_rs + S::LANES * b));
-            }
-            for (r, acc) in acc.iter_mut().enumerate() {
-                let x = S::set1(*q[r].add(c));
-                for b in 0..KB {
-                    acc[b] = S::fma(x, k[b], acc[b]);
-                }
-            }
-        }
+        let mut acc = dots::<S, R, KB>(q, kt, kt_rs, dh);
         let tail = nk - S::LANES * (KB - 1);
         let sv = S::set1(scale);
         let (mut largest, mut sums) = ([0f32; R], [0f32; R]);
