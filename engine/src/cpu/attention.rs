@@ -411,13 +411,8 @@ mod tests {
     /// and the edges of the tiles: one key, keys past whole vectors, 64 keys, odd query counts.
     #[test]
     fn each_width_matches_the_reference() {
-        let widths: Vec<usize> = [8, 16].into_iter().filter(|&l| crate::cpu::simd_level() >= if l == 16 { 2 } else { 1 }).collect();
-        assert!(!widths.is_empty(), "this CPU has neither AVX2 with FMA nor AVX-512: the kernel cannot be tested here");
-        let mut seed = 1u64;
-        let mut rand = move || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 4.0
-        };
+        let widths = crate::cpu::simd::testing::widths();
+        let mut rand = crate::cpu::simd::testing::rand(1);
         for &lanes in &widths {
             for (lq, nk, dh) in [(61usize, 61usize, 32usize), (61, 20, 32), (7, 1, 16), (5, 17, 48), (3, 64, 64), (1, 33, 32), (62, 64, 16)] {
                 if !dh.is_multiple_of(lanes) {

@@ -134,7 +134,6 @@ unsafe fn tile<S: Simd, const R: usize, const V: usize>(a: *const f32, a_rs: usi
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -143,13 +142,8 @@ mod tests {
     /// 1 to 4 vectors and a ragged last panel, strided rows, and accumulating into C.
     #[test]
     fn each_width_matches_f64() {
-        let widths: Vec<usize> = [8, 16].into_iter().filter(|&l| crate::cpu::simd_level() >= if l == 16 { 2 } else { 1 }).collect();
-        assert!(!widths.is_empty(), "this CPU has neither AVX2 with FMA nor AVX-512: the kernel cannot be tested here");
-        let mut seed = 7u64;
-        let mut rand = move || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 4.0
-        };
+        let widths = crate::cpu::simd::testing::widths();
+        let mut rand = crate::cpu::simd::testing::rand(7);
         for &lanes in &widths {
             for &(m, k, n) in &[(1, 1, lanes), (5, 3, 2 * lanes), (6, 128, 4 * lanes), (7, 37, 5 * lanes), (13, 128, 9 * lanes), (61, 256, 8 * lanes)] {
                 for accumulate in [false, true] {

@@ -231,3 +231,22 @@ impl Simd for Avx512 {
         }
     }
 }
+
+/// What the kernels' tests share: the widths to check and their random inputs.
+#[cfg(test)]
+pub(crate) mod testing {
+    /// The kernel widths (8, 16) this CPU runs; fails where it has neither.
+    pub(crate) fn widths() -> Vec<usize> {
+        let widths: Vec<usize> = [8, 16].into_iter().filter(|&l| super::super::simd_level() >= if l == 16 { 2 } else { 1 }).collect();
+        assert!(!widths.is_empty(), "this CPU has neither AVX2 with FMA nor AVX-512: the kernel cannot be tested here");
+        widths
+    }
+
+    /// Values in [-2, 2) from a linear congruential generator seeded with `seed`.
+    pub(crate) fn rand(mut seed: u64) -> impl FnMut() -> f32 {
+        move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 4.0
+        }
+    }
+}

@@ -1,10 +1,10 @@
 //! Matrix products: C[b] = A[b]·B[b] (+ bias) (+ residual) with optional transposes and batching.
 //! The CPU side runs on all cores, through the hand-written kernel of cpu/product.rs for the
-//! row-major products it takes (the forward passes) and the gemm crate for the rest. The GPU side has two variants (see
-//! shaders/matmul.wgsl), picked by adapter type: register-blocked for CPU adapters (lavapipe),
-//! which reads A^T and B as dense vec4 rows and so first copies operands stored otherwise
-//! (a transpose of a row-major A is one cheap pass), and shared-memory tiled for real GPUs,
-//! which reads any strides directly.
+//! row-major products it takes (the forward passes) and the gemm crate for the rest. The GPU
+//! side has two variants (see shaders/matmul.wgsl), picked by adapter type: register-blocked
+//! for CPU adapters (lavapipe), which reads A^T and B as dense vec4 rows and so first copies
+//! operands stored otherwise (a transpose of a row-major A is one cheap pass), and
+//! shared-memory tiled for real GPUs, which reads any strides directly.
 
 use super::u;
 use crate::gpu::{fold_groups, groups_for, Access, GpuBuf, KernelDef, MatmulVariant, WG};
@@ -578,4 +578,3 @@ crate::cpu::vectorised! {
         }
     }
 }
-
