@@ -136,18 +136,72 @@ pub(crate) fn mean_rstd(row: &[f32], eps: f32) -> (f32, f32) {
     (mean, 1.0 / (sum_sq_dev(row, mean) / width + eps).sqrt())
 }
 
+/// Rows whose statistics [`group_stats`] computes side by side.
+pub(crate) const STAT_ROWS: usize = 4;
+
+/// (mean, 1/std) of the next rows of `xs` (rows `width` wide): of four where there are, else of
+/// one; returns them and the count. The same operations as [`mean_rstd`] per row, so the same
+/// values, but four rows side by side: a row's two sums are chains of dependent adds (8 vector
+/// adds, then 15 scalar ones across the lanes), and one row after another left the adders idle
+/// (a plain layer norm of a row of 128 took 35 ns, one with stylization 86 ns, on the AMD EPYC
+/// with AVX-512). A plain function rather than one taking a closure: the closure was compiled
+/// apart, without the caller's vector features.
+#[inline(always)]
+pub(crate) fn group_stats(xs: &[f32], width: usize, eps: f32) -> ([(f32, f32); STAT_ROWS], usize) {
+    if xs.len() < STAT_ROWS * width {
+        return ([mean_rstd(&xs[..width], eps); STAT_ROWS], 1);
+    }
+    let (whole, n) = (width / 16 * 16, width as f32);
+    let (r0, r1, r2, r3) = (&xs[..width], &xs[width..2 * width], &xs[2 * width..3 * width], &xs[3 * width..4 * width]);
+    // Σ x over 16 running sums per row, as `sum` adds them (four named arrays: an array of
+    // them kept the loop in 4-lane vectors).
+    let (mut a0, mut a1, mut a2, mut a3) = ([0f32; 16], [0f32; 16], [0f32; 16], [0f32; 16]);
+    for c in (0..whole).step_by(16) {
+        let (x0, x1, x2, x3) = (&r0[c..c + 16], &r1[c..c + 16], &r2[c..c + 16], &r3[c..c + 16]);
+        for i in 0..16 {
+            a0[i] += x0[i];
+            a1[i] += x1[i];
+            a2[i] += x2[i];
+            a3[i] += x3[i];
+        }
+    }
+    let mean = |a: &[f32; 16], r: &[f32]| (a.iter().sum::<f32>() + r[whole..].iter().sum::<f32>()) / n;
+    let (m0, m1, m2, m3) = (mean(&a0, r0), mean(&a1, r1), mean(&a2, r2), mean(&a3, r3));
+    // Σ (x - mean)² likewise, as `sum_sq_dev` adds them.
+    let (mut a0, mut a1, mut a2, mut a3) = ([0f32; 16], [0f32; 16], [0f32; 16], [0f32; 16]);
+    for c in (0..whole).step_by(16) {
+        let (x0, x1, x2, x3) = (&r0[c..c + 16], &r1[c..c + 16], &r2[c..c + 16], &r3[c..c + 16]);
+        for i in 0..16 {
+            a0[i] += (x0[i] - m0) * (x0[i] - m0);
+            a1[i] += (x1[i] - m1) * (x1[i] - m1);
+            a2[i] += (x2[i] - m2) * (x2[i] - m2);
+            a3[i] += (x3[i] - m3) * (x3[i] - m3);
+        }
+    }
+    let rstd = |a: &[f32; 16], r: &[f32], m: f32| {
+        let tail: f32 = r[whole..].iter().map(|&x| (x - m) * (x - m)).sum();
+        1.0 / ((a.iter().sum::<f32>() + tail) / n + eps).sqrt()
+    };
+    let stats = [(m0, rstd(&a0, r0, m0)), (m1, rstd(&a1, r1, m1)), (m2, rstd(&a2, r2, m2)), (m3, rstd(&a3, r3, m3))];
+    (stats, STAT_ROWS)
+}
+
 vectorised! {
     /// Normalised rows of `xs` into `out` and their (mean, 1/std) into `stats`.
     pub(crate) fn layer_norm_rows(xs: &[f32], affine: Option<(&[f32], &[f32])>, eps: f32, out: &mut [f32], stats: &mut [f32]) {
         let width = out.len() / (stats.len() / 2).max(1);
-        for (r, (o, pair)) in out.chunks_mut(width.max(1)).zip(stats.chunks_mut(2)).enumerate() {
-            let row = &xs[r * width..(r + 1) * width];
-            let (mean, rstd) = mean_rstd(row, eps);
-            (pair[0], pair[1]) = (mean, rstd);
-            match affine {
-                Some((g, b)) => o.iter_mut().zip(row).zip(g.iter().zip(b)).for_each(|((o, &v), (&g, &b))| *o = (v - mean) * rstd * g + b),
-                None => o.iter_mut().zip(row).for_each(|(o, &v)| *o = (v - mean) * rstd),
+        let mut r = 0;
+        while r < stats.len() / 2 {
+            let (group, n) = group_stats(&xs[r * width..out.len()], width, eps);
+            for (r, &(mean, rstd)) in (r..r + n).zip(&group) {
+                (stats[2 * r], stats[2 * r + 1]) = (mean, rstd);
+                let (o, row) = (&mut out[r * width..(r + 1) * width], &xs[r * width..(r + 1) * width]);
+                match affine {
+                    Some((g, b)) => o.iter_mut().zip(row).zip(g.iter().zip(b)).for_each(|((o, &v), (&g, &b))| *o = (v - mean) * rstd * g + b),
+                    None => o.iter_mut().zip(row).for_each(|(o, &v)| *o = (v - mean) * rstd),
+                }
             }
+            r += n;
         }
     }
 }
@@ -177,5 +231,33 @@ vectorised! {
             }
         }
         part
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Four rows side by side give each row's statistics bit for bit as one row alone does (the
+    /// fused products' layer norm and the layer norm op must agree), at widths with and without
+    /// a tail past whole 16s, and for the single rows after the last four.
+    #[test]
+    fn group_stats_equal_each_rows_own() {
+        let mut rand = crate::cpu::simd::testing::rand(3);
+        for width in [128usize, 263, 20, 16, 7] {
+            for rows in [4usize, 6, 1] {
+                let xs: Vec<f32> = (0..rows * width).map(|_| 3.0 * rand() + 0.5).collect();
+                let mut r = 0;
+                while r < rows {
+                    let (group, n) = group_stats(&xs[r * width..], width, 1e-5);
+                    assert_eq!(n, if rows - r >= STAT_ROWS { STAT_ROWS } else { 1 });
+                    for (i, &(mean, rstd)) in group[..n].iter().enumerate() {
+                        let want = mean_rstd(&xs[(r + i) * width..(r + i + 1) * width], 1e-5);
+                        assert!(mean.to_bits() == want.0.to_bits() && rstd.to_bits() == want.1.to_bits(), "width {width}, row {}: {:?} against {want:?}", r + i, (mean, rstd));
+                    }
+                    r += n;
+                }
+            }
+        }
     }
 }

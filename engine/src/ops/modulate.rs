@@ -3,7 +3,7 @@
 //! forward, and five passes backward; fused, one pass each way (plus the per-sequence sums).
 
 use super::u;
-use super::layernorm::mean_rstd;
+use super::layernorm::group_stats;
 use crate::cpu::vectorised;
 use crate::gpu::{groups_for, Access, KernelDef, WG};
 use crate::{Device, Tensor};
@@ -142,12 +142,17 @@ vectorised! {
     /// operations in the same order, so the same values) and stylised into rows of `out`.
     pub(crate) fn normalised_forward_seq(x: &[f32], affine: Option<(&[f32], &[f32])>, eps: f32, scale: &[f32], shift: &[f32], out: &mut [f32]) {
         let d = scale.len().max(1);
-        for (o, row) in out.chunks_mut(d).zip(x.chunks(d)) {
-            let (mean, rstd) = mean_rstd(row, eps);
-            match affine {
-                Some((g, b)) => o.iter_mut().zip(row).zip(g.iter().zip(b)).zip(scale.iter().zip(shift)).for_each(|(((o, &v), (&g, &b)), (&a, &c))| *o = math::silu(((v - mean) * rstd * g + b) * a + c)),
-                None => o.iter_mut().zip(row).zip(scale.iter().zip(shift)).for_each(|((o, &v), (&a, &c))| *o = math::silu((v - mean) * rstd * a + c)),
+        let mut r = 0;
+        while r * d < out.len() {
+            let (group, n) = group_stats(&x[r * d..out.len()], d, eps);
+            for (r, &(mean, rstd)) in (r..r + n).zip(&group) {
+                let (o, row) = (&mut out[r * d..(r + 1) * d], &x[r * d..(r + 1) * d]);
+                match affine {
+                    Some((g, b)) => o.iter_mut().zip(row).zip(g.iter().zip(b)).zip(scale.iter().zip(shift)).for_each(|(((o, &v), (&g, &b)), (&a, &c))| *o = math::silu(((v - mean) * rstd * g + b) * a + c)),
+                    None => o.iter_mut().zip(row).zip(scale.iter().zip(shift)).for_each(|((o, &v), (&a, &c))| *o = math::silu((v - mean) * rstd * a + c)),
+                }
             }
+            r += n;
         }
     }
 }
