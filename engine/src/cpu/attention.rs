@@ -7,9 +7,12 @@
 //! on AVX-512, up to 32 keys on AVX2) the softmax runs on the tile in registers; else in a pass
 //! of its own, 4 rows at a time. One body serves both widths through [`Simd`]; the tiles fit
 //! each one's registers (16 on AVX2: R = RW = 2; 32 on AVX-512: R = 4, RW = 8; 6 query rows of
-//! scores spilled and ran slower). At the sampler's sizes (61 queries, 61 or 20 keys, dh 32) the
-//! AVX-512 copy takes about 5.5 us per head of 61 keys on the AMD EPYC, against 8 before the
-//! gathers and the softmax in registers (see README "Sampling").
+//! scores spilled and ran slower), with twice R rows where the keys fit 2 vectors (the text's
+//! 20: each tile's softmax is a chain of dependent steps, and half as many tiles of twice the
+//! rows overlap more of them). At the sampler's sizes (61 queries, 61 or 20 keys, dh 32) the
+//! AVX-512 copy takes about 4.5-5.5 us per head of 61 keys on the AMD EPYC, against 8 before
+//! the gathers and the softmax in registers, and 2.2-2.5 us per head of 20 keys, against
+//! 2.8-3.2 in 4-row tiles (see README "Sampling").
 
 use super::simd::{Avx2, Avx512, Simd, ROUND};
 
@@ -72,22 +75,23 @@ pub(crate) unsafe fn head(lanes: usize, h: &Head, s: &mut Scratch, out: *mut f32
 
 #[target_feature(enable = "avx2,fma")]
 unsafe fn head_avx2(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
-    unsafe { head_with::<Avx2, 2, 2>(h, s, out, o_rs, lse) }
+    unsafe { head_with::<Avx2, 2, 4, 2>(h, s, out, o_rs, lse) }
 }
 
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn head_avx512(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
-    unsafe { head_with::<Avx512, 4, 8>(h, s, out, o_rs, lse) }
+    unsafe { head_with::<Avx512, 4, 8, 8>(h, s, out, o_rs, lse) }
 }
 
-/// The kernel over vectors of `S`, R query rows per register tile.
+/// The kernel over vectors of `S`, R query rows per register tile (R2 where the keys fit two
+/// vectors), RW per tile of weighted sums.
 #[inline(always)]
-unsafe fn head_with<S: Simd, const R: usize, const RW: usize>(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
+unsafe fn head_with<S: Simd, const R: usize, const R2: usize, const RW: usize>(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
     let l = S::LANES;
     let blocks = h.nk.div_ceil(l);
     let stride = l * blocks;
     debug_assert!(h.dh.is_multiple_of(l) && (1..=MAX_KEYS).contains(&h.nk) && lse.len() >= h.lq);
-    s.kt.clear();
+    // (Every value is written below: no clearing.)
     s.kt.resize(h.dh * stride, 0.0);
     let kt = s.kt.as_mut_ptr();
     // The keys transposed a vector of them at a time, each column a gather (the padding keys
@@ -118,32 +122,32 @@ unsafe fn head_with<S: Simd, const R: usize, const RW: usize>(h: &Head, s: &mut 
     let (kt, v, p) = (s.kt.as_ptr(), s.v.as_ptr(), s.p.as_mut_ptr());
     // Where a row's keys fit one register tile, its softmax runs on the tile in registers.
     let whole_rows = blocks <= 4;
-    for i0 in (0..h.lq).step_by(R) {
-        let rows = (h.lq - i0).min(R);
-        // Missing rows repeat the last one and are not stored.
-        let q: [*const f32; R] = std::array::from_fn(|r| unsafe { h.q.add((i0 + r.min(rows - 1)) * h.q_rs) });
-        if whole_rows {
-            let o = unsafe { p.add(i0 * stride) };
+    if whole_rows {
+        let mut i0 = 0;
+        while i0 < h.lq {
             // (A function pointer here would not be compiled for the caller's features.)
-            let (m, sum) = match blocks {
-                1 => unsafe { score_softmax_tile::<S, R, 1>(q, kt, h.dh, h.nk, h.scale, o, rows) },
-                2 => unsafe { score_softmax_tile::<S, R, 2>(q, kt, h.dh, h.nk, h.scale, o, rows) },
-                3 => unsafe { score_softmax_tile::<S, R, 3>(q, kt, h.dh, h.nk, h.scale, o, rows) },
-                _ => unsafe { score_softmax_tile::<S, R, 4>(q, kt, h.dh, h.nk, h.scale, o, rows) },
+            i0 += match blocks {
+                1 => unsafe { score_softmax_rows::<S, R2, 1>(h, kt, p, i0, &mut s.max, &mut s.sum) },
+                2 => unsafe { score_softmax_rows::<S, R2, 2>(h, kt, p, i0, &mut s.max, &mut s.sum) },
+                3 => unsafe { score_softmax_rows::<S, R, 3>(h, kt, p, i0, &mut s.max, &mut s.sum) },
+                _ => unsafe { score_softmax_rows::<S, R, 4>(h, kt, p, i0, &mut s.max, &mut s.sum) },
             };
-            s.max[i0..i0 + rows].copy_from_slice(&m[..rows]);
-            s.sum[i0..i0 + rows].copy_from_slice(&sum[..rows]);
-            continue;
         }
-        let mut j0 = 0;
-        while j0 < stride {
-            let (k, o) = unsafe { (kt.add(j0), p.add(i0 * stride + j0)) };
-            j0 += match (stride - j0) / l {
-                1 => unsafe { score_tile::<S, R, 1>(q, k, stride, h.dh, h.scale, o, stride, rows) },
-                2 => unsafe { score_tile::<S, R, 2>(q, k, stride, h.dh, h.scale, o, stride, rows) },
-                3 => unsafe { score_tile::<S, R, 3>(q, k, stride, h.dh, h.scale, o, stride, rows) },
-                _ => unsafe { score_tile::<S, R, 4>(q, k, stride, h.dh, h.scale, o, stride, rows) },
-            };
+    } else {
+        for i0 in (0..h.lq).step_by(R) {
+            let rows = (h.lq - i0).min(R);
+            // Missing rows repeat the last one and are not stored.
+            let q: [*const f32; R] = std::array::from_fn(|r| unsafe { h.q.add((i0 + r.min(rows - 1)) * h.q_rs) });
+            let mut j0 = 0;
+            while j0 < stride {
+                let (k, o) = unsafe { (kt.add(j0), p.add(i0 * stride + j0)) };
+                j0 += match (stride - j0) / l {
+                    1 => unsafe { score_tile::<S, R, 1>(q, k, stride, h.dh, h.scale, o, stride, rows) },
+                    2 => unsafe { score_tile::<S, R, 2>(q, k, stride, h.dh, h.scale, o, stride, rows) },
+                    3 => unsafe { score_tile::<S, R, 3>(q, k, stride, h.dh, h.scale, o, stride, rows) },
+                    _ => unsafe { score_tile::<S, R, 4>(q, k, stride, h.dh, h.scale, o, stride, rows) },
+                };
+            }
         }
     }
     let mut i = if whole_rows { h.lq } else { 0 };
@@ -176,6 +180,20 @@ unsafe fn head_with<S: Simd, const R: usize, const RW: usize>(h: &Head, s: &mut 
         let n = (h.lq - i0).min(l);
         lse[i0..i0 + n].copy_from_slice(&lanes[..n]);
     }
+}
+
+/// [`score_softmax_tile`] of the query rows from i0 (R of them, or those left), their row
+/// maxima and sums of exponentials into `max` and `sum`; returns the rows done.
+#[inline(always)]
+unsafe fn score_softmax_rows<S: Simd, const R: usize, const KB: usize>(h: &Head, kt: *const f32, p: *mut f32, i0: usize, max: &mut [f32], sum: &mut [f32]) -> usize {
+    let rows = (h.lq - i0).min(R);
+    // Missing rows repeat the last one and are not stored.
+    let q: [*const f32; R] = std::array::from_fn(|r| unsafe { h.q.add((i0 + r.min(rows - 1)) * h.q_rs) });
+    // Safety: the caller's scores hold lq rows of KB vectors.
+    let (m, total) = unsafe { score_softmax_tile::<S, R, KB>(q, kt, h.dh, h.nk, h.scale, p.add(i0 * S::LANES * KB), rows) };
+    max[i0..i0 + rows].copy_from_slice(&m[..rows]);
+    sum[i0..i0 + rows].copy_from_slice(&total[..rows]);
+    rows
 }
 
 /// The dot products of R query rows with KB vectors of keys (transposed, rows `kt_rs` apart),
