@@ -25,9 +25,28 @@ pub(crate) struct Product {
     pub m: usize,
     pub n: usize,
     pub k: usize,
-    /// Add to C instead of overwriting it.
-    pub accumulate: bool,
+    pub start: Start,
 }
+
+/// What the product is added to.
+#[derive(Clone, Copy)]
+pub(crate) enum Start {
+    Zero,
+    /// C as it is.
+    C,
+    /// A bias row of n values (or null) plus rows of a residual laid out as C (or null), not
+    /// both null: read by each tile before its product, in place of a pass that wrote them into
+    /// C first (that pass took a twelfth of the step's products' time sampling 16
+    /// interactions).
+    BiasResidual(*const f32, *const f32),
+}
+
+// How each tile starts (a const parameter, so that each variant is compiled without branches).
+const ZERO: u8 = 0;
+const FROM_C: u8 = 1;
+const BIAS: u8 = 2;
+const RESIDUAL: u8 = 3;
+const BIAS_RESIDUAL: u8 = 4;
 
 /// The widest kernel this CPU runs for products of `n` columns over `k`: 16 lanes where
 /// AVX-512 is present and n is a multiple of 16, else 8 where AVX2 and FMA are and n is a
@@ -69,30 +88,50 @@ unsafe fn product_avx2(p: &Product) {
     unsafe { product_with::<Avx2, 2>(p) }
 }
 
-/// Panels of up to W vectors of columns; in each, tiles of [`ROWS`] rows, then single rows.
+/// The product with its tiles' start chosen once.
 #[inline(always)]
 unsafe fn product_with<S: Simd, const W: usize>(p: &Product) {
+    let (bias, residual) = match p.start {
+        Start::BiasResidual(b, r) => (b, r),
+        _ => (std::ptr::null(), std::ptr::null()),
+    };
+    unsafe {
+        match p.start {
+            Start::Zero => panels::<S, W, ZERO>(p, bias, residual),
+            Start::C => panels::<S, W, FROM_C>(p, bias, residual),
+            Start::BiasResidual(_, r) if r.is_null() => panels::<S, W, BIAS>(p, bias, residual),
+            Start::BiasResidual(b, _) if b.is_null() => panels::<S, W, RESIDUAL>(p, bias, residual),
+            Start::BiasResidual(..) => panels::<S, W, BIAS_RESIDUAL>(p, bias, residual),
+        }
+    }
+}
+
+/// Panels of up to W vectors of columns; in each, tiles of [`ROWS`] rows, then single rows.
+#[inline(always)]
+unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, bias: *const f32, residual: *const f32) {
+    // The fields as locals: read through the reference, they kept the kernel from its registers.
+    let Product { a, a_rs, b, b_rs, c, c_rs, m, n, k, .. } = *p;
     let l = S::LANES;
     let mut j0 = 0;
-    while j0 < p.n {
-        let vecs = ((p.n - j0) / l).min(W);
-        let (b, c) = unsafe { (p.b.add(j0), p.c.add(j0)) };
+    while j0 < n {
+        let vecs = ((n - j0) / l).min(W);
+        let (b, c, bias, residual) = (b.wrapping_add(j0), c.wrapping_add(j0), bias.wrapping_add(j0), residual.wrapping_add(j0));
         let mut i = 0;
-        while i < p.m {
-            let full = p.m - i >= ROWS;
-            let (a, c) = unsafe { (p.a.add(i * p.a_rs), c.add(i * p.c_rs)) };
+        while i < m {
+            let full = m - i >= ROWS;
+            let t = Tile { a: a.wrapping_add(i * a_rs), a_rs, b, b_rs, k, c: c.wrapping_add(i * c_rs), c_rs, bias, residual: residual.wrapping_add(i * c_rs) };
             // (Called through a match, not a function pointer: that would not be compiled
             // for the caller's features.)
             unsafe {
                 match (full, vecs) {
-                    (true, 1) => tile::<S, ROWS, 1>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
-                    (true, 2) => tile::<S, ROWS, 2>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
-                    (true, 3) => tile::<S, ROWS, 3>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
-                    (true, _) => tile::<S, ROWS, 4>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
-                    (false, 1) => tile::<S, 1, 1>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
-                    (false, 2) => tile::<S, 1, 2>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
-                    (false, 3) => tile::<S, 1, 3>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
-                    (false, _) => tile::<S, 1, 4>(a, p.a_rs, b, p.b_rs, p.k, c, p.c_rs, p.accumulate),
+                    (true, 1) => tile::<S, ROWS, 1, START>(&t),
+                    (true, 2) => tile::<S, ROWS, 2, START>(&t),
+                    (true, 3) => tile::<S, ROWS, 3, START>(&t),
+                    (true, _) => tile::<S, ROWS, 4, START>(&t),
+                    (false, 1) => tile::<S, 1, 1, START>(&t),
+                    (false, 2) => tile::<S, 1, 2, START>(&t),
+                    (false, 3) => tile::<S, 1, 3, START>(&t),
+                    (false, _) => tile::<S, 1, 4, START>(&t),
                 }
             }
             i += if full { ROWS } else { 1 };
@@ -101,16 +140,42 @@ unsafe fn product_with<S: Simd, const W: usize>(p: &Product) {
     }
 }
 
-/// R rows × V vectors of C from R rows of A and V vectors of B's columns over k.
+/// One tile's pointers (the bias and residual null where its start does not read them).
+#[derive(Clone, Copy)]
+struct Tile {
+    a: *const f32,
+    a_rs: usize,
+    b: *const f32,
+    b_rs: usize,
+    k: usize,
+    c: *mut f32,
+    c_rs: usize,
+    bias: *const f32,
+    residual: *const f32,
+}
+
+/// R rows × V vectors of C from R rows of A and V vectors of B's columns over k, added to
+/// what START says.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn tile<S: Simd, const R: usize, const V: usize>(a: *const f32, a_rs: usize, b: *const f32, b_rs: usize, k: usize, c: *mut f32, c_rs: usize, accumulate: bool) {
+unsafe fn tile<S: Simd, const R: usize, const V: usize, const START: u8>(t: &Tile) {
+    let Tile { a, a_rs, b, b_rs, k, c, c_rs, bias, residual } = *t;
     unsafe {
         let mut acc = [[S::zero(); V]; R];
-        if accumulate {
+        if START != ZERO {
+            let mut row = [S::zero(); V];
+            if START == BIAS || START == BIAS_RESIDUAL {
+                for (v, row) in row.iter_mut().enumerate() {
+                    *row = S::load(bias.add(v * S::LANES));
+                }
+            }
             for (r, acc) in acc.iter_mut().enumerate() {
                 for (v, acc) in acc.iter_mut().enumerate() {
-                    *acc = S::load(c.add(r * c_rs + v * S::LANES));
+                    *acc = match START {
+                        FROM_C => S::load(c.add(r * c_rs + v * S::LANES)),
+                        BIAS => row[v],
+                        RESIDUAL => S::load(residual.add(r * c_rs + v * S::LANES)),
+                        _ => S::add(row[v], S::load(residual.add(r * c_rs + v * S::LANES))),
+                    };
                 }
             }
         }
@@ -139,33 +204,41 @@ mod tests {
     use super::*;
 
     /// Each width this CPU has against f64 sums, over row counts around the tile's 6, panels of
-    /// 1 to 4 vectors and a ragged last panel, strided rows, and accumulating into C.
+    /// 1 to 4 vectors and a ragged last panel, strided rows, and each start: zero, C, a bias, a
+    /// residual, both.
     #[test]
     fn each_width_matches_f64() {
         let widths = crate::cpu::simd::testing::widths();
         let mut rand = crate::cpu::simd::testing::rand(7);
         for &lanes in &widths {
             for &(m, k, n) in &[(1, 1, lanes), (5, 3, 2 * lanes), (6, 128, 4 * lanes), (7, 37, 5 * lanes), (13, 128, 9 * lanes), (61, 256, 8 * lanes)] {
-                for accumulate in [false, true] {
-                    // Rows of A and C a few values longer than they are used.
+                for case in 0..5 {
+                    // Rows of A and C (and the residual, laid out as C) a few values longer
+                    // than they are used.
                     let (a_rs, c_rs) = (k + 3, n + 5);
                     let a: Vec<f32> = (0..m * a_rs).map(|_| rand()).collect();
                     let b: Vec<f32> = (0..k * n).map(|_| rand()).collect();
                     let c0: Vec<f32> = (0..m * c_rs).map(|_| rand()).collect();
+                    let bias: Vec<f32> = (0..n).map(|_| rand()).collect();
+                    let residual: Vec<f32> = (0..m * c_rs).map(|_| rand()).collect();
+                    let null = std::ptr::null();
+                    let (start, added): (Start, &dyn Fn(usize, usize) -> f64) = match case {
+                        0 => (Start::Zero, &|_, _| 0.0),
+                        1 => (Start::C, &|i, j| c0[i * c_rs + j] as f64),
+                        2 => (Start::BiasResidual(bias.as_ptr(), null), &|_, j| bias[j] as f64),
+                        3 => (Start::BiasResidual(null, residual.as_ptr()), &|i, j| residual[i * c_rs + j] as f64),
+                        _ => (Start::BiasResidual(bias.as_ptr(), residual.as_ptr()), &|i, j| (bias[j] + residual[i * c_rs + j]) as f64),
+                    };
                     let mut c = c0.clone();
-                    let p = Product { a: a.as_ptr(), a_rs, b: b.as_ptr(), b_rs: n, c: c.as_mut_ptr(), c_rs, m, n, k, accumulate };
+                    let p = Product { a: a.as_ptr(), a_rs, b: b.as_ptr(), b_rs: n, c: c.as_mut_ptr(), c_rs, m, n, k, start };
                     assert_eq!(lanes_for(n, k).map(|l| l >= lanes), Some(true));
                     // Safety: this CPU has the width, and the views lie inside the vectors.
                     unsafe { product(lanes, &p) };
                     for i in 0..m {
                         for j in 0..c_rs {
-                            let want = if j >= n {
-                                c0[i * c_rs + j] as f64
-                            } else {
-                                (0..k).map(|p| a[i * a_rs + p] as f64 * b[p * n + j] as f64).sum::<f64>() + if accumulate { c0[i * c_rs + j] as f64 } else { 0.0 }
-                            };
+                            let want = if j >= n { c0[i * c_rs + j] as f64 } else { (0..k).map(|p| a[i * a_rs + p] as f64 * b[p * n + j] as f64).sum::<f64>() + added(i, j) };
                             let got = c[i * c_rs + j] as f64;
-                            assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "{lanes} lanes, [{m}, {k}]·[{k}, {n}], accumulate {accumulate}: C[{i}, {j}] = {got}, want {want}");
+                            assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "{lanes} lanes, [{m}, {k}]·[{k}, {n}], start {case}: C[{i}, {j}] = {got}, want {want}");
                         }
                     }
                 }

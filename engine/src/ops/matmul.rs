@@ -416,9 +416,10 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
         None => plan_cpu(g, cpu.matmul_parts()),
     };
     let per = plan.per;
-    // The bias and the residual go into C first and the product is added to them, in gemm's
-    // own pass over C (split K adds its partial products to C in the same way). Parts that own
-    // whole rows of C fill them themselves, just before their product reads them.
+    // Parts that own whole rows of C start their product from the bias and the residual of
+    // those rows (the kernel reads them into its tiles; gemm adds to them in its own pass over
+    // C, written just before); other splits write them into C first and add to it (split K adds
+    // its partial products to C in the same way).
     let accumulate = bias.is_some() || residual.is_some();
     let fills_own_rows = matches!(plan.split, CpuSplit::Rows | CpuSplit::Batch);
     if accumulate && !fills_own_rows {
@@ -426,18 +427,16 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
     }
     // Pointers cross threads as addresses; the parts below touch disjoint pieces of C.
     let (pa, pb, pc, len_c) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize, c.len());
-    // Rows r0..r1 of C (all batch entries' rows counted in order), filled with bias + residual
-    // before a part's product and passed through GELU after it.
+    // Rows r0..r1 of C (all batch entries' rows counted in order), passed through GELU after a
+    // part's product.
     // Safety: the caller's part alone writes these rows of C, which lie inside it.
     let own_rows = |r0: usize, r1: usize| {
         debug_assert!(r1 * g.n <= len_c);
         unsafe { std::slice::from_raw_parts_mut((pc as *mut f32).add(r0 * g.n), (r1 - r0) * g.n) }
     };
-    let fill_own = |r0: usize, r1: usize| {
-        if accumulate {
-            fill_rows(own_rows(r0, r1), bias, residual.map(|r| &r[r0 * g.n..r1 * g.n]), g.n);
-        }
-    };
+    // What the product of rows r0.. of C is added to.
+    let onto_rows = |r0: usize| Onto::Rows(bias, residual.map(|r| &r[r0 * g.n..]));
+    let onto = if accumulate { Onto::C } else { Onto::Zero };
     let gelu_own = |r0: usize, r1: usize| {
         if gelu {
             gelu_rows(own_rows(r0, r1));
@@ -452,7 +451,7 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
                 let mut part = vec![0f32; g.m * g.n];
                 // Safety: the geometry was checked against the tensors' shapes and k0 < k1 <= K,
                 // so every strided access of gemm stays inside a, b and this part's own buffer.
-                unsafe { gemm_view(g, g.m, g.n, k1 - k0, (pa as *const f32).add(k0 * g.a_cs), (pb as *const f32).add(k0 * g.b_rs), part.as_mut_ptr(), false, none) };
+                unsafe { gemm_view(g, g.m, g.n, k1 - k0, (pa as *const f32).add(k0 * g.a_cs), (pb as *const f32).add(k0 * g.b_rs), part.as_mut_ptr(), Onto::Zero, none) };
                 *parts[t].lock().unwrap() = part;
             });
             let parts: Vec<Vec<f32>> = parts.into_iter().map(|p| p.into_inner().unwrap()).collect();
@@ -464,9 +463,8 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
             }
         }
         CpuSplit::Batch => crate::cpu::parallel(g.batch, |bi| {
-            fill_own(bi * g.m, (bi + 1) * g.m);
             // Safety: as above, for batch entry bi, which this part alone writes.
-            unsafe { gemm_view(g, g.m, g.n, g.k, (pa as *const f32).add(bi * g.a_bs), (pb as *const f32).add(bi * g.b_bs), (pc as *mut f32).add(bi * g.m * g.n), accumulate, none) };
+            unsafe { gemm_view(g, g.m, g.n, g.k, (pa as *const f32).add(bi * g.a_bs), (pb as *const f32).add(bi * g.b_bs), (pc as *mut f32).add(bi * g.m * g.n), onto_rows(bi * g.m), none) };
             gelu_own(bi * g.m, (bi + 1) * g.m);
         }),
         CpuSplit::Rows | CpuSplit::Columns => {
@@ -475,16 +473,13 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
                 crate::cpu::parallel(plan.parts, |t| {
                     let (r0, r1) = (t * per, ((t + 1) * per).min(len));
                     let (a0, b0, c0) = (bi * g.a_bs, bi * g.b_bs, bi * g.m * g.n);
-                    if plan.split == CpuSplit::Rows {
-                        fill_own(bi * g.m + r0, bi * g.m + r1);
-                    }
                     if let Some(norm) = norm {
                         // Rows r0..r1 of A normalised into this part's scratch, which the product reads.
                         let mut normed = crate::cpu::pool::take((r1 - r0) * g.k);
                         normalise_rows(&a[r0 * g.k..r1 * g.k], g.k, r0, norm, &mut normed);
                         let dense = Geometry { a_rs: g.k, a_cs: 1, ..*g };
                         // Safety: as below, with A the scratch of r1 - r0 dense rows.
-                        unsafe { gemm_view(&dense, r1 - r0, g.n, g.k, normed.as_ptr(), pb as *const f32, (pc as *mut f32).add(r0 * g.n), accumulate, none) };
+                        unsafe { gemm_view(&dense, r1 - r0, g.n, g.k, normed.as_ptr(), pb as *const f32, (pc as *mut f32).add(r0 * g.n), onto_rows(r0), none) };
                         crate::cpu::pool::give(normed);
                         gelu_own(r0, r1);
                         return;
@@ -492,9 +487,9 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
                     // Safety: as above, for the rows (or columns) r0..r1 of C, which this part alone writes.
                     unsafe {
                         if plan.split == CpuSplit::Rows {
-                            gemm_view(g, r1 - r0, g.n, g.k, (pa as *const f32).add(a0 + r0 * g.a_rs), (pb as *const f32).add(b0), (pc as *mut f32).add(c0 + r0 * g.n), accumulate, none);
+                            gemm_view(g, r1 - r0, g.n, g.k, (pa as *const f32).add(a0 + r0 * g.a_rs), (pb as *const f32).add(b0), (pc as *mut f32).add(c0 + r0 * g.n), onto_rows(bi * g.m + r0), none);
                         } else {
-                            gemm_view(g, g.m, r1 - r0, g.k, (pa as *const f32).add(a0), (pb as *const f32).add(b0 + r0 * g.b_cs), (pc as *mut f32).add(c0 + r0), accumulate, none);
+                            gemm_view(g, g.m, r1 - r0, g.k, (pa as *const f32).add(a0), (pb as *const f32).add(b0 + r0 * g.b_cs), (pc as *mut f32).add(c0 + r0), onto, none);
                         }
                     }
                     if plan.split == CpuSplit::Rows {
@@ -510,23 +505,52 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
     }
 }
 
-/// C = A·B (C += A·B with `accumulate`) over an [m, k] piece of A, a [k, n] piece of B and the
-/// [m, n] piece of C they make, with the strides of `g` (C's rows are g.n apart): by the
-/// hand-written kernel (`cpu::product`) where it applies (A and B stored by rows, n a multiple
-/// of the vector width, k up to 1024; the sampler's forward products), else by gemm's.
+/// What a piece's product is added to.
+#[derive(Clone, Copy)]
+enum Onto<'a> {
+    Zero,
+    /// C as it is.
+    C,
+    /// The bias (a row of n) and residual rows (from the piece's first row, n wide) where
+    /// given: the piece is whole rows of C.
+    Rows(Option<&'a [f32]>, Option<&'a [f32]>),
+}
+
+/// C = A·B + what `onto` says over an [m, k] piece of A, a [k, n] piece of B and the [m, n]
+/// piece of C they make, with the strides of `g` (C's rows are g.n apart): by the hand-written
+/// kernel (`cpu::product`) where it applies (A and B stored by rows, n a multiple of the vector
+/// width, k up to 1024; the sampler's forward products), else by gemm's.
 ///
 /// Safety: the pointers must start pieces that lie inside their buffers.
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b: *const f32, c: *mut f32, accumulate: bool, par: gemm::Parallelism) {
+unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b: *const f32, c: *mut f32, onto: Onto, par: gemm::Parallelism) {
     #[cfg(target_arch = "x86_64")]
     if g.a_cs == 1 && g.b_cs == 1 && !GEMM_ONLY.load(Ordering::Relaxed) {
         if let Some(lanes) = crate::cpu::product::lanes_for(n, k) {
-            let p = crate::cpu::product::Product { a, a_rs: g.a_rs, b, b_rs: g.b_rs, c, c_rs: g.n, m, n, k, accumulate };
+            use crate::cpu::product::{Product, Start};
+            let start = match onto {
+                Onto::Zero | Onto::Rows(None, None) => Start::Zero,
+                Onto::C => Start::C,
+                Onto::Rows(bias, residual) => {
+                    debug_assert!(n == g.n && bias.is_none_or(|b| b.len() == n) && residual.is_none_or(|r| r.len() >= m * n));
+                    Start::BiasResidual(bias.map_or(std::ptr::null(), |b| b.as_ptr()), residual.map_or(std::ptr::null(), |r| r.as_ptr()))
+                }
+            };
+            let p = Product { a, a_rs: g.a_rs, b, b_rs: g.b_rs, c, c_rs: g.n, m, n, k, start };
             // Safety: the caller's pieces lie inside their buffers; lanes_for chose the width.
             unsafe { crate::cpu::product::product(lanes, &p) };
             return;
         }
     }
+    let accumulate = match onto {
+        Onto::Zero | Onto::Rows(None, None) => false,
+        Onto::C => true,
+        Onto::Rows(bias, residual) => {
+            // Safety: the piece is m whole rows of C (the caller's contract).
+            fill_rows(unsafe { std::slice::from_raw_parts_mut(c, m * g.n) }, bias, residual.map(|r| &r[..m * g.n]), g.n);
+            true
+        }
+    };
     unsafe {
         gemm::gemm(
             m, n, k,
