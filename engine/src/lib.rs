@@ -19,7 +19,7 @@ mod tensor;
 
 pub use cpu::Cpu;
 pub use gpu::{Gpu, GpuStats, MatmulVariant, NO_ADAPTER_HINT};
-pub use tape::{Grads, Tape, Var};
+pub use tape::{Grads, Keys, Tape, Var};
 pub use tensor::{axis, Ids, Tensor};
 
 use std::sync::Arc;

@@ -4,6 +4,7 @@
 //! A no-grad tape records nothing (sampling).
 
 use crate::ops::attention::AttentionInputs;
+use crate::ops::attention_block::KeysFrom;
 use crate::ops::matmul::{Matmul, Norm};
 use crate::{Device, Ids, Tensor};
 use std::cell::RefCell;
@@ -33,6 +34,17 @@ struct Node {
     inputs: Vec<usize>,
     needs_grad: bool,
     backward: Option<Backward>,
+}
+
+/// Where [`Tape::norm_linear_attention`]'s keys and values come from (as [`KeysFrom`]).
+#[derive(Clone, Copy)]
+pub enum Keys<'a> {
+    /// q, k and v side by side in the product's output (w [D, 3D]).
+    Fused,
+    /// LN(x)·w + b of the other person's rows (this affine, w [D, 2D]).
+    OtherPerson { affine: Option<(&'a Var, &'a Var)>, w: &'a Var, b: Option<&'a Var> },
+    /// Given k and v [B, Lk, D].
+    Given { k: &'a Var, v: &'a Var },
 }
 
 pub struct Tape {
@@ -241,6 +253,33 @@ impl Tape {
         let norm = Norm { affine: affine.map(|(g, b)| (&g.value, &b.value)), eps, style: style.map(|(a, b)| (&a.value, &b.value)) };
         let opt = Matmul { ta: false, tb: false, bias: b.map(|v| &v.value), residual: residual.map(|r| &r.value) };
         Var { id: NOT_RECORDED, value: self.dev.norm_matmul(&x.value, norm, &w.value, opt) }
+    }
+
+    /// An attention sub-layer: q (and k, v with [`Keys::Fused`]) = LN(x)·w + b, then attention
+    /// over the keys and values `keys` names, the first `valid[b]` of entry b. On a no-grad tape
+    /// one op ([`Device::norm_matmul_attention`]); recording, the separate ops.
+    #[allow(clippy::too_many_arguments)]
+    pub fn norm_linear_attention(&self, x: &Var, affine: Option<(&Var, &Var)>, eps: f32, w: &Var, b: Option<&Var>, keys: Keys, valid: &Ids, heads: usize) -> Var {
+        if self.record {
+            return match keys {
+                Keys::Fused => self.attention_fused_qkv(&self.norm_linear(x, affine, eps, None, w, b, None), valid, heads),
+                Keys::OtherPerson { affine: kv_affine, w: kv_w, b: kv_b } => {
+                    let kv = self.norm_linear(x, kv_affine, eps, None, kv_w, kv_b, None);
+                    let q = self.norm_linear(x, affine, eps, None, w, b, None);
+                    self.attention_fused_kv(&q, &kv, true, valid, heads)
+                }
+                Keys::Given { k, v } => self.attention(&self.norm_linear(x, affine, eps, None, w, b, None), k, v, valid, heads),
+            };
+        }
+        fn norm<'v>(affine: Option<(&'v Var, &'v Var)>, eps: f32) -> Norm<'v> {
+            Norm { affine: affine.map(|(g, b)| (&g.value, &b.value)), eps, style: None }
+        }
+        let keys = match keys {
+            Keys::Fused => KeysFrom::Fused,
+            Keys::OtherPerson { affine, w, b } => KeysFrom::OtherPerson { norm: norm(affine, eps), w: &w.value, b: b.map(|v| &v.value) },
+            Keys::Given { k, v } => KeysFrom::Given { k: &k.value, v: &v.value },
+        };
+        Var { id: NOT_RECORDED, value: self.dev.norm_matmul_attention(&x.value, norm(affine, eps), &w.value, b.map(|v| &v.value), keys, valid, heads) }
     }
 
     /// r + x·W + b (r of the output's shape): a residual connection folded into the product.

@@ -5,6 +5,8 @@
 use duet_tests::*;
 use engine::ops::adam::AdamStep;
 use engine::ops::attention::AttentionInputs;
+use engine::ops::attention_block::KeysFrom;
+use engine::ops::matmul::{Matmul, Norm};
 use engine::{Device, Tensor};
 
 const ATOL: f64 = 1e-6;
@@ -407,6 +409,49 @@ fn attention_on_column_blocks(d: &Device) {
     }
 }
 test_device!(attention_on_column_blocks, attention_on_column_blocks_cpu, attention_on_column_blocks_gpu);
+
+/// An attention sub-layer in one op (`norm_matmul_attention`, on the CPU a few entries at a
+/// time in a scratch) gives what its separate ops give, for each source of keys: its own
+/// fused q/k/v, the other person's rows, given text keys. The shapes put a run of entries past
+/// one chunk and across the persons' halves, one entry with no valid keys, head widths of
+/// both vector widths, and (70 frames) keys past the kernel's 64, where the op runs the
+/// separate ops itself.
+fn attention_sublayer_equals_its_separate_ops(dev: &Device) {
+    for (ci, &(b, l, d, heads, lt)) in [(6usize, 61usize, 128usize, 4usize, 20usize), (2, 9, 64, 4, 7), (4, 70, 32, 2, 5)].iter().enumerate() {
+        let seed = 50 * ci as u64;
+        let t = |shape: &[usize], i: u64, scale: f32| dev.tensor(shape, &random(shape.iter().product(), seed + i, scale));
+        let x = t(&[b, l, d], 1, 2.0);
+        let (g, beta, g2, beta2) = (t(&[d], 2, 1.0), t(&[d], 3, 1.0), t(&[d], 4, 1.0), t(&[d], 5, 1.0));
+        let (w, bias, w3, b3, w2, b2) = (t(&[d, d], 6, 0.3), t(&[d], 7, 1.0), t(&[d, 3 * d], 8, 0.3), t(&[3 * d], 9, 1.0), t(&[d, 2 * d], 10, 0.3), t(&[2 * d], 11, 1.0));
+        let (k, v) = (t(&[b, lt, d], 12, 1.0), t(&[b, lt, d], 13, 1.0));
+        let norm = Norm { affine: Some((&g, &beta)), eps: 1e-5, style: None };
+        let kv_norm = Norm { affine: Some((&g2, &beta2)), eps: 1e-5, style: None };
+        let lens: Vec<u32> = (0..b).map(|i| if i == 1 { 0 } else { (l - 2 * i) as u32 }).collect();
+        let text_lens: Vec<u32> = (0..b).map(|i| (lt - i % lt) as u32).collect();
+        let (valid, text_valid) = (dev.ids(&lens), dev.ids(&text_lens));
+        let opt = |bias| Matmul { ta: false, tb: false, bias: Some(bias), residual: None };
+        let cases: [(&str, &Tensor, &Tensor, KeysFrom, &engine::Ids, Tensor); 3] = [
+            ("its own q/k/v", &w3, &b3, KeysFrom::Fused, &valid, {
+                let qkv = dev.norm_matmul(&x, norm, &w3, opt(&b3));
+                dev.attention_with_lse(&AttentionInputs::fused_qkv(&qkv), &valid, heads).0
+            }),
+            ("the other person's rows", &w, &bias, KeysFrom::OtherPerson { norm: kv_norm, w: &w2, b: Some(&b2) }, &valid, {
+                let (q, kv) = (dev.norm_matmul(&x, norm, &w, opt(&bias)), dev.norm_matmul(&x, kv_norm, &w2, opt(&b2)));
+                dev.attention_with_lse(&AttentionInputs::fused_kv(&q, &kv, true), &valid, heads).0
+            }),
+            ("given keys", &w, &bias, KeysFrom::Given { k: &k, v: &v }, &text_valid, {
+                let q = dev.norm_matmul(&x, norm, &w, opt(&bias));
+                dev.attention(&q, &k, &v, &text_valid, heads)
+            }),
+        ];
+        for (what, w, bias, keys, valid, want) in cases {
+            let got = dev.norm_matmul_attention(&x, norm, w, Some(bias), keys, valid, heads);
+            assert_eq!(got.shape(), [b, l, d]);
+            assert_close(&format!("{}: attention sub-layer over {what}, [{b}, {l}, {d}] in {heads} heads", dev.describe()), &got.to_vec(), &want.to_vec(), 1e-6, 1e-5);
+        }
+    }
+}
+test_device!(attention_sublayer_equals_its_separate_ops, attention_sublayer_equals_its_separate_ops_cpu, attention_sublayer_equals_its_separate_ops_gpu);
 
 fn attention_ignores_padded_keys_and_zeroes_empty_rows(d: &Device) {
     let (b, l, w) = (2, 6, 8);

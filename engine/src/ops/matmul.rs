@@ -120,11 +120,11 @@ pub struct Norm<'a> {
 }
 
 /// [`Norm`] on the CPU: slices, and the rows per sequence that pick each row's style.
-struct RowNorm<'a> {
-    affine: Option<(&'a [f32], &'a [f32])>,
-    eps: f32,
-    style: Option<(&'a [f32], &'a [f32])>,
-    seq_rows: usize,
+pub(super) struct RowNorm<'a> {
+    pub affine: Option<(&'a [f32], &'a [f32])>,
+    pub eps: f32,
+    pub style: Option<(&'a [f32], &'a [f32])>,
+    pub seq_rows: usize,
 }
 
 /// Shapes and element strides of one product.
@@ -475,12 +475,7 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
                     let (a0, b0, c0) = (bi * g.a_bs, bi * g.b_bs, bi * g.m * g.n);
                     if let Some(norm) = norm {
                         // Rows r0..r1 of A normalised into this part's scratch, which the product reads.
-                        let mut normed = crate::cpu::pool::take((r1 - r0) * g.k);
-                        normalise_rows(&a[r0 * g.k..r1 * g.k], g.k, r0, norm, &mut normed);
-                        let dense = Geometry { a_rs: g.k, a_cs: 1, ..*g };
-                        // Safety: as below, with A the scratch of r1 - r0 dense rows.
-                        unsafe { gemm_view(&dense, r1 - r0, g.n, g.k, normed.as_ptr(), pb as *const f32, (pc as *mut f32).add(r0 * g.n), onto_rows(r0), none) };
-                        crate::cpu::pool::give(normed);
+                        norm_product_rows(&a[r0 * g.k..r1 * g.k], r0, g.k, norm, b, g.n, bias, residual.map(|r| &r[r0 * g.n..]), own_rows(r0, r1));
                         gelu_own(r0, r1);
                         return;
                     }
@@ -560,6 +555,21 @@ unsafe fn gemm_view(g: &Geometry, m: usize, n: usize, k: usize, a: *const f32, b
             1.0, 1.0, false, false, false, par,
         );
     }
+}
+
+/// One part's share of [`Device::norm_matmul`] on the calling thread: the rows `x` of k values
+/// (the first of them row `r0` of the whole A) normalised by `norm`, times w [k, n], plus the
+/// bias and the residual rows (of n), into `out` (rows of n).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn norm_product_rows(x: &[f32], r0: usize, k: usize, norm: &RowNorm, w: &[f32], n: usize, bias: Option<&[f32]>, residual: Option<&[f32]>, out: &mut [f32]) {
+    let rows = x.len() / k;
+    assert!(w.len() == k * n && out.len() == rows * n && bias.is_none_or(|b| b.len() == n) && residual.is_none_or(|r| r.len() >= out.len()), "norm_product_rows: {rows} rows of {k} times [{k}, {n}] into {} values", out.len());
+    let mut normed = crate::cpu::pool::take(rows * k);
+    normalise_rows(x, k, r0, norm, &mut normed);
+    let g = Geometry::new(&[rows, k], &[k, n], false, false);
+    // Safety: the normalised rows, w and out hold [rows, k], [k, n] and [rows, n] (checked above).
+    unsafe { gemm_view(&g, rows, n, k, normed.as_ptr(), w.as_ptr(), out.as_mut_ptr(), Onto::Rows(bias, residual), gemm::Parallelism::None) };
+    crate::cpu::pool::give(normed);
 }
 
 /// Rows of `width` values of A (the first of them row `r0` of the whole A) normalised by `norm`

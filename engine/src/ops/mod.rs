@@ -3,6 +3,7 @@
 
 pub mod adam;
 pub mod attention;
+pub mod attention_block;
 pub mod copy;
 pub mod ddpm;
 pub mod elementwise;

@@ -20,7 +20,7 @@ pub use params::{Init, Linear, Norm, Params, SplitMix};
 
 use anyhow::{bail, Result};
 use engine::gpu::WEBGPU_MAX_BINDING_BYTES;
-use engine::{Device, Ids, Tape, Tensor, Var};
+use engine::{Device, Ids, Keys, Tape, Tensor, Var};
 use params::P;
 
 const LN_EPS: f32 = 1e-5;
@@ -274,12 +274,6 @@ impl Denoiser {
         tape.linear(x, &v[l.w], Some(&v[l.b]))
     }
 
-    /// LN(x)·W + b in one product on a no-grad tape ([`Tape::norm_linear`]).
-    #[allow(clippy::too_many_arguments)]
-    fn norm_lin(&self, tape: &Tape, v: &[Var], n: &Norm, x: &Var, w: &Var, b: &Var) -> Var {
-        tape.norm_linear(x, Some((&v[n.g], &v[n.b])), LN_EPS, None, w, Some(b), None)
-    }
-
     fn norm(&self, tape: &Tape, v: &[Var], n: &Norm, x: &Var) -> Var {
         tape.layer_norm(x, Some((&v[n.g], &v[n.b])), LN_EPS)
     }
@@ -438,27 +432,25 @@ impl Denoiser {
             let n = &s.norm;
             tape.norm_linear(y, Some((&v[n.g], &v[n.b])), LN_EPS, Some((&scale1, &shift)), &v[s.out.w], Some(&v[s.out.b]), Some(h))
         };
+        let affine = |n: &Norm| Some((&v[n.g], &v[n.b]));
         for (i, blk) in self.blocks.iter().enumerate() {
             let heads = self.cfg.heads;
             let a = &blk.self_attn;
             let (w, bias) = &prep.qkv[i];
-            let qkv = self.norm_lin(tape, v, &a.norm, &h, w, bias);
-            let y = tape.attention_fused_qkv(&qkv, valid, heads);
+            let y = tape.norm_linear_attention(&h, affine(&a.norm), LN_EPS, w, Some(bias), Keys::Fused, valid, heads);
             h = styled(tape, &a.style, &h, &y);
 
             let a = &blk.text_attn;
             let (k, val) = &text.kv[i];
-            let q = self.norm_lin(tape, v, &a.norm, &h, &v[a.q.w], &v[a.q.b]);
-            let y = tape.attention(&q, k, val, &text.valid, heads);
+            let y = tape.norm_linear_attention(&h, affine(&a.norm), LN_EPS, &v[a.q.w], Some(&v[a.q.b]), Keys::Given { k, v: val }, &text.valid, heads);
             h = styled(tape, &a.style, &h, &y);
 
             if let Some(a) = &blk.motion_attn {
                 // Keys and values from the other person's rows: those of every row, read from
                 // the other half of the batch (the norm and the Linears act row by row).
                 let (w, bias) = prep.cross_kv[i].as_ref().unwrap();
-                let kv = self.norm_lin(tape, v, a.kv_norm.as_ref().unwrap(), &h, w, bias);
-                let q = self.norm_lin(tape, v, &a.norm, &h, &v[a.q.w], &v[a.q.b]);
-                let y = tape.attention_fused_kv(&q, &kv, true, masks.other_valid.as_ref().unwrap(), heads);
+                let keys = Keys::OtherPerson { affine: affine(a.kv_norm.as_ref().unwrap()), w, b: Some(bias) };
+                let y = tape.norm_linear_attention(&h, affine(&a.norm), LN_EPS, &v[a.q.w], Some(&v[a.q.b]), keys, masks.other_valid.as_ref().unwrap(), heads);
                 h = styled(tape, &a.style, &h, &y);
             }
 

@@ -1,0 +1,182 @@
+//! One attention sub-layer's products and attention as one op: q (and k, v) = LN(x)·W + b,
+//! then attention. On the CPU each core takes its batch entries a few at a time, multiplies
+//! their rows into a scratch that stays in L2 and attends over it at once: sampling 16
+//! interactions, the separate ops wrote each block's q/k/v (3 MB) out and read it back, and
+//! attention then read its rows from memory (a head of 61 keys took 7.4 us in the step
+//! against 4.5 us on rows in cache; README "Speed on a CPU"). The GPU, and a recording tape
+//! (whose backward needs the products' outputs), run the separate ops, as does the CPU where
+//! its attention kernel does not apply.
+
+use super::attention::AttentionInputs;
+use super::matmul::{Matmul, Norm};
+#[cfg(target_arch = "x86_64")]
+use super::matmul::{norm_product_rows, RowNorm};
+use crate::{Device, Ids, Tensor};
+
+/// Where an attention sub-layer's keys and values come from.
+#[derive(Clone, Copy)]
+pub enum KeysFrom<'a> {
+    /// The product's own output: q, k and v side by side (W [D, 3D]).
+    Fused,
+    /// LN(x)·w + b over the other person's rows (W [D, 2D], k and v side by side): entry b's
+    /// keys are entry (b + B/2) mod B's, as [`AttentionInputs::fused_kv`] with `swap_halves`.
+    OtherPerson { norm: Norm<'a>, w: &'a Tensor, b: Option<&'a Tensor> },
+    /// Given k and v [B, Lk, D] (the text's, computed once per sample).
+    Given { k: &'a Tensor, v: &'a Tensor },
+}
+
+/// Batch entries one core multiplies and attends over together (two of 61 rows: q/k/v of
+/// 183 KiB).
+const ENTRIES: usize = 2;
+
+impl Device {
+    /// Attention of q = LN(x)·w + b (x [B, L, D] normalised by `norm`; w [D, D], or [D, 3D]
+    /// with [`KeysFrom::Fused`]) over the keys and values `keys` names, the first `valid[b]`
+    /// keys of entry b, in `heads` heads: [B, L, D], the values of the separate ops
+    /// ([`Device::norm_matmul`], then [`Device::attention`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn norm_matmul_attention(&self, x: &Tensor, norm: Norm, w: &Tensor, b: Option<&Tensor>, keys: KeysFrom, valid: &Ids, heads: usize) -> Tensor {
+        assert!(x.rank() == 3 && w.rank() == 2 && w.dim(0) == x.dim(-1), "norm_matmul_attention: x {:?} times w {:?}", x.shape(), w.shape());
+        let (entries, l, d) = (x.shape()[0], x.shape()[1], x.shape()[2]);
+        let want = if matches!(keys, KeysFrom::Fused) { 3 * d } else { d };
+        assert_eq!(w.dim(1), want, "norm_matmul_attention: w {:?} for x {:?} (q{} side by side)", w.shape(), x.shape(), if want > d { ", k and v" } else { "" });
+        let lk = match keys {
+            KeysFrom::Given { k, v } => {
+                assert!(k.rank() == 3 && k.shape() == v.shape() && k.shape()[0] == entries && k.shape()[2] == d, "norm_matmul_attention: keys {:?} and values {:?} for x {:?}", k.shape(), v.shape(), x.shape());
+                k.shape()[1]
+            }
+            KeysFrom::OtherPerson { w: kw, .. } => {
+                assert!(kw.shape() == [d, 2 * d] && entries % 2 == 0, "norm_matmul_attention: the other person's keys need w [{d}, {}] and an even batch, got {:?} and {entries}", 2 * d, kw.shape());
+                l
+            }
+            KeysFrom::Fused => l,
+        };
+        assert!(heads > 0 && d % heads == 0 && valid.len() == entries, "norm_matmul_attention: {heads} heads of width {d}, {} valid counts for {entries} entries", valid.len());
+        #[cfg(target_arch = "x86_64")]
+        if let Device::Cpu(_) = self {
+            if let Some(lanes) = crate::cpu::attention::lanes_for(d / heads).filter(|_| (1..=crate::cpu::attention::MAX_KEYS).contains(&lk)) {
+                let _t = crate::trace::op("norm_matmul_attention");
+                crate::trace::record_matmul(&[entries * l, d], w.shape(), false, false, b.is_some());
+                if let KeysFrom::OtherPerson { w: kw, b: kb, .. } = keys {
+                    crate::trace::record_matmul(&[entries * l, d], kw.shape(), false, false, kb.is_some());
+                }
+                return fused_cpu(self, lanes, x, norm, w, b, keys, valid, heads, lk);
+            }
+        }
+        let opt = |bias| Matmul { ta: false, tb: false, bias, residual: None };
+        match keys {
+            KeysFrom::Fused => {
+                let qkv = self.norm_matmul(x, norm, w, opt(b));
+                self.attention_with_lse(&AttentionInputs::fused_qkv(&qkv), valid, heads).0
+            }
+            KeysFrom::OtherPerson { norm: kv_norm, w: kw, b: kb } => {
+                let kv = self.norm_matmul(x, kv_norm, kw, opt(kb));
+                let q = self.norm_matmul(x, norm, w, opt(b));
+                self.attention_with_lse(&AttentionInputs::fused_kv(&q, &kv, true), valid, heads).0
+            }
+            KeysFrom::Given { k, v } => {
+                let q = self.norm_matmul(x, norm, w, opt(b));
+                self.attention_with_lse(&AttentionInputs::plain(&q, k, v), valid, heads).0
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+type Read<'t> = std::sync::RwLockReadGuard<'t, Vec<f32>>;
+
+/// [`Norm`]'s tensors on the CPU (held while a [`RowNorm`] borrows them).
+#[cfg(target_arch = "x86_64")]
+struct NormData<'t> {
+    affine: Option<(Read<'t>, Read<'t>)>,
+    style: Option<(Read<'t>, Read<'t>)>,
+    eps: f32,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl<'t> NormData<'t> {
+    fn of(n: &Norm<'t>) -> NormData<'t> {
+        NormData { affine: n.affine.map(|(g, b)| (g.cpu(), b.cpu())), style: n.style.map(|(a, b)| (a.cpu(), b.cpu())), eps: n.eps }
+    }
+
+    fn rows(&self, seq_rows: usize) -> RowNorm<'_> {
+        RowNorm { affine: self.affine.as_ref().map(|(g, b)| (&g[..], &b[..])), eps: self.eps, style: self.style.as_ref().map(|(a, b)| (&a[..], &b[..])), seq_rows }
+    }
+}
+
+/// The CPU path: per core its run of batch entries (the rows the products before wrote on it),
+/// [`ENTRIES`] at a time (never across the persons' halves with the other person's keys).
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: Option<&Tensor>, keys: KeysFrom, valid: &Ids, heads: usize, lk: usize) -> Tensor {
+    use crate::cpu::attention::{head, Head, Scratch};
+    let (entries, l, d) = (x.shape()[0], x.shape()[1], x.shape()[2]);
+    let (dh, wq, half) = (d / heads, w.dim(1), entries / 2);
+    let scale = 1.0 / (dh as f32).sqrt();
+    let y = dev.empty(&[entries, l, d]);
+    let (xs, ws, bs) = (x.cpu(), w.cpu(), b.map(|t| t.cpu()));
+    let q_norm = NormData::of(&norm);
+    let q_rows = q_norm.rows(l);
+    let other = match keys {
+        KeysFrom::OtherPerson { norm, w, b } => Some((NormData::of(&norm), w.cpu(), b.map(|t| t.cpu()))),
+        _ => None,
+    };
+    let kv_rows = other.as_ref().map(|(n, ..)| n.rows(l));
+    let given = match keys {
+        KeysFrom::Given { k, v } => Some((k.cpu(), v.cpu())),
+        _ => None,
+    };
+    let valid = valid.cpu();
+    let per = crate::cpu::units_per_core(entries);
+    crate::cpu::for_chunks(&mut y.cpu_mut(), per * l * d, |part, ys| {
+        let (first, count) = (part * per, ys.len() / (l * d).max(1));
+        let mut scratch = Scratch::default();
+        let mut lse = vec![0f32; l];
+        let mut e0 = first;
+        while e0 < first + count {
+            let mut e1 = (e0 + ENTRIES).min(first + count);
+            if other.is_some() && e0 < half {
+                e1 = e1.min(half);
+            }
+            let rows = (e1 - e0) * l;
+            let mut q = crate::cpu::pool::take(rows * wq);
+            norm_product_rows(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, &ws, wq, bs.as_deref().map(|v| &v[..]), None, &mut q);
+            let mut kv = Vec::new();
+            if let (Some((_, kw, kb)), Some(kv_rows)) = (&other, &kv_rows) {
+                // The other person's entries: e0 + B/2 onwards (or back), in one run.
+                let o0 = (e0 + half) % entries;
+                kv = crate::cpu::pool::take(rows * 2 * d);
+                norm_product_rows(&xs[o0 * l * d..(o0 + e1 - e0) * l * d], o0 * l, d, kv_rows, kw, 2 * d, kb.as_deref().map(|v| &v[..]), None, &mut kv);
+            }
+            for e in e0..e1 {
+                let out = &mut ys[(e - first) * l * d..(e - first + 1) * l * d];
+                let nk = (valid[e] as usize).min(lk);
+                if nk == 0 {
+                    out.fill(0.0);
+                    continue;
+                }
+                let qe = &q[(e - e0) * l * wq..(e - e0 + 1) * l * wq];
+                for h in 0..heads {
+                    let c = h * dh;
+                    let (k, k_rs, v, v_rs) = match (&given, other.is_some()) {
+                        (Some((ks, vs)), _) => (ks[e * lk * d + c..].as_ptr(), d, vs[e * lk * d + c..].as_ptr(), d),
+                        (None, true) => {
+                            let kve = &kv[(e - e0) * l * 2 * d..];
+                            (kve[c..].as_ptr(), 2 * d, kve[d + c..].as_ptr(), 2 * d)
+                        }
+                        (None, false) => (qe[d + c..].as_ptr(), wq, qe[2 * d + c..].as_ptr(), wq),
+                    };
+                    let hd = Head { q: qe[c..].as_ptr(), q_rs: wq, k, k_rs, v, v_rs, lq: l, nk, dh, scale };
+                    // Safety: `lanes_for` chose the width for this CPU and dh, 1 <= nk <= 64, the
+                    // head's rows lie inside q, k and v (nk <= lk rows of each), and `out` holds
+                    // this entry's l rows of d values.
+                    unsafe { head(lanes, &hd, &mut scratch, out[c..].as_mut_ptr(), d, &mut lse) };
+                }
+            }
+            crate::cpu::pool::give(q);
+            crate::cpu::pool::give(kv);
+            e0 = e1;
+        }
+    });
+    y
+}
