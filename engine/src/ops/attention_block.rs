@@ -10,7 +10,7 @@
 use super::attention::AttentionInputs;
 use super::matmul::{Matmul, Norm};
 #[cfg(target_arch = "x86_64")]
-use super::matmul::{norm_product_rows, RowNorm};
+use super::matmul::{norm_product_rows, NormData};
 use crate::{Device, Ids, Tensor};
 
 /// Where an attention sub-layer's keys and values come from.
@@ -27,6 +27,7 @@ pub enum KeysFrom<'a> {
 
 /// Batch entries one core multiplies and attends over together (two of 61 rows: q/k/v of
 /// 183 KiB).
+#[cfg(target_arch = "x86_64")]
 const ENTRIES: usize = 2;
 
 impl Device {
@@ -40,6 +41,8 @@ impl Device {
         let (entries, l, d) = (x.shape()[0], x.shape()[1], x.shape()[2]);
         let want = if matches!(keys, KeysFrom::Fused) { 3 * d } else { d };
         assert_eq!(w.dim(1), want, "norm_matmul_attention: w {:?} for x {:?} (q{} side by side)", w.shape(), x.shape(), if want > d { ", k and v" } else { "" });
+        // (Only the CPU path reads the key count; every target checks the shapes.)
+        #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
         let lk = match keys {
             KeysFrom::Given { k, v } => {
                 assert!(k.rank() == 3 && k.shape() == v.shape() && k.shape()[0] == entries && k.shape()[2] == d, "norm_matmul_attention: keys {:?} and values {:?} for x {:?}", k.shape(), v.shape(), x.shape());
@@ -79,28 +82,6 @@ impl Device {
                 self.attention_with_lse(&AttentionInputs::plain(&q, k, v), valid, heads).0
             }
         }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-type Read<'t> = std::sync::RwLockReadGuard<'t, Vec<f32>>;
-
-/// [`Norm`]'s tensors on the CPU (held while a [`RowNorm`] borrows them).
-#[cfg(target_arch = "x86_64")]
-struct NormData<'t> {
-    affine: Option<(Read<'t>, Read<'t>)>,
-    style: Option<(Read<'t>, Read<'t>)>,
-    eps: f32,
-}
-
-#[cfg(target_arch = "x86_64")]
-impl<'t> NormData<'t> {
-    fn of(n: &Norm<'t>) -> NormData<'t> {
-        NormData { affine: n.affine.map(|(g, b)| (g.cpu(), b.cpu())), style: n.style.map(|(a, b)| (a.cpu(), b.cpu())), eps: n.eps }
-    }
-
-    fn rows(&self, seq_rows: usize) -> RowNorm<'_> {
-        RowNorm { affine: self.affine.as_ref().map(|(g, b)| (&g[..], &b[..])), eps: self.eps, style: self.style.as_ref().map(|(a, b)| (&a[..], &b[..])), seq_rows }
     }
 }
 

@@ -121,10 +121,30 @@ pub struct Norm<'a> {
 
 /// [`Norm`] on the CPU: slices, and the rows per sequence that pick each row's style.
 pub(super) struct RowNorm<'a> {
-    pub affine: Option<(&'a [f32], &'a [f32])>,
-    pub eps: f32,
-    pub style: Option<(&'a [f32], &'a [f32])>,
-    pub seq_rows: usize,
+    affine: Option<(&'a [f32], &'a [f32])>,
+    eps: f32,
+    style: Option<(&'a [f32], &'a [f32])>,
+    seq_rows: usize,
+}
+
+type Read<'t> = std::sync::RwLockReadGuard<'t, Vec<f32>>;
+
+/// [`Norm`]'s tensors on the CPU (held while a [`RowNorm`] borrows them).
+pub(super) struct NormData<'t> {
+    affine: Option<(Read<'t>, Read<'t>)>,
+    style: Option<(Read<'t>, Read<'t>)>,
+    eps: f32,
+}
+
+impl<'t> NormData<'t> {
+    pub(super) fn of(n: &Norm<'t>) -> NormData<'t> {
+        NormData { affine: n.affine.map(|(g, b)| (g.cpu(), b.cpu())), style: n.style.map(|(a, b)| (a.cpu(), b.cpu())), eps: n.eps }
+    }
+
+    /// The norm over rows of sequences `seq_rows` long (each sequence its own style).
+    pub(super) fn rows(&self, seq_rows: usize) -> RowNorm<'_> {
+        RowNorm { affine: self.affine.as_ref().map(|(g, b)| (&g[..], &b[..])), eps: self.eps, style: self.style.as_ref().map(|(a, b)| (&a[..], &b[..])), seq_rows }
+    }
 }
 
 /// Shapes and element strides of one product.
@@ -221,14 +241,8 @@ impl Device {
         }
         let c = self.empty(&shape);
         let (bias, residual) = (opt.bias.map(|t| t.cpu()), opt.residual.map(|t| t.cpu()));
-        let affine = norm.affine.map(|(g, b)| (g.cpu(), b.cpu()));
-        let style = norm.style.map(|(a, b)| (a.cpu(), b.cpu()));
-        let row_norm = RowNorm {
-            affine: affine.as_ref().map(|(g, b)| (&g[..], &b[..])),
-            eps: norm.eps,
-            style: style.as_ref().map(|(a, b)| (&a[..], &b[..])),
-            seq_rows: seq_rows.max(1),
-        };
+        let norm_data = NormData::of(&norm);
+        let row_norm = norm_data.rows(seq_rows.max(1));
         matmul_cpu(cpu, &g, &x.cpu(), &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), false, Some(&row_norm), &mut c.cpu_mut());
         c
     }
