@@ -240,14 +240,24 @@ pub(crate) fn par_units2(a: &mut [f32], unit_a: usize, b: &mut [f32], unit_b: us
 
 /// Recycled CPU tensor storage: a step frees and allocates the same sizes again, and taking a
 /// freed vector skips the allocator's zeroing and the page faults of fresh memory.
+///
+/// Each thread first takes from the last few vectors it gave back itself: through one shared
+/// list alone, the scratch a core had just written went, last in first out, to the other core
+/// in the next op, whose writes then pulled each of its lines across (sampling one
+/// interaction, the per-thread lists took 0.965-0.985 of the time, `--ab`; README "Speed on a
+/// CPU").
 pub(crate) mod pool {
+    use std::cell::RefCell;
     use std::collections::HashMap;
     use std::sync::Mutex;
 
     /// Vectors below this many values go back to the allocator (cheap to get anew).
     const MIN_LEN: usize = 4096;
-    /// At most this many bytes are kept for reuse.
+    /// At most this many bytes are kept for reuse in the shared list.
     const MAX_BYTES: usize = 2 << 30;
+    /// Vectors each thread keeps for itself (the most recently given; older ones go to the
+    /// shared list): a sub-layer's scratch takes at most three sizes.
+    const OWN: usize = 8;
 
     struct Pool {
         free: HashMap<usize, Vec<Vec<f32>>>,
@@ -256,16 +266,30 @@ pub(crate) mod pool {
 
     static POOL: Mutex<Option<Pool>> = Mutex::new(None);
 
+    thread_local! {
+        static OWN_FREE: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
+    }
+
     /// A vector of `n` values with unspecified (stale) contents.
     pub(crate) fn take(n: usize) -> Vec<f32> {
-        if n >= MIN_LEN {
-            let mut guard = POOL.lock().unwrap();
-            if let Some(p) = guard.as_mut() {
-                if let Some(v) = p.free.get_mut(&n).and_then(|l| l.pop()) {
-                    p.bytes -= 4 * n;
-                    return v;
-                }
-            }
+        if n < MIN_LEN {
+            return vec![0.0; n];
+        }
+        // (`try_with`: a tensor may be dropped while this thread's locals are being destroyed.)
+        let own = OWN_FREE.try_with(|own| {
+            let mut own = own.borrow_mut();
+            own.iter().rposition(|v| v.len() == n).map(|i| own.remove(i))
+        });
+        if let Ok(Some(v)) = own {
+            return v;
+        }
+        let mut guard = POOL.lock().unwrap();
+        if let Some(v) = guard.as_mut().and_then(|p| {
+            let v = p.free.get_mut(&n).and_then(|l| l.pop())?;
+            p.bytes -= 4 * n;
+            Some(v)
+        }) {
+            return v;
         }
         vec![0.0; n]
     }
@@ -276,6 +300,16 @@ pub(crate) mod pool {
         if n < MIN_LEN || v.capacity() != n {
             return;
         }
+        let mut v = Some(v);
+        let _ = OWN_FREE.try_with(|own| {
+            let mut own = own.borrow_mut();
+            own.push(v.take().unwrap());
+            if own.len() > OWN {
+                v = Some(own.remove(0));
+            }
+        });
+        let Some(v) = v else { return };
+        let n = v.len();
         let mut guard = POOL.lock().unwrap();
         let p = guard.get_or_insert_with(|| Pool { free: HashMap::new(), bytes: 0 });
         if p.bytes + 4 * n <= MAX_BYTES {
@@ -306,5 +340,26 @@ mod tests {
         });
         assert_eq!(c, [0., 0., 1., 1., 2., 2., 3.]);
         assert!(b.iter().enumerate().all(|(j, &v)| v == (j / 20_000) as f32), "for_chunks3 left values unwritten");
+    }
+
+    #[test]
+    fn a_vector_given_back_returns_to_the_thread_that_gave_it() {
+        // A size no other test uses.
+        let n = 4096 + 77;
+        let mine = pool::take(n);
+        let at = mine.as_ptr() as usize;
+        pool::give(mine);
+        // Another thread gives one of the same size later and takes it back (kept alive, so
+        // that the allocator cannot hand out its address again).
+        let (first, theirs) = std::thread::spawn(move || {
+            let v = pool::take(n);
+            let first = v.as_ptr() as usize;
+            pool::give(v);
+            (first, pool::take(n))
+        })
+        .join()
+        .unwrap();
+        assert_eq!(theirs.as_ptr() as usize, first, "the other thread did not get its own vector back");
+        assert_eq!(pool::take(n).as_ptr() as usize, at, "this thread did not get its own vector back");
     }
 }
