@@ -1,18 +1,19 @@
 //! Attention's forward for one head of one batch entry with up to 64 keys, on AVX2 + FMA (8
 //! lanes) or AVX-512 (16 lanes), over a [lq, keys] block of scores that stays in L1: the scores
 //! of R queries × up to 4 vectors of keys at a time in registers (the keys transposed once per
-//! head by gathers), their softmax with a vector exp and ln, then the weighted sums of RW
-//! queries × up to 4 vectors of value columns (the values put side by side once per head: rows
-//! 3D apart fall into few L1 sets and evict each other). Where a row's keys fit one tile (always
-//! on AVX-512, up to 32 keys on AVX2) the softmax runs on the tile in registers; else in a pass
-//! of its own, 4 rows at a time. One body serves both widths through [`Simd`]; the tiles fit
-//! each one's registers (16 on AVX2: R = RW = 2; 32 on AVX-512: R = 4, RW = 8; 6 query rows of
-//! scores spilled and ran slower), with twice R rows where the keys fit 2 vectors (the text's
-//! 20: each tile's softmax is a chain of dependent steps, and half as many tiles of twice the
-//! rows overlap more of them). At the sampler's sizes (61 queries, 61 or 20 keys, dh 32) the
-//! AVX-512 copy takes about 4.5-5.5 us per head of 61 keys on the AMD EPYC, against 8 before
-//! the gathers and the softmax in registers, and 2.2-2.5 us per head of 20 keys, against
-//! 2.8-3.2 in 4-row tiles (see README "Sampling").
+//! head, lanes × lanes at a time by shuffles), their softmax with a vector exp and ln, then the
+//! weighted sums of RW queries × up to 4 vectors of value columns (the values put side by side
+//! once per head: rows 3D apart fall into few L1 sets and evict each other). Where a row's keys
+//! fit one tile (always on AVX-512, up to 32 keys on AVX2) the softmax runs on the tile in
+//! registers; else in a pass of its own, 4 rows at a time. One body serves both widths through
+//! [`Simd`]; the tiles fit each one's registers (16 on AVX2: R = RW = 2; 32 on AVX-512: R = 4,
+//! RW = 8; 6 query rows of scores spilled and ran slower), with twice R rows where the keys fit
+//! 2 vectors (the text's 20: each tile's softmax is a chain of dependent steps, and half as
+//! many tiles of twice the rows overlap more of them). At the sampler's sizes (61 queries, 61
+//! or 20 keys, dh 32) the AVX-512 copy takes about 4.5-4.6 us per head of 61 keys on the AMD
+//! EPYC (5.1 with a gather per column of keys, 8 before the gathers and the softmax in
+//! registers), and 2.3 us per head of 20 keys (2.6 with the gathers, 2.8-3.2 in 4-row tiles;
+//! see README "Sampling").
 
 use super::simd::{Avx2, Avx512, Simd, ROUND};
 
@@ -94,14 +95,14 @@ unsafe fn head_with<S: Simd, const R: usize, const R2: usize, const RW: usize>(h
     // (Every value is written below: no clearing.)
     s.kt.resize(h.dh * stride, 0.0);
     let kt = s.kt.as_mut_ptr();
-    // The keys transposed a vector of them at a time, each column a gather (the padding keys
-    // repeat the last one; their scores are masked): scalar stores a row apart took as long as
-    // the scores themselves.
+    // The keys transposed a block of lanes × lanes at a time (the padding keys repeat the last
+    // one; their scores are masked): scalar stores a row apart took as long as the scores
+    // themselves, and a gather per column a sixth of the head.
     for b in 0..blocks {
-        // Safety: the gathered rows are keys below nk, c < dh, and b·l + lanes <= stride.
-        let rows = unsafe { S::row_offsets(b * l, h.nk - 1, h.k_rs) };
-        for c in 0..h.dh {
-            unsafe { S::store(kt.add(c * stride + b * l), S::gather(h.k.add(c), rows)) };
+        for c in (0..h.dh).step_by(l) {
+            // Safety: the block's rows are keys below nk (the rest repeat key nk - 1), its
+            // columns c..c + lanes <= dh, and its rows of kt end at b·l + lanes <= stride.
+            unsafe { S::transpose(h.k.add(b * l * h.k_rs + c), h.k_rs, h.nk - b * l, kt.add(c * stride + b * l), stride) };
         }
     }
     s.v.resize(h.nk * h.dh, 0.0);

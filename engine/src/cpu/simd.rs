@@ -11,8 +11,6 @@ pub(crate) const ROUND: f32 = 12_582_912.0;
 /// features (e.g. `head_avx2`, `head_avx512`); called elsewhere they would not be.
 pub(crate) trait Simd {
     type V: Copy;
-    /// A vector of i32 offsets.
-    type I: Copy;
     const LANES: usize;
     unsafe fn zero() -> Self::V;
     unsafe fn set1(x: f32) -> Self::V;
@@ -25,10 +23,10 @@ pub(crate) trait Simd {
     unsafe fn sub(a: Self::V, b: Self::V) -> Self::V;
     unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
     unsafe fn min(a: Self::V, b: Self::V) -> Self::V;
-    /// Offsets min(j0 + i, last) · stride for the lanes i.
-    unsafe fn row_offsets(j0: usize, last: usize, stride: usize) -> Self::I;
-    /// Lane i = p[offsets_i].
-    unsafe fn gather(p: *const f32, offsets: Self::I) -> Self::V;
+    /// The LANES × LANES block of rows from `p` (`rs` values apart; rows `valid` and on repeat
+    /// the last valid one) transposed: the vector stored at `out + c·out_rs` holds column c of
+    /// the rows. By shuffles in registers: a gather per column took a sixth of a head's time.
+    unsafe fn transpose(p: *const f32, rs: usize, valid: usize, out: *mut f32, out_rs: usize);
     /// The first n lanes of x, the rest `fill`.
     unsafe fn first(x: Self::V, n: usize, fill: f32) -> Self::V;
     unsafe fn max_lanes(x: Self::V) -> f32;
@@ -43,19 +41,31 @@ pub(crate) struct Avx2;
 
 impl Simd for Avx2 {
     type V = __m256;
-    type I = __m256i;
     const LANES: usize = 8;
     #[inline(always)]
-    unsafe fn row_offsets(j0: usize, last: usize, stride: usize) -> __m256i {
-        let mut at = [0i32; 8];
-        for (i, a) in at.iter_mut().enumerate() {
-            *a = ((j0 + i).min(last) * stride) as i32;
+    unsafe fn transpose(p: *const f32, rs: usize, valid: usize, out: *mut f32, out_rs: usize) {
+        unsafe {
+            let r: [__m256; 8] = std::array::from_fn(|i| _mm256_loadu_ps(p.add(i.min(valid - 1) * rs)));
+            // Pairs of rows interleaved, then pairs of pairs: lane half L of u[4k + m] holds
+            // column 4L + m of rows 4k..4k + 3.
+            let mut t = [_mm256_setzero_ps(); 8];
+            for k in 0..4 {
+                t[2 * k] = _mm256_unpacklo_ps(r[2 * k], r[2 * k + 1]);
+                t[2 * k + 1] = _mm256_unpackhi_ps(r[2 * k], r[2 * k + 1]);
+            }
+            let mut u = [_mm256_setzero_ps(); 8];
+            for k in 0..2 {
+                let (a, b, c, d) = (_mm256_castps_pd(t[4 * k]), _mm256_castps_pd(t[4 * k + 1]), _mm256_castps_pd(t[4 * k + 2]), _mm256_castps_pd(t[4 * k + 3]));
+                u[4 * k] = _mm256_castpd_ps(_mm256_unpacklo_pd(a, c));
+                u[4 * k + 1] = _mm256_castpd_ps(_mm256_unpackhi_pd(a, c));
+                u[4 * k + 2] = _mm256_castpd_ps(_mm256_unpacklo_pd(b, d));
+                u[4 * k + 3] = _mm256_castpd_ps(_mm256_unpackhi_pd(b, d));
+            }
+            for m in 0..4 {
+                _mm256_storeu_ps(out.add(m * out_rs), _mm256_permute2f128_ps::<0x20>(u[m], u[4 + m]));
+                _mm256_storeu_ps(out.add((4 + m) * out_rs), _mm256_permute2f128_ps::<0x31>(u[m], u[4 + m]));
+            }
         }
-        unsafe { _mm256_loadu_si256(at.as_ptr() as *const __m256i) }
-    }
-    #[inline(always)]
-    unsafe fn gather(p: *const f32, offsets: __m256i) -> __m256 {
-        unsafe { _mm256_i32gather_ps::<4>(p, offsets) }
     }
     #[inline(always)]
     unsafe fn zero() -> __m256 {
@@ -145,19 +155,37 @@ pub(crate) struct Avx512;
 
 impl Simd for Avx512 {
     type V = __m512;
-    type I = __m512i;
     const LANES: usize = 16;
     #[inline(always)]
-    unsafe fn row_offsets(j0: usize, last: usize, stride: usize) -> __m512i {
-        let mut at = [0i32; 16];
-        for (i, a) in at.iter_mut().enumerate() {
-            *a = ((j0 + i).min(last) * stride) as i32;
+    unsafe fn transpose(p: *const f32, rs: usize, valid: usize, out: *mut f32, out_rs: usize) {
+        unsafe {
+            let r: [__m512; 16] = std::array::from_fn(|i| _mm512_loadu_ps(p.add(i.min(valid - 1) * rs)));
+            // Pairs of rows interleaved, then pairs of pairs: 128-bit lane L of u[4k + m] holds
+            // column 4L + m of rows 4k..4k + 3; then the 4 × 4 blocks of lanes transposed.
+            let mut t = [_mm512_setzero_ps(); 16];
+            for k in 0..8 {
+                t[2 * k] = _mm512_unpacklo_ps(r[2 * k], r[2 * k + 1]);
+                t[2 * k + 1] = _mm512_unpackhi_ps(r[2 * k], r[2 * k + 1]);
+            }
+            let mut u = [_mm512_setzero_ps(); 16];
+            for k in 0..4 {
+                let (a, b, c, d) = (_mm512_castps_pd(t[4 * k]), _mm512_castps_pd(t[4 * k + 1]), _mm512_castps_pd(t[4 * k + 2]), _mm512_castps_pd(t[4 * k + 3]));
+                u[4 * k] = _mm512_castpd_ps(_mm512_unpacklo_pd(a, c));
+                u[4 * k + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(a, c));
+                u[4 * k + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(b, d));
+                u[4 * k + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(b, d));
+            }
+            for m in 0..4 {
+                let x0 = _mm512_shuffle_f32x4::<0x44>(u[m], u[4 + m]);
+                let x1 = _mm512_shuffle_f32x4::<0xEE>(u[m], u[4 + m]);
+                let y0 = _mm512_shuffle_f32x4::<0x44>(u[8 + m], u[12 + m]);
+                let y1 = _mm512_shuffle_f32x4::<0xEE>(u[8 + m], u[12 + m]);
+                _mm512_storeu_ps(out.add(m * out_rs), _mm512_shuffle_f32x4::<0x88>(x0, y0));
+                _mm512_storeu_ps(out.add((4 + m) * out_rs), _mm512_shuffle_f32x4::<0xDD>(x0, y0));
+                _mm512_storeu_ps(out.add((8 + m) * out_rs), _mm512_shuffle_f32x4::<0x88>(x1, y1));
+                _mm512_storeu_ps(out.add((12 + m) * out_rs), _mm512_shuffle_f32x4::<0xDD>(x1, y1));
+            }
         }
-        unsafe { _mm512_loadu_si512(at.as_ptr() as *const _) }
-    }
-    #[inline(always)]
-    unsafe fn gather(p: *const f32, offsets: __m512i) -> __m512 {
-        unsafe { _mm512_i32gather_ps::<4>(offsets, p) }
     }
     #[inline(always)]
     unsafe fn zero() -> __m512 {
