@@ -2,10 +2,13 @@
 //! n a multiple of the vector width), on AVX2 + FMA or AVX-512, in place of gemm's. Tiles of 6
 //! rows × up to 4 vectors of columns (24 accumulators of AVX-512's 32 registers; AVX2 takes 2
 //! vectors, 12 of 16), over k with one vector load of each of B's columns and one broadcast of
-//! each row's A value per step. B is read where it lies, a panel of columns at a time for all
-//! row tiles (k · 4 vectors: 32 KiB at k = 128, in L1 and L2): gemm's copy of B into its own
-//! layout costs each call as much again at these sizes. One body serves both widths through
-//! [`Simd`].
+//! each row's A value per step, a panel of B's columns at a time for all row tiles. Each panel
+//! (k × up to 4 vectors) is first copied side by side into a scratch of the thread's: read
+//! where it lies, its rows n values apart fell into few of L1's sets (2 KiB apart: 2 of the 64)
+//! and came from L2 again for every tile. That copy is one pass over B, where gemm's copy of all
+//! of B into its own layout cost each call as much again at these sizes; on the AVX2 AMD EPYC
+//! it took the reference product [1952, 128]×[128, 512] from 87 to 165 GFLOP/s on two cores
+//! (README "Sampling"). One body serves both widths through [`Simd`].
 
 use super::simd::{Avx2, Avx512, Simd};
 
@@ -112,10 +115,32 @@ unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, bias: *c
     // The fields as locals: read through the reference, they kept the kernel from its registers.
     let Product { a, a_rs, b, b_rs, c, c_rs, m, n, k, .. } = *p;
     let l = S::LANES;
+    // Where more than one tile reads a panel of B, it is copied side by side first, 64-byte
+    // aligned, into this thread's scratch (see the module comment).
+    let pack = m > ROWS;
+    let mut panel = if pack { PANEL.with_borrow_mut(std::mem::take) } else { Vec::new() };
+    let packed = if pack {
+        panel.resize(k * W * l + 16, 0.0);
+        let p = panel.as_mut_ptr();
+        Some(p.wrapping_add(p.align_offset(64)))
+    } else {
+        None
+    };
     let mut j0 = 0;
     while j0 < n {
         let vecs = ((n - j0) / l).min(W);
-        let (b, c, bias, residual) = (b.wrapping_add(j0), c.wrapping_add(j0), bias.wrapping_add(j0), residual.wrapping_add(j0));
+        let (b, b_rs) = match packed {
+            Some(dst) => {
+                // Safety: B's rows hold columns j0..j0 + vecs·l, and the scratch k rows of them
+                // from its aligned start (16 values to spare).
+                for p in 0..k {
+                    unsafe { std::ptr::copy_nonoverlapping(b.add(p * b_rs + j0), dst.add(p * vecs * l), vecs * l) };
+                }
+                (dst as *const f32, vecs * l)
+            }
+            None => (b.wrapping_add(j0), b_rs),
+        };
+        let (c, bias, residual) = (c.wrapping_add(j0), bias.wrapping_add(j0), residual.wrapping_add(j0));
         let mut i = 0;
         while i < m {
             let full = m - i >= ROWS;
@@ -138,6 +163,14 @@ unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, bias: *c
         }
         j0 += vecs * l;
     }
+    if pack {
+        PANEL.set(panel);
+    }
+}
+
+thread_local! {
+    /// The copy of the panel of B this thread's tiles read.
+    static PANEL: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// One tile's pointers (the bias and residual null where its start does not read them).
