@@ -133,8 +133,11 @@ unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, bias: *c
             Some(dst) => {
                 // Safety: B's rows hold columns j0..j0 + vecs·l, and the scratch k rows of them
                 // from its aligned start (16 values to spare).
+                // (By vectors: a call of memcpy per row of 64 bytes took 10-15% of the step's perf samples.)
                 for p in 0..k {
-                    unsafe { std::ptr::copy_nonoverlapping(b.add(p * b_rs + j0), dst.add(p * vecs * l), vecs * l) };
+                    for v in 0..vecs {
+                        unsafe { S::store(dst.add((p * vecs + v) * l), S::load(b.add(p * b_rs + j0 + v * l))) };
+                    }
                 }
                 (dst as *const f32, vecs * l)
             }
