@@ -6,14 +6,17 @@
 //! once per head: rows 3D apart fall into few L1 sets and evict each other). Where a row's keys
 //! fit one tile (always on AVX-512, up to 32 keys on AVX2) the softmax runs on the tile in
 //! registers; else in a pass of its own, 4 rows at a time. One body serves both widths through
-//! [`Simd`]; the tiles fit each one's registers (16 on AVX2: R = RW = 2; 32 on AVX-512: R = 4,
-//! RW = 8; 6 query rows of scores spilled and ran slower), with twice R rows where the keys fit
-//! 2 vectors (the text's 20: each tile's softmax is a chain of dependent steps, and half as
-//! many tiles of twice the rows overlap more of them). At the sampler's sizes (61 queries, 61
-//! or 20 keys, dh 32) the AVX-512 copy takes about 4.5-4.6 us per head of 61 keys on the AMD
-//! EPYC (5.1 with a gather per column of keys, 8 before the gathers and the softmax in
-//! registers), and 2.3 us per head of 20 keys (2.6 with the gathers, 2.8-3.2 in 4-row tiles;
-//! see README "Sampling").
+//! [`Simd`]; the score tiles fill each one's registers with as many query rows as fit beside
+//! the keys' vectors (16 on AVX2: 2 rows × 4 vectors of keys, 3 × 3, 6 × 2, 8 × 1; 32 on
+//! AVX-512: 4 × 4 or 3, 8 × 2 or 1; RW = 2 and 8 rows of weighted sums; 6 rows × 4 vectors
+//! spilled and ran slower on AVX-512, 4 × 3 on AVX2): each tile's softmax is a chain of
+//! dependent steps, and fewer tiles of more rows overlap more of them. At the sampler's sizes
+//! (61 queries, 61 or 20 keys, dh 32) the AVX-512 copy takes about 4.5-4.6 us per head of 61
+//! keys on the AMD EPYC (5.1 with a gather per column of keys, 8 before the gathers and the
+//! softmax in registers), and 2.3 us per head of 20 keys (2.6 with the gathers, 2.8-3.2 in
+//! 4-row tiles); on the AVX2 EPYC, 3 × 3 rows in place of 2 × 3 took a head of 20 keys from
+//! about 5.0 to 4.3 us, and 8 × 1 in place of 4 × 1 one of 8 keys from 2.2 to 1.8 (see README
+//! "Sampling").
 
 use super::simd::{Avx2, Avx512, Simd, ROUND};
 
@@ -76,18 +79,19 @@ pub(crate) unsafe fn head(lanes: usize, h: &Head, s: &mut Scratch, out: *mut f32
 
 #[target_feature(enable = "avx2,fma")]
 unsafe fn head_avx2(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
-    unsafe { head_with::<Avx2, 2, 4, 2>(h, s, out, o_rs, lse) }
+    unsafe { head_with::<Avx2, 8, 6, 3, 2, 2>(h, s, out, o_rs, lse) }
 }
 
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn head_avx512(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
-    unsafe { head_with::<Avx512, 4, 8, 8>(h, s, out, o_rs, lse) }
+    unsafe { head_with::<Avx512, 8, 8, 4, 4, 8>(h, s, out, o_rs, lse) }
 }
 
-/// The kernel over vectors of `S`, R query rows per register tile (R2 where the keys fit two
-/// vectors), RW per tile of weighted sums.
+/// The kernel over vectors of `S`, R query rows per register tile of 4 vectors of keys (and of
+/// the score tiles where the keys need more), R1 to R3 where they fit 1 to 3 vectors, RW per
+/// tile of weighted sums.
 #[inline(always)]
-unsafe fn head_with<S: Simd, const R: usize, const R2: usize, const RW: usize>(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
+unsafe fn head_with<S: Simd, const R1: usize, const R2: usize, const R3: usize, const R: usize, const RW: usize>(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
     let l = S::LANES;
     let blocks = h.nk.div_ceil(l);
     let stride = l * blocks;
@@ -128,9 +132,9 @@ unsafe fn head_with<S: Simd, const R: usize, const R2: usize, const RW: usize>(h
         while i0 < h.lq {
             // (A function pointer here would not be compiled for the caller's features.)
             i0 += match blocks {
-                1 => unsafe { score_softmax_rows::<S, R2, 1>(h, kt, p, i0, &mut s.max, &mut s.sum) },
+                1 => unsafe { score_softmax_rows::<S, R1, 1>(h, kt, p, i0, &mut s.max, &mut s.sum) },
                 2 => unsafe { score_softmax_rows::<S, R2, 2>(h, kt, p, i0, &mut s.max, &mut s.sum) },
-                3 => unsafe { score_softmax_rows::<S, R, 3>(h, kt, p, i0, &mut s.max, &mut s.sum) },
+                3 => unsafe { score_softmax_rows::<S, R3, 3>(h, kt, p, i0, &mut s.max, &mut s.sum) },
                 _ => unsafe { score_softmax_rows::<S, R, 4>(h, kt, p, i0, &mut s.max, &mut s.sum) },
             };
         }
@@ -433,7 +437,7 @@ mod tests {
         let widths = crate::cpu::simd::testing::widths();
         let mut rand = crate::cpu::simd::testing::rand(1);
         for &lanes in &widths {
-            for (lq, nk, dh) in [(61usize, 61usize, 32usize), (61, 20, 32), (7, 1, 16), (5, 17, 48), (3, 64, 64), (1, 33, 32), (62, 64, 16)] {
+            for (lq, nk, dh) in [(61usize, 61usize, 32usize), (61, 20, 32), (61, 12, 32), (61, 8, 32), (7, 1, 16), (5, 17, 48), (3, 64, 64), (1, 33, 32), (62, 64, 16)] {
                 if !dh.is_multiple_of(lanes) {
                     continue;
                 }
