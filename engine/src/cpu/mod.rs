@@ -73,6 +73,40 @@ pub(crate) fn parallel(parts: usize, f: impl Fn(usize) + Sync) {
     team::team().run(parts, &f);
 }
 
+/// Runs the units of `parts` parts on all cores: part p has `count(p)` units; its thread first
+/// runs `start(p)` (e.g. normalising the rows its units read), then its units `unit(p, u)` from
+/// the front, then takes the last units of parts still running from their back (see
+/// [`team::Units`]); `finish(p)` runs once after all of part p's units, on whichever thread
+/// ran its last. Each unit runs once, so the values do not depend on who ran it. (Only the
+/// x86-64 kernels use it.)
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+pub(crate) fn parallel_units(parts: usize, count: impl Fn(usize) -> usize + Sync, start: impl Fn(usize) + Sync, unit: impl Fn(usize, usize) + Sync, finish: impl Fn(usize) + Sync) {
+    let units = team::Units::new(parts);
+    let run = |p: usize, u: usize| {
+        unit(p, u);
+        if units.finish(p, count(p)) {
+            finish(p);
+        }
+    };
+    parallel(parts, |t| {
+        start(t);
+        let n = count(t);
+        if n == 0 {
+            finish(t);
+            return;
+        }
+        units.open(t, n);
+        while let Some(u) = units.take_front(t) {
+            run(t, u);
+        }
+        for p in (1..parts).map(|i| (t + i) % parts) {
+            while let Some(u) = units.take_back(p) {
+                run(p, u);
+            }
+        }
+    });
+}
+
 /// Runs `f(i, chunk_i)` over `out` cut into chunks of `chunk` values, in parallel.
 pub(crate) fn for_chunks(out: &mut [f32], chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
     let c = Chunks::new(out, chunk);
@@ -323,6 +357,52 @@ pub(crate) mod pool {
 mod tests {
     use super::*;
 
+    /// Every unit runs once and each part's `finish` once, after all of its units; a thread done
+    /// with its own part takes the slow part's last units (on two cores or more: on one, parts
+    /// run in turn and there is nothing to take).
+    #[test]
+    fn parallel_units_runs_each_unit_once_and_the_free_thread_takes_the_slow_parts_units() {
+        use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+        use std::sync::Mutex;
+        let counts = [1, 24, 0];
+        let runs: Vec<Vec<AtomicUsize>> = counts.iter().map(|&n| (0..n).map(|_| AtomicUsize::new(0)).collect()).collect();
+        let ran_on: Vec<Mutex<Vec<std::thread::ThreadId>>> = counts.iter().map(|_| Mutex::new(Vec::new())).collect();
+        let finished: Vec<AtomicUsize> = counts.iter().map(|_| AtomicUsize::new(0)).collect();
+        let started = AtomicBool::new(false);
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        parallel_units(
+            counts.len(),
+            |p| counts[p],
+            |_| {},
+            |p, u| {
+                runs[p][u].fetch_add(1, Ordering::SeqCst);
+                ran_on[p].lock().unwrap().push(std::thread::current().id());
+                if p == 1 {
+                    // Part 1 is slow: 2 ms a unit.
+                    started.store(true, Ordering::SeqCst);
+                    std::thread::sleep(std::time::Duration::from_millis(2));
+                } else if cores() >= 2 {
+                    // Part 0's thread waits until part 1 runs on another, then takes its units.
+                    while !started.load(Ordering::SeqCst) && std::time::Instant::now() < deadline {
+                        std::thread::yield_now();
+                    }
+                }
+            },
+            |p| {
+                assert!(runs[p].iter().all(|r| r.load(Ordering::SeqCst) == 1), "part {p} finished before all of its units ran");
+                finished[p].fetch_add(1, Ordering::SeqCst);
+            },
+        );
+        for (p, r) in runs.iter().enumerate() {
+            assert!(r.iter().all(|r| r.load(Ordering::SeqCst) == 1), "part {p}: a unit ran other than once");
+            assert_eq!(finished[p].load(Ordering::SeqCst), 1, "part {p} finished other than once");
+        }
+        if cores() >= 2 {
+            let threads: std::collections::HashSet<_> = ran_on[1].lock().unwrap().iter().copied().collect();
+            assert!(threads.len() >= 2, "the slow part's units all ran on its own thread");
+        }
+    }
+
     #[test]
     fn for_chunks2_and_3_write_every_output_when_the_first_is_empty() {
         // Stale contents (as from the pool) must all be overwritten.
@@ -360,6 +440,7 @@ mod tests {
         .join()
         .unwrap();
         assert_eq!(theirs.as_ptr() as usize, first, "the other thread did not get its own vector back");
-        assert_eq!(pool::take(n).as_ptr() as usize, at, "this thread did not get its own vector back");
+        let back = pool::take(n);
+        assert_eq!(back.as_ptr() as usize, at, "this thread did not get its own vector back");
     }
 }

@@ -70,50 +70,67 @@ pub(crate) fn lanes_for(n: usize, k: usize) -> Option<usize> {
 /// Safety: `lanes` must come from [`lanes_for`] for this n and k, and the views must lie inside
 /// their buffers.
 pub(crate) unsafe fn product(lanes: usize, p: &Product) {
+    // Safety: the caller's contract.
+    unsafe { product_panels(lanes, p, 0..panel_count(lanes, p.n)) }
+}
+
+/// Panels of columns of a product of `n` columns by the kernel `lanes` wide (each panel is the
+/// columns one pass over the rows computes).
+pub(crate) fn panel_count(lanes: usize, n: usize) -> usize {
+    (n / lanes).div_ceil(if lanes == 16 { 4 } else { 2 })
+}
+
+/// [`product`] of the panels `panels` of C's columns only (panel i starts at column
+/// i · [`panel_count`]'s width), so that threads can share one product's panels.
+///
+/// Safety: as [`product`].
+pub(crate) unsafe fn product_panels(lanes: usize, p: &Product, panels: std::ops::Range<usize>) {
     debug_assert!(lanes == 8 || lanes == 16);
     // Safety: the features each copy was compiled for are present (the caller's contract).
     unsafe {
         if lanes == 16 {
-            product_avx512(p)
+            product_avx512(p, panels)
         } else {
-            product_avx2(p)
+            product_avx2(p, panels)
         }
     }
 }
 
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn product_avx512(p: &Product) {
-    unsafe { product_with::<Avx512, 4>(p) }
+unsafe fn product_avx512(p: &Product, panels: std::ops::Range<usize>) {
+    unsafe { product_with::<Avx512, 4>(p, panels) }
 }
 
 #[target_feature(enable = "avx2,fma")]
-unsafe fn product_avx2(p: &Product) {
-    unsafe { product_with::<Avx2, 2>(p) }
+unsafe fn product_avx2(p: &Product, panels: std::ops::Range<usize>) {
+    unsafe { product_with::<Avx2, 2>(p, panels) }
 }
 
 /// The product with its tiles' start chosen once.
 #[inline(always)]
-unsafe fn product_with<S: Simd, const W: usize>(p: &Product) {
+unsafe fn product_with<S: Simd, const W: usize>(p: &Product, which: std::ops::Range<usize>) {
+    let (j0, j1) = (which.start * W * S::LANES, (which.end * W * S::LANES).min(p.n));
     let (bias, residual) = match p.start {
         Start::BiasResidual(b, r) => (b, r),
         _ => (std::ptr::null(), std::ptr::null()),
     };
     unsafe {
         match p.start {
-            Start::Zero => panels::<S, W, ZERO>(p, bias, residual),
-            Start::C => panels::<S, W, FROM_C>(p, bias, residual),
-            Start::BiasResidual(_, r) if r.is_null() => panels::<S, W, BIAS>(p, bias, residual),
-            Start::BiasResidual(b, _) if b.is_null() => panels::<S, W, RESIDUAL>(p, bias, residual),
-            Start::BiasResidual(..) => panels::<S, W, BIAS_RESIDUAL>(p, bias, residual),
+            Start::Zero => panels::<S, W, ZERO>(p, j0, j1, bias, residual),
+            Start::C => panels::<S, W, FROM_C>(p, j0, j1, bias, residual),
+            Start::BiasResidual(_, r) if r.is_null() => panels::<S, W, BIAS>(p, j0, j1, bias, residual),
+            Start::BiasResidual(b, _) if b.is_null() => panels::<S, W, RESIDUAL>(p, j0, j1, bias, residual),
+            Start::BiasResidual(..) => panels::<S, W, BIAS_RESIDUAL>(p, j0, j1, bias, residual),
         }
     }
 }
 
-/// Panels of up to W vectors of columns; in each, tiles of [`ROWS`] rows, then single rows.
+/// Panels of up to W vectors of the columns j0..j1; in each, tiles of [`ROWS`] rows, then
+/// single rows.
 #[inline(always)]
-unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, bias: *const f32, residual: *const f32) {
+unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, j0: usize, j1: usize, bias: *const f32, residual: *const f32) {
     // The fields as locals: read through the reference, they kept the kernel from its registers.
-    let Product { a, a_rs, b, b_rs, c, c_rs, m, n, k, .. } = *p;
+    let Product { a, a_rs, b, b_rs, c, c_rs, m, k, .. } = *p;
     let l = S::LANES;
     // Where more than one tile reads a panel of B, it is copied side by side first, 64-byte
     // aligned, into this thread's scratch (see the module comment).
@@ -126,9 +143,9 @@ unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, bias: *c
     } else {
         None
     };
-    let mut j0 = 0;
-    while j0 < n {
-        let vecs = ((n - j0) / l).min(W);
+    let mut j0 = j0;
+    while j0 < j1 {
+        let vecs = ((j1 - j0) / l).min(W);
         let (b, b_rs) = match packed {
             Some(dst) => {
                 // Safety: B's rows hold columns j0..j0 + vecs·l, and the scratch k rows of them

@@ -292,6 +292,63 @@ impl Team {
     }
 }
 
+/// The units of work of a job's parts (panels of a product's columns, runs of batch entries):
+/// each part's own thread takes them from the front, and a thread done with its own part takes
+/// the last ones of the others from the back. On these shared machines one core at times ran
+/// 20-30% slower than the other for seconds, and with fixed halves the faster one then waited
+/// (a quarter of a sampling run's time in the worst run measured; README "Sampling").
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+pub(crate) struct Units {
+    /// Per part: the next unit from the front (high half) and the end of those left (low half);
+    /// (0, 0), nothing to take, until its owner opens it.
+    ranges: Vec<Padded<AtomicU64>>,
+    /// Per part: units finished.
+    finished: Vec<Padded<AtomicUsize>>,
+}
+
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+impl Units {
+    pub(crate) fn new(parts: usize) -> Units {
+        Units { ranges: (0..parts).map(|_| Padded(AtomicU64::new(0))).collect(), finished: (0..parts).map(|_| Padded(AtomicUsize::new(0))).collect() }
+    }
+
+    /// Makes part `part`'s `count` units takeable (after what they read is written: Release).
+    pub(crate) fn open(&self, part: usize, count: usize) {
+        self.ranges[part].store(count as u64, Ordering::Release);
+    }
+
+    fn take(&self, part: usize, front: bool) -> Option<usize> {
+        let mut r = self.ranges[part].load(Ordering::Acquire);
+        loop {
+            let (next, end) = (r >> 32, r & 0xffff_ffff);
+            if next >= end {
+                return None;
+            }
+            let (taken, after) = if front { (next, r + (1 << 32)) } else { (end - 1, r - 1) };
+            match self.ranges[part].compare_exchange_weak(r, after, Ordering::AcqRel, Ordering::Acquire) {
+                Ok(_) => return Some(taken as usize),
+                Err(now) => r = now,
+            }
+        }
+    }
+
+    /// The next unit of `part` from the front (its owner's).
+    pub(crate) fn take_front(&self, part: usize) -> Option<usize> {
+        self.take(part, true)
+    }
+
+    /// The last unit left of `part` (another thread's).
+    pub(crate) fn take_back(&self, part: usize) -> Option<usize> {
+        self.take(part, false)
+    }
+
+    /// Counts a unit of `part` (of `count`) finished; true for the last, whose thread then sees
+    /// every unit's writes (AcqRel).
+    pub(crate) fn finish(&self, part: usize, count: usize) -> bool {
+        self.finished[part].fetch_add(1, Ordering::AcqRel) + 1 == count
+    }
+}
+
 /// The process's team, one thread per available core.
 pub(crate) fn team() -> &'static Team {
     static TEAM: OnceLock<Team> = OnceLock::new();

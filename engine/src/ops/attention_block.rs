@@ -1,5 +1,6 @@
 //! One attention sub-layer's products and attention as one op: q (and k, v) = LN(x)·W + b,
-//! then attention. On the CPU each core takes its batch entries a few at a time, multiplies
+//! then attention. On the CPU each core takes its batch entries a few at a time (and, done with
+//! its own, the other core's last ones: `cpu::parallel_units`), multiplies
 //! their rows into a scratch that stays in L2 and attends over it at once: sampling 16
 //! interactions, the separate ops wrote each block's q/k/v (3 MB) out and read it back, and
 //! attention then read its rows from memory (a head of 61 keys took 7.4 us in the step
@@ -29,6 +30,12 @@ pub enum KeysFrom<'a> {
 /// 183 KiB).
 #[cfg(target_arch = "x86_64")]
 const ENTRIES: usize = 2;
+
+#[cfg(target_arch = "x86_64")]
+thread_local! {
+    /// The attention kernel's buffers, kept per thread across pieces.
+    static SCRATCH: std::cell::RefCell<crate::cpu::attention::Scratch> = std::cell::RefCell::new(Default::default());
+}
 
 impl Device {
     /// Attention of q = LN(x)·w + b (x [B, L, D] normalised by `norm`; w [D, D], or [D, 3D]
@@ -90,7 +97,7 @@ impl Device {
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: Option<&Tensor>, keys: KeysFrom, valid: &Ids, heads: usize, lk: usize) -> Tensor {
-    use crate::cpu::attention::{head, Head, Scratch};
+    use crate::cpu::attention::{head, Head};
     let (entries, l, d) = (x.shape()[0], x.shape()[1], x.shape()[2]);
     let (dh, wq, half) = (d / heads, w.dim(1), entries / 2);
     let scale = 1.0 / (dh as f32).sqrt();
@@ -108,17 +115,40 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
         _ => None,
     };
     let valid = valid.cpu();
+    // Each core's run of entries in pieces of [`ENTRIES`] (the units of `parallel_units`: a core
+    // done with its own run takes the other's last pieces).
     let per = crate::cpu::units_per_core(entries);
-    crate::cpu::for_chunks(&mut y.cpu_mut(), per * l * d, |part, ys| {
-        let (first, count) = (part * per, ys.len() / (l * d).max(1));
-        let mut scratch = Scratch::default();
-        let mut lse = vec![0f32; l];
-        let mut e0 = first;
-        while e0 < first + count {
-            let mut e1 = (e0 + ENTRIES).min(first + count);
-            if other.is_some() && e0 < half {
-                e1 = e1.min(half);
+    let parts = entries.div_ceil(per);
+    let pieces: Vec<Vec<(usize, usize)>> = (0..parts)
+        .map(|part| {
+            let (first, end) = (part * per, ((part + 1) * per).min(entries));
+            let mut run = Vec::new();
+            let mut e0 = first;
+            while e0 < end {
+                let mut e1 = (e0 + ENTRIES).min(end);
+                if other.is_some() && e0 < half {
+                    e1 = e1.min(half);
+                }
+                run.push((e0, e1));
+                e0 = e1;
             }
+            run
+        })
+        .collect();
+    let mut ys = y.cpu_mut();
+    // The output crosses threads as an address: each piece writes its own entries' rows.
+    let (y_at, y_len) = (ys.as_mut_ptr() as usize, ys.len());
+    crate::cpu::parallel_units(
+        parts,
+        |part| pieces[part].len(),
+        |_| {},
+        |part, piece| {
+            let (e0, e1) = pieces[part][piece];
+            debug_assert!(e1 * l * d <= y_len);
+            // Safety: entries e0..e1 are this piece's alone, inside y.
+            let ys = unsafe { std::slice::from_raw_parts_mut((y_at as *mut f32).add(e0 * l * d), (e1 - e0) * l * d) };
+            let mut scratch = SCRATCH.with_borrow_mut(std::mem::take);
+            let mut lse = vec![0f32; l];
             let rows = (e1 - e0) * l;
             let mut q = crate::cpu::pool::take(rows * wq);
             norm_product_rows(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, &ws, wq, bs.as_deref().map(|v| &v[..]), None, &mut q);
@@ -130,7 +160,7 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
                 norm_product_rows(&xs[o0 * l * d..(o0 + e1 - e0) * l * d], o0 * l, d, kv_rows, kw, 2 * d, kb.as_deref().map(|v| &v[..]), None, &mut kv);
             }
             for e in e0..e1 {
-                let out = &mut ys[(e - first) * l * d..(e - first + 1) * l * d];
+                let out = &mut ys[(e - e0) * l * d..(e - e0 + 1) * l * d];
                 let nk = (valid[e] as usize).min(lk);
                 if nk == 0 {
                     out.fill(0.0);
@@ -156,8 +186,10 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
             }
             crate::cpu::pool::give(q);
             crate::cpu::pool::give(kv);
-            e0 = e1;
-        }
-    });
+            SCRATCH.set(scratch);
+        },
+        |_| {},
+    );
+    drop(ys);
     y
 }

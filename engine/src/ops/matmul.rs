@@ -457,6 +457,13 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
         }
     };
     let none = gemm::Parallelism::None;
+    #[cfg(target_arch = "x86_64")]
+    if plan.split == CpuSplit::Rows && g.batch == 1 && plan.parts > 1 {
+        if let Some(lanes) = own_kernel_lanes(g) {
+            rows_by_panels(g, lanes, plan, a, b, bias, residual, gelu, norm, c);
+            return;
+        }
+    }
     match plan.split {
         CpuSplit::K => {
             let parts: Vec<std::sync::Mutex<Vec<f32>>> = (0..plan.parts).map(|_| Default::default()).collect();
@@ -512,6 +519,68 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
     if gelu && !fills_own_rows {
         crate::cpu::par_units(c, g.n, crate::cpu::MIN_CHUNK_SLOW, |_, rows| gelu_rows(rows));
     }
+}
+
+/// The width of the hand-written kernel (`cpu::product`) where it takes the product of `g`.
+#[cfg(target_arch = "x86_64")]
+fn own_kernel_lanes(g: &Geometry) -> Option<usize> {
+    (g.a_cs == 1 && g.b_cs == 1 && !GEMM_ONLY.load(Ordering::Relaxed)).then(|| crate::cpu::product::lanes_for(g.n, g.k)).flatten()
+}
+
+/// The split by rows on the hand-written kernel, its parts' panels of columns shared
+/// (`cpu::parallel_units`): each part's thread normalises its rows of A (where `norm` says) and
+/// multiplies them panel by panel, and a thread done with its own part multiplies the last
+/// panels of the other's; GELU of a part's rows follows its last panel.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+fn rows_by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
+    use crate::cpu::product::{panel_count, product_panels, Product, Start};
+    let rows = |t: usize| (t * plan.per, ((t + 1) * plan.per).min(g.m));
+    // Each part's normalised rows, written by its thread before its panels can be taken.
+    let mut normed: Vec<Vec<f32>> = match norm {
+        Some(_) => (0..plan.parts).map(|t| crate::cpu::pool::take((rows(t).1 - rows(t).0) * g.k)).collect(),
+        None => Vec::new(),
+    };
+    // Pointers cross threads as addresses: part t's thread alone writes normed[t] (before it
+    // opens its panels), and each panel's columns of C are written by one thread.
+    let normed_at: Vec<usize> = normed.iter_mut().map(|v| v.as_mut_ptr() as usize).collect();
+    let (pa, pb, pc) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize);
+    let (bias_at, residual_at) = (bias.map_or(0, |v| v.as_ptr() as usize), residual.map_or(0, |v| v.as_ptr() as usize));
+    let panels = panel_count(lanes, g.n);
+    crate::cpu::parallel_units(
+        plan.parts,
+        |_| panels,
+        |t| {
+            if let Some(norm) = norm {
+                let (r0, r1) = rows(t);
+                // Safety: normed[t] holds (r1 - r0)·k values and only this part writes it.
+                let out = unsafe { std::slice::from_raw_parts_mut(normed_at[t] as *mut f32, (r1 - r0) * g.k) };
+                normalise_rows(&a[r0 * g.k..r1 * g.k], g.k, r0, norm, out);
+            }
+        },
+        |t, panel| {
+            let (r0, r1) = rows(t);
+            let (a, a_rs) = if norm.is_some() { (normed_at[t] as *const f32, g.k) } else { ((pa as *const f32).wrapping_add(r0 * g.a_rs), g.a_rs) };
+            let start = if bias.is_none() && residual.is_none() {
+                Start::Zero
+            } else {
+                let r = if residual_at == 0 { std::ptr::null() } else { (residual_at as *const f32).wrapping_add(r0 * g.n) };
+                Start::BiasResidual(bias_at as *const f32, r)
+            };
+            let p = Product { a, a_rs, b: pb as *const f32, b_rs: g.b_rs, c: (pc as *mut f32).wrapping_add(r0 * g.n), c_rs: g.n, m: r1 - r0, n: g.n, k: g.k, start };
+            // Safety: the geometry was checked against the tensors, rows r0..r1 of A (or of
+            // the normalised copy), B and C lie inside them, and lanes_for chose the width.
+            unsafe { product_panels(lanes, &p, panel..panel + 1) };
+        },
+        |t| {
+            if gelu {
+                let (r0, r1) = rows(t);
+                // Safety: every panel of these rows is done, and no other thread touches them.
+                gelu_rows(unsafe { std::slice::from_raw_parts_mut((pc as *mut f32).add(r0 * g.n), (r1 - r0) * g.n) });
+            }
+        },
+    );
+    normed.into_iter().for_each(crate::cpu::pool::give);
 }
 
 /// What a piece's product is added to.
