@@ -125,8 +125,8 @@ unsafe fn product_with<S: Simd, const W: usize>(p: &Product, which: std::ops::Ra
     }
 }
 
-/// Panels of up to W vectors of the columns j0..j1; in each, tiles of [`ROWS`] rows, then
-/// single rows.
+/// Panels of up to W vectors of the columns j0..j1; in each, tiles of [`ROWS`] rows, then one
+/// of the rows left.
 #[inline(always)]
 unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, j0: usize, j1: usize, bias: *const f32, residual: *const f32) {
     // The fields as locals: read through the reference, they kept the kernel from its registers.
@@ -163,23 +163,25 @@ unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, j0: usiz
         let (c, bias, residual) = (c.wrapping_add(j0), bias.wrapping_add(j0), residual.wrapping_add(j0));
         let mut i = 0;
         while i < m {
-            let full = m - i >= ROWS;
+            // The last rows short of a full tile in one tile of theirs: as single rows, each
+            // FMA chain waited on the one before (a product of 64 rows, 4 of them left over,
+            // took 7-10% longer).
+            let rows = (m - i).min(ROWS);
             let t = Tile { a: a.wrapping_add(i * a_rs), a_rs, b, b_rs, k, c: c.wrapping_add(i * c_rs), c_rs, bias, residual: residual.wrapping_add(i * c_rs) };
             // (Called through a match, not a function pointer: that would not be compiled
             // for the caller's features.)
-            unsafe {
-                match (full, vecs) {
-                    (true, 1) => tile::<S, ROWS, 1, START>(&t),
-                    (true, 2) => tile::<S, ROWS, 2, START>(&t),
-                    (true, 3) => tile::<S, ROWS, 3, START>(&t),
-                    (true, _) => tile::<S, ROWS, 4, START>(&t),
-                    (false, 1) => tile::<S, 1, 1, START>(&t),
-                    (false, 2) => tile::<S, 1, 2, START>(&t),
-                    (false, 3) => tile::<S, 1, 3, START>(&t),
-                    (false, _) => tile::<S, 1, 4, START>(&t),
-                }
+            macro_rules! by_shape {
+                ($(($r:literal, $v:literal)),*) => {
+                    match (rows, vecs.min(W)) {
+                        $(($r, $v) => tile::<S, $r, $v, START>(&t),)*
+                        _ => unreachable!("a tile of {rows} rows and {vecs} vectors"),
+                    }
+                };
             }
-            i += if full { ROWS } else { 1 };
+            unsafe {
+                by_shape!((6, 1), (6, 2), (6, 3), (6, 4), (5, 1), (5, 2), (5, 3), (5, 4), (4, 1), (4, 2), (4, 3), (4, 4), (3, 1), (3, 2), (3, 3), (3, 4), (2, 1), (2, 2), (2, 3), (2, 4), (1, 1), (1, 2), (1, 3), (1, 4))
+            }
+            i += rows;
         }
         j0 += vecs * l;
     }
@@ -264,7 +266,7 @@ mod tests {
         let widths = crate::cpu::simd::testing::widths();
         let mut rand = crate::cpu::simd::testing::rand(7);
         for &lanes in &widths {
-            for &(m, k, n) in &[(1, 1, lanes), (5, 3, 2 * lanes), (6, 128, 4 * lanes), (7, 37, 5 * lanes), (13, 128, 9 * lanes), (61, 256, 8 * lanes)] {
+            for &(m, k, n) in &[(1, 1, lanes), (5, 3, 2 * lanes), (6, 128, 4 * lanes), (7, 37, 5 * lanes), (13, 128, 9 * lanes), (61, 256, 8 * lanes), (8, 20, 3 * lanes), (9, 64, 4 * lanes), (10, 37, lanes), (11, 16, 2 * lanes), (64, 128, 2 * lanes)] {
                 for case in 0..5 {
                     // Rows of A and C (and the residual, laid out as C) a few values longer
                     // than they are used.
@@ -299,3 +301,4 @@ mod tests {
         }
     }
 }
+
