@@ -162,6 +162,8 @@ fn every_cpu_split_matches_the_oracle_cpu() {
         (33, (2, 600, 30, 40), CpuSplit::Rows, 2 * 32),
         (2, (1, 16, 128, 1536), CpuSplit::Columns, 2),
         (15, (1, 16, 128, 1536), CpuSplit::Columns, 14),
+        // Rows enough to split, but many more columns (the stylization product's shape).
+        (2, (1, 70, 40, 296), CpuSplit::Columns, 2),
         (64, (3, 20, 200, 300), CpuSplit::Columns, 3 * 19),
     ];
     for (ci, &(parts, shape, split, runs)) in cases.iter().enumerate() {
@@ -240,6 +242,7 @@ fn gelu_inside_the_product_equals_gelu_after_cpu() {
         (2, (1, 200, 70, 300), CpuSplit::Rows),
         (33, (2, 600, 30, 40), CpuSplit::Rows),
         (2, (1, 16, 128, 1536), CpuSplit::Columns),
+        (2, (1, 70, 40, 296), CpuSplit::Columns),
     ];
     for (ci, &(parts, shape, split)) in cases.iter().enumerate() {
         let (sa, sb) = shapes(shape, false, false, false);

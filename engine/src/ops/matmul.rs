@@ -400,8 +400,10 @@ fn plan_cpu(g: &Geometry, parts: usize) -> CpuPlan {
     }
     // Rows of C in one run per part, as the row-wise ops around the product split them, so that
     // each core multiplies the rows it wrote (sampling one interaction, 61 rows per core ran 6%
-    // faster than half the columns each, --ab 0.938); columns when there are few rows.
-    if g.m >= g.n || g.m >= 32 * parts {
+    // faster than half the columns each, --ab 0.938); columns when there are few rows, or many
+    // more columns than rows: then each core reads only its share of B (the stylization product
+    // [128, 512]×[512, 4096], sampling 16 interactions: --ab columns / rows 0.959, 12 rounds).
+    if g.m >= g.n || (g.m >= 32 * parts && g.n <= 4 * g.m) {
         return rows_plan(g.m, parts);
     }
     let per = g.n.div_ceil(parts).next_multiple_of(16).min(g.n).max(1);
@@ -429,6 +431,13 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
         Some(_) => plan_normalised(g, cpu.matmul_parts()),
         None => plan_cpu(g, cpu.matmul_parts()),
     };
+    #[cfg(target_arch = "x86_64")]
+    if g.batch == 1 && plan.parts > 1 && (plan.split == CpuSplit::Rows || (plan.split == CpuSplit::Columns && !gelu)) {
+        if let Some(lanes) = own_kernel_lanes(g) {
+            by_panels(g, lanes, plan, a, b, bias, residual, gelu, norm, c);
+            return;
+        }
+    }
     let per = plan.per;
     // Parts that own whole rows of C start their product from the bias and the residual of
     // those rows (the kernel reads them into its tiles; gemm adds to them in its own pass over
@@ -457,13 +466,6 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
         }
     };
     let none = gemm::Parallelism::None;
-    #[cfg(target_arch = "x86_64")]
-    if plan.split == CpuSplit::Rows && g.batch == 1 && plan.parts > 1 {
-        if let Some(lanes) = own_kernel_lanes(g) {
-            rows_by_panels(g, lanes, plan, a, b, bias, residual, gelu, norm, c);
-            return;
-        }
-    }
     match plan.split {
         CpuSplit::K => {
             let parts: Vec<std::sync::Mutex<Vec<f32>>> = (0..plan.parts).map(|_| Default::default()).collect();
@@ -527,18 +529,30 @@ fn own_kernel_lanes(g: &Geometry) -> Option<usize> {
     (g.a_cs == 1 && g.b_cs == 1 && !GEMM_ONLY.load(Ordering::Relaxed)).then(|| crate::cpu::product::lanes_for(g.n, g.k)).flatten()
 }
 
-/// The split by rows on the hand-written kernel, its parts' panels of columns shared
-/// (`cpu::parallel_units`): each part's thread normalises its rows of A (where `norm` says) and
-/// multiplies them panel by panel, and a thread done with its own part multiplies the last
-/// panels of the other's; GELU of a part's rows follows its last panel.
+/// A split by rows or by columns on the hand-written kernel, in panels of columns that threads
+/// share (`cpu::parallel_units`): each part's thread normalises its rows of A (where `norm`
+/// says; split by rows) and multiplies its rows by its panels one by one, and a thread done
+/// with its own part multiplies the last panels of the other's; GELU of a part's rows follows
+/// its last panel (split by rows). By columns, each core reads only its share of B: the
+/// stylization product [128, 512]×[512, 4096] ran 20-35% faster alone as 128 rows by half the
+/// columns than as 64 rows by all of them.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-fn rows_by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
+fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
     use crate::cpu::product::{panel_count, product_panels, Product, Start};
-    let rows = |t: usize| (t * plan.per, ((t + 1) * plan.per).min(g.m));
+    let panels = panel_count(lanes, g.n);
+    // Each part's rows and panels.
+    let parts: Vec<((usize, usize), (usize, usize))> = match plan.split {
+        CpuSplit::Rows => (0..plan.parts).map(|t| ((t * plan.per, ((t + 1) * plan.per).min(g.m)), (0, panels))).collect(),
+        _ => {
+            assert!(norm.is_none() && !gelu, "a product split by columns normalises no rows and applies no GELU");
+            let per = panels.div_ceil(plan.parts);
+            (0..panels.div_ceil(per)).map(|t| ((0, g.m), (t * per, ((t + 1) * per).min(panels)))).collect()
+        }
+    };
     // Each part's normalised rows, written by its thread before its panels can be taken.
     let mut normed: Vec<Vec<f32>> = match norm {
-        Some(_) => (0..plan.parts).map(|t| crate::cpu::pool::take((rows(t).1 - rows(t).0) * g.k)).collect(),
+        Some(_) => parts.iter().map(|((r0, r1), _)| crate::cpu::pool::take((r1 - r0) * g.k)).collect(),
         None => Vec::new(),
     };
     // Pointers cross threads as addresses: part t's thread alone writes normed[t] (before it
@@ -546,20 +560,19 @@ fn rows_by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32
     let normed_at: Vec<usize> = normed.iter_mut().map(|v| v.as_mut_ptr() as usize).collect();
     let (pa, pb, pc) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize);
     let (bias_at, residual_at) = (bias.map_or(0, |v| v.as_ptr() as usize), residual.map_or(0, |v| v.as_ptr() as usize));
-    let panels = panel_count(lanes, g.n);
     crate::cpu::parallel_units(
-        plan.parts,
-        |_| panels,
+        parts.len(),
+        |t| parts[t].1 .1 - parts[t].1 .0,
         |t| {
             if let Some(norm) = norm {
-                let (r0, r1) = rows(t);
+                let (r0, r1) = parts[t].0;
                 // Safety: normed[t] holds (r1 - r0)·k values and only this part writes it.
                 let out = unsafe { std::slice::from_raw_parts_mut(normed_at[t] as *mut f32, (r1 - r0) * g.k) };
                 normalise_rows(&a[r0 * g.k..r1 * g.k], g.k, r0, norm, out);
             }
         },
-        |t, panel| {
-            let (r0, r1) = rows(t);
+        |t, u| {
+            let ((r0, r1), (p0, _)) = parts[t];
             let (a, a_rs) = if norm.is_some() { (normed_at[t] as *const f32, g.k) } else { ((pa as *const f32).wrapping_add(r0 * g.a_rs), g.a_rs) };
             let start = if bias.is_none() && residual.is_none() {
                 Start::Zero
@@ -570,11 +583,11 @@ fn rows_by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32
             let p = Product { a, a_rs, b: pb as *const f32, b_rs: g.b_rs, c: (pc as *mut f32).wrapping_add(r0 * g.n), c_rs: g.n, m: r1 - r0, n: g.n, k: g.k, start };
             // Safety: the geometry was checked against the tensors, rows r0..r1 of A (or of
             // the normalised copy), B and C lie inside them, and lanes_for chose the width.
-            unsafe { product_panels(lanes, &p, panel..panel + 1) };
+            unsafe { product_panels(lanes, &p, p0 + u..p0 + u + 1) };
         },
         |t| {
             if gelu {
-                let (r0, r1) = rows(t);
+                let (r0, r1) = parts[t].0;
                 // Safety: every panel of these rows is done, and no other thread touches them.
                 gelu_rows(unsafe { std::slice::from_raw_parts_mut((pc as *mut f32).add(r0 * g.n), (r1 - r0) * g.n) });
             }
