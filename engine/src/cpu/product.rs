@@ -77,8 +77,13 @@ pub(crate) unsafe fn product(lanes: usize, p: &Product) {
 /// Panels of columns of a product of `n` columns by the kernel `lanes` wide (each panel is the
 /// columns one pass over the rows computes).
 pub(crate) fn panel_count(lanes: usize, n: usize) -> usize {
-    (n / lanes).div_ceil(if lanes == 16 { 4 } else { 2 })
+    (n / lanes).div_ceil(if lanes == 16 { AVX512_PANEL } else { AVX2_PANEL })
 }
+
+/// Vectors of columns per panel: 6 rows of tiles take 24 of AVX-512's 32 registers, 12 of
+/// AVX2's 16.
+const AVX512_PANEL: usize = 4;
+const AVX2_PANEL: usize = 2;
 
 /// [`product`] of the panels `panels` of C's columns only (panel i starts at column
 /// i · [`panel_count`]'s width), so that threads can share one product's panels.
@@ -98,12 +103,12 @@ pub(crate) unsafe fn product_panels(lanes: usize, p: &Product, panels: std::ops:
 
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn product_avx512(p: &Product, panels: std::ops::Range<usize>) {
-    unsafe { product_with::<Avx512, 4>(p, panels) }
+    unsafe { product_with::<Avx512, AVX512_PANEL>(p, panels) }
 }
 
 #[target_feature(enable = "avx2,fma")]
 unsafe fn product_avx2(p: &Product, panels: std::ops::Range<usize>) {
-    unsafe { product_with::<Avx2, 2>(p, panels) }
+    unsafe { product_with::<Avx2, AVX2_PANEL>(p, panels) }
 }
 
 /// The product with its tiles' start chosen once.
