@@ -5,7 +5,9 @@
 //! weighted sums of RW queries × up to 4 vectors of value columns (the values put side by side
 //! once per head: rows 3D apart fall into few L1 sets and evict each other). Where a row's keys
 //! fit one tile (always on AVX-512, up to 32 keys on AVX2) the softmax runs on the tile in
-//! registers; else in a pass of its own, 4 rows at a time. One body serves both widths through
+//! registers; else in a pass of its own, 8 rows at a time, which leaves the exponentials
+//! unnormalised for the weighted sums to divide at the end (a head of 61 keys on AVX2 took
+//! 8.97 us with a normalising pass over the scores, 8.54 without). One body serves both widths through
 //! [`Simd`]; the score tiles fill each one's registers with as many query rows as fit beside
 //! the keys' vectors (16 on AVX2: 2 rows × 4 vectors of keys, 3 × 3, 6 × 2, 8 × 1; 32 on
 //! AVX-512: 4 × 4 or 3, 8 × 2 or 1; RW = 2 and 8 rows of weighted sums; 6 rows × 4 vectors
@@ -167,14 +169,17 @@ unsafe fn head_with<S: Simd, const R1: usize, const R2: usize, const R3: usize, 
     for i0 in (0..h.lq).step_by(RW) {
         let rows = (h.lq - i0).min(RW);
         let pr: [*const f32; RW] = std::array::from_fn(|r| unsafe { p.add((i0 + r.min(rows - 1)) * stride) as *const f32 });
+        // The pass of its own leaves the exponentials unnormalised: the sums divide at the end
+        // (one multiply per output vector instead of a pass over the scores).
+        let inv: Option<[f32; RW]> = (!whole_rows).then(|| std::array::from_fn(|r| 1.0 / s.sum[i0 + r.min(rows - 1)]));
         let mut c0 = 0;
         while c0 < h.dh {
             let o = unsafe { out.add(i0 * o_rs + c0) };
             c0 += match (h.dh - c0) / l {
-                1 => unsafe { weighted_sums::<S, RW, 1>(pr, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
-                2 => unsafe { weighted_sums::<S, RW, 2>(pr, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
-                3 => unsafe { weighted_sums::<S, RW, 3>(pr, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
-                _ => unsafe { weighted_sums::<S, RW, 4>(pr, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
+                1 => unsafe { weighted_sums::<S, RW, 1>(pr, inv, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
+                2 => unsafe { weighted_sums::<S, RW, 2>(pr, inv, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
+                3 => unsafe { weighted_sums::<S, RW, 3>(pr, inv, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
+                _ => unsafe { weighted_sums::<S, RW, 4>(pr, inv, v.add(c0), h.dh, h.nk, o, o_rs, rows) },
             };
         }
     }
@@ -287,12 +292,13 @@ unsafe fn score_softmax_tile<S: Simd, const R: usize, const KB: usize>(q: [*cons
     }
 }
 
-/// Rows whose softmax runs interleaved: one row's chain of max, exp, sum and division leaves
-/// the FP units idle.
-const SOFTMAX_ROWS: usize = 4;
+/// Rows whose softmax runs interleaved: one row's chain of max, exp and sum leaves the FP units
+/// idle (on the AVX2 AMD EPYC a head of 61 keys took 9.35 us with 4, 9.02 with 8).
+const SOFTMAX_ROWS: usize = 8;
 
-/// Softmax in place over the first nk of R rows (`stride` apart, whole vectors) of scores (those
-/// past nk become zero); returns each row's largest score and sum of exponentials (the first R).
+/// The exponentials of the softmax in place over the first nk of R rows (`stride` apart, whole
+/// vectors) of scores, less each row's largest, unnormalised (those past nk become zero); returns
+/// each row's largest score and sum of exponentials (the first R).
 #[inline(always)]
 unsafe fn softmax_rows<S: Simd, const R: usize>(row: *mut f32, stride: usize, nk: usize) -> ([f32; SOFTMAX_ROWS], [f32; SOFTMAX_ROWS]) {
     let blocks = stride / S::LANES;
@@ -319,22 +325,15 @@ unsafe fn softmax_rows<S: Simd, const R: usize>(row: *mut f32, stride: usize, nk
         for b in 0..blocks {
             for r in 0..R {
                 let e = exp::<S>(S::sub(S::load(at(r, b)), m[r]));
+                // exp(-inf) comes out near 1e-38: the padding keys get exactly zero.
+                let e = if b == blocks - 1 { S::first(e, tail, 0.0) } else { e };
                 sum[r] = S::add(sum[r], e);
                 S::store(at(r, b), e);
             }
         }
-        let (mut sums, mut inv) = ([1f32; SOFTMAX_ROWS], [S::zero(); R]);
+        let mut sums = [1f32; SOFTMAX_ROWS];
         for r in 0..R {
             sums[r] = S::sum_lanes(sum[r]);
-            inv[r] = S::set1(1.0 / sums[r]);
-        }
-        for b in 0..blocks {
-            for (r, &inv) in inv.iter().enumerate() {
-                let p = S::mul(S::load(at(r, b)), inv);
-                // exp(-inf) comes out near 1e-38: the padding keys get exactly zero.
-                let p = if b == blocks - 1 { S::first(p, tail, 0.0) } else { p };
-                S::store(at(r, b), p);
-            }
         }
         let mut ms = [0f32; SOFTMAX_ROWS];
         ms[..R].copy_from_slice(&largest);
@@ -343,10 +342,10 @@ unsafe fn softmax_rows<S: Simd, const R: usize>(row: *mut f32, stride: usize, nk
 }
 
 /// R rows × D vectors of value columns: out rows i0.. (the first `rows`) = P rows · V over nk
-/// keys. Returns the columns done.
+/// keys, each row times its `inv` where given (P's rows unnormalised). Returns the columns done.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn weighted_sums<S: Simd, const R: usize, const D: usize>(p: [*const f32; R], v: *const f32, v_rs: usize, nk: usize, out: *mut f32, o_rs: usize, rows: usize) -> usize {
+unsafe fn weighted_sums<S: Simd, const R: usize, const D: usize>(p: [*const f32; R], inv: Option<[f32; R]>, v: *const f32, v_rs: usize, nk: usize, out: *mut f32, o_rs: usize, rows: usize) -> usize {
     unsafe {
         let mut acc = [[S::zero(); D]; R];
         for j in 0..nk {
@@ -362,8 +361,9 @@ unsafe fn weighted_sums<S: Simd, const R: usize, const D: usize>(p: [*const f32;
             }
         }
         for (r, acc) in acc.iter().enumerate().take(rows) {
+            let scale = inv.map(|inv| S::set1(inv[r]));
             for (b, &a) in acc.iter().enumerate() {
-                S::store(out.add(r * o_rs + S::LANES * b), a);
+                S::store(out.add(r * o_rs + S::LANES * b), scale.map_or(a, |s| S::mul(a, s)));
             }
         }
         S::LANES * D
@@ -456,3 +456,4 @@ mod tests {
         }
     }
 }
+
