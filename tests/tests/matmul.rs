@@ -159,6 +159,8 @@ fn every_cpu_split_matches_the_oracle_cpu() {
         (64, (64, 9, 9, 9), CpuSplit::Batch, 64),
         (2, (1, 200, 70, 300), CpuSplit::Rows, 2),
         (15, (1, 300, 70, 250), CpuSplit::Rows, 15),
+        // The hand-written kernel's blocks of rows (126 rows of K = 128), the last one short.
+        (2, (1, 400, 128, 64), CpuSplit::Rows, 2),
         (33, (2, 600, 30, 40), CpuSplit::Rows, 2 * 32),
         (2, (1, 16, 128, 1536), CpuSplit::Columns, 2),
         (15, (1, 16, 128, 1536), CpuSplit::Columns, 14),
@@ -199,7 +201,8 @@ fn gelu_inside_equals_gelu_after(dev: &Device, shape: Shape, seed: u64) {
 /// the layer norm and stylization) followed by the product, with and without the norm's affine,
 /// a bias and a residual; at 2 parts the shape (3, 41, ..) has a part end inside a sequence.
 fn norm_matmul_equals_norm_then_product(dev: &Device) {
-    for (ci, &(s, l, k, n)) in [(3usize, 5usize, 37usize, 29usize), (3, 41, 128, 64), (2, 61, 128, 384)].iter().enumerate() {
+    // (6, 61, 128, 64): in 1 or 2 parts, more rows per part than the CPU kernel's block of 126.
+    for (ci, &(s, l, k, n)) in [(3usize, 5usize, 37usize, 29usize), (3, 41, 128, 64), (2, 61, 128, 384), (6, 61, 128, 64)].iter().enumerate() {
         let seed = 100 * ci as u64;
         let x = dev.tensor(&[s, l, k], &random(s * l * k, seed + 1, 3.0));
         let (gain, shift_ln) = (dev.tensor(&[k], &random(k, seed + 2, 1.0)), dev.tensor(&[k], &random(k, seed + 3, 1.0)));
@@ -240,6 +243,7 @@ fn gelu_inside_the_product_equals_gelu_after_cpu() {
         (2, (1, 16, 1025, 16), CpuSplit::K),
         (4, (5, 64, 70, 80), CpuSplit::Batch),
         (2, (1, 200, 70, 300), CpuSplit::Rows),
+        (2, (1, 400, 128, 64), CpuSplit::Rows),
         (33, (2, 600, 30, 40), CpuSplit::Rows),
         (2, (1, 16, 128, 1536), CpuSplit::Columns),
         (2, (1, 70, 40, 296), CpuSplit::Columns),

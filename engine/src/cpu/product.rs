@@ -2,7 +2,8 @@
 //! n a multiple of the vector width), on AVX2 + FMA or AVX-512, in place of gemm's. Tiles of 6
 //! rows × up to 4 vectors of columns (24 accumulators of AVX-512's 32 registers; AVX2 takes 2
 //! vectors, 12 of 16), over k with one vector load of each of B's columns and one broadcast of
-//! each row's A value per step, a panel of B's columns at a time for all row tiles. Each panel
+//! each row's A value per step, over blocks of rows that stay in L2, and in each block a panel
+//! of B's columns at a time for all its row tiles. Each panel
 //! (k × up to 4 vectors) is first copied side by side into a scratch of the thread's: read
 //! where it lies, its rows n values apart fell into few of L1's sets (2 KiB apart: 2 of the 64)
 //! and came from L2 again for every tile. That copy is one pass over B, where gemm's copy of all
@@ -94,26 +95,111 @@ pub(crate) unsafe fn product_panels(lanes: usize, p: &Product, panels: std::ops:
     // Safety: the features each copy was compiled for are present (the caller's contract).
     unsafe {
         if lanes == 16 {
-            product_avx512(p, panels)
+            product_avx512(p, panels, None)
         } else {
-            product_avx2(p, panels)
+            product_avx2(p, panels, None)
+        }
+    }
+}
+
+/// B's columns copied for the kernel `lanes` wide, panel after panel (each its k rows side by
+/// side, 64-byte aligned), once for all the row blocks that read them: a part of a product
+/// split by rows packs B once for all its units.
+pub(crate) struct Packed {
+    values: Vec<f32>,
+    start: usize,
+    lanes: usize,
+    k: usize,
+    n: usize,
+}
+
+impl Packed {
+    /// Packs B [k, n] (rows `b_rs` values apart).
+    ///
+    /// Safety: `lanes` must come from [`lanes_for`] for this n and k, and B must lie inside
+    /// its buffer.
+    pub(crate) unsafe fn new(lanes: usize, b: *const f32, b_rs: usize, k: usize, n: usize) -> Packed {
+        let mut values = super::pool::take(k * n + 16);
+        let start = values.as_ptr().align_offset(64);
+        let dst = values[start..].as_mut_ptr();
+        // Safety: the caller's contract; the scratch holds k·n values from its aligned start.
+        unsafe {
+            if lanes == 16 {
+                pack_avx512(b, b_rs, k, 0, n, dst)
+            } else {
+                pack_avx2(b, b_rs, k, 0, n, dst)
+            }
+        }
+        Packed { values, start, lanes, k, n }
+    }
+}
+
+impl Drop for Packed {
+    fn drop(&mut self) {
+        super::pool::give(std::mem::take(&mut self.values));
+    }
+}
+
+/// [`product`] with B as `packed` holds it (p.b is not read).
+///
+/// Safety: as [`product`]; `packed` must hold B for this product's k and n.
+pub(crate) unsafe fn product_packed(p: &Product, packed: &Packed) {
+    assert!(packed.k == p.k && packed.n == p.n, "product_packed: B packed as [{}, {}] for [{}, {}]", packed.k, packed.n, p.k, p.n);
+    let b = Some(packed.values[packed.start..].as_ptr());
+    let all = 0..panel_count(packed.lanes, p.n);
+    // Safety: the caller's contract.
+    unsafe {
+        if packed.lanes == 16 {
+            product_avx512(p, all, b)
+        } else {
+            product_avx2(p, all, b)
         }
     }
 }
 
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn product_avx512(p: &Product, panels: std::ops::Range<usize>) {
-    unsafe { product_with::<Avx512, AVX512_PANEL>(p, panels) }
+unsafe fn product_avx512(p: &Product, panels: std::ops::Range<usize>, packed: Option<*const f32>) {
+    unsafe { product_with::<Avx512, AVX512_PANEL>(p, panels, packed) }
 }
 
 #[target_feature(enable = "avx2,fma")]
-unsafe fn product_avx2(p: &Product, panels: std::ops::Range<usize>) {
-    unsafe { product_with::<Avx2, AVX2_PANEL>(p, panels) }
+unsafe fn product_avx2(p: &Product, panels: std::ops::Range<usize>, packed: Option<*const f32>) {
+    unsafe { product_with::<Avx2, AVX2_PANEL>(p, panels, packed) }
+}
+
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn pack_avx512(b: *const f32, b_rs: usize, k: usize, j0: usize, j1: usize, dst: *mut f32) {
+    unsafe { pack::<Avx512, AVX512_PANEL>(b, b_rs, k, j0, j1, dst) }
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pack_avx2(b: *const f32, b_rs: usize, k: usize, j0: usize, j1: usize, dst: *mut f32) {
+    unsafe { pack::<Avx2, AVX2_PANEL>(b, b_rs, k, j0, j1, dst) }
+}
+
+/// B's columns j0..j1 into `dst`, panel after panel of up to W vectors: the panel of column j
+/// at dst + (j - j0)·k, its k rows side by side.
+#[inline(always)]
+unsafe fn pack<S: Simd, const W: usize>(b: *const f32, b_rs: usize, k: usize, j0: usize, j1: usize, dst: *mut f32) {
+    let l = S::LANES;
+    let mut j = j0;
+    while j < j1 {
+        let vecs = ((j1 - j) / l).min(W);
+        let dst = dst.wrapping_add((j - j0) * k);
+        // (By vectors: a call of memcpy per row of 64 bytes took 10-15% of the step's perf samples.)
+        for p in 0..k {
+            for v in 0..vecs {
+                // Safety: B's rows hold columns j..j + vecs·l, and dst k·(j1 - j0) values.
+                unsafe { S::store(dst.add((p * vecs + v) * l), S::load(b.add(p * b_rs + j + v * l))) };
+            }
+        }
+        j += vecs * l;
+    }
 }
 
 /// The product with its tiles' start chosen once.
 #[inline(always)]
-unsafe fn product_with<S: Simd, const W: usize>(p: &Product, which: std::ops::Range<usize>) {
+unsafe fn product_with<S: Simd, const W: usize>(p: &Product, which: std::ops::Range<usize>, packed: Option<*const f32>) {
     let (j0, j1) = (which.start * W * S::LANES, (which.end * W * S::LANES).min(p.n));
     let (bias, residual) = match p.start {
         Start::BiasResidual(b, r) => (b, r),
@@ -121,82 +207,97 @@ unsafe fn product_with<S: Simd, const W: usize>(p: &Product, which: std::ops::Ra
     };
     unsafe {
         match p.start {
-            Start::Zero => panels::<S, W, ZERO>(p, j0, j1, bias, residual),
-            Start::C => panels::<S, W, FROM_C>(p, j0, j1, bias, residual),
-            Start::BiasResidual(_, r) if r.is_null() => panels::<S, W, BIAS>(p, j0, j1, bias, residual),
-            Start::BiasResidual(b, _) if b.is_null() => panels::<S, W, RESIDUAL>(p, j0, j1, bias, residual),
-            Start::BiasResidual(..) => panels::<S, W, BIAS_RESIDUAL>(p, j0, j1, bias, residual),
+            Start::Zero => panels::<S, W, ZERO>(p, j0, j1, bias, residual, packed),
+            Start::C => panels::<S, W, FROM_C>(p, j0, j1, bias, residual, packed),
+            Start::BiasResidual(_, r) if r.is_null() => panels::<S, W, BIAS>(p, j0, j1, bias, residual, packed),
+            Start::BiasResidual(b, _) if b.is_null() => panels::<S, W, RESIDUAL>(p, j0, j1, bias, residual, packed),
+            Start::BiasResidual(..) => panels::<S, W, BIAS_RESIDUAL>(p, j0, j1, bias, residual, packed),
         }
     }
 }
 
-/// Panels of up to W vectors of the columns j0..j1; in each, tiles of [`ROWS`] rows, then one
-/// of the rows left.
+/// Values of A in one block of rows: each block stays in L2 while every panel of B passes over
+/// it. Row after row for each panel, all of A came from L3 again per panel where it outgrew
+/// the AMD EPYC's 512 KiB of L2 (976 rows of 128: 89-92 GFLOP/s on one core against 94-97
+/// by blocks of 48-192 rows).
+const BLOCK_VALUES: usize = 16384;
+
+/// Rows of A per block for an inner dimension k: whole tiles of about [`BLOCK_VALUES`] values.
+pub(crate) fn block_rows(k: usize) -> usize {
+    (BLOCK_VALUES / k.max(1)).max(ROWS) / ROWS * ROWS
+}
+
+/// The columns j0..j1 by blocks of rows, and in each block panel after panel of up to W
+/// vectors, tiles of [`ROWS`] rows and one of the rows left. B is read from `packed` where
+/// given (the panels of columns j0..j1 as [`pack`] lays them out), else copied there first
+/// into this thread's scratch where more than one tile reads it.
 #[inline(always)]
-unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, j0: usize, j1: usize, bias: *const f32, residual: *const f32) {
+unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, j0: usize, j1: usize, bias: *const f32, residual: *const f32, packed: Option<*const f32>) {
     // The fields as locals: read through the reference, they kept the kernel from its registers.
     let Product { a, a_rs, b, b_rs, c, c_rs, m, k, .. } = *p;
     let l = S::LANES;
-    // Where more than one tile reads a panel of B, it is copied side by side first, 64-byte
-    // aligned, into this thread's scratch (see the module comment).
-    let pack = m > ROWS;
-    let mut panel = if pack { PANEL.with_borrow_mut(std::mem::take) } else { Vec::new() };
-    let packed = if pack {
-        panel.resize(k * W * l + 16, 0.0);
-        let p = panel.as_mut_ptr();
-        Some(p.wrapping_add(p.align_offset(64)))
-    } else {
-        None
-    };
-    let mut j0 = j0;
-    while j0 < j1 {
-        let vecs = ((j1 - j0) / l).min(W);
-        let (b, b_rs) = match packed {
-            Some(dst) => {
-                // Safety: B's rows hold columns j0..j0 + vecs·l, and the scratch k rows of them
-                // from its aligned start (16 values to spare).
-                // (By vectors: a call of memcpy per row of 64 bytes took 10-15% of the step's perf samples.)
-                for p in 0..k {
-                    for v in 0..vecs {
-                        unsafe { S::store(dst.add((p * vecs + v) * l), S::load(b.add(p * b_rs + j0 + v * l))) };
-                    }
-                }
-                (dst as *const f32, vecs * l)
-            }
-            None => (b.wrapping_add(j0), b_rs),
-        };
-        let (c, bias, residual) = (c.wrapping_add(j0), bias.wrapping_add(j0), residual.wrapping_add(j0));
-        let mut i = 0;
-        while i < m {
-            // The last rows short of a full tile in one tile of theirs: as single rows, each
-            // FMA chain waited on the one before (a product of 64 rows, 4 of them left over,
-            // took 7-10% longer).
-            let rows = (m - i).min(ROWS);
-            let t = Tile { a: a.wrapping_add(i * a_rs), a_rs, b, b_rs, k, c: c.wrapping_add(i * c_rs), c_rs, bias, residual: residual.wrapping_add(i * c_rs) };
-            // (Called through a match, not a function pointer: that would not be compiled
-            // for the caller's features.)
-            macro_rules! by_shape {
-                ($(($r:literal, $v:literal)),*) => {
-                    match (rows, vecs.min(W)) {
-                        $(($r, $v) => tile::<S, $r, $v, START>(&t),)*
-                        _ => unreachable!("a tile of {rows} rows and {vecs} vectors"),
-                    }
-                };
-            }
-            unsafe {
-                by_shape!((6, 1), (6, 2), (6, 3), (6, 4), (5, 1), (5, 2), (5, 3), (5, 4), (4, 1), (4, 2), (4, 3), (4, 4), (3, 1), (3, 2), (3, 3), (3, 4), (2, 1), (2, 2), (2, 3), (2, 4), (1, 1), (1, 2), (1, 3), (1, 4))
-            }
-            i += rows;
+    // Where more than one tile reads a panel of B and it is not packed yet, it is copied side
+    // by side first, 64-byte aligned, into this thread's scratch (see the module comment).
+    let pack_here = packed.is_none() && m > ROWS;
+    let mut scratch = if pack_here { PANEL.with_borrow_mut(std::mem::take) } else { Vec::new() };
+    let packed = match packed {
+        Some(b) => Some(b),
+        None if pack_here => {
+            scratch.resize(k * (j1 - j0) + 16, 0.0);
+            let dst = scratch.as_mut_ptr();
+            let dst = dst.wrapping_add(dst.align_offset(64));
+            // Safety: B's rows hold columns j0..j1, and the scratch k·(j1 - j0) values from
+            // its aligned start.
+            unsafe { pack::<S, W>(b, b_rs, k, j0, j1, dst) };
+            Some(dst as *const f32)
         }
-        j0 += vecs * l;
+        None => None,
+    };
+    let rows_per_block = block_rows(k);
+    let mut i0 = 0;
+    while i0 < m {
+        let i1 = (i0 + rows_per_block).min(m);
+        let mut j = j0;
+        while j < j1 {
+            let vecs = ((j1 - j) / l).min(W);
+            let (b, b_rs) = match packed {
+                Some(panels) => (panels.wrapping_add((j - j0) * k), vecs * l),
+                None => (b.wrapping_add(j), b_rs),
+            };
+            let (c, bias, residual) = (c.wrapping_add(j), bias.wrapping_add(j), residual.wrapping_add(j));
+            let mut i = i0;
+            while i < i1 {
+                // The last rows short of a full tile in one tile of theirs: as single rows, each
+                // FMA chain waited on the one before (a product of 64 rows, 4 of them left over,
+                // took 7-10% longer).
+                let rows = (i1 - i).min(ROWS);
+                let t = Tile { a: a.wrapping_add(i * a_rs), a_rs, b, b_rs, k, c: c.wrapping_add(i * c_rs), c_rs, bias, residual: residual.wrapping_add(i * c_rs) };
+                // (Called through a match, not a function pointer: that would not be compiled
+                // for the caller's features.)
+                macro_rules! by_shape {
+                    ($(($r:literal, $v:literal)),*) => {
+                        match (rows, vecs.min(W)) {
+                            $(($r, $v) => tile::<S, $r, $v, START>(&t),)*
+                            _ => unreachable!("a tile of {rows} rows and {vecs} vectors"),
+                        }
+                    };
+                }
+                unsafe {
+                    by_shape!((6, 1), (6, 2), (6, 3), (6, 4), (5, 1), (5, 2), (5, 3), (5, 4), (4, 1), (4, 2), (4, 3), (4, 4), (3, 1), (3, 2), (3, 3), (3, 4), (2, 1), (2, 2), (2, 3), (2, 4), (1, 1), (1, 2), (1, 3), (1, 4))
+                }
+                i += rows;
+            }
+            j += vecs * l;
+        }
+        i0 = i1;
     }
-    if pack {
-        PANEL.set(panel);
+    if pack_here {
+        PANEL.set(scratch);
     }
 }
 
 thread_local! {
-    /// The copy of the panel of B this thread's tiles read.
+    /// The copy of the panels of B this thread's tiles read.
     static PANEL: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
@@ -263,15 +364,15 @@ unsafe fn tile<S: Simd, const R: usize, const V: usize, const START: u8>(t: &Til
 mod tests {
     use super::*;
 
-    /// Each width this CPU has against f64 sums, over row counts around the tile's 6, panels of
-    /// 1 to 4 vectors and a ragged last panel, strided rows, and each start: zero, C, a bias, a
-    /// residual, both.
+    /// Each width this CPU has against f64 sums, over row counts around the tile's 6 and past a
+    /// block of rows, panels of 1 to 4 vectors and a ragged last panel, strided rows, and each
+    /// start: zero, C, a bias, a residual, both; and with B packed beforehand.
     #[test]
     fn each_width_matches_f64() {
         let widths = crate::cpu::simd::testing::widths();
         let mut rand = crate::cpu::simd::testing::rand(7);
         for &lanes in &widths {
-            for &(m, k, n) in &[(1, 1, lanes), (5, 3, 2 * lanes), (6, 128, 4 * lanes), (7, 37, 5 * lanes), (13, 128, 9 * lanes), (61, 256, 8 * lanes), (8, 20, 3 * lanes), (9, 64, 4 * lanes), (10, 37, lanes), (11, 16, 2 * lanes), (64, 128, 2 * lanes)] {
+            for &(m, k, n) in &[(1, 1, lanes), (5, 3, 2 * lanes), (6, 128, 4 * lanes), (7, 37, 5 * lanes), (13, 128, 9 * lanes), (61, 256, 8 * lanes), (8, 20, 3 * lanes), (9, 64, 4 * lanes), (10, 37, lanes), (11, 16, 2 * lanes), (64, 128, 2 * lanes), (200, 128, 3 * lanes), (131, 256, 2 * lanes)] {
                 for case in 0..5 {
                     // Rows of A and C (and the residual, laid out as C) a few values longer
                     // than they are used.
@@ -294,6 +395,14 @@ mod tests {
                     assert_eq!(lanes_for(n, k).map(|l| l >= lanes), Some(true));
                     // Safety: this CPU has the width, and the views lie inside the vectors.
                     unsafe { product(lanes, &p) };
+                    // B packed once beforehand gives the same values.
+                    let mut again = c0.clone();
+                    // Safety: as above.
+                    unsafe {
+                        let packed = Packed::new(lanes, b.as_ptr(), n, k, n);
+                        product_packed(&Product { c: again.as_mut_ptr(), ..p }, &packed);
+                    }
+                    assert!(again == c, "{lanes} lanes, [{m}, {k}]·[{k}, {n}], start {case}: B packed beforehand differs");
                     for i in 0..m {
                         for j in 0..c_rs {
                             let want = if j >= n { c0[i * c_rs + j] as f64 } else { (0..k).map(|p| a[i * a_rs + p] as f64 * b[p * n + j] as f64).sum::<f64>() + added(i, j) };

@@ -529,21 +529,30 @@ fn own_kernel_lanes(g: &Geometry) -> Option<usize> {
     (g.a_cs == 1 && g.b_cs == 1 && !GEMM_ONLY.load(Ordering::Relaxed)).then(|| crate::cpu::product::lanes_for(g.n, g.k)).flatten()
 }
 
-/// A split by rows or by columns on the hand-written kernel, in panels of columns that threads
-/// share (`cpu::parallel_units`): each part's thread normalises its rows of A (where `norm`
-/// says; split by rows) and multiplies its rows by its panels one by one, and a thread done
-/// with its own part multiplies the last panels of the other's; GELU of a part's rows follows
-/// its last panel (split by rows). By columns, each core reads only its share of B: the
+/// A split by rows or by columns on the hand-written kernel, in units that threads share
+/// (`cpu::parallel_units`): each part's thread normalises its rows of A (where `norm` says;
+/// split by rows), and its units are blocks of its rows, each over all of B (packed once per
+/// part), where it has more rows than a block, else panels of columns over all its rows. A
+/// thread done with its own part takes the last units of the other's; GELU of a part's rows
+/// follows its last unit (split by rows). By columns, each core reads only its share of B: the
 /// stylization product [128, 512]×[512, 4096] ran 20-35% faster alone as 128 rows by half the
 /// columns than as 64 rows by all of them.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
-    use crate::cpu::product::{panel_count, product_panels, Product, Start};
+    use crate::cpu::product::{block_rows, panel_count, product_packed, product_panels, Packed, Product, Start};
     let panels = panel_count(lanes, g.n);
-    // Each part's rows and panels.
+    // Each part's rows and units: split by rows into parts of more rows than a block, blocks of
+    // rows (each over all of B, packed once per part); else panels.
+    let block = block_rows(g.k);
+    let by_blocks = plan.split == CpuSplit::Rows && plan.per > block;
     let parts: Vec<((usize, usize), (usize, usize))> = match plan.split {
-        CpuSplit::Rows => (0..plan.parts).map(|t| ((t * plan.per, ((t + 1) * plan.per).min(g.m)), (0, panels))).collect(),
+        CpuSplit::Rows => (0..plan.parts)
+            .map(|t| {
+                let (r0, r1) = (t * plan.per, ((t + 1) * plan.per).min(g.m));
+                ((r0, r1), (0, if by_blocks { (r1 - r0).div_ceil(block) } else { panels }))
+            })
+            .collect(),
         _ => {
             assert!(norm.is_none() && !gelu, "a product split by columns normalises no rows and applies no GELU");
             let per = panels.div_ceil(plan.parts);
@@ -558,6 +567,8 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
     // Pointers cross threads as addresses: part t's thread alone writes normed[t] (before it
     // opens its panels), and each panel's columns of C are written by one thread.
     let normed_at: Vec<usize> = normed.iter_mut().map(|v| v.as_mut_ptr() as usize).collect();
+    // By blocks, each part's copy of B, made by its thread before its units can be taken.
+    let packed: Vec<std::sync::OnceLock<Packed>> = (0..if by_blocks { parts.len() } else { 0 }).map(|_| Default::default()).collect();
     let (pa, pb, pc) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize);
     let (bias_at, residual_at) = (bias.map_or(0, |v| v.as_ptr() as usize), residual.map_or(0, |v| v.as_ptr() as usize));
     crate::cpu::parallel_units(
@@ -570,10 +581,16 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
                 let out = unsafe { std::slice::from_raw_parts_mut(normed_at[t] as *mut f32, (r1 - r0) * g.k) };
                 normalise_rows(&a[r0 * g.k..r1 * g.k], g.k, r0, norm, out);
             }
+            if by_blocks {
+                // Safety: B holds [k, n] (checked with the geometry); lanes_for chose the width.
+                let _ = packed[t].set(unsafe { Packed::new(lanes, b.as_ptr(), g.b_rs, g.k, g.n) });
+            }
         },
         |t, u| {
             let ((r0, r1), (p0, _)) = parts[t];
-            let (a, a_rs) = if norm.is_some() { (normed_at[t] as *const f32, g.k) } else { ((pa as *const f32).wrapping_add(r0 * g.a_rs), g.a_rs) };
+            // By blocks, unit u is a block of the part's rows.
+            let (r0, r1, first) = if by_blocks { (r0 + u * block, (r0 + (u + 1) * block).min(r1), u * block) } else { (r0, r1, 0) };
+            let (a, a_rs) = if norm.is_some() { ((normed_at[t] as *const f32).wrapping_add(first * g.k), g.k) } else { ((pa as *const f32).wrapping_add(r0 * g.a_rs), g.a_rs) };
             let start = if bias.is_none() && residual.is_none() {
                 Start::Zero
             } else {
@@ -583,7 +600,13 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
             let p = Product { a, a_rs, b: pb as *const f32, b_rs: g.b_rs, c: (pc as *mut f32).wrapping_add(r0 * g.n), c_rs: g.n, m: r1 - r0, n: g.n, k: g.k, start };
             // Safety: the geometry was checked against the tensors, rows r0..r1 of A (or of
             // the normalised copy), B and C lie inside them, and lanes_for chose the width.
-            unsafe { product_panels(lanes, &p, p0 + u..p0 + u + 1) };
+            unsafe {
+                if by_blocks {
+                    product_packed(&p, packed[t].get().expect("each part packs B before its units open"))
+                } else {
+                    product_panels(lanes, &p, p0 + u..p0 + u + 1)
+                }
+            };
         },
         |t| {
             if gelu {
