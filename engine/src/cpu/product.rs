@@ -237,23 +237,26 @@ unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, j0: usiz
     let Product { a, a_rs, b, b_rs, c, c_rs, m, k, .. } = *p;
     let l = S::LANES;
     // Where more than one tile reads a panel of B and it is not packed yet, it is copied side
-    // by side first, 64-byte aligned, into this thread's scratch (see the module comment).
-    let pack_here = packed.is_none() && m > ROWS;
-    let mut scratch = if pack_here { PANEL.with_borrow_mut(std::mem::take) } else { Vec::new() };
-    let packed = match packed {
-        Some(b) => Some(b),
-        None if pack_here => {
-            scratch.resize(k * (j1 - j0) + 16, 0.0);
-            let dst = scratch.as_mut_ptr();
-            let dst = dst.wrapping_add(dst.align_offset(64));
-            // Safety: B's rows hold columns j0..j1, and the scratch k·(j1 - j0) values from
-            // its aligned start.
-            unsafe { pack::<S, W>(b, b_rs, k, j0, j1, dst) };
-            Some(dst as *const f32)
-        }
-        None => None,
-    };
+    // by side first, 64-byte aligned, into this thread's scratch (see the module comment): all
+    // of B's columns at once where more than one block of rows reads them, else each panel just
+    // before its tiles, while it is in L1 (sampling one interaction, all of B at once: `--ab`
+    // 1.053).
     let rows_per_block = block_rows(k);
+    let pack_here = packed.is_none() && m > ROWS;
+    let whole = m > rows_per_block;
+    let mut scratch = if pack_here { PANEL.with_borrow_mut(std::mem::take) } else { Vec::new() };
+    let dst = if pack_here {
+        scratch.resize(k * if whole { j1 - j0 } else { W * l } + 16, 0.0);
+        let dst = scratch.as_mut_ptr();
+        dst.wrapping_add(dst.align_offset(64))
+    } else {
+        std::ptr::null_mut()
+    };
+    if pack_here && whole {
+        // Safety: B's rows hold columns j0..j1, and the scratch k·(j1 - j0) values from its
+        // aligned start.
+        unsafe { pack::<S, W>(b, b_rs, k, j0, j1, dst) };
+    }
     let mut i0 = 0;
     while i0 < m {
         let i1 = (i0 + rows_per_block).min(m);
@@ -262,6 +265,13 @@ unsafe fn panels<S: Simd, const W: usize, const START: u8>(p: &Product, j0: usiz
             let vecs = ((j1 - j) / l).min(W);
             let (b, b_rs) = match packed {
                 Some(panels) => (panels.wrapping_add((j - j0) * k), vecs * l),
+                None if pack_here && whole => (dst.wrapping_add((j - j0) * k) as *const f32, vecs * l),
+                None if pack_here => {
+                    // Safety: B's rows hold columns j..j + vecs·l, and the scratch k·W·lanes
+                    // values from its aligned start.
+                    unsafe { pack::<S, W>(b, b_rs, k, j, j + vecs * l, dst) };
+                    (dst as *const f32, vecs * l)
+                }
                 None => (b.wrapping_add(j), b_rs),
             };
             let (c, bias, residual) = (c.wrapping_add(j), bias.wrapping_add(j), residual.wrapping_add(j));
