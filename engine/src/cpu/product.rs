@@ -3,8 +3,8 @@
 //! rows × up to 4 vectors of columns (24 accumulators of AVX-512's 32 registers; AVX2 takes 2
 //! vectors, 12 of 16), over k with one vector load of each of B's columns and one broadcast of
 //! each row's A value per step, over blocks of rows that stay in L2, and in each block a panel
-//! of B's columns at a time for all its row tiles. Each panel
-//! (k × up to 4 vectors) is first copied side by side into a scratch of the thread's: read
+//! of B's columns at a time for all its row tiles. Each panel (k × up to 4 vectors) is first
+//! copied side by side into a scratch (all of B at once where several blocks read it): read
 //! where it lies, its rows n values apart fell into few of L1's sets (2 KiB apart: 2 of the 64)
 //! and came from L2 again for every tile. That copy is one pass over B, where gemm's copy of all
 //! of B into its own layout cost each call as much again at these sizes; on the AVX2 AMD EPYC
@@ -218,8 +218,8 @@ unsafe fn product_with<S: Simd, const W: usize>(p: &Product, which: std::ops::Ra
 
 /// Values of A in one block of rows: each block stays in L2 while every panel of B passes over
 /// it. Row after row for each panel, all of A came from L3 again per panel where it outgrew
-/// the AMD EPYC's 512 KiB of L2 (976 rows of 128: 89-92 GFLOP/s on one core against 94-97
-/// by blocks of 48-192 rows).
+/// the AVX2 AMD EPYC's 512 KiB of L2 (976 rows of 128 or 256: 89-95 GFLOP/s on one core
+/// against 93-98 by blocks of 48-252 rows).
 const BLOCK_VALUES: usize = 16384;
 
 /// Rows of A per block for an inner dimension k: whole tiles of about [`BLOCK_VALUES`] values.

@@ -559,13 +559,13 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
             (0..panels.div_ceil(per)).map(|t| ((0, g.m), (t * per, ((t + 1) * per).min(panels)))).collect()
         }
     };
-    // Each part's normalised rows, written by its thread before its panels can be taken.
+    // Each part's normalised rows, written by its thread before its units can be taken.
     let mut normed: Vec<Vec<f32>> = match norm {
         Some(_) => parts.iter().map(|((r0, r1), _)| crate::cpu::pool::take((r1 - r0) * g.k)).collect(),
         None => Vec::new(),
     };
     // Pointers cross threads as addresses: part t's thread alone writes normed[t] (before it
-    // opens its panels), and each panel's columns of C are written by one thread.
+    // opens its units), and each unit's piece of C is written by one thread.
     let normed_at: Vec<usize> = normed.iter_mut().map(|v| v.as_mut_ptr() as usize).collect();
     // By blocks, each part's copy of B, made by its thread before its units can be taken.
     let packed: Vec<std::sync::OnceLock<Packed>> = (0..if by_blocks { parts.len() } else { 0 }).map(|_| Default::default()).collect();
