@@ -533,10 +533,10 @@ fn own_kernel_lanes(g: &Geometry) -> Option<usize> {
 /// (`cpu::parallel_units`): each part's thread normalises its rows of A (where `norm` says;
 /// split by rows), and its units are blocks of its rows, each over all of B (packed once per
 /// part), where it has more rows than a block, else panels of columns over all its rows. A
-/// thread done with its own part takes the last units of the other's; GELU of a part's rows
-/// follows its last unit (split by rows). By columns, each core reads only its share of B: the
-/// stylization product [128, 512]×[512, 4096] ran 20-35% faster alone as 128 rows by half the
-/// columns than as 64 rows by all of them.
+/// thread done with its own part takes the last units of the other's; GELU follows each block
+/// of rows, or a part's last panel (split by rows). By columns, each core reads only its share
+/// of B: the stylization product [128, 512]×[512, 4096] ran 20-35% faster alone as 128 rows by
+/// half the columns than as 64 rows by all of them.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
@@ -607,9 +607,16 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
                     product_panels(lanes, &p, p0 + u..p0 + u + 1)
                 }
             };
+            if gelu && by_blocks {
+                // GELU of a block's rows while they are in L2 (after all of a part's rows, 1 MB
+                // of them sampling 16 interactions, it read them back from L3: 11.1-11.5% of
+                // the step against 10.7-10.9%).
+                // Safety: this unit's rows of C are done, and no other thread touches them.
+                gelu_rows(unsafe { std::slice::from_raw_parts_mut((pc as *mut f32).add(r0 * g.n), (r1 - r0) * g.n) });
+            }
         },
         |t| {
-            if gelu {
+            if gelu && !by_blocks {
                 let (r0, r1) = parts[t].0;
                 // Safety: every panel of these rows is done, and no other thread touches them.
                 gelu_rows(unsafe { std::slice::from_raw_parts_mut((pc as *mut f32).add(r0 * g.n), (r1 - r0) * g.n) });
