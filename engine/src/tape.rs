@@ -43,8 +43,9 @@ pub enum Keys<'a> {
     Fused,
     /// LN(x)·w + b of the other person's rows (this affine, w [D, 2D]).
     OtherPerson { affine: Option<(&'a Var, &'a Var)>, w: &'a Var, b: Option<&'a Var> },
-    /// Given k and v [B, Lk, D].
-    Given { k: &'a Var, v: &'a Var },
+    /// Given k and v [B, Lk, D], and the queries folded into k where the no-grad op takes
+    /// them ([`Device::fold_queries`]; a recording tape runs the separate ops).
+    Given { k: &'a Var, v: &'a Var, folded: Option<&'a Tensor> },
 }
 
 pub struct Tape {
@@ -73,6 +74,11 @@ impl Tape {
     /// A tape that records nothing: the forward pass only.
     pub fn no_grad(dev: &Device) -> Tape {
         Tape { record: false, ..Tape::new(dev) }
+    }
+
+    /// Whether ops record their backward (false on a [`Tape::no_grad`] tape).
+    pub fn records(&self) -> bool {
+        self.record
     }
 
     pub fn device(&self) -> &Device {
@@ -268,7 +274,7 @@ impl Tape {
                     let q = self.norm_linear(x, affine, eps, None, w, b, None);
                     self.attention_fused_kv(&q, &kv, true, valid, heads)
                 }
-                Keys::Given { k, v } => self.attention(&self.norm_linear(x, affine, eps, None, w, b, None), k, v, valid, heads),
+                Keys::Given { k, v, .. } => self.attention(&self.norm_linear(x, affine, eps, None, w, b, None), k, v, valid, heads),
             };
         }
         fn norm<'v>(affine: Option<(&'v Var, &'v Var)>, eps: f32) -> Norm<'v> {
@@ -277,7 +283,7 @@ impl Tape {
         let keys = match keys {
             Keys::Fused => KeysFrom::Fused,
             Keys::OtherPerson { affine, w, b } => KeysFrom::OtherPerson { norm: norm(affine, eps), w: &w.value, b: b.map(|v| &v.value) },
-            Keys::Given { k, v } => KeysFrom::Given { k: &k.value, v: &v.value },
+            Keys::Given { k, v, folded } => KeysFrom::Given { k: &k.value, v: &v.value, folded },
         };
         Var { id: NOT_RECORDED, value: self.dev.norm_matmul_attention(&x.value, norm(affine, eps), &w.value, b.map(|v| &v.value), keys, valid, heads) }
     }

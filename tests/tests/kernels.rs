@@ -430,7 +430,12 @@ fn attention_sublayer_equals_its_separate_ops(dev: &Device) {
         let text_lens: Vec<u32> = (0..b).map(|i| (lt - i % lt) as u32).collect();
         let (valid, text_valid) = (dev.ids(&lens), dev.ids(&text_lens));
         let opt = |bias| Matmul { ta: false, tb: false, bias: Some(bias), residual: None };
-        let cases: [(&str, &Tensor, &Tensor, KeysFrom, &engine::Ids, Tensor); 3] = [
+        let folded = dev.fold_queries(&w, &bias, &k, heads);
+        if matches!(dev, Device::Cpu(_)) && cfg!(target_arch = "x86_64") {
+            // Each of these shapes gains from the fold (heads·Lk well below D + Lk).
+            assert!(folded.is_some(), "{}: the text queries were not folded for [{b}, {l}, {d}], {lt} keys in {heads} heads", dev.describe());
+        }
+        let cases: [(&str, &Tensor, &Tensor, KeysFrom, &engine::Ids, Tensor); 4] = [
             ("its own q/k/v", &w3, &b3, KeysFrom::Fused, &valid, {
                 let qkv = dev.norm_matmul(&x, norm, &w3, opt(&b3));
                 dev.attention_with_lse(&AttentionInputs::fused_qkv(&qkv), &valid, heads).0
@@ -439,7 +444,11 @@ fn attention_sublayer_equals_its_separate_ops(dev: &Device) {
                 let (q, kv) = (dev.norm_matmul(&x, norm, &w, opt(&bias)), dev.norm_matmul(&x, kv_norm, &w2, opt(&b2)));
                 dev.attention_with_lse(&AttentionInputs::fused_kv(&q, &kv, true), &valid, heads).0
             }),
-            ("given keys", &w, &bias, KeysFrom::Given { k: &k, v: &v }, &text_valid, {
+            ("given keys", &w, &bias, KeysFrom::Given { k: &k, v: &v, folded: None }, &text_valid, {
+                let q = dev.norm_matmul(&x, norm, &w, opt(&bias));
+                dev.attention(&q, &k, &v, &text_valid, heads)
+            }),
+            ("given keys with the queries folded into them", &w, &bias, KeysFrom::Given { k: &k, v: &v, folded: folded.as_ref() }, &text_valid, {
                 let q = dev.norm_matmul(&x, norm, &w, opt(&bias));
                 dev.attention(&q, &k, &v, &text_valid, heads)
             }),

@@ -18,7 +18,8 @@
 //! softmax in registers), and 2.3 us per head of 20 keys (2.6 with the gathers, 2.8-3.2 in
 //! 4-row tiles); on the AVX2 EPYC, 3 × 3 rows in place of 2 × 3 took a head of 20 keys from
 //! about 5.0 to 4.3 us, and 8 × 1 in place of 4 × 1 one of 8 keys from 2.2 to 1.8 (see README
-//! "Sampling").
+//! "Sampling"). [`head_of_scores`] runs the same softmax and weighted sums over scores given
+//! already (the text's, its queries folded into its keys).
 
 use super::simd::{Avx2, Avx512, Simd, ROUND};
 
@@ -72,39 +73,59 @@ pub(crate) unsafe fn head(lanes: usize, h: &Head, s: &mut Scratch, out: *mut f32
     // Safety: the features each copy was compiled for are present (the caller's contract).
     unsafe {
         if lanes == 16 {
-            head_avx512(h, s, out, o_rs, lse)
+            head_avx512::<false>(h, s, out, o_rs, lse)
         } else {
-            head_avx2(h, s, out, o_rs, lse)
+            head_avx2::<false>(h, s, out, o_rs, lse)
+        }
+    }
+}
+
+/// [`head`] over scores given already scaled, in rows `s_rs` values apart from `scores` (the
+/// text's, with its queries folded into its keys: ops/attention_block.rs), in place of
+/// scale · q·k: the same softmax and weighted sums of the values of `h` (whose q, k and scale
+/// are not read).
+///
+/// Safety: as [`head`], with each score row readable up to a whole vector of lanes past nk.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn head_of_scores(lanes: usize, scores: *const f32, s_rs: usize, h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
+    debug_assert!(lanes == 8 || lanes == 16);
+    let given = Head { q: scores, q_rs: s_rs, scale: 1.0, ..*h };
+    // Safety: the features each copy was compiled for are present (the caller's contract).
+    unsafe {
+        if lanes == 16 {
+            head_avx512::<true>(&given, s, out, o_rs, lse)
+        } else {
+            head_avx2::<true>(&given, s, out, o_rs, lse)
         }
     }
 }
 
 #[target_feature(enable = "avx2,fma")]
-unsafe fn head_avx2(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
-    unsafe { head_with::<Avx2, 8, 6, 3, 2, 2>(h, s, out, o_rs, lse) }
+unsafe fn head_avx2<const GIVEN: bool>(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
+    unsafe { head_with::<Avx2, GIVEN, 8, 6, 3, 2, 2>(h, s, out, o_rs, lse) }
 }
 
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn head_avx512(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
-    unsafe { head_with::<Avx512, 8, 8, 4, 4, 8>(h, s, out, o_rs, lse) }
+unsafe fn head_avx512<const GIVEN: bool>(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
+    unsafe { head_with::<Avx512, GIVEN, 8, 8, 4, 4, 8>(h, s, out, o_rs, lse) }
 }
 
 /// The kernel over vectors of `S`, R query rows per register tile of 4 vectors of keys (and of
 /// the score tiles where the keys need more), R1 to R3 where they fit 1 to 3 vectors, RW per
-/// tile of weighted sums.
+/// tile of weighted sums. With GIVEN, h.q's rows are the scores ([`head_of_scores`]).
 #[inline(always)]
-unsafe fn head_with<S: Simd, const R1: usize, const R2: usize, const R3: usize, const R: usize, const RW: usize>(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
+unsafe fn head_with<S: Simd, const GIVEN: bool, const R1: usize, const R2: usize, const R3: usize, const R: usize, const RW: usize>(h: &Head, s: &mut Scratch, out: *mut f32, o_rs: usize, lse: &mut [f32]) {
     let l = S::LANES;
     let blocks = h.nk.div_ceil(l);
     let stride = l * blocks;
     debug_assert!(h.dh.is_multiple_of(l) && (1..=MAX_KEYS).contains(&h.nk) && lse.len() >= h.lq);
     // (Every value is written below: no clearing.)
-    s.kt.resize(h.dh * stride, 0.0);
+    s.kt.resize(if GIVEN { 0 } else { h.dh * stride }, 0.0);
     let kt = s.kt.as_mut_ptr();
     // The keys transposed a block of lanes × lanes at a time (the padding keys repeat the last
     // one; their scores are masked): scalar stores a row apart took as long as the scores
     // themselves, and a gather per column a sixth of the head.
-    for b in 0..blocks {
+    for b in (0..blocks).filter(|_| !GIVEN) {
         for c in (0..h.dh).step_by(l) {
             // Safety: the block's rows are keys below nk (the rest repeat key nk - 1), its
             // columns c..c + lanes <= dh, and its rows of kt end at b·l + lanes <= stride.
@@ -134,11 +155,19 @@ unsafe fn head_with<S: Simd, const R1: usize, const R2: usize, const R3: usize, 
         while i0 < h.lq {
             // (A function pointer here would not be compiled for the caller's features.)
             i0 += match blocks {
-                1 => unsafe { score_softmax_rows::<S, R1, 1>(h, kt, p, i0, &mut s.max, &mut s.sum) },
-                2 => unsafe { score_softmax_rows::<S, R2, 2>(h, kt, p, i0, &mut s.max, &mut s.sum) },
-                3 => unsafe { score_softmax_rows::<S, R3, 3>(h, kt, p, i0, &mut s.max, &mut s.sum) },
-                _ => unsafe { score_softmax_rows::<S, R, 4>(h, kt, p, i0, &mut s.max, &mut s.sum) },
+                1 => unsafe { score_softmax_rows::<S, GIVEN, R1, 1>(h, kt, p, i0, &mut s.max, &mut s.sum) },
+                2 => unsafe { score_softmax_rows::<S, GIVEN, R2, 2>(h, kt, p, i0, &mut s.max, &mut s.sum) },
+                3 => unsafe { score_softmax_rows::<S, GIVEN, R3, 3>(h, kt, p, i0, &mut s.max, &mut s.sum) },
+                _ => unsafe { score_softmax_rows::<S, GIVEN, R, 4>(h, kt, p, i0, &mut s.max, &mut s.sum) },
             };
+        }
+    } else if GIVEN {
+        for i in 0..h.lq {
+            for b in 0..blocks {
+                // Safety: score row i is readable a vector past nk (the caller's contract), and
+                // the scratch holds lq rows of `stride` values.
+                unsafe { S::store(p.add(i * stride + b * l), S::load(h.q.add(i * h.q_rs + b * l))) };
+            }
         }
     } else {
         for i0 in (0..h.lq).step_by(R) {
@@ -192,15 +221,29 @@ unsafe fn head_with<S: Simd, const R1: usize, const R2: usize, const R3: usize, 
     }
 }
 
-/// [`score_softmax_tile`] of the query rows from i0 (R of them, or those left), their row
-/// maxima and sums of exponentials into `max` and `sum`; returns the rows done.
+/// The scores ([`dots`], or the given rows) and [`softmax_tile`] of the query rows from i0 (R
+/// of them, or those left), their row maxima and sums of exponentials into `max` and `sum`;
+/// returns the rows done.
 #[inline(always)]
-unsafe fn score_softmax_rows<S: Simd, const R: usize, const KB: usize>(h: &Head, kt: *const f32, p: *mut f32, i0: usize, max: &mut [f32], sum: &mut [f32]) -> usize {
+unsafe fn score_softmax_rows<S: Simd, const GIVEN: bool, const R: usize, const KB: usize>(h: &Head, kt: *const f32, p: *mut f32, i0: usize, max: &mut [f32], sum: &mut [f32]) -> usize {
     let rows = (h.lq - i0).min(R);
     // Missing rows repeat the last one and are not stored.
     let q: [*const f32; R] = std::array::from_fn(|r| unsafe { h.q.add((i0 + r.min(rows - 1)) * h.q_rs) });
+    let scores = if GIVEN {
+        let mut acc = [[unsafe { S::zero() }; KB]; R];
+        for (acc, &q) in acc.iter_mut().zip(&q) {
+            for (b, acc) in acc.iter_mut().enumerate() {
+                // Safety: the given score rows are readable a vector past nk.
+                *acc = unsafe { S::load(q.add(S::LANES * b)) };
+            }
+        }
+        acc
+    } else {
+        // Safety: the caller's query rows hold dh values, its keys dh rows of KB vectors.
+        unsafe { dots::<S, R, KB>(q, kt, S::LANES * KB, h.dh) }
+    };
     // Safety: the caller's scores hold lq rows of KB vectors.
-    let (m, total) = unsafe { score_softmax_tile::<S, R, KB>(q, kt, h.dh, h.nk, h.scale, p.add(i0 * S::LANES * KB), rows) };
+    let (m, total) = unsafe { softmax_tile::<S, R, KB>(scores, h.nk, h.scale, p.add(i0 * S::LANES * KB), rows) };
     max[i0..i0 + rows].copy_from_slice(&m[..rows]);
     sum[i0..i0 + rows].copy_from_slice(&total[..rows]);
     rows
@@ -245,16 +288,14 @@ unsafe fn score_tile<S: Simd, const R: usize, const KB: usize>(q: [*const f32; R
     }
 }
 
-/// [`score_tile`] over all of the rows' keys (nk <= KB vectors of them, the transposed keys'
-/// rows KB vectors apart) followed by their softmax in registers, as [`softmax_rows`] computes
-/// it: stores the first `rows` rows of probabilities (KB vectors apart) and returns each row's
-/// largest score and sum of exponentials.
+/// The softmax in registers of R rows of scores over all of their keys (nk <= KB vectors of
+/// them), times `scale` first, as [`softmax_rows`] computes it: stores the first `rows` rows of
+/// probabilities (KB vectors apart) and returns each row's largest score and sum of
+/// exponentials.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn score_softmax_tile<S: Simd, const R: usize, const KB: usize>(q: [*const f32; R], kt: *const f32, dh: usize, nk: usize, scale: f32, out: *mut f32, rows: usize) -> ([f32; R], [f32; R]) {
+unsafe fn softmax_tile<S: Simd, const R: usize, const KB: usize>(mut acc: [[S::V; KB]; R], nk: usize, scale: f32, out: *mut f32, rows: usize) -> ([f32; R], [f32; R]) {
     let kt_rs = S::LANES * KB;
     unsafe {
-        let mut acc = dots::<S, R, KB>(q, kt, kt_rs, dh);
         let tail = nk - S::LANES * (KB - 1);
         let sv = S::set1(scale);
         let (mut largest, mut sums) = ([0f32; R], [0f32; R]);
@@ -452,6 +493,42 @@ mod tests {
                 let (want, want_lse) = reference(&q, &k, &v, &head);
                 let worst = out.iter().zip(&want).chain(lse.iter().zip(&want_lse)).map(|(&g, &w)| (g as f64 - w).abs() / (1.0 + w.abs())).fold(0f64, f64::max);
                 assert!(worst < 1e-5, "{lanes} lanes, lq {lq} nk {nk} dh {dh}: relative error {worst:e}");
+            }
+        }
+    }
+
+    /// Given scores (scaled already, in rows wider than the keys, as the folded text queries
+    /// give them) against the same f64 reference: keys in registers (up to 4 vectors) and past
+    /// them (AVX2 from 33 keys), one key, 64.
+    #[test]
+    fn given_scores_match_the_reference() {
+        let widths = crate::cpu::simd::testing::widths();
+        let mut rand = crate::cpu::simd::testing::rand(2);
+        for &lanes in &widths {
+            for (lq, nk, dh) in [(61usize, 20usize, 32usize), (61, 40, 32), (61, 8, 32), (7, 1, 16), (5, 64, 32), (3, 33, 16)] {
+                if !dh.is_multiple_of(lanes) {
+                    continue;
+                }
+                let w = dh + 8;
+                let (q, k, v): (Vec<f32>, Vec<f32>, Vec<f32>) = ((0..lq * w).map(|_| rand()).collect(), (0..nk * w).map(|_| rand()).collect(), (0..nk * w).map(|_| rand()).collect());
+                let scale = 1.0 / (dh as f32).sqrt();
+                // Score rows 5 wider than the keys (their other columns garbage), and a vector
+                // of slack after the last.
+                let s_rs = nk + 5;
+                let mut scores: Vec<f32> = (0..lq * s_rs + 16).map(|_| 1e4 * rand()).collect();
+                for i in 0..lq {
+                    for j in 0..nk {
+                        scores[i * s_rs + j] = scale * (0..dh).map(|c| q[i * w + c] * k[j * w + c]).sum::<f32>();
+                    }
+                }
+                let head = Head { q: q.as_ptr(), q_rs: w, k: k.as_ptr(), k_rs: w, v: v.as_ptr(), v_rs: w, lq, nk, dh, scale };
+                let (mut out, mut lse) = (vec![f32::NAN; lq * dh], vec![f32::NAN; lq]);
+                // Safety: the width comes from this CPU's features, the rows lie in the vectors
+                // and the score rows are readable a vector past nk.
+                unsafe { super::head_of_scores(lanes, scores.as_ptr(), s_rs, &head, &mut Scratch::default(), out.as_mut_ptr(), dh, &mut lse) };
+                let (want, want_lse) = reference(&q, &k, &v, &head);
+                let worst = out.iter().zip(&want).chain(lse.iter().zip(&want_lse)).map(|(&g, &w)| (g as f64 - w).abs() / (1.0 + w.abs())).fold(0f64, f64::max);
+                assert!(worst < 1e-5, "{lanes} lanes, given scores, lq {lq} nk {nk} dh {dh}: relative error {worst:e}");
             }
         }
     }

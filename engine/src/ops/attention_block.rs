@@ -7,11 +7,22 @@
 //! against 4.5 us on rows in cache; README "Speed on a CPU"). The GPU, and a recording tape
 //! (whose backward needs the products' outputs), run the separate ops, as does the CPU where
 //! its attention kernel does not apply.
+//!
+//! The text's keys stay fixed over a sample, so there the CPU takes the queries' Linear folded
+//! into them once ([`Device::fold_queries`]): the scores come from one product of heads·Lk
+//! columns per row (80 for `small`'s 4 heads of 20 tokens) in place of the query product of D
+//! (128) and the heads' dot products. Sampling 16 interactions, the text sub-layers went from
+//! 7.8% of the step (3.42-3.45 ms) to 6.3% (2.52-2.58 ms); `bench sample --ab` against the
+//! unfolded path gave 1.014-1.025 (16 interactions) and 1.027 (one).
 
 use super::attention::AttentionInputs;
 use super::matmul::{Matmul, Norm};
 #[cfg(target_arch = "x86_64")]
-use super::matmul::{norm_product_rows, NormData};
+use super::matmul::{norm_product_rows, norm_product_rows_packed, NormData};
+#[cfg(target_arch = "x86_64")]
+use crate::cpu::product::{self, Packed};
+#[cfg(target_arch = "x86_64")]
+use std::sync::OnceLock;
 use crate::{Device, Ids, Tensor};
 
 /// Where an attention sub-layer's keys and values come from.
@@ -22,8 +33,10 @@ pub enum KeysFrom<'a> {
     /// LN(x)·w + b over the other person's rows (W [D, 2D], k and v side by side): entry b's
     /// keys are entry (b + B/2) mod B's, as [`AttentionInputs::fused_kv`] with `swap_halves`.
     OtherPerson { norm: Norm<'a>, w: &'a Tensor, b: Option<&'a Tensor> },
-    /// Given k and v [B, Lk, D] (the text's, computed once per sample).
-    Given { k: &'a Tensor, v: &'a Tensor },
+    /// Given k and v [B, Lk, D] (the text's, computed once per sample), and where the CPU
+    /// path takes it, the queries' weights folded into the keys ([`Device::fold_queries`]) for
+    /// these w, b and k.
+    Given { k: &'a Tensor, v: &'a Tensor, folded: Option<&'a Tensor> },
 }
 
 /// Batch entries one core multiplies and attends over together (two of 61 rows: q/k/v of
@@ -37,7 +50,55 @@ thread_local! {
     static SCRATCH: std::cell::RefCell<crate::cpu::attention::Scratch> = std::cell::RefCell::new(Default::default());
 }
 
+/// Columns of each entry's folded queries for `heads` heads of `lk` keys: the scores of all
+/// heads side by side, to whole vectors of AVX2 (the product kernel's width).
+fn folded_columns(heads: usize, lk: usize) -> usize {
+    (heads * lk).next_multiple_of(8)
+}
+
 impl Device {
+    /// The queries' Linear (w [D, D], b [D]) folded into given keys k [B, Lk, D] for
+    /// attention in `heads` heads: per entry, M = scale·W_h·K_hᵀ and c = scale·b_h·K_hᵀ side by
+    /// side over the heads, [B, D + 1, n] (n = heads·Lk to whole vectors, the rest zero), so that
+    /// the scores are LN(x)·M + c, one product of n columns per row in place of the query
+    /// product of D and the dot products. For keys that stay fixed over many calls (a sample's
+    /// text): None where that costs more (heads·Lk near D or above) or where the CPU path of
+    /// [`Device::norm_matmul_attention`] does not take it (the GPU; keys past its kernel's).
+    pub fn fold_queries(&self, w: &Tensor, b: &Tensor, k: &Tensor, heads: usize) -> Option<Tensor> {
+        let d = w.dim(0);
+        assert!(k.rank() == 3 && k.dim(-1) == d && w.shape() == [d, d] && b.shape() == [d] && heads > 0 && d.is_multiple_of(heads), "fold_queries: w {:?} and b {:?} for keys {:?} in {heads} heads", w.shape(), b.shape(), k.shape());
+        #[cfg(target_arch = "x86_64")]
+        if let Device::Cpu(_) = self {
+            let (entries, lk) = (k.shape()[0], k.shape()[1]);
+            let n = folded_columns(heads, lk);
+            let applies = crate::cpu::attention::lanes_for(d / heads).is_some() && (1..=crate::cpu::attention::MAX_KEYS).contains(&lk);
+            if !applies || n >= d + lk {
+                return None;
+            }
+            let _t = crate::trace::op("fold_queries");
+            let dh = d / heads;
+            let scale = 1.0 / (dh as f32).sqrt();
+            let (ws, bs, ks) = (w.cpu(), b.cpu(), k.cpu());
+            let out = self.zeros(&[entries, d + 1, n]);
+            let mut o = out.cpu_mut();
+            crate::cpu::for_chunks(&mut o, (d + 1) * n, |e, m| {
+                for h in 0..heads {
+                    let cols = h * dh..(h + 1) * dh;
+                    for j in 0..lk {
+                        let key = &ks[(e * lk + j) * d..][cols.clone()];
+                        // Row c of M: W's row c over this head's columns, dotted with key j.
+                        for (c, row) in ws.chunks(d).chain(std::iter::once(&bs[..])).enumerate() {
+                            m[c * n + h * lk + j] = scale * row[cols.clone()].iter().zip(key).map(|(w, k)| w * k).sum::<f32>();
+                        }
+                    }
+                }
+            });
+            drop(o);
+            return Some(out);
+        }
+        None
+    }
+
     /// Attention of q = LN(x)·w + b (x [B, L, D] normalised by `norm`; w [D, D], or [D, 3D]
     /// with [`KeysFrom::Fused`]) over the keys and values `keys` names, the first `valid[b]`
     /// keys of entry b, in `heads` heads: [B, L, D], the values of the separate ops
@@ -51,9 +112,11 @@ impl Device {
         // (Only the CPU path reads the key count; every target checks the shapes.)
         #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
         let lk = match keys {
-            KeysFrom::Given { k, v } => {
+            KeysFrom::Given { k, v, folded } => {
                 assert!(k.rank() == 3 && k.shape() == v.shape() && k.shape()[0] == entries && k.shape()[2] == d, "norm_matmul_attention: keys {:?} and values {:?} for x {:?}", k.shape(), v.shape(), x.shape());
-                k.shape()[1]
+                let lk = k.shape()[1];
+                assert!(folded.is_none_or(|f| f.shape() == [entries, d + 1, folded_columns(heads, lk)]), "norm_matmul_attention: folded queries {:?} for keys {:?} in {heads} heads", folded.map(|f| f.shape().to_vec()), k.shape());
+                lk
             }
             KeysFrom::OtherPerson { w: kw, .. } => {
                 assert!(kw.shape() == [d, 2 * d] && entries % 2 == 0, "norm_matmul_attention: the other person's keys need w [{d}, {}] and an even batch, got {:?} and {entries}", 2 * d, kw.shape());
@@ -84,7 +147,7 @@ impl Device {
                 let q = self.norm_matmul(x, norm, w, opt(b));
                 self.attention_with_lse(&AttentionInputs::fused_kv(&q, &kv, true), valid, heads).0
             }
-            KeysFrom::Given { k, v } => {
+            KeysFrom::Given { k, v, .. } => {
                 let q = self.norm_matmul(x, norm, w, opt(b));
                 self.attention_with_lse(&AttentionInputs::plain(&q, k, v), valid, heads).0
             }
@@ -97,7 +160,7 @@ impl Device {
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: Option<&Tensor>, keys: KeysFrom, valid: &Ids, heads: usize, lk: usize) -> Tensor {
-    use crate::cpu::attention::{head, Head};
+    use crate::cpu::attention::{head, head_of_scores, Head};
     let (entries, l, d) = (x.shape()[0], x.shape()[1], x.shape()[2]);
     let (dh, wq, half) = (d / heads, w.dim(1), entries / 2);
     let scale = 1.0 / (dh as f32).sqrt();
@@ -111,7 +174,11 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
     };
     let kv_rows = other.as_ref().map(|(n, ..)| n.rows(l));
     let given = match keys {
-        KeysFrom::Given { k, v } => Some((k.cpu(), v.cpu())),
+        KeysFrom::Given { k, v, .. } => Some((k.cpu(), v.cpu())),
+        _ => None,
+    };
+    let folded = match keys {
+        KeysFrom::Given { folded: Some(f), .. } => Some((f.cpu(), f.dim(-1))),
         _ => None,
     };
     let valid = valid.cpu();
@@ -135,13 +202,25 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
             run
         })
         .collect();
+    // The query (and key/value) weights packed for the product kernel once by each core for
+    // all of its pieces (packed per piece, sampling 16 interactions, the self- and
+    // cross-attention sub-layers took 39.6-40.4% of the step against 39.1-39.5%).
+    let (q_lanes, kv_lanes) = (product::lanes_for(wq, d), other.as_ref().and_then(|_| product::lanes_for(2 * d, d)));
+    let packed: Vec<OnceLock<(Option<Packed>, Option<Packed>)>> = (0..parts).map(|_| OnceLock::new()).collect();
+    // Safety (both packs): w and the other person's w hold [d, wq] and [d, 2d] (checked by the
+    // caller), and lanes_for chose each width for this CPU.
+    let pack = || unsafe { (q_lanes.map(|ln| Packed::new(ln, ws.as_ptr(), wq, d, wq)), kv_lanes.zip(other.as_ref()).map(|(ln, (_, kw, _))| Packed::new(ln, kw.as_ptr(), 2 * d, d, 2 * d))) };
     let mut ys = y.cpu_mut();
     // The output crosses threads as an address: each piece writes its own entries' rows.
     let (y_at, y_len) = (ys.as_mut_ptr() as usize, ys.len());
     crate::cpu::parallel_units(
         parts,
         |part| pieces[part].len(),
-        |_| {},
+        |part| {
+            if folded.is_none() {
+                let _ = packed[part].set(pack());
+            }
+        },
         |part, piece| {
             let (e0, e1) = pieces[part][piece];
             debug_assert!(e1 * l * d <= y_len);
@@ -150,14 +229,51 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
             let mut scratch = SCRATCH.with_borrow_mut(std::mem::take);
             let mut lse = vec![0f32; l];
             let rows = (e1 - e0) * l;
+            if let (Some((fs, n)), Some((_, vs))) = (&folded, &given) {
+                // Per entry its scores LN(x)·M + c (a vector of slack past them: the kernel
+                // reads score rows in whole vectors), then each head's softmax and values.
+                let (n, per) = (*n, (d + 1) * *n);
+                let mut scores = crate::cpu::pool::take(l * n + 16);
+                for e in e0..e1 {
+                    let out = &mut ys[(e - e0) * l * d..(e - e0 + 1) * l * d];
+                    let nk = (valid[e] as usize).min(lk);
+                    if nk == 0 {
+                        out.fill(0.0);
+                        continue;
+                    }
+                    let m = &fs[e * per..(e + 1) * per];
+                    norm_product_rows(&xs[e * l * d..(e + 1) * l * d], e * l, d, &q_rows, &m[..d * n], n, Some(&m[d * n..]), None, &mut scores[..l * n]);
+                    for h in 0..heads {
+                        let c = h * dh;
+                        let hd = Head { q: std::ptr::null(), q_rs: 0, k: std::ptr::null(), k_rs: 0, v: vs[e * lk * d + c..].as_ptr(), v_rs: d, lq: l, nk, dh, scale };
+                        // Safety: as below; the scores' rows of n values hold this head's lk
+                        // from column h·lk, readable a vector past them (n ≥ heads·lk, and the
+                        // slack after the last row).
+                        unsafe { head_of_scores(lanes, scores[h * lk..].as_ptr(), n, &hd, &mut scratch, out[c..].as_mut_ptr(), d, &mut lse) };
+                    }
+                }
+                crate::cpu::pool::give(scores);
+                SCRATCH.set(scratch);
+                return;
+            }
+            // The weights its part's core packed (in `start`, before its pieces can be taken).
+            let (q_packed, kv_packed) = packed[part].get().expect("a part packs its weights before its pieces open");
             let mut q = crate::cpu::pool::take(rows * wq);
-            norm_product_rows(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, &ws, wq, bs.as_deref().map(|v| &v[..]), None, &mut q);
+            let q_bias = bs.as_deref().map(|v| &v[..]);
+            match q_packed {
+                Some(wp) => norm_product_rows_packed(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, wp, wq, q_bias, None, &mut q),
+                None => norm_product_rows(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, &ws, wq, q_bias, None, &mut q),
+            }
             let mut kv = Vec::new();
             if let (Some((_, kw, kb)), Some(kv_rows)) = (&other, &kv_rows) {
                 // The other person's entries: e0 + B/2 onwards (or back), in one run.
                 let o0 = (e0 + half) % entries;
                 kv = crate::cpu::pool::take(rows * 2 * d);
-                norm_product_rows(&xs[o0 * l * d..(o0 + e1 - e0) * l * d], o0 * l, d, kv_rows, kw, 2 * d, kb.as_deref().map(|v| &v[..]), None, &mut kv);
+                let (x_other, kv_bias) = (&xs[o0 * l * d..(o0 + e1 - e0) * l * d], kb.as_deref().map(|v| &v[..]));
+                match kv_packed {
+                    Some(wp) => norm_product_rows_packed(x_other, o0 * l, d, kv_rows, wp, 2 * d, kv_bias, None, &mut kv),
+                    None => norm_product_rows(x_other, o0 * l, d, kv_rows, kw, 2 * d, kv_bias, None, &mut kv),
+                }
             }
             for e in e0..e1 {
                 let out = &mut ys[(e - e0) * l * d..(e - e0 + 1) * l * d];

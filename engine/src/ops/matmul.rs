@@ -698,6 +698,27 @@ pub(super) fn norm_product_rows(x: &[f32], r0: usize, k: usize, norm: &RowNorm, 
     crate::cpu::pool::give(normed);
 }
 
+/// [`norm_product_rows`] with w packed beforehand for the kernel (`cpu::product`), as the
+/// products of the attention sub-layers take it: once per core for all of its pieces.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+pub(super) fn norm_product_rows_packed(x: &[f32], r0: usize, k: usize, norm: &RowNorm, w: &crate::cpu::product::Packed, n: usize, bias: Option<&[f32]>, residual: Option<&[f32]>, out: &mut [f32]) {
+    use crate::cpu::product::{product_packed, Product, Start};
+    let rows = x.len() / k;
+    assert!(out.len() == rows * n && bias.is_none_or(|b| b.len() == n) && residual.is_none_or(|r| r.len() >= out.len()), "norm_product_rows_packed: {rows} rows of {k} times [{k}, {n}] into {} values", out.len());
+    let mut normed = crate::cpu::pool::take(rows * k);
+    normalise_rows(x, k, r0, norm, &mut normed);
+    let start = match (bias, residual) {
+        (None, None) => Start::Zero,
+        _ => Start::BiasResidual(bias.map_or(std::ptr::null(), |b| b.as_ptr()), residual.map_or(std::ptr::null(), |r| r.as_ptr())),
+    };
+    let p = Product { a: normed.as_ptr(), a_rs: k, b: std::ptr::null(), b_rs: n, c: out.as_mut_ptr(), c_rs: n, m: rows, n, k, start };
+    // Safety: the normalised rows and out hold [rows, k] and [rows, n] (checked above), and
+    // product_packed checks that w was packed as [k, n].
+    unsafe { product_packed(&p, w) };
+    crate::cpu::pool::give(normed);
+}
+
 /// Rows of `width` values of A (the first of them row `r0` of the whole A) normalised by `norm`
 /// into `out`, with the ops' own row functions: the separate layer norm's (and stylization's)
 /// values.

@@ -91,6 +91,9 @@ pub struct TextContext {
     pub emb: Var,
     /// Per block, the text cross-attention keys and values [S, L, D].
     pub kv: Vec<(Var, Var)>,
+    /// Per block, on a no-grad tape where the device takes them, the text queries' Linear
+    /// folded into the keys ([`Device::fold_queries`]): every step of a sample reuses them.
+    pub folded: Vec<Option<Tensor>>,
     pub valid: Ids,
 }
 
@@ -310,7 +313,7 @@ impl Denoiser {
         let w = tape.constant(&dev.tensor(&[s, l, 1], &w));
         let pooled = tape.reshape(&tape.sum(&tape.mul(&xf, &w), 1), &[s, self.cfg.text_d]);
         let emb = self.lin(tape, v, &self.text_proj, &pooled);
-        let kv = self
+        let kv: Vec<(Var, Var)> = self
             .blocks
             .iter()
             .map(|b| {
@@ -319,7 +322,8 @@ impl Denoiser {
                 (self.lin(tape, v, &a.k, &t), self.lin(tape, v, &a.v, &t))
             })
             .collect();
-        TextContext { emb, kv, valid }
+        let folded = self.blocks.iter().zip(&kv).map(|(b, (k, _))| (!tape.records()).then(|| dev.fold_queries(v[b.text_attn.q.w].value(), v[b.text_attn.q.b].value(), k.value(), self.cfg.heads)).flatten()).collect();
+        TextContext { emb, kv, folded, valid }
     }
 
     /// Masks and row maps of a batch with `lengths` valid frames per person-sequence (2B) of
@@ -442,7 +446,8 @@ impl Denoiser {
 
             let a = &blk.text_attn;
             let (k, val) = &text.kv[i];
-            let y = tape.norm_linear_attention(&h, affine(&a.norm), LN_EPS, &v[a.q.w], Some(&v[a.q.b]), Keys::Given { k, v: val }, &text.valid, heads);
+            let keys = Keys::Given { k, v: val, folded: text.folded[i].as_ref() };
+            let y = tape.norm_linear_attention(&h, affine(&a.norm), LN_EPS, &v[a.q.w], Some(&v[a.q.b]), keys, &text.valid, heads);
             h = styled(tape, &a.style, &h, &y);
 
             if let Some(a) = &blk.motion_attn {
