@@ -13,8 +13,10 @@ use engine::{Device, Tape, Tensor, Var};
 pub const STEPS: usize = 1000;
 
 /// Rows of the stylization product a sampler computes at once (steps × texts), and the most
-/// steps it covers: enough rows for a compute-bound product, little memory.
-const STYLE_ROWS: usize = 128;
+/// steps it covers: enough rows for a compute-bound product, little memory (sampling 16
+/// interactions, 32 texts, that product took 2.7-2.9% of the step in 128 rows, 2.3-2.5% in 512
+/// and 2.4-2.8% in 1024).
+const STYLE_ROWS: usize = 512;
 const MAX_STYLE_STEPS: usize = 32;
 
 /// Sampling steps recorded into one GPU submission.
