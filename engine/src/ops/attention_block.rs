@@ -229,18 +229,43 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
             let mut scratch = SCRATCH.with_borrow_mut(std::mem::take);
             let mut lse = vec![0f32; l];
             let rows = (e1 - e0) * l;
-            if let (Some((fs, n)), Some((_, vs))) = (&folded, &given) {
-                // Per entry its scores LN(x)·M + c (a vector of slack past them: the kernel
-                // reads score rows in whole vectors), then each head's softmax and values.
-                let (n, per) = (*n, (d + 1) * *n);
-                let mut scores = crate::cpu::pool::take(l * n + 16);
-                for e in e0..e1 {
-                    let out = &mut ys[(e - e0) * l * d..(e - e0 + 1) * l * d];
-                    let nk = (valid[e] as usize).min(lk);
-                    if nk == 0 {
-                        out.fill(0.0);
-                        continue;
+            // With the text queries folded, each entry's scores come from its own product below
+            // (a vector of slack past them: the kernel reads score rows in whole vectors).
+            let mut scores = match &folded {
+                Some((_, n)) => crate::cpu::pool::take(l * n + 16),
+                None => Vec::new(),
+            };
+            let (mut q, mut kv) = (Vec::new(), Vec::new());
+            if folded.is_none() {
+                // The weights its part's core packed (in `start`, before its pieces can be taken).
+                let (q_packed, kv_packed) = packed[part].get().expect("a part packs its weights before its pieces open");
+                q = crate::cpu::pool::take(rows * wq);
+                let q_bias = bs.as_deref().map(|v| &v[..]);
+                match q_packed {
+                    Some(wp) => norm_product_rows_packed(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, wp, wq, q_bias, None, &mut q),
+                    None => norm_product_rows(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, &ws, wq, q_bias, None, &mut q),
+                }
+                if let (Some((_, kw, kb)), Some(kv_rows)) = (&other, &kv_rows) {
+                    // The other person's entries: e0 + B/2 onwards (or back), in one run.
+                    let o0 = (e0 + half) % entries;
+                    kv = crate::cpu::pool::take(rows * 2 * d);
+                    let (x_other, kv_bias) = (&xs[o0 * l * d..(o0 + e1 - e0) * l * d], kb.as_deref().map(|v| &v[..]));
+                    match kv_packed {
+                        Some(wp) => norm_product_rows_packed(x_other, o0 * l, d, kv_rows, wp, 2 * d, kv_bias, None, &mut kv),
+                        None => norm_product_rows(x_other, o0 * l, d, kv_rows, kw, 2 * d, kv_bias, None, &mut kv),
                     }
+                }
+            }
+            for e in e0..e1 {
+                let out = &mut ys[(e - e0) * l * d..(e - e0 + 1) * l * d];
+                let nk = (valid[e] as usize).min(lk);
+                if nk == 0 {
+                    out.fill(0.0);
+                    continue;
+                }
+                if let (Some((fs, n)), Some((_, vs))) = (&folded, &given) {
+                    // Its scores LN(x)·M + c, then each head's softmax and values.
+                    let (n, per) = (*n, (d + 1) * *n);
                     let m = &fs[e * per..(e + 1) * per];
                     norm_product_rows(&xs[e * l * d..(e + 1) * l * d], e * l, d, &q_rows, &m[..d * n], n, Some(&m[d * n..]), None, &mut scores[..l * n]);
                     for h in 0..heads {
@@ -251,35 +276,6 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
                         // slack after the last row).
                         unsafe { head_of_scores(lanes, scores[h * lk..].as_ptr(), n, &hd, &mut scratch, out[c..].as_mut_ptr(), d, &mut lse) };
                     }
-                }
-                crate::cpu::pool::give(scores);
-                SCRATCH.set(scratch);
-                return;
-            }
-            // The weights its part's core packed (in `start`, before its pieces can be taken).
-            let (q_packed, kv_packed) = packed[part].get().expect("a part packs its weights before its pieces open");
-            let mut q = crate::cpu::pool::take(rows * wq);
-            let q_bias = bs.as_deref().map(|v| &v[..]);
-            match q_packed {
-                Some(wp) => norm_product_rows_packed(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, wp, wq, q_bias, None, &mut q),
-                None => norm_product_rows(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, &ws, wq, q_bias, None, &mut q),
-            }
-            let mut kv = Vec::new();
-            if let (Some((_, kw, kb)), Some(kv_rows)) = (&other, &kv_rows) {
-                // The other person's entries: e0 + B/2 onwards (or back), in one run.
-                let o0 = (e0 + half) % entries;
-                kv = crate::cpu::pool::take(rows * 2 * d);
-                let (x_other, kv_bias) = (&xs[o0 * l * d..(o0 + e1 - e0) * l * d], kb.as_deref().map(|v| &v[..]));
-                match kv_packed {
-                    Some(wp) => norm_product_rows_packed(x_other, o0 * l, d, kv_rows, wp, 2 * d, kv_bias, None, &mut kv),
-                    None => norm_product_rows(x_other, o0 * l, d, kv_rows, kw, 2 * d, kv_bias, None, &mut kv),
-                }
-            }
-            for e in e0..e1 {
-                let out = &mut ys[(e - e0) * l * d..(e - e0 + 1) * l * d];
-                let nk = (valid[e] as usize).min(lk);
-                if nk == 0 {
-                    out.fill(0.0);
                     continue;
                 }
                 let qe = &q[(e - e0) * l * wq..(e - e0 + 1) * l * wq];
@@ -302,6 +298,7 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
             }
             crate::cpu::pool::give(q);
             crate::cpu::pool::give(kv);
+            crate::cpu::pool::give(scores);
             SCRATCH.set(scratch);
         },
         |_| {},
