@@ -167,6 +167,8 @@ fn every_cpu_split_matches_the_oracle_cpu() {
         // Rows enough to split, but many more columns (the stylization product's shape).
         (2, (1, 70, 40, 296), CpuSplit::Columns, 2),
         (64, (3, 20, 200, 300), CpuSplit::Columns, 3 * 19),
+        // Past a block of rows (32 of K = 512): units of several panels, the last group short.
+        (2, (1, 100, 512, 2064), CpuSplit::Columns, 2),
     ];
     for (ci, &(parts, shape, split, runs)) in cases.iter().enumerate() {
         let dev = Device::cpu_with_matmul_parts(parts);

@@ -532,7 +532,8 @@ fn own_kernel_lanes(g: &Geometry) -> Option<usize> {
 /// A split by rows or by columns on the hand-written kernel, in units that threads share
 /// (`cpu::parallel_units`): each part's thread normalises its rows of A (where `norm` says;
 /// split by rows), and its units are blocks of its rows, each over all of B (packed once per
-/// part), where it has more rows than a block, else panels of columns over all its rows. A
+/// part), where it has more rows than a block, else panels of columns over all its rows (split
+/// by columns over more rows than a block, groups of panels whose B stays in L2). A
 /// thread done with its own part takes the last units of the other's; GELU follows each block
 /// of rows, or a part's last panel (split by rows). By columns, each core reads only its share
 /// of B: the stylization product [128, 512]×[512, 4096] ran 20-35% faster alone as 128 rows by
@@ -559,6 +560,12 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
             (0..panels.div_ceil(per)).map(|t| ((0, g.m), (t * per, ((t + 1) * per).min(panels)))).collect()
         }
     };
+    // Split by columns over more rows than a block, a unit is a group of panels whose columns
+    // of B (about GROUP_VALUES of them) stay in L2 while each block of A's rows passes over all
+    // of them: a panel a unit read all of A again for each panel. The stylization product
+    // [512, 512]×[512, 4096] (16 interactions) replayed alone at 179-185 GFLOP/s against
+    // 166-172, and took 2.4% of the step against 2.6%.
+    let group = if plan.split == CpuSplit::Columns && g.m > block { (GROUP_VALUES / (g.n.div_ceil(panels) * g.k)).max(1) } else { 1 };
     // Each part's normalised rows, written by its thread before its units can be taken.
     let mut normed: Vec<Vec<f32>> = match norm {
         Some(_) => parts.iter().map(|((r0, r1), _)| crate::cpu::pool::take((r1 - r0) * g.k)).collect(),
@@ -573,7 +580,7 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
     let (bias_at, residual_at) = (bias.map_or(0, |v| v.as_ptr() as usize), residual.map_or(0, |v| v.as_ptr() as usize));
     crate::cpu::parallel_units(
         parts.len(),
-        |t| parts[t].1 .1 - parts[t].1 .0,
+        |t| (parts[t].1 .1 - parts[t].1 .0).div_ceil(group),
         |t| {
             if let Some(norm) = norm {
                 let (r0, r1) = parts[t].0;
@@ -587,7 +594,7 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
             }
         },
         |t, u| {
-            let ((r0, r1), (p0, _)) = parts[t];
+            let ((r0, r1), (p0, p1)) = parts[t];
             // By blocks, unit u is a block of the part's rows.
             let (r0, r1, first) = if by_blocks { (r0 + u * block, (r0 + (u + 1) * block).min(r1), u * block) } else { (r0, r1, 0) };
             let (a, a_rs) = if norm.is_some() { ((normed_at[t] as *const f32).wrapping_add(first * g.k), g.k) } else { ((pa as *const f32).wrapping_add(r0 * g.a_rs), g.a_rs) };
@@ -604,7 +611,7 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
                 if by_blocks {
                     product_packed(&p, packed[t].get().expect("each part packs B before its units open"))
                 } else {
-                    product_panels(lanes, &p, p0 + u..p0 + u + 1)
+                    product_panels(lanes, &p, p0 + u * group..(p0 + (u + 1) * group).min(p1))
                 }
             };
             if gelu && by_blocks {
@@ -625,6 +632,11 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
     );
     normed.into_iter().for_each(crate::cpu::pool::give);
 }
+
+/// Values of B a unit of a product split by columns covers (256 KiB, half of the AVX2 AMD
+/// EPYC's L2).
+#[cfg(target_arch = "x86_64")]
+const GROUP_VALUES: usize = 65536;
 
 /// What a piece's product is added to.
 #[derive(Clone, Copy)]
