@@ -131,7 +131,7 @@ impl Device {
     pub fn tensor(&self, shape: &[usize], values: &[f32]) -> Tensor {
         assert_eq!(shape.iter().product::<usize>(), values.len(), "tensor of shape {shape:?} from {} values", values.len());
         match self {
-            Device::Cpu(_) => Tensor::from_data(shape, Data::Cpu(values.to_vec().into())),
+            Device::Cpu(_) => Tensor::from_data(shape, Data::cpu(values.to_vec())),
             Device::Gpu(g) => {
                 let buf = g.upload(bytemuck::cast_slice(values), &|| format!("tensor {shape:?}"));
                 Tensor::from_data(shape, Data::Gpu(buf, g.clone()))
@@ -180,7 +180,7 @@ impl Device {
             Device::Cpu(_) => {
                 let mut v = cpu::pool::take(shape.iter().product());
                 v.fill(value);
-                Tensor::from_data(shape, Data::Cpu(v.into()))
+                Tensor::from_data(shape, Data::cpu(v))
             }
             Device::Gpu(_) => {
                 let t = self.empty(shape);
@@ -194,7 +194,7 @@ impl Device {
     pub(crate) fn empty(&self, shape: &[usize]) -> Tensor {
         let n: usize = shape.iter().product();
         match self {
-            Device::Cpu(_) => Tensor::from_data(shape, Data::Cpu(cpu::pool::take(n).into())),
+            Device::Cpu(_) => Tensor::from_data(shape, Data::cpu(cpu::pool::take(n))),
             Device::Gpu(g) => {
                 let buf = g.alloc(4 * n as u64, &|| format!("tensor {shape:?}"));
                 Tensor::from_data(shape, Data::Gpu(buf, g.clone()))
@@ -215,7 +215,7 @@ impl Device {
     /// Moves a tensor to this device (a copy through the host when the backends differ).
     pub fn to_device(&self, t: &Tensor) -> Tensor {
         match (self, &*t.data) {
-            (Device::Cpu(_), Data::Cpu(_)) => t.clone(),
+            (Device::Cpu(_), Data::Cpu(..)) => t.clone(),
             (Device::Gpu(g), Data::Gpu(_, h)) if Arc::ptr_eq(g, h) => t.clone(),
             _ => self.tensor(t.shape(), &t.to_vec()),
         }

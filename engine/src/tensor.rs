@@ -2,7 +2,7 @@
 
 use crate::gpu::{Gpu, GpuBuf};
 use crate::Device;
-use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
+use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 /// A row-major f32 tensor. Cloning is cheap and shares the data.
 #[derive(Clone)]
@@ -12,13 +12,26 @@ pub struct Tensor {
 }
 
 pub(crate) enum Data {
-    Cpu(RwLock<Vec<f32>>),
+    Cpu(RwLock<Vec<f32>>, KeptPanels),
     Gpu(GpuBuf, Arc<Gpu>),
 }
 
+impl Data {
+    pub(crate) fn cpu(values: Vec<f32>) -> Data {
+        Data::Cpu(values.into(), KeptPanels::default())
+    }
+}
+
+/// The tensor's values as the CPU product kernel reads B (`cpu::product::Packed`), made by the
+/// first product that takes the tensor as B and dropped when its values are next written: a
+/// sample's weights are copied into panels once for all of its steps, where each core of every
+/// product copied them (sampling one interaction, that copy took 6% of the perf samples).
+#[derive(Default)]
+pub(crate) struct KeptPanels(#[cfg(target_arch = "x86_64")] Mutex<Option<Arc<crate::cpu::product::Packed>>>);
+
 impl Drop for Data {
     fn drop(&mut self) {
-        if let Data::Cpu(v) = self {
+        if let Data::Cpu(v, _) = self {
             crate::cpu::pool::give(std::mem::take(v.get_mut().unwrap_or_else(|e| e.into_inner())));
         }
     }
@@ -53,7 +66,7 @@ impl Tensor {
 
     pub fn device(&self) -> Device {
         match &*self.data {
-            Data::Cpu(_) => Device::cpu(),
+            Data::Cpu(..) => Device::cpu(),
             Data::Gpu(_, g) => Device::Gpu(g.clone()),
         }
     }
@@ -72,7 +85,7 @@ impl Tensor {
     /// Copies the values to the host (on the GPU this submits the recorded work and waits).
     pub fn to_vec(&self) -> Vec<f32> {
         match &*self.data {
-            Data::Cpu(v) => v.read().unwrap().clone(),
+            Data::Cpu(v, _) => v.read().unwrap().clone(),
             Data::Gpu(_, _) if self.numel() == 0 => Vec::new(),
             Data::Gpu(b, g) => bytemuck::pod_collect_to_vec(&g.read(b, 4 * self.numel() as u64)),
         }
@@ -93,14 +106,20 @@ impl Tensor {
 
     pub(crate) fn cpu(&self) -> RwLockReadGuard<'_, Vec<f32>> {
         match &*self.data {
-            Data::Cpu(v) => v.read().unwrap(),
+            Data::Cpu(v, _) => v.read().unwrap(),
             Data::Gpu(..) => panic!("a GPU tensor {:?} was passed to a CPU op", self.shape),
         }
     }
 
     pub(crate) fn cpu_mut(&self) -> RwLockWriteGuard<'_, Vec<f32>> {
         match &*self.data {
-            Data::Cpu(v) => v.write().unwrap(),
+            Data::Cpu(v, _kept) => {
+                let values = v.write().unwrap();
+                // (The values' lock first, as `kept_panels` takes them: no one packs them meanwhile.)
+                #[cfg(target_arch = "x86_64")]
+                _kept.0.lock().unwrap().take();
+                values
+            }
             Data::Gpu(..) => panic!("a GPU tensor {:?} was passed to a CPU op", self.shape),
         }
     }
@@ -108,7 +127,27 @@ impl Tensor {
     pub(crate) fn buf(&self) -> &GpuBuf {
         match &*self.data {
             Data::Gpu(b, _) => b,
-            Data::Cpu(_) => panic!("a CPU tensor {:?} was passed to a GPU op", self.shape),
+            Data::Cpu(..) => panic!("a CPU tensor {:?} was passed to a GPU op", self.shape),
+        }
+    }
+
+    /// This tensor as B [k, n] of the product kernel `lanes` wide ([`KeptPanels`]), packed now
+    /// where it is not yet; `values` are its values (the caller's read guard, which keeps any
+    /// write out meanwhile).
+    #[cfg(target_arch = "x86_64")]
+    pub(crate) fn kept_panels(&self, values: &[f32], lanes: usize, k: usize, n: usize) -> Arc<crate::cpu::product::Packed> {
+        let Data::Cpu(_, kept) = &*self.data else { panic!("a GPU tensor {:?} was passed to a CPU op", self.shape) };
+        assert!(values.len() == self.numel() && self.numel() == k * n, "kept_panels: B [{k}, {n}] from {} values of {:?}", values.len(), self.shape);
+        let mut slot = kept.0.lock().unwrap();
+        match slot.as_ref().filter(|p| p.holds(lanes, k, n)) {
+            Some(p) => p.clone(),
+            None => {
+                // Safety: values hold [k, n] (the caller's guard on this tensor of that shape),
+                // and the caller's lanes come from product::lanes_for.
+                let p = Arc::new(unsafe { crate::cpu::product::Packed::new(lanes, values.as_ptr(), n, k, n) });
+                *slot = Some(p.clone());
+                p
+            }
         }
     }
 
@@ -121,7 +160,7 @@ impl Tensor {
 impl std::fmt::Debug for Tensor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let kind = match &*self.data {
-            Data::Cpu(_) => "cpu",
+            Data::Cpu(..) => "cpu",
             Data::Gpu(..) => "gpu",
         };
         write!(f, "Tensor({kind}, {:?})", self.shape)

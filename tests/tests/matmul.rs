@@ -261,3 +261,31 @@ fn gelu_inside_the_product_equals_gelu_after_cpu() {
 fn gelu_inside_the_product_equals_gelu_after_gpu() {
     gelu_inside_equals_gelu_after(&gpu(), (2, 33, 64, 65), 3);
 }
+
+/// The CPU kernel keeps B's panels on B across products (a sample's weights): a B written
+/// since (an optimiser step), or the same values under another shape, is packed again, in a
+/// split by rows (blocks), by columns, and with normalised rows.
+#[test]
+fn b_written_or_reshaped_between_products_is_packed_again_cpu() {
+    let dev = Device::cpu_with_matmul_parts(2);
+    for (ci, &(m, k, n)) in [(400usize, 128usize, 64usize), (16, 128, 1536), (100, 512, 2064)].iter().enumerate() {
+        let seed = 500 + 10 * ci as u64;
+        let (av, bv, bv2) = (random(m * k, seed, 1.0), random(k * n, seed + 1, 1.0), random(k * n, seed + 2, 1.0));
+        let (a, b) = (dev.tensor(&[m, k], &av), dev.tensor(&[k, n], &bv));
+        let opt = Matmul { ta: false, tb: false, bias: None, residual: None };
+        for (label, values) in [("first", &bv), ("again", &bv), ("written", &bv2)] {
+            if label == "written" {
+                dev.write(&b, values);
+            }
+            let want = oracle::matmul(&av, &[m, k], values, &[k, n], false, false, None);
+            assert_oracle(&format!("[{m}, {k}]·[{k}, {n}], B {label}"), &dev.matmul(&a, &b, opt).to_vec(), &want, 1e-6, 1e-4);
+            let normed = dev.layer_norm(&a, None, 1e-5);
+            let want = dev.matmul(&normed, &dev.tensor(&[k, n], values), opt).to_vec();
+            assert_close(&format!("norm_matmul [{m}, {k}]·[{k}, {n}], B {label}"), &dev.norm_matmul(&a, Norm { affine: None, eps: 1e-5, style: None }, &b, opt).to_vec(), &want, 1e-5, 1e-5);
+        }
+        // B's values as [k / 2, 2n] (k even): the panels kept for [k, n] do not fit it.
+        let a2 = dev.tensor(&[m, k / 2], &av[..m * k / 2]);
+        let want = oracle::matmul(&av[..m * k / 2], &[m, k / 2], &bv2, &[k / 2, 2 * n], false, false, None);
+        assert_oracle(&format!("[{m}, {}]·B reshaped to [{}, {}]", k / 2, k / 2, 2 * n), &dev.matmul(&a2, &b.reshape(&[k / 2, 2 * n]), opt).to_vec(), &want, 1e-6, 1e-4);
+    }
+}

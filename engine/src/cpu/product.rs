@@ -132,6 +132,11 @@ impl Packed {
         }
         Packed { values, start, lanes, k, n }
     }
+
+    /// Whether this is B [k, n] for the kernel `lanes` wide.
+    pub(crate) fn holds(&self, lanes: usize, k: usize, n: usize) -> bool {
+        (self.lanes, self.k, self.n) == (lanes, k, n)
+    }
 }
 
 impl Drop for Packed {
@@ -144,15 +149,24 @@ impl Drop for Packed {
 ///
 /// Safety: as [`product`]; `packed` must hold B for this product's k and n.
 pub(crate) unsafe fn product_packed(p: &Product, packed: &Packed) {
+    // Safety: the caller's contract.
+    unsafe { product_panels_packed(p, 0..panel_count(packed.lanes, p.n), packed) }
+}
+
+/// [`product_panels`] with B as `packed` holds it (p.b is not read).
+///
+/// Safety: as [`product`]; `packed` must hold B for this product's k and n.
+pub(crate) unsafe fn product_panels_packed(p: &Product, panels: std::ops::Range<usize>, packed: &Packed) {
     assert!(packed.k == p.k && packed.n == p.n, "product_packed: B packed as [{}, {}] for [{}, {}]", packed.k, packed.n, p.k, p.n);
-    let b = Some(packed.values[packed.start..].as_ptr());
-    let all = 0..panel_count(packed.lanes, p.n);
+    let width = if packed.lanes == 16 { AVX512_PANEL * 16 } else { AVX2_PANEL * 8 };
+    // The panels from column j0 lie from j0·k on (`pack`'s layout).
+    let b = Some(packed.values[packed.start + (panels.start * width).min(p.n) * p.k..].as_ptr());
     // Safety: the caller's contract.
     unsafe {
         if packed.lanes == 16 {
-            product_avx512(p, all, b)
+            product_avx512(p, panels, b)
         } else {
-            product_avx2(p, all, b)
+            product_avx2(p, panels, b)
         }
     }
 }

@@ -20,9 +20,7 @@ use super::matmul::{Matmul, Norm};
 #[cfg(target_arch = "x86_64")]
 use super::matmul::{norm_product_rows, norm_product_rows_packed, NormData};
 #[cfg(target_arch = "x86_64")]
-use crate::cpu::product::{self, Packed};
-#[cfg(target_arch = "x86_64")]
-use std::sync::OnceLock;
+use crate::cpu::product;
 use crate::{Device, Ids, Tensor};
 
 /// Where an attention sub-layer's keys and values come from.
@@ -202,25 +200,21 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
             run
         })
         .collect();
-    // The query (and key/value) weights packed for the product kernel once by each core for
-    // all of its pieces (packed per piece, sampling 16 interactions, the self- and
-    // cross-attention sub-layers took 39.6-40.4% of the step against 39.1-39.5%).
-    let (q_lanes, kv_lanes) = (product::lanes_for(wq, d), other.as_ref().and_then(|_| product::lanes_for(2 * d, d)));
-    let packed: Vec<OnceLock<(Option<Packed>, Option<Packed>)>> = (0..parts).map(|_| OnceLock::new()).collect();
-    // Safety (both packs): w and the other person's w hold [d, wq] and [d, 2d] (checked by the
-    // caller), and lanes_for chose each width for this CPU.
-    let pack = || unsafe { (q_lanes.map(|ln| Packed::new(ln, ws.as_ptr(), wq, d, wq)), kv_lanes.zip(other.as_ref()).map(|(ln, (_, kw, _))| Packed::new(ln, kw.as_ptr(), 2 * d, d, 2 * d))) };
+    // The query (and key/value) weights as the product kernel reads them, kept on the weights
+    // (packed per piece, sampling 16 interactions, the self- and cross-attention sub-layers
+    // took 39.6-40.4% of the step against 39.1-39.5% packed once per core).
+    let q_packed = if folded.is_none() { product::lanes_for(wq, d).map(|ln| w.kept_panels(&ws, ln, d, wq)) } else { None };
+    let kv_packed = match (keys, &other) {
+        (KeysFrom::OtherPerson { w: kw, .. }, Some((_, kws, _))) => product::lanes_for(2 * d, d).map(|ln| kw.kept_panels(kws, ln, d, 2 * d)),
+        _ => None,
+    };
     let mut ys = y.cpu_mut();
     // The output crosses threads as an address: each piece writes its own entries' rows.
     let (y_at, y_len) = (ys.as_mut_ptr() as usize, ys.len());
     crate::cpu::parallel_units(
         parts,
         |part| pieces[part].len(),
-        |part| {
-            if folded.is_none() {
-                let _ = packed[part].set(pack());
-            }
-        },
+        |_| {},
         |part, piece| {
             let (e0, e1) = pieces[part][piece];
             debug_assert!(e1 * l * d <= y_len);
@@ -237,11 +231,9 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
             };
             let (mut q, mut kv) = (Vec::new(), Vec::new());
             if folded.is_none() {
-                // The weights its part's core packed (in `start`, before its pieces can be taken).
-                let (q_packed, kv_packed) = packed[part].get().expect("a part packs its weights before its pieces open");
                 q = crate::cpu::pool::take(rows * wq);
                 let q_bias = bs.as_deref().map(|v| &v[..]);
-                match q_packed {
+                match &q_packed {
                     Some(wp) => norm_product_rows_packed(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, wp, wq, q_bias, None, &mut q),
                     None => norm_product_rows(&xs[e0 * l * d..e1 * l * d], e0 * l, d, &q_rows, &ws, wq, q_bias, None, &mut q),
                 }
@@ -250,7 +242,7 @@ fn fused_cpu(dev: &Device, lanes: usize, x: &Tensor, norm: Norm, w: &Tensor, b: 
                     let o0 = (e0 + half) % entries;
                     kv = crate::cpu::pool::take(rows * 2 * d);
                     let (x_other, kv_bias) = (&xs[o0 * l * d..(o0 + e1 - e0) * l * d], kb.as_deref().map(|v| &v[..]));
-                    match kv_packed {
+                    match &kv_packed {
                         Some(wp) => norm_product_rows_packed(x_other, o0 * l, d, kv_rows, wp, 2 * d, kv_bias, None, &mut kv),
                         None => norm_product_rows(x_other, o0 * l, d, kv_rows, kw, 2 * d, kv_bias, None, &mut kv),
                     }

@@ -243,7 +243,7 @@ impl Device {
         let (bias, residual) = (opt.bias.map(|t| t.cpu()), opt.residual.map(|t| t.cpu()));
         let norm_data = NormData::of(&norm);
         let row_norm = norm_data.rows(seq_rows.max(1));
-        matmul_cpu(cpu, &g, &x.cpu(), &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), false, Some(&row_norm), &mut c.cpu_mut());
+        matmul_cpu(cpu, &g, &x.cpu(), b, &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), false, Some(&row_norm), &mut c.cpu_mut());
         c
     }
 
@@ -262,7 +262,7 @@ impl Device {
         match self {
             Device::Cpu(cpu) => {
                 let (bias, residual) = (opt.bias.map(|t| t.cpu()), opt.residual.map(|t| t.cpu()));
-                matmul_cpu(cpu, &g, &a.cpu(), &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), gelu, None, &mut c.cpu_mut())
+                matmul_cpu(cpu, &g, &a.cpu(), b, &b.cpu(), bias.as_deref().map(|v| &v[..]), residual.as_deref().map(|v| &v[..]), gelu, None, &mut c.cpu_mut())
             }
             Device::Gpu(gpu) => matmul_gpu(gpu, &g, a.buf(), b.buf(), opt.bias.map(|t| t.buf()), opt.residual.map(|t| t.buf()), c.buf()),
         }
@@ -424,9 +424,11 @@ fn plan_normalised(g: &Geometry, parts: usize) -> CpuPlan {
 }
 
 /// C = A·B (+ bias) (+ residual), then GELU of C with `gelu`; A's rows first normalised with
-/// `norm` (by the part that multiplies them).
+/// `norm` (by the part that multiplies them). `b` holds the values of `b_tensor` (whose
+/// panels for the kernel are kept on it: [`Tensor::kept_panels`]).
 #[allow(clippy::too_many_arguments)]
-fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
+#[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
+fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b_tensor: &Tensor, b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
     let plan = match norm {
         Some(_) => plan_normalised(g, cpu.matmul_parts()),
         None => plan_cpu(g, cpu.matmul_parts()),
@@ -434,7 +436,7 @@ fn matmul_cpu(cpu: &crate::Cpu, g: &Geometry, a: &[f32], b: &[f32], bias: Option
     #[cfg(target_arch = "x86_64")]
     if g.batch == 1 && plan.parts > 1 && (plan.split == CpuSplit::Rows || (plan.split == CpuSplit::Columns && !gelu)) {
         if let Some(lanes) = own_kernel_lanes(g) {
-            by_panels(g, lanes, plan, a, b, bias, residual, gelu, norm, c);
+            by_panels(g, lanes, plan, a, &b_tensor.kept_panels(b, lanes, g.k, g.n), bias, residual, gelu, norm, c);
             return;
         }
     }
@@ -529,10 +531,10 @@ fn own_kernel_lanes(g: &Geometry) -> Option<usize> {
     (g.a_cs == 1 && g.b_cs == 1 && !GEMM_ONLY.load(Ordering::Relaxed)).then(|| crate::cpu::product::lanes_for(g.n, g.k)).flatten()
 }
 
-/// A split by rows or by columns on the hand-written kernel, in units that threads share
-/// (`cpu::parallel_units`): each part's thread normalises its rows of A (where `norm` says;
-/// split by rows), and its units are blocks of its rows, each over all of B (packed once per
-/// part), where it has more rows than a block, else panels of columns over all its rows (split
+/// A split by rows or by columns on the hand-written kernel, over B's kept panels, in units
+/// that threads share (`cpu::parallel_units`): each part's thread normalises its rows of A
+/// (where `norm` says; split by rows), and its units are blocks of its rows, each over all of
+/// B, where it has more rows than a block, else panels of columns over all its rows (split
 /// by columns over more rows than a block, groups of panels whose B stays in L2). A
 /// thread done with its own part takes the last units of the other's; GELU follows each block
 /// of rows, or a part's last panel (split by rows). By columns, each core reads only its share
@@ -540,11 +542,11 @@ fn own_kernel_lanes(g: &Geometry) -> Option<usize> {
 /// half the columns than as 64 rows by all of them.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
-    use crate::cpu::product::{block_rows, panel_count, product_packed, product_panels, Packed, Product, Start};
+fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &crate::cpu::product::Packed, bias: Option<&[f32]>, residual: Option<&[f32]>, gelu: bool, norm: Option<&RowNorm>, c: &mut [f32]) {
+    use crate::cpu::product::{block_rows, panel_count, product_panels_packed, Product, Start};
     let panels = panel_count(lanes, g.n);
     // Each part's rows and units: split by rows into parts of more rows than a block, blocks of
-    // rows (each over all of B, packed once per part); else panels.
+    // rows (each over all of B); else panels.
     let block = block_rows(g.k);
     let by_blocks = plan.split == CpuSplit::Rows && plan.per > block;
     let parts: Vec<((usize, usize), (usize, usize))> = match plan.split {
@@ -574,9 +576,7 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
     // Pointers cross threads as addresses: part t's thread alone writes normed[t] (before it
     // opens its units), and each unit's piece of C is written by one thread.
     let normed_at: Vec<usize> = normed.iter_mut().map(|v| v.as_mut_ptr() as usize).collect();
-    // By blocks, each part's copy of B, made by its thread before its units can be taken.
-    let packed: Vec<std::sync::OnceLock<Packed>> = (0..if by_blocks { parts.len() } else { 0 }).map(|_| Default::default()).collect();
-    let (pa, pb, pc) = (a.as_ptr() as usize, b.as_ptr() as usize, c.as_mut_ptr() as usize);
+    let (pa, pc) = (a.as_ptr() as usize, c.as_mut_ptr() as usize);
     let (bias_at, residual_at) = (bias.map_or(0, |v| v.as_ptr() as usize), residual.map_or(0, |v| v.as_ptr() as usize));
     crate::cpu::parallel_units(
         parts.len(),
@@ -587,10 +587,6 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
                 // Safety: normed[t] holds (r1 - r0)·k values and only this part writes it.
                 let out = unsafe { std::slice::from_raw_parts_mut(normed_at[t] as *mut f32, (r1 - r0) * g.k) };
                 normalise_rows(&a[r0 * g.k..r1 * g.k], g.k, r0, norm, out);
-            }
-            if by_blocks {
-                // Safety: B holds [k, n] (checked with the geometry); lanes_for chose the width.
-                let _ = packed[t].set(unsafe { Packed::new(lanes, b.as_ptr(), g.b_rs, g.k, g.n) });
             }
         },
         |t, u| {
@@ -604,16 +600,11 @@ fn by_panels(g: &Geometry, lanes: usize, plan: CpuPlan, a: &[f32], b: &[f32], bi
                 let r = if residual_at == 0 { std::ptr::null() } else { (residual_at as *const f32).wrapping_add(r0 * g.n) };
                 Start::BiasResidual(bias_at as *const f32, r)
             };
-            let p = Product { a, a_rs, b: pb as *const f32, b_rs: g.b_rs, c: (pc as *mut f32).wrapping_add(r0 * g.n), c_rs: g.n, m: r1 - r0, n: g.n, k: g.k, start };
+            let p = Product { a, a_rs, b: std::ptr::null(), b_rs: g.n, c: (pc as *mut f32).wrapping_add(r0 * g.n), c_rs: g.n, m: r1 - r0, n: g.n, k: g.k, start };
+            let units = if by_blocks { 0..panels } else { p0 + u * group..(p0 + (u + 1) * group).min(p1) };
             // Safety: the geometry was checked against the tensors, rows r0..r1 of A (or of
-            // the normalised copy), B and C lie inside them, and lanes_for chose the width.
-            unsafe {
-                if by_blocks {
-                    product_packed(&p, packed[t].get().expect("each part packs B before its units open"))
-                } else {
-                    product_panels(lanes, &p, p0 + u * group..(p0 + (u + 1) * group).min(p1))
-                }
-            };
+            // the normalised copy) and C lie inside them, and B was packed as [k, n].
+            unsafe { product_panels_packed(&p, units, b) };
             if gelu && by_blocks {
                 // GELU of a block's rows while they are in L2 (after all of a part's rows, 1 MB
                 // of them sampling 16 interactions, it read them back from L3: 11.1-11.5% of
