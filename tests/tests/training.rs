@@ -161,13 +161,13 @@ fn weight_average_follows_its_formula(dev: &Device) {
     let n = 70_001;
     let start = random(n, 31, 1.0);
     let p = dev.tensor(&[n], &start);
-    let ema = Ema::new(dev, &[p.clone()], 0.9);
+    let ema = Ema::new(dev, std::slice::from_ref(&p), 0.9);
     assert_eq!((ema.decay_at(0), ema.decay_at(2), ema.decay_at(80), ema.decay_at(1000)), (0.1, 0.25, 0.9, 0.9));
     let mut want: Vec<f64> = start.iter().map(|&v| v as f64).collect();
     for (k, step) in [0u64, 1, 500].into_iter().enumerate() {
         let values = random(n, 40 + k as u64, 2.0);
         dev.write(&p, &values);
-        ema.update(dev, &[p.clone()], step);
+        ema.update(dev, std::slice::from_ref(&p), step);
         let d = ema.decay_at(step) as f64;
         for (w, &v) in want.iter_mut().zip(&values) {
             *w = d * *w + (1.0 - d) * v as f64;

@@ -104,9 +104,12 @@ pub mod fused {
 mod tests {
     /// Both copies (the fused one's mul_add is exact in software where the test machine has no
     /// FMA, so it is checked everywhere).
+    /// A copy's name, exp and erf.
+    type Copy = (&'static str, fn(f32) -> f32, fn(f32) -> f32);
+
     #[test]
     fn exp_and_erf_match_f64() {
-        let copies: [(&str, fn(f32) -> f32, fn(f32) -> f32); 2] = [("plain", super::plain::exp, super::plain::erf), ("fused", super::fused::exp, super::fused::erf)];
+        let copies: [Copy; 2] = [("plain", super::plain::exp, super::plain::erf), ("fused", super::fused::exp, super::fused::erf)];
         for (name, exp, erf) in copies {
             let mut worst = (0f64, 0f64);
             for i in -200_000..=200_000 {

@@ -3,9 +3,10 @@
 //! rows × up to 4 vectors of columns (24 accumulators of AVX-512's 32 registers; AVX2 takes 2
 //! vectors, 12 of 16), over k with one vector load of each of B's columns and one broadcast of
 //! each row's A value per step, over blocks of rows that stay in L2, and in each block a panel
-//! of B's columns at a time for all its row tiles. Each panel (k × up to 4 vectors) is first
-//! copied side by side into a scratch (all of B at once where several blocks read it): read
-//! where it lies, its rows n values apart fell into few of L1's sets (2 KiB apart: 2 of the 64)
+//! of B's columns at a time for all its row tiles. Each panel (k × up to 4 vectors) is read
+//! from a copy of B with its rows side by side: for a product split over the cores, the copy
+//! kept on B's tensor ([`Packed`], `Tensor::kept_panels`), else one made just before the panel's
+//! tiles. Read where it lies, its rows n values apart fell into few of L1's sets (2 KiB apart: 2 of the 64)
 //! and came from L2 again for every tile. That copy is one pass over B, where gemm's copy of all
 //! of B into its own layout cost each call as much again at these sizes; on the AVX2 AMD EPYC
 //! it took the reference product [1952, 128]×[128, 512] from 87 to 165 GFLOP/s on two cores
@@ -103,8 +104,8 @@ pub(crate) unsafe fn product_panels(lanes: usize, p: &Product, panels: std::ops:
 }
 
 /// B's columns copied for the kernel `lanes` wide, panel after panel (each its k rows side by
-/// side, 64-byte aligned), once for all the row blocks that read them: a part of a product
-/// split by rows packs B once for all its units.
+/// side, 64-byte aligned), once for all the products that read them: kept on B's tensor until
+/// its values are next written (`Tensor::kept_panels`).
 pub(crate) struct Packed {
     values: Vec<f32>,
     start: usize,
