@@ -702,7 +702,7 @@ pub(super) fn norm_product_rows(x: &[f32], r0: usize, k: usize, norm: &RowNorm, 
 }
 
 /// [`norm_product_rows`] with w packed beforehand for the kernel (`cpu::product`), as the
-/// products of the attention sub-layers take it: once per core for all of its pieces.
+/// products of the attention sub-layers take it (kept on the weight: `Tensor::kept_panels`).
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 pub(super) fn norm_product_rows_packed(x: &[f32], r0: usize, k: usize, norm: &RowNorm, w: &crate::cpu::product::Packed, n: usize, bias: Option<&[f32]>, residual: Option<&[f32]>, out: &mut [f32]) {
