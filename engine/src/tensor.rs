@@ -2,7 +2,7 @@
 
 use crate::gpu::{Gpu, GpuBuf};
 use crate::Device;
-use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};
+use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 /// A row-major f32 tensor. Cloning is cheap and shares the data.
 #[derive(Clone)]
@@ -27,7 +27,7 @@ impl Data {
 /// sample's weights are copied into panels once for all of its steps, where each core of every
 /// product copied them (sampling one interaction, that copy took 6% of the perf samples).
 #[derive(Default)]
-pub(crate) struct KeptPanels(#[cfg(target_arch = "x86_64")] Mutex<Option<Arc<crate::cpu::product::Packed>>>);
+pub(crate) struct KeptPanels(#[cfg(target_arch = "x86_64")] std::sync::Mutex<Option<Arc<crate::cpu::product::Packed>>>);
 
 impl Drop for Data {
     fn drop(&mut self) {
