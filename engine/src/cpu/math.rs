@@ -102,11 +102,11 @@ pub mod fused {
 
 #[cfg(test)]
 mod tests {
-    /// Both copies (the fused one's mul_add is exact in software where the test machine has no
-    /// FMA, so it is checked everywhere).
     /// A copy's name, exp and erf.
     type Copy = (&'static str, fn(f32) -> f32, fn(f32) -> f32);
 
+    /// Both copies (the fused one's mul_add is exact in software where the test machine has no
+    /// FMA, so it is checked everywhere).
     #[test]
     fn exp_and_erf_match_f64() {
         let copies: [Copy; 2] = [("plain", super::plain::exp, super::plain::erf), ("fused", super::fused::exp, super::fused::erf)];
