@@ -2,6 +2,7 @@
 //! path, measured in the same run. `bench text`: text-encoder sentences per second, GPU and CPU.
 
 mod kernels;
+mod peak;
 mod sample;
 mod text;
 mod train;

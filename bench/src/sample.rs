@@ -1,6 +1,8 @@
 //! `bench sample`: T=1000 DDPM sampling throughput of the denoiser on the GPU and the CPU:
 //! seconds per run, ms per step, dispatches per step and the achieved GFLOP/s, measured on a
-//! prefix of the run (`--measure` steps after one warm-up step) and extrapolated to `--steps`.
+//! prefix of the run (`--measure` steps after one warm-up step) and extrapolated to `--steps`;
+//! beside them, measured in the same rounds, the reference product's rate and (CPU) the cores'
+//! multiply-add peak (peak.rs).
 
 use engine::Device;
 use model::denoiser::{Arch, Config, Denoiser, SplitMix, TextBatch, TEXT_IN};
@@ -194,6 +196,8 @@ pub fn run(args: &Args) -> Result<(), String> {
         let (mut steps_s, mut mm_rates, mut shares) = (Vec::new(), Vec::new(), Vec::new());
         let (mut gemm_rates, mut gemm_shares) = (Vec::new(), Vec::new());
         let (mut peer_s, mut ratios) = (Vec::new(), Vec::new());
+        let (mut peaks, mut peak_shares, mut mm_peak_shares) = (Vec::new(), Vec::new(), Vec::new());
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
         let mut dispatches = None;
         for round in 0..args.rounds.max(1) {
             let d0 = dev.as_gpu().map(|g| g.stats().dispatches);
@@ -213,7 +217,7 @@ pub fn run(args: &Args) -> Result<(), String> {
             }
             dispatches = dev.as_gpu().map(|g| (g.stats().dispatches - d0.unwrap()) as f64 / measure as f64);
             let per_step = secs / measure as f64;
-            let mut against_gemm = String::new();
+            let (mut against_gemm, mut against_peak) = (String::new(), String::new());
             if cpu {
                 let gemm = reference(secs / 2.0, true);
                 gemm_rates.push(gemm);
@@ -224,6 +228,16 @@ pub fn run(args: &Args) -> Result<(), String> {
             steps_s.push(per_step);
             mm_rates.push(mm);
             shares.push(flops / per_step / 1e9 / mm);
+            if cpu {
+                // Past the workers' spin after the last op, so that they do not share the cores.
+                std::thread::sleep(std::time::Duration::from_millis(20));
+                if let Some(peak) = crate::peak::fma_peak(threads, (secs / 4.0).max(0.05)) {
+                    peaks.push(peak);
+                    peak_shares.push(flops / per_step / 1e9 / peak);
+                    mm_peak_shares.push(mm / peak);
+                    against_peak = format!(", FMA peak {peak:.1} GFLOP/s ({:.0}%)", 100.0 * flops / per_step / 1e9 / peak);
+                }
+            }
             let mut against = String::new();
             if let Some((python, dir)) = &peer {
                 let p = time_peer(python, dir, args)?;
@@ -233,7 +247,7 @@ pub fn run(args: &Args) -> Result<(), String> {
                 ratios.push(ratio);
             }
             if args.rounds > 1 || peer.is_some() {
-                println!("      round {}: {:.2} ms/step, matmul {mm:.1} GFLOP/s, {:.0}%{against_gemm}{against}", round + 1, per_step * 1e3, 100.0 * shares[round]);
+                println!("      round {}: {:.2} ms/step, matmul {mm:.1} GFLOP/s, {:.0}%{against_gemm}{against_peak}{against}", round + 1, per_step * 1e3, 100.0 * shares[round]);
             }
         }
         if args.profile {
@@ -255,6 +269,9 @@ pub fn run(args: &Args) -> Result<(), String> {
         println!("      matmul [{rows}, {}] x [{}, {}]: {mm:.2} GFLOP/s; the sampler reaches {:.0}% of it", cfg.d, cfg.d, 2 * cfg.ff, 100.0 * share);
         if cpu {
             println!("      the same through the gemm crate (the yardstick before the backend's own kernel): {:.2} GFLOP/s; the sampler reaches {:.0}% of it", median(&mut gemm_rates), 100.0 * median(&mut gemm_shares));
+        }
+        if !peaks.is_empty() {
+            println!("      this CPU's multiply-add peak ({threads} threads of independent FMA chains, nothing else): {:.2} GFLOP/s; the reference product reaches {:.0}% of it, the sampler {:.0}%", median(&mut peaks), 100.0 * median(&mut mm_peak_shares), 100.0 * median(&mut peak_shares));
         }
         if let Some((_, dir)) = &peer {
             let each: Vec<String> = ratios.iter().map(|r| format!("{r:.2}")).collect();
