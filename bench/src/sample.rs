@@ -229,7 +229,8 @@ pub fn run(args: &Args) -> Result<(), String> {
             mm_rates.push(mm);
             shares.push(flops / per_step / 1e9 / mm);
             if cpu {
-                // Past the workers' spin after the last op, so that they do not share the cores.
+                // Past the workers' spin after the last op (5 ms unless DUET_CPU_SPIN_US says more),
+                // so that they do not share the cores with the chains.
                 std::thread::sleep(std::time::Duration::from_millis(20));
                 if let Some(peak) = crate::peak::fma_peak(threads, (secs / 4.0).max(0.05)) {
                     peaks.push(peak);
